@@ -1,0 +1,1 @@
+"""The ``mocaptools`` command line: one module per command, loaded from entry points."""

@@ -1,0 +1,59 @@
+"""Root click group; subcommands come from the ``mocaptools.commands`` entry points.
+
+Built-in commands register exactly like third-party ones (rasterio's ``rio``
+pattern). A command that fails to import becomes a stand-in that explains
+itself, so one broken plugin never breaks the CLI.
+"""
+
+from __future__ import annotations
+
+import sys
+from importlib.metadata import entry_points
+
+import click
+
+from .. import __version__
+from ..errors import MocapError
+
+
+class MocapGroup(click.Group):
+    """A group that turns :class:`MocapError` into one line and exit code 2."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except MocapError as exc:
+            click.echo(f"Error: {exc}", err=True)
+            ctx.exit(2)
+        except KeyboardInterrupt:
+            click.echo("Interrupted: finished results were kept.", err=True)
+            ctx.exit(130)
+
+
+def _broken_command(name: str, exc: BaseException) -> click.Command:
+    @click.command(name, help=f"(broken plugin: {exc})", context_settings={"ignore_unknown_options": True})
+    @click.argument("args", nargs=-1)
+    def broken(args):
+        raise click.ClickException(f"command {name!r} failed to load: {type(exc).__name__}: {exc}")
+
+    return broken
+
+
+@click.group(cls=MocapGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="mocaptools")
+def cli() -> None:
+    """Facial motion capture: marker layouts, capture, solving and evaluation.
+
+    Data flows rig → curves → layout → capture → solve → evaluate.
+    """
+
+
+for _ep in sorted(entry_points(group="mocaptools.commands"), key=lambda e: e.name):
+    try:
+        cli.add_command(_ep.load(), _ep.name)
+    except Exception as _exc:  # a broken plugin must not break the CLI
+        cli.add_command(_broken_command(_ep.name, _exc), _ep.name)
+
+
+def main() -> None:  # pragma: no cover - console entry
+    sys.exit(cli())

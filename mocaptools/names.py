@@ -1,0 +1,141 @@
+"""Blendshape names: one normaliser for the ARKit spellings, and shape mapping.
+
+Rigs and recordings spell the same ARKit shape differently: ``eyeBlinkLeft``
+(ARKit), ``EyeBlinkLeft`` (Live Link Face CSV), ``eyeBlink_L`` (ICT-FaceKit),
+``eyeBlink_l``. Some rigs split symmetric shapes in two (``browInnerUp`` →
+``browInnerUp_L`` + ``browInnerUp_R``). :func:`shape_matrix` turns all of this
+into one matrix ``M`` so that ``W_target = W_source @ M``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ReadError, ShapeNameError
+
+# Suffixes meaning the subject's left / right side, longest first.
+_SIDE_SUFFIXES = (
+    ("_left", "Left"), ("_right", "Right"), ("left", "Left"), ("right", "Right"),
+    ("_l", "Left"), ("_r", "Right"), (".l", "Left"), (".r", "Right"),
+)
+# ARKit shapes whose trailing Left/Right is a direction, not a side.
+_DIRECTIONAL = {"jawleft", "jawright", "mouthleft", "mouthright"}
+
+
+def split_side(name: str) -> tuple[str, str]:
+    """Split a shape name into (base, side) with side ``"Left"``, ``"Right"`` or ``""``.
+
+    >>> split_side("eyeBlink_L")
+    ('eyeBlink', 'Left')
+    >>> split_side("mouthLeft")
+    ('mouthLeft', '')
+    """
+    stripped = name.strip()
+    low = stripped.lower()
+    if low in _DIRECTIONAL:
+        return stripped, ""
+    for suffix, side in _SIDE_SUFFIXES:
+        if low.endswith(suffix) and len(low) > len(suffix):
+            return stripped[: -len(suffix)], side
+    return stripped, ""
+
+
+def canonical(name: str) -> str:
+    """The ARKit spelling of a shape name: ``EyeBlink_l`` → ``eyeBlinkLeft``."""
+    base, side = split_side(name)
+    base = re.sub(r"[\s_.-]+", "", base)
+    if not base:
+        return name
+    return base[0].lower() + base[1:] + side
+
+
+def key(name: str) -> str:
+    """Case-insensitive comparison key of :func:`canonical`."""
+    return canonical(name).lower()
+
+
+def read_mapping(path: str | Path) -> dict[str, list[str]]:
+    """Read a user mapping file: JSON ``{"source": "target" | ["t1", "t2"]}``.
+
+    Sources absent from the file are matched by name as usual; a target list
+    means the source drives every listed shape.
+    """
+    path = Path(path)
+    try:
+        raw = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ReadError(f"{path}: no such mapping file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ReadError(f"{path}: not a JSON mapping file ({exc})") from None
+    if not isinstance(raw, dict):
+        raise ReadError(f"{path}: a mapping file must hold one JSON object")
+    out: dict[str, list[str]] = {}
+    for src, dst in raw.items():
+        targets = [dst] if isinstance(dst, str) else dst
+        if not isinstance(targets, list) or not all(isinstance(t, str) for t in targets):
+            raise ReadError(f"{path}: mapping for {src!r} must be a name or a list of names")
+        out[str(src)] = targets
+    return out
+
+
+def shape_matrix(
+    source: Sequence[str],
+    target: Sequence[str],
+    mapping: Mapping[str, Sequence[str]] | None = None,
+) -> tuple[np.ndarray, list[str], list[str]]:
+    """Matrix ``M`` (len(source) × len(target)) with ``W_target = W_source @ M``.
+
+    Rules, in order: an explicit ``mapping`` entry; the same canonical name;
+    a source without side driving both sides of a split target
+    (``browInnerUp`` → ``_L`` and ``_R``); two sided sources averaged into an
+    unsplit target. Returns ``(M, unmatched_sources, undriven_targets)``.
+    """
+    mapping = dict(mapping or {})
+    tkeys = {key(t): j for j, t in enumerate(target)}
+    M = np.zeros((len(source), len(target)))
+    for i, s in enumerate(source):
+        if s in mapping:
+            for t in mapping[s]:
+                j = tkeys.get(key(t))
+                if j is None:
+                    raise ShapeNameError(f"mapping sends {s!r} to {t!r}, which the target does not have")
+                M[i, j] = 1.0
+            continue
+        k = key(s)
+        if k in tkeys:
+            M[i, tkeys[k]] = 1.0
+            continue
+        base, side = split_side(canonical(s))
+        if not side:
+            for sd in ("Left", "Right"):
+                j = tkeys.get(key(base + sd))
+                if j is not None:
+                    M[i, j] = 1.0
+        else:
+            j = tkeys.get(key(base))
+            if j is not None:
+                M[i, j] = 0.5
+    unmatched = [s for i, s in enumerate(source) if not M[i].any()]
+    undriven = [t for j, t in enumerate(target) if not M[:, j].any()]
+    return M, unmatched, undriven
+
+
+def mirror_name(name: str) -> str:
+    """The shape (or marker) name of the other side, or the name itself."""
+    base, side = split_side(name)
+    if not side:
+        return name
+    tail = name[len(base):]
+    swap = {"l": "r", "r": "l", "L": "R", "R": "L"}
+    if tail.lower().endswith(("left", "right")):
+        other = "Right" if side == "Left" else "Left"
+        n = len("left") if side == "Left" else len("right")
+        cased = tail[-n:]
+        rep = other if cased[0].isupper() else other.lower()
+        return base + tail[:-n] + rep
+    return base + tail[:-1] + swap[tail[-1]]
