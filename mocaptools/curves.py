@@ -86,7 +86,7 @@ class Curves:
         fps = float(fps)
         if not np.isfinite(fps) or fps <= 0:
             raise MocapError(f"curves: frame rate must be a positive number, got {fps}")
-        n = max(1, int(round((self.n_frames - 1) * fps / self.fps)) + 1)
+        n = int(np.floor((self.n_frames - 1) * fps / self.fps + 1e-9)) + 1  # never extrapolate past the last frame
         t_new = np.arange(n) / fps
         t_old = self.times
         W = np.stack([np.interp(t_new, t_old, w) for w in self.weights.T], axis=1)

@@ -18,6 +18,19 @@ import numpy as np
 
 from .errors import ReadError, ShapeNameError
 
+#: The 52 ARKit blendshapes, spelt and ordered as Live Link Face CSV columns.
+ARKIT_52: tuple[str, ...] = (
+    "EyeBlinkLeft", "EyeLookDownLeft", "EyeLookInLeft", "EyeLookOutLeft", "EyeLookUpLeft", "EyeSquintLeft",
+    "EyeWideLeft", "EyeBlinkRight", "EyeLookDownRight", "EyeLookInRight", "EyeLookOutRight", "EyeLookUpRight",
+    "EyeSquintRight", "EyeWideRight", "JawForward", "JawRight", "JawLeft", "JawOpen",
+    "MouthClose", "MouthFunnel", "MouthPucker", "MouthRight", "MouthLeft", "MouthSmileLeft",
+    "MouthSmileRight", "MouthFrownLeft", "MouthFrownRight", "MouthDimpleLeft", "MouthDimpleRight", "MouthStretchLeft",
+    "MouthStretchRight", "MouthRollLower", "MouthRollUpper", "MouthShrugLower", "MouthShrugUpper", "MouthPressLeft",
+    "MouthPressRight", "MouthLowerDownLeft", "MouthLowerDownRight", "MouthUpperUpLeft", "MouthUpperUpRight", "BrowDownLeft",
+    "BrowDownRight", "BrowInnerUp", "BrowOuterUpLeft", "BrowOuterUpRight", "CheekPuff", "CheekSquintLeft",
+    "CheekSquintRight", "NoseSneerLeft", "NoseSneerRight", "TongueOut",
+)
+
 # Suffixes meaning the subject's left / right side, longest first.
 _SIDE_SUFFIXES = (
     ("_left", "Left"), ("_right", "Right"), ("left", "Left"), ("right", "Right"),
@@ -100,7 +113,8 @@ def shape_matrix(
     M = np.zeros((len(source), len(target)))
     for i, s in enumerate(source):
         if s in mapping:
-            for t in mapping[s]:
+            targets = mapping[s]
+            for t in [targets] if isinstance(targets, str) else targets:
                 j = tkeys.get(key(t))
                 if j is None:
                     raise ShapeNameError(f"mapping sends {s!r} to {t!r}, which the target does not have")
@@ -125,17 +139,34 @@ def shape_matrix(
     return M, unmatched, undriven
 
 
+def _swap_side_word(word: str) -> str:
+    """``Left`` ↔ ``Right`` (or ``L`` ↔ ``R``) keeping the letter case of ``word``."""
+    low = word.lower()
+    other = {"left": "right", "right": "left", "l": "r", "r": "l"}[low]
+    if word.isupper():
+        return other.upper()
+    if word[0].isupper():
+        return other.capitalize()
+    return other
+
+
 def mirror_name(name: str) -> str:
-    """The shape (or marker) name of the other side, or the name itself."""
-    base, side = split_side(name)
+    """The shape (or marker) name of the other side, or the name itself.
+
+    ``eyeBlink_L`` ↔ ``eyeBlink_R``, ``EyeBlinkLeft`` ↔ ``EyeBlinkRight``; the
+    directional ARKit shapes swap too (``jawLeft`` ↔ ``jawRight``): a mirrored
+    face moves its jaw the other way. Letter case and surrounding whitespace
+    are kept, so ``mirror_name(mirror_name(n)) == n``.
+    """
+    core = name.strip()
+    lead = name[: len(name) - len(name.lstrip())]
+    trail = name[len(name.rstrip()):]
+    base, side = split_side(core)
     if not side:
-        return name
-    tail = name[len(base):]
-    swap = {"l": "r", "r": "l", "L": "R", "R": "L"}
-    if tail.lower().endswith(("left", "right")):
-        other = "Right" if side == "Left" else "Left"
-        n = len("left") if side == "Left" else len("right")
-        cased = tail[-n:]
-        rep = other if cased[0].isupper() else other.lower()
-        return base + tail[:-n] + rep
-    return base + tail[:-1] + swap[tail[-1]]
+        if core.lower() not in _DIRECTIONAL:
+            return name
+        n = 4 if core.lower().endswith("left") else 5
+        return lead + core[:-n] + _swap_side_word(core[-n:]) + trail
+    tail = core[len(base):]
+    n = 4 if tail.lower().endswith("left") else 5 if tail.lower().endswith("right") else 1
+    return lead + base + tail[:-n] + _swap_side_word(tail[-n:]) + trail

@@ -103,6 +103,17 @@ def _exists(path: Path) -> None:
         raise ReadError(f"{path}: is a folder, expected a file")
 
 
+def check_not_input(target: str | Path, *inputs: str | Path | None) -> None:
+    """Raise :class:`WriteError` if ``target`` is one of the ``inputs`` (never overwrite an input)."""
+    target = Path(target)
+    for src in inputs:
+        if src is None:
+            continue
+        with contextlib.suppress(OSError):
+            if target.exists() and os.path.samefile(src, target):
+                raise WriteError(f"{target}: refusing to overwrite an input file")
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; rename it over ``path`` on success.
@@ -111,10 +122,7 @@ def atomic_path(path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Ite
     is removed and ``path`` is left as it was.
     """
     path = Path(path)
-    for src in inputs:
-        with contextlib.suppress(OSError):
-            if Path(src).exists() and path.exists() and os.path.samefile(src, path):
-                raise WriteError(f"{path}: refusing to overwrite an input file")
+    check_not_input(path, *inputs)
     if path.parent and not path.parent.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix + ".part", dir=path.parent)

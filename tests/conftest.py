@@ -1,0 +1,34 @@
+"""Shared fixtures: the bundled sample rig and the optional real data in ../shared."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """../shared/data, or skip: a user's fresh clone does not have the real data."""
+    if not (SHARED / "README.md").exists():
+        pytest.skip(f"real data not present at {SHARED} (CI has it; see tests/README.md)")
+    return SHARED
+
+
+@pytest.fixture(scope="session")
+def ict_rig(shared_data):
+    """ICT-FaceKit actor_A (11,248 vertices, 53 shapes)."""
+    from mocaptools.io import read_rig
+
+    return read_rig(shared_data / "ict-facekit" / "actor_A.glb")
+
+
+@pytest.fixture(scope="session")
+def sample_rig():
+    """The project's own small face rig (made in memory, deterministic)."""
+    from mocaptools.sample import make_sample_rig
+
+    return make_sample_rig()
