@@ -61,6 +61,8 @@ class Curves:
         for k, v in self.channels.items():
             if v.shape != (n,):
                 raise MocapError(f"curves: channel {k!r} has shape {v.shape}, expected ({n},)")
+        if self.timecode is not None:
+            self.timecode = [str(t) for t in self.timecode]
         if self.timecode is not None and len(self.timecode) != n:
             raise MocapError(f"curves: {len(self.timecode)} timecodes for {n} frames")
 
@@ -86,6 +88,9 @@ class Curves:
         fps = float(fps)
         if not np.isfinite(fps) or fps <= 0:
             raise MocapError(f"curves: frame rate must be a positive number, got {fps}")
+        if self.n_frames == 0:
+            return Curves(self.weights, list(self.shape_names), fps, None, dict(self.channels),
+                          dict(self.meta, resampled_from=self.fps))
         n = int(np.floor((self.n_frames - 1) * fps / self.fps + 1e-9)) + 1  # never extrapolate past the last frame
         t_new = np.arange(n) / fps
         t_old = self.times

@@ -1,0 +1,159 @@
+"""Rigid head motion: per-frame rotations and translations, and the batched fits behind them.
+
+Convention everywhere: a pose maps head (rig) coordinates to capture
+coordinates, ``x_capture = R @ x_head + t``. Stabilising a take applies the
+inverse, ``x_head = R.T @ (x_capture - t)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..errors import MocapError
+
+#: Euler orders a BVH joint can carry (rotation channels, applied left to right).
+EULER_ORDERS = ("ZXY", "YXZ", "XYZ", "XZY", "YZX", "ZYX")
+
+
+@dataclass(eq=False)
+class RigidMotion:
+    """Rigid motion over ``n_frames`` frames (``x_capture = R @ x_head + t``).
+
+    Parameters
+    ----------
+    rotations : array of shape (n_frames, 3, 3)
+        Proper rotation matrices.
+    translations : array of shape (n_frames, 3)
+        Metres.
+    rate : float
+        Frames per second, > 0.
+    meta : dict
+    """
+
+    rotations: np.ndarray
+    translations: np.ndarray
+    rate: float
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.rotations = np.asarray(self.rotations, dtype=np.float64)
+        self.translations = np.asarray(self.translations, dtype=np.float64)
+        self.rate = float(self.rate)
+        n = self.rotations.shape[0] if self.rotations.ndim == 3 else -1
+        if self.rotations.shape != (n, 3, 3) or self.translations.shape != (n, 3):
+            raise MocapError(
+                f"rigid motion: rotations must be (n, 3, 3) and translations (n, 3), "
+                f"got {self.rotations.shape} and {self.translations.shape}"
+            )
+        if not np.isfinite(self.rate) or self.rate <= 0:
+            raise MocapError(f"rigid motion: rate must be a positive number, got {self.rate}")
+
+    @property
+    def n_frames(self) -> int:
+        return self.rotations.shape[0]
+
+    @classmethod
+    def identity(cls, n_frames: int, rate: float, **meta: Any) -> "RigidMotion":
+        return cls(np.broadcast_to(np.eye(3), (n_frames, 3, 3)).copy(), np.zeros((n_frames, 3)), rate, meta)
+
+    @classmethod
+    def from_euler(cls, angles_deg: np.ndarray, translations: np.ndarray, rate: float, *, order: str = "ZXY",
+                   **meta: Any) -> "RigidMotion":
+        """From Euler angles (degrees, one column per axis of ``order``, intrinsic) and translations (m)."""
+        return cls(euler_to_matrix(angles_deg, order), translations, rate, meta)
+
+    def euler(self, order: str = "ZXY", *, unwrap: bool = True) -> np.ndarray:
+        """Euler angles in degrees (n_frames, 3), columns in ``order``; unwrapped over time by default."""
+        return matrix_to_euler(self.rotations, order, unwrap=unwrap)
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """Head → capture coordinates: points (K, 3) or (n_frames, K, 3) → (n_frames, K, 3)."""
+        P = np.asarray(points, dtype=np.float64)
+        return np.einsum("nij,n...j->n...i", self.rotations, np.broadcast_to(P, (self.n_frames, *P.shape[-2:]))) + self.translations[:, None]
+
+    def remove(self, points: np.ndarray) -> np.ndarray:
+        """Capture → head coordinates (the stabilised points), (n_frames, K, 3)."""
+        P = np.asarray(points, dtype=np.float64) - self.translations[:, None]
+        return np.einsum("nji,nkj->nki", self.rotations, P)
+
+    def inverse(self) -> "RigidMotion":
+        Rt = self.rotations.transpose(0, 2, 1)
+        return RigidMotion(Rt, -np.einsum("nij,nj->ni", Rt, self.translations), self.rate, dict(self.meta))
+
+    def angle_deg(self) -> np.ndarray:
+        """Rotation angle of every frame, degrees (n_frames,)."""
+        tr = np.trace(self.rotations, axis1=1, axis2=2)
+        return np.degrees(np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)))
+
+
+def _check_order(order: str) -> str:
+    order = str(order).upper()
+    if order not in EULER_ORDERS:
+        raise MocapError(f"Euler order must be one of {', '.join(EULER_ORDERS)}, got {order!r}")
+    return order
+
+
+def euler_to_matrix(angles_deg: np.ndarray, order: str = "ZXY") -> np.ndarray:
+    """Rotation matrices (n, 3, 3) from intrinsic Euler angles in degrees (n, 3), e.g. ZXY → Rz @ Rx @ Ry."""
+    from scipy.spatial.transform import Rotation
+
+    A = np.atleast_2d(np.asarray(angles_deg, dtype=np.float64))
+    return Rotation.from_euler(_check_order(order), A, degrees=True).as_matrix().reshape(-1, 3, 3)
+
+
+def matrix_to_euler(rotations: np.ndarray, order: str = "ZXY", *, unwrap: bool = True) -> np.ndarray:
+    """Intrinsic Euler angles in degrees (n, 3) of rotation matrices (n, 3, 3) (inverse of :func:`euler_to_matrix`)."""
+    import warnings
+
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # gimbal lock: scipy still returns a valid triple
+        A = Rotation.from_matrix(R).as_euler(_check_order(order), degrees=True)
+    return np.degrees(np.unwrap(np.radians(A), axis=0)) if unwrap and len(A) > 1 else A
+
+
+def weighted_kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Batched weighted rigid fit (no scale): ``R, t`` minimising ``sum w |R s + t - x|^2`` per frame.
+
+    Parameters
+    ----------
+    source : array of shape (K, 3) or (n, K, 3)
+    target : array of shape (n, K, 3)
+        NaN entries must carry weight 0.
+    weights : array of shape (n, K), >= 0
+
+    Returns
+    -------
+    R (n, 3, 3), t (n, 3), ok (n,) — ``ok`` is False where fewer than 3
+    markers carry weight or they are collinear (R = I, t = 0 there).
+    """
+    X = np.asarray(target, dtype=np.float64)
+    n, K, _ = X.shape
+    S = np.broadcast_to(np.asarray(source, dtype=np.float64), (n, K, 3))
+    W = np.where(np.isfinite(X).all(-1), np.asarray(weights, dtype=np.float64), 0.0)
+    W = np.where(np.isfinite(S).all(-1), W, 0.0)
+    X = np.where(W[..., None] > 0, X, 0.0)
+    S = np.where(W[..., None] > 0, S, 0.0)
+    sw = W.sum(1)
+    safe = np.where(sw > 0, sw, 1.0)
+    sbar = np.einsum("nk,nkx->nx", W, S) / safe[:, None]
+    xbar = np.einsum("nk,nkx->nx", W, X) / safe[:, None]
+    Sc, Xc = S - sbar[:, None], X - xbar[:, None]
+    H = np.einsum("nk,nki,nkj->nij", W, Sc, Xc)
+    U, sv, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.transpose(0, 2, 1) @ U.transpose(0, 2, 1)))
+    d[d == 0] = 1.0
+    D = np.zeros((n, 3, 3))
+    D[:, 0, 0] = D[:, 1, 1] = 1.0
+    D[:, 2, 2] = d
+    R = Vt.transpose(0, 2, 1) @ D @ U.transpose(0, 2, 1)
+    t = xbar - np.einsum("nij,nj->ni", R, sbar)
+    ok = ((W > 0).sum(1) >= 3) & (sv[:, 1] > 1e-12 * np.maximum(sv[:, 0], 1e-300))
+    R[~ok] = np.eye(3)
+    t[~ok] = 0.0
+    return R, t, ok

@@ -1,0 +1,784 @@
+"""C3D marker files: write with ezc3d, read files from any vendor.
+
+Writing goes through ezc3d (float storage, Intel processor, millimetres) with
+every value checked first: ezc3d aborts the whole process on some bad input
+(a point rate of 0). A missing sample is written as zero coordinates with
+residual −1, a present one with residual 0, so ezc3d and the pure-Python
+``c3d`` package read the same points, labels, rate and missing flags.
+Settings travel as JSON in ``MOCAPTOOLS`` parameters, split in 255-character
+strings (a C3D dimension is one byte).
+
+Reading first parses the header and parameter section with a tolerant
+pure-numpy reader (it validates what ezc3d would crash on: truncation, rate
+0, no points), then reads the points with ezc3d. Files ezc3d rejects (some
+vendors write parameter sections it calls "not standard") and files longer
+than the 65,535 frames ezc3d 1.7 reads are read by the numpy reader, which
+skips unreadable parameters and says what it skipped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ReadError, WriteError
+from ..markers import MarkerTake
+from . import Format, atomic_path
+
+BLOCK = 512
+PROCESSORS = {84: "intel", 85: "dec", 86: "mips"}
+#: ezc3d 1.7 reads at most this many frames (the header's 16-bit frame count).
+EZC3D_MAX_FRAMES = 65535
+#: Longest string in one element of a C3D parameter (dimensions are one byte).
+MAX_STRING = 255
+#: Elements per JSON parameter: keeps one parameter under the 32 kB a record offset allows.
+JSON_CHUNKS_PER_PARAM = 120
+#: Parameter blocks a file can declare (one byte): the whole parameter section.
+MAX_PARAMETER_BYTES = 255 * BLOCK
+UNIT_SCALE = {"mm": 1e-3, "millimeters": 1e-3, "millimetres": 1e-3, "cm": 1e-2, "dm": 0.1, "m": 1.0, "meters": 1.0, "metres": 1.0}
+JSON_DESC = "json"
+GROUP = "MOCAPTOOLS"
+_NAME_RE = re.compile(r"^[A-Z0-9_]{1,64}$")
+_PRINTABLE = re.compile(r"^[\x21-\x7e][\x20-\x7e]*$")
+_RESERVED_POINT = {"USED", "FRAMES", "LABELS", "DATA_START", "RATE", "SCALE", "UNITS", "LONG_FRAMES"}
+
+
+class C3DWarning(UserWarning):
+    """A C3D file was read, but parts of it were skipped or assumed."""
+
+
+# -- low-level decoding ------------------------------------------------------
+def _int16(proc: int) -> np.dtype:
+    return np.dtype(">i2" if proc == 86 else "<i2")
+
+
+def _uint16(proc: int) -> np.dtype:
+    return np.dtype(">u2" if proc == 86 else "<u2")
+
+
+def _floats(buf: bytes | np.ndarray, proc: int) -> np.ndarray:
+    """Decode 32-bit floats in a processor's format (Intel, DEC/VAX F, MIPS) to float64."""
+    raw = np.frombuffer(buf, dtype=np.uint8) if isinstance(buf, (bytes, bytearray, memoryview)) else buf
+    if proc == 86:
+        return raw.view(">f4").astype(np.float64)
+    if proc != 85:
+        return raw.view("<f4").astype(np.float64)
+    # DEC F: two little-endian 16-bit words, the first holding sign, exponent and the
+    # high mantissa; swapped, the bits are an IEEE float four times the value.
+    w = raw.view("<u2").reshape(-1, 2).astype(np.uint32)
+    bits = (w[:, 0] << 16) | w[:, 1]
+    out = bits.view(np.float32).astype(np.float64) / 4.0
+    out[(bits & 0x7F800000) == 0] = 0.0
+    return out
+
+
+def _encode_floats(values: np.ndarray, proc: int) -> bytes:
+    """Encode float64 values as 32-bit floats in a processor's format (inverse of :func:`_floats`)."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    if proc == 86:
+        return v.astype(">f4").tobytes()
+    if proc != 85:
+        return v.astype("<f4").tobytes()
+    bits = (v * 4.0).astype(np.float32).view(np.uint32)
+    bits = np.where(v == 0, 0, bits).astype(np.uint32)
+    words = np.stack([(bits >> 16) & 0xFFFF, bits & 0xFFFF], axis=1).astype("<u2")
+    return words.tobytes()
+
+
+@dataclass
+class Param:
+    """One decoded C3D parameter: type (−1 char, 1 byte, 2 int16, 4 float), dimensions, values."""
+
+    type: int
+    dims: tuple[int, ...]
+    values: Any
+    desc: str = ""
+
+    def number(self) -> float | None:
+        if self.type == -1 or len(self.values) == 0:
+            return None
+        return float(self.values[0])
+
+    def strings(self) -> list[str]:
+        if self.type != -1:
+            return [str(v) for v in self.values]
+        return list(self.values)
+
+
+@dataclass
+class Header:
+    """The 512-byte C3D header, decoded in the file's processor format."""
+
+    parameter_block: int
+    processor: int
+    n_points: int
+    analog_words: int
+    first_frame: int
+    last_frame: int
+    scale: float
+    data_start: int
+    rate: float
+
+
+@dataclass
+class Section:
+    """Parsed parameters: ``groups[GROUP][NAME] -> Param``, plus what could not be read."""
+
+    groups: dict[str, dict[str, Param]] = field(default_factory=dict)
+    skipped: list[str] = field(default_factory=list)
+
+    def get(self, group: str, name: str) -> Param | None:
+        return self.groups.get(group, {}).get(name)
+
+
+def _fail(path: Path, problem: str) -> ReadError:
+    return ReadError(f"{path}: {problem}")
+
+
+def read_header(buf: bytes, path: Path, size: int | None = None) -> Header:
+    """Decode the header; raise :class:`ReadError` when this is not a usable C3D file.
+
+    ``buf`` holds at least the header and parameter blocks; ``size`` is the
+    file's length (``len(buf)`` when the whole file was read).
+    """
+    size = len(buf) if size is None else size
+    if size == 0:
+        raise _fail(path, "empty file, not a C3D file")
+    if len(buf) < BLOCK:
+        raise _fail(path, f"truncated C3D file ({size} bytes, shorter than the 512-byte header)")
+    if buf[1] != 0x50:
+        raise _fail(path, f"not a C3D file (byte 2 is 0x{buf[1]:02x}, expected 0x50)")
+    pblock = buf[0]
+    pstart = (pblock - 1) * BLOCK
+    if pblock < 2 or pstart + 4 > len(buf):
+        raise _fail(path, f"truncated or corrupt C3D file (parameter section at block {pblock} is outside the file)")
+    proc = buf[pstart + 3]
+    if proc not in PROCESSORS:
+        raise _fail(path, f"unknown C3D processor type {proc} (expected 84 Intel, 85 DEC or 86 MIPS)")
+    u = np.frombuffer(buf[:24], dtype=_uint16(proc))
+    scale, rate = _floats(buf[12:16], proc)[0], _floats(buf[20:24], proc)[0]
+    return Header(pblock, proc, int(u[1]), int(u[2]), int(u[3]), int(u[4]), float(scale), int(u[8]), float(rate))
+
+
+def read_parameters(buf: bytes, header: Header) -> Section:
+    """Walk the parameter records; records that cannot be decoded are skipped and listed."""
+    proc = header.processor
+    start = (header.parameter_block - 1) * BLOCK
+    end = len(buf)
+    if buf[start + 2]:
+        end = min(end, start + buf[start + 2] * BLOCK)
+    if header.data_start > header.parameter_block:
+        end = min(end, (header.data_start - 1) * BLOCK)
+    i16 = _int16(proc)
+    group_names: dict[int, str] = {}
+    records: list[tuple[int, str, bytes]] = []
+    sec = Section()
+    p = start + 4
+    last_name = "the section start"
+    while p + 4 <= end:
+        nchars, gid = _sbyte(buf[p]), _sbyte(buf[p + 1])
+        if nchars == 0 or gid == 0:
+            break
+        q = p + 2 + abs(nchars)
+        if q + 2 > end:
+            sec.skipped.append(f"parameters after {last_name} (record runs past the parameter section)")
+            break
+        name = bytes(buf[p + 2 : q]).decode("latin-1").strip().upper()
+        offset = int(np.frombuffer(buf[q : q + 2], dtype=i16)[0])
+        nxt = end if offset == 0 else q + offset
+        if offset != 0 and (offset < 2 or nxt > end):
+            sec.skipped.append(f"parameters from {name or '?'} on (bad record offset {offset})")
+            break
+        body = bytes(buf[q + 2 : nxt])
+        if not _PRINTABLE.match(name):
+            sec.skipped.append(f"record {name!r} after {last_name} (unreadable name)")
+        elif gid < 0:
+            if not body or 1 + body[0] > len(body):
+                sec.skipped.append(f"group {name} description (runs past its record)")
+            if -gid in group_names and group_names[-gid] != name:
+                sec.skipped.append(f"group {name} (id {-gid} already used by {group_names[-gid]})")
+            else:
+                group_names[-gid] = name
+        else:
+            records.append((gid, name, body))
+        last_name = name
+        if offset == 0:
+            break
+        p = nxt
+    for gid, name, body in records:
+        if gid not in group_names:
+            sec.skipped.append(f"parameter {name} (its group {gid} is not declared)")
+            continue
+        gname = group_names[gid]
+        try:
+            param = _decode_param(body, proc)
+        except _DescriptionError as exc:
+            sec.skipped.append(f"{gname}:{name} {exc}")
+            param = exc.param
+        except ValueError as exc:
+            sec.skipped.append(f"{gname}:{name} ({exc})")
+            continue
+        sec.groups.setdefault(gname, {})[name] = param
+    for gname in group_names.values():
+        sec.groups.setdefault(gname, {})
+    return sec
+
+
+def _sbyte(b: int) -> int:
+    return b - 256 if b > 127 else b
+
+
+def _decode_param(body: bytes, proc: int) -> Param:
+    if len(body) < 2:
+        raise ValueError("record too short")
+    ptype = _sbyte(body[0])
+    if ptype not in (-1, 1, 2, 4):
+        raise ValueError(f"parameter type {ptype} unrecognised")
+    ndims = body[1]
+    if len(body) < 2 + ndims:
+        raise ValueError("record too short for its dimensions")
+    dims = tuple(int(d) for d in body[2 : 2 + ndims])
+    count = int(np.prod(dims)) if dims else 1
+    size = abs(ptype) * count
+    data = body[2 + ndims : 2 + ndims + size]
+    if len(data) < size:
+        raise ValueError(f"{size} bytes of values declared, {len(data)} present")
+    rest = body[2 + ndims + size :]
+    if rest and 1 + rest[0] > len(rest):
+        raise _DescriptionError(Param(ptype, dims, _values(ptype, dims, data, proc)))
+    desc = rest[1 : 1 + rest[0]].decode("latin-1").strip() if rest else ""
+    return Param(ptype, dims, _values(ptype, dims, data, proc), desc)
+
+
+class _DescriptionError(ValueError):
+    """A parameter whose values decode but whose description runs past its record."""
+
+    def __init__(self, param: Param) -> None:
+        super().__init__("description runs past its record")
+        self.param = param
+
+
+def _values(ptype: int, dims: tuple[int, ...], data: bytes, proc: int) -> Any:
+    count = int(np.prod(dims)) if dims else 1
+    if ptype == -1:
+        width = dims[0] if dims else 1
+        n = count // width if width else 0
+        return [data[k * width : (k + 1) * width].decode("latin-1").rstrip(" \x00") for k in range(n)]
+    if ptype == 1:
+        return np.frombuffer(data, dtype=np.uint8).astype(np.int64)
+    if ptype == 2:
+        return np.frombuffer(data, dtype=_int16(proc)).astype(np.int64)
+    return _floats(data, proc)
+
+
+# -- reading -------------------------------------------------------------------
+@dataclass
+class _Layout:
+    """Where the point data lies and how to decode it."""
+
+    proc: int
+    n_points: int
+    n_frames: int
+    first_frame: int
+    is_float: bool
+    scale: float
+    rate: float
+    units: str
+    data_offset: int
+    frame_words: int
+    raw_labels: list[str]
+    skipped: list[str]
+    clean: bool
+
+
+def _count(p: Param | None) -> int | None:
+    """A count stored as int16 (read unsigned) or float."""
+    if p is None or p.type == -1 or len(p.values) == 0:
+        return None
+    v = float(p.values[0])
+    if p.type in (1, 2) and v < 0:
+        v += 65536
+    return int(v)
+
+
+def _frames(header: Header, sec: Section) -> tuple[int, int]:
+    """First frame and number of frames: header, TRIAL:ACTUAL_*_FIELD, POINT:LONG_FRAMES, POINT:FRAMES."""
+    first = header.first_frame
+    n = header.last_frame - header.first_frame + 1 if header.last_frame >= header.first_frame else 0
+    start, stop = sec.get("TRIAL", "ACTUAL_START_FIELD"), sec.get("TRIAL", "ACTUAL_END_FIELD")
+    if start is not None and stop is not None and start.type == 2 and stop.type == 2 and len(start.values) >= 2 and len(stop.values) >= 2:
+        a = int(start.values[0]) % 65536 + 65536 * (int(start.values[1]) % 65536)
+        b = int(stop.values[0]) % 65536 + 65536 * (int(stop.values[1]) % 65536)
+        if b >= a and b - a + 1 > n:
+            first, n = a, b - a + 1
+    for name in ("LONG_FRAMES", "FRAMES"):
+        c = _count(sec.get("POINT", name))
+        if c is not None and c > n:
+            n = c
+    return first, n
+
+
+def _labels(sec: Section, n_points: int) -> list[str]:
+    out: list[str] = []
+    k = 1
+    while True:
+        p = sec.get("POINT", "LABELS" if k == 1 else f"LABELS{k}")
+        if p is None:
+            break
+        out.extend(p.strings())
+        k += 1
+    return out[:n_points]
+
+
+def _plan(buf: bytes, path: Path, size: int) -> tuple[Section, _Layout]:
+    """Parameters and point-data layout, validated (what ezc3d must not meet).
+
+    ``plan.skipped`` lists parameter records that could not be decoded and
+    values that had to be assumed; ``plan.clean`` says ezc3d may read the file.
+    """
+    header = read_header(buf, path, size)
+    sec = read_parameters(buf, header)
+    skipped = list(sec.skipped)
+    needed = ("USED", "RATE", "SCALE", "LABELS", "DATA_START")
+    clean = not skipped and all(sec.get("POINT", n) is not None for n in needed)
+    if "POINT" not in sec.groups:
+        skipped.append("POINT group (absent or unreadable; header values used)")
+    used = _count(sec.get("POINT", "USED"))
+    n_points = header.n_points if used is None else used
+    if n_points == 0:
+        raise _fail(path, "the file holds no 3D points (POINT:USED is 0)")
+    scale_p = sec.get("POINT", "SCALE")
+    scale = header.scale if scale_p is None or scale_p.number() is None else scale_p.number()
+    rate_p = sec.get("POINT", "RATE")
+    rate = header.rate if rate_p is None or rate_p.number() is None else rate_p.number()
+    if not np.isfinite(rate) or rate <= 0:
+        raise _fail(path, f"point rate is {rate:g} (POINT:RATE must be a positive number)")
+    if not np.isfinite(scale) or scale == 0:
+        raise _fail(path, f"point scale is {scale:g} (POINT:SCALE must be a non-zero number)")
+    units_p = sec.get("POINT", "UNITS")
+    units = units_p.strings()[0].strip().lower() if units_p is not None and units_p.type == -1 and units_p.strings() else ""
+    first, n_frames = _frames(header, sec)
+    if n_frames <= 0:
+        raise _fail(path, "the file holds no frames")
+    ds = _count(sec.get("POINT", "DATA_START"))
+    data_start = header.data_start if not ds else ds
+    if data_start <= header.parameter_block:
+        raise _fail(path, f"corrupt C3D file (data starts at block {data_start}, before the parameters end)")
+    is_float = scale < 0
+    wb = 4 if is_float else 2
+    frame_words = 4 * n_points + header.analog_words
+    offset = (data_start - 1) * BLOCK
+    need = offset + n_frames * frame_words * wb
+    if need > size:
+        have = max(0, (size - offset) // (frame_words * wb))
+        raise _fail(path, f"truncated C3D file ({have} of {n_frames} frames present, {size} of {need} bytes)")
+    labels = _labels(sec, n_points)
+    if sec.get("POINT", "LABELS") is None and "POINT" in sec.groups:
+        skipped.append("POINT:LABELS (absent or unreadable; points named by index)")
+    plan = _Layout(header.processor, n_points, n_frames, first, is_float, scale, float(rate), units, offset,
+                   frame_words, labels, skipped, clean)
+    return sec, plan
+
+
+def _read_head(path: Path) -> tuple[bytes, int]:
+    """The header and parameter blocks of a file, and the file's size."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            head = fh.read(BLOCK)
+            if len(head) < BLOCK or head[0] < 2:
+                return head, size
+            fh.seek((head[0] - 1) * BLOCK)
+            first = fh.read(4)
+            nblocks = first[2] if len(first) == 4 and first[2] else 255
+            fh.seek(0)
+            return fh.read((head[0] - 1 + nblocks) * BLOCK), size
+    except FileNotFoundError:
+        raise _fail(path, "no such file") from None
+    except IsADirectoryError:
+        raise _fail(path, "is a folder, expected a C3D file") from None
+    except OSError as exc:
+        raise _fail(path, f"cannot read ({exc.strerror or exc})") from None
+
+
+def _decode_points(words: np.ndarray, plan: _Layout) -> tuple[np.ndarray, np.ndarray]:
+    """Coordinates (n, K, 3) in file units and a missing mask (n, K) from raw data words."""
+    n = words.shape[0]
+    K = plan.n_points
+    if plan.is_float:
+        vals = _floats(np.ascontiguousarray(words[:, : 4 * K * 4]).reshape(-1), plan.proc).reshape(n, K, 4)
+        xyz = vals[..., :3]
+        missing = vals[..., 3] < 0
+    else:
+        raw = np.ascontiguousarray(words[:, : 4 * K * 2]).reshape(-1).view(_int16(plan.proc)).reshape(n, K, 4)
+        xyz = raw[..., :3].astype(np.float64) * abs(plan.scale)
+        missing = raw[..., 3] < 0
+    missing |= ~np.isfinite(xyz).all(-1)
+    xyz[missing] = np.nan
+    return xyz, missing
+
+
+def _numpy_points(path: Path, plan: _Layout, start: int = 0, stop: int | None = None) -> np.ndarray:
+    """Point coordinates of frames ``start:stop`` (file units, NaN missing), memory-mapped."""
+    stop = plan.n_frames if stop is None else stop
+    wb = 4 if plan.is_float else 2
+    frame_bytes = plan.frame_words * wb
+    mm = np.memmap(path, dtype=np.uint8, mode="r", offset=plan.data_offset + start * frame_bytes, shape=((stop - start) * frame_bytes,))
+    try:
+        xyz, _ = _decode_points(mm.reshape(stop - start, frame_bytes), plan)
+    finally:
+        del mm
+    return xyz
+
+
+def _ezc3d_points(path: Path, plan: _Layout) -> tuple[np.ndarray, list[str], float, str]:
+    """Points (file units, NaN missing), labels, rate and units as ezc3d reads them."""
+    import ezc3d
+
+    c = ezc3d.c3d(str(path))
+    point = c["parameters"]["POINT"]
+    pts = np.asarray(c["data"]["points"], dtype=np.float64)
+    res = np.asarray(c["data"]["meta_points"]["residuals"], dtype=np.float64)[0]
+    xyz = np.ascontiguousarray(pts[:3].transpose(2, 1, 0))
+    missing = (res.T < 0) | ~np.isfinite(xyz).all(-1)
+    xyz[missing] = np.nan
+    labels: list[str] = []
+    k = 1
+    while (key := "LABELS" if k == 1 else f"LABELS{k}") in point:
+        labels.extend(str(s) for s in point[key]["value"])
+        k += 1
+    units = point["UNITS"]["value"][0].strip().lower() if "UNITS" in point and len(point["UNITS"]["value"]) else ""
+    rate = float(np.ravel(point["RATE"]["value"])[0])
+    return xyz, labels[: plan.n_points], rate, units
+
+
+def _unit_factor(units: str, path: Path, meta: dict[str, Any]) -> float:
+    if units in UNIT_SCALE:
+        return UNIT_SCALE[units]
+    meta.setdefault("skipped", []).append(f"POINT:UNITS {units!r} (unknown; millimetres assumed)" if units else "POINT:UNITS (absent; millimetres assumed)")
+    return 1e-3
+
+
+_UNLABELLED = re.compile(r"^(\*\d+|unlabel+ed.*|unnamed.*|)$", re.IGNORECASE)
+
+
+def clean_labels(raw: list[str], n_points: int, *, prefix_strip: bool = True) -> tuple[list[str], dict[str, Any]]:
+    """Labels fit for a :class:`MarkerTake`: subject prefixes stripped, blanks named, duplicates made unique.
+
+    ``Actor1:LBRO`` becomes ``LBRO`` unless two subjects share a marker name
+    (then both keep their prefix). Empty labels become ``*<index>``, the
+    Vicon spelling of an unlabelled point.
+    """
+    raw = [str(s).strip() for s in raw] + [""] * max(0, n_points - len(raw))
+    raw = raw[:n_points]
+    subjects = sorted({s.rsplit(":", 1)[0] for s in raw if ":" in s})
+    out = [s.rsplit(":", 1)[1] if prefix_strip and ":" in s else s for s in raw]
+    counts: dict[str, int] = {}
+    for s in out:
+        counts[s] = counts.get(s, 0) + 1
+    out = [raw[i] if s and counts[s] > 1 and ":" in raw[i] else s for i, s in enumerate(out)]
+    unlabelled = [i for i, s in enumerate(out) if _UNLABELLED.match(s.rsplit(":", 1)[-1])]
+    out = [f"*{i}" if not s else s for i, s in enumerate(out)]
+    seen: dict[str, int] = {}
+    final = []
+    for s in out:
+        if s in seen:
+            seen[s] += 1
+            s = f"{s}_{seen[s]}"
+            while s in seen:
+                s += "_"
+        seen.setdefault(s, 1)
+        final.append(s)
+    meta: dict[str, Any] = {"labels_original": raw}
+    if subjects:
+        meta["subjects"] = subjects
+    if unlabelled:
+        meta["unlabelled"] = [final[i] for i in unlabelled]
+    return final, meta
+
+
+def _decoded_parameters(sec: Section) -> dict[str, Any]:
+    """The MOCAPTOOLS group as ``{"GROUP:NAME": value}``, JSON parameters decoded."""
+    params = sec.groups.get(GROUP, {})
+    out: dict[str, Any] = {}
+    for name, p in params.items():
+        if re.fullmatch(r".+\d", name) and p.desc.startswith(JSON_DESC + " "):
+            continue
+        if p.type == -1 and p.desc == JSON_DESC:
+            parts = list(p.strings())
+            k = 2
+            while (cont := params.get(f"{name}{k}")) is not None and cont.desc == f"{JSON_DESC} {k}":
+                parts.extend(cont.strings())
+                k += 1
+            try:
+                out[f"{GROUP}:{name}"] = json.loads("".join(parts))
+            except json.JSONDecodeError:
+                out[f"{GROUP}:{name}"] = "".join(parts)
+        elif p.type == -1:
+            s = p.strings()
+            out[f"{GROUP}:{name}"] = s[0] if len(s) == 1 else s
+        else:
+            v = np.asarray(p.values)
+            out[f"{GROUP}:{name}"] = v.item() if v.size == 1 else v.tolist()
+    return out
+
+
+def _take(path: Path, xyz: np.ndarray, labels: list[str], rate: float, units: str, plan: _Layout, sec: Section,
+          reader: str, skipped: list[str], prefix_strip: bool) -> MarkerTake:
+    meta: dict[str, Any] = {
+        "source": str(path), "reader": reader, "processor": PROCESSORS[plan.proc],
+        "storage": "float" if plan.is_float else "int16", "units": units or "mm", "scale": plan.scale,
+        "first_frame": plan.first_frame, "groups": sorted(sec.groups),
+    }
+    if skipped:
+        meta["skipped"] = list(skipped)
+    factor = _unit_factor(units, path, meta)
+    names, label_meta = clean_labels(labels, plan.n_points, prefix_strip=prefix_strip)
+    meta.update(label_meta)
+    params = _decoded_parameters(sec)
+    if f"{GROUP}:LAYOUT" in params:
+        meta["layout"] = params.pop(f"{GROUP}:LAYOUT")
+    if f"{GROUP}:SETTINGS" in params:
+        meta["simulation"] = params.pop(f"{GROUP}:SETTINGS")
+    if params:
+        meta["parameters"] = params
+    xyz *= factor
+    return MarkerTake(xyz, names, rate, meta)
+
+
+def read_markers(path: str | Path, *, prefix_strip: bool = True, reader: str = "auto") -> MarkerTake:
+    """Read the 3D points of a C3D file as a :class:`MarkerTake` in metres.
+
+    Parameters
+    ----------
+    path : path to a ``.c3d`` file
+    prefix_strip : bool, default=True
+        Drop subject prefixes (``Actor1:LBRO`` → ``LBRO``); the file's labels
+        stay in ``meta["labels_original"]``.
+    reader : {"auto", "ezc3d", "numpy"}, default="auto"
+        ``"auto"`` reads with ezc3d and falls back on the tolerant numpy
+        reader when ezc3d rejects the file or the take is longer than
+        ezc3d reads; ``"numpy"`` forces the tolerant reader.
+
+    Samples with a negative residual (or non-finite coordinates) are NaN.
+    ``meta`` records the reader, processor, storage, units, subjects,
+    unlabelled points, the MOCAPTOOLS parameters (``layout``,
+    ``simulation``) and, in ``skipped``, parameters that could not be read.
+    """
+    path = Path(path)
+    if reader not in ("auto", "ezc3d", "numpy"):
+        raise ReadError(f"{path}: unknown C3D reader {reader!r} (use auto, ezc3d or numpy)")
+    buf, size = _read_head(path)
+    sec, plan = _plan(buf, path, size)
+    skipped = list(plan.skipped)
+    long_take = plan.n_frames > EZC3D_MAX_FRAMES
+    if reader == "ezc3d" and (not plan.clean or long_take):
+        why = f"{plan.n_frames} frames (ezc3d reads at most {EZC3D_MAX_FRAMES})" if long_take else "unreadable parameters: " + "; ".join(skipped or ["POINT parameters missing"])
+        raise _fail(path, f"ezc3d cannot read this file ({why}); use reader='auto'")
+    use_ezc3d = reader == "ezc3d" or (reader == "auto" and plan.clean and not long_take)
+    if use_ezc3d:
+        try:
+            xyz, labels, rate, units = _ezc3d_points(path, plan)
+        except (OSError, RuntimeError, ValueError, IndexError, KeyError, TypeError) as exc:
+            if reader == "ezc3d":
+                raise _fail(path, f"ezc3d rejected the file ({_one_line(exc)})") from None
+            skipped.insert(0, f"ezc3d rejected the file ({_one_line(exc)})")
+        else:
+            if xyz.shape[:2] == (plan.n_frames, plan.n_points):
+                return _take(path, xyz, labels or plan.raw_labels, rate, units, plan, sec, "ezc3d", skipped, prefix_strip)
+            skipped.insert(0, f"ezc3d read {xyz.shape[0]} frames x {xyz.shape[1]} points, the file declares {plan.n_frames} x {plan.n_points}")
+    if skipped:
+        warnings.warn(f"{path}: read with the tolerant C3D reader; skipped: {'; '.join(skipped)}", C3DWarning, stacklevel=2)
+    xyz = _numpy_points(path, plan)
+    return _take(path, xyz, plan.raw_labels, plan.rate, plan.units, plan, sec, "numpy", skipped, prefix_strip)
+
+
+def iter_markers(path: str | Path, *, chunk_frames: int = 8192, prefix_strip: bool = True) -> Iterator[MarkerTake]:
+    """Read a C3D file in chunks of ``chunk_frames`` frames (bounded memory for long sessions).
+
+    Uses the tolerant numpy reader on a memory map; each chunk is a
+    :class:`MarkerTake` whose ``meta["frame_offset"]`` is its first frame index.
+    """
+    path = Path(path)
+    if chunk_frames < 1:
+        raise ReadError(f"{path}: chunk_frames must be at least 1, got {chunk_frames}")
+    buf, size = _read_head(path)
+    sec, plan = _plan(buf, path, size)
+    if plan.skipped:
+        warnings.warn(f"{path}: read with the tolerant C3D reader; skipped: {'; '.join(plan.skipped)}", C3DWarning, stacklevel=2)
+    for s in range(0, plan.n_frames, chunk_frames):
+        e = min(plan.n_frames, s + chunk_frames)
+        take = _take(path, _numpy_points(path, plan, s, e), plan.raw_labels, plan.rate, plan.units, plan, sec, "numpy", plan.skipped, prefix_strip)
+        take.meta["frame_offset"] = s
+        take.meta["n_frames_total"] = plan.n_frames
+        yield take
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+# -- writing -------------------------------------------------------------------
+def _json_chunks(obj: Any) -> list[str]:
+    """JSON without spaces (C3D readers strip trailing spaces) in 255-character strings."""
+    from ..layout.core import _jsonable
+
+    text = json.dumps(obj, separators=(",", ":"), ensure_ascii=True, sort_keys=True, default=_jsonable)
+    text = text.replace(" ", "\\u0020")
+    return [text[i : i + MAX_STRING] for i in range(0, len(text), MAX_STRING)] or [""]
+
+
+def _check_name(key: str, dest: Path) -> tuple[str, str]:
+    if not isinstance(key, str) or key.count(":") != 1:
+        raise WriteError(f"{dest}: C3D parameter key {key!r} must be 'GROUP:NAME'")
+    group, name = (s.upper() for s in key.split(":"))
+    if not (_NAME_RE.match(group) and _NAME_RE.match(name)):
+        raise WriteError(f"{dest}: C3D parameter {key!r}: group and name must be 1-64 letters, digits or _")
+    if group == "POINT" and name in _RESERVED_POINT or group in ("ANALOG", "TRIAL"):
+        raise WriteError(f"{dest}: C3D parameter {key!r} is set by the writer itself")
+    return group, name
+
+
+def _add_value(c: Any, group: str, name: str, value: Any, dest: Path) -> int:
+    """Add one parameter (JSON-encoded when it is not a plain string or number); returns its byte size."""
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if isinstance(value, bool) or value is None:
+        value = json.dumps(value)
+    if isinstance(value, str) and len(value) <= MAX_STRING and value == value.strip() and value.isascii() and value:
+        c.add_parameter(group, name, [value])
+        return len(value) + len(name) + 16
+    if isinstance(value, int) and -32768 <= value <= 32767:
+        c.add_parameter(group, name, int(value))
+        return 2 + len(name) + 16
+    if isinstance(value, float) or isinstance(value, int):
+        if not np.isfinite(value):
+            raise WriteError(f"{dest}: C3D parameter {group}:{name} is {value}, not a finite number")
+        c.add_parameter(group, name, [float(value)])
+        return 4 + len(name) + 16
+    if isinstance(value, list) and value and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value) and len(value) <= MAX_STRING:
+        arr = np.asarray(value, dtype=np.float64)
+        if not np.isfinite(arr).all():
+            raise WriteError(f"{dest}: C3D parameter {group}:{name} holds non-finite numbers")
+        c.add_parameter(group, name, arr)
+        return 4 * arr.size + len(name) + 16
+    chunks = _json_chunks(value)
+    size = 0
+    for k in range(0, len(chunks), JSON_CHUNKS_PER_PARAM):
+        part = k // JSON_CHUNKS_PER_PARAM + 1
+        pname = name if part == 1 else f"{name}{part}"
+        c.add_parameter(group, pname, chunks[k : k + JSON_CHUNKS_PER_PARAM], JSON_DESC if part == 1 else f"{JSON_DESC} {part}")
+        size += sum(MAX_STRING for _ in chunks[k : k + JSON_CHUNKS_PER_PARAM]) + len(pname) + 24
+    return size
+
+
+def _check_take(take: MarkerTake, dest: Path) -> np.ndarray:
+    if not isinstance(take, MarkerTake):
+        raise WriteError(f"{dest}: expected a MarkerTake, got {type(take).__name__}")
+    pos = np.asarray(take.positions, dtype=np.float64)
+    if pos.ndim != 3 or pos.shape[2] != 3:
+        raise WriteError(f"{dest}: marker positions must be (n_frames, n_markers, 3), got {pos.shape}")
+    n, k, _ = pos.shape
+    if n == 0 or k == 0:
+        raise WriteError(f"{dest}: nothing to write ({n} frames, {k} markers)")
+    if k > 32767:
+        raise WriteError(f"{dest}: {k} markers, a C3D file holds at most 32767")
+    if len(take.labels) != k:
+        raise WriteError(f"{dest}: {len(take.labels)} labels for {k} markers")
+    rate = float(take.rate)
+    if not np.isfinite(rate) or rate <= 0:
+        raise WriteError(f"{dest}: point rate must be a positive number, got {rate}")
+    if np.isinf(pos).any():
+        raise WriteError(f"{dest}: marker positions hold infinite values")
+    if np.nanmax(np.abs(pos), initial=0.0) > 1e6:
+        raise WriteError(f"{dest}: marker positions beyond 1000 km: not metres?")
+    labels = take.labels
+    bad = [s for s in labels if not s or s != s.strip() or not s.isascii() or len(s) > MAX_STRING]
+    if bad:
+        raise WriteError(f"{dest}: C3D labels must be non-empty ASCII without surrounding spaces, at most {MAX_STRING} characters: {bad[:3]}")
+    dup = sorted({s for s in labels if labels.count(s) > 1}) if len(set(labels)) != len(labels) else []
+    if dup:
+        raise WriteError(f"{dest}: duplicate marker labels {dup[:5]}")
+    return pos
+
+
+def write_markers(take: MarkerTake, path: str | Path, *, parameters: dict[str, Any] | None = None,
+                  inputs: tuple[str | Path, ...] = ()) -> Path:
+    """Write a :class:`MarkerTake` as a C3D file (ezc3d, float storage, millimetres).
+
+    Parameters
+    ----------
+    take : MarkerTake
+        Metres; NaN samples are written as missing (zero coordinates, residual −1).
+    path : destination; written atomically, never over one of ``inputs``.
+    parameters : dict, optional
+        Extra parameters ``{"GROUP:NAME": value}``: strings, numbers and lists
+        of numbers are stored as such, anything else (dicts, long strings) as
+        JSON split in 255-character strings (``NAME``, ``NAME2``... when long).
+        ``take.meta["layout"]`` and ``take.meta["simulation"]`` are written as
+        ``MOCAPTOOLS:LAYOUT`` and ``MOCAPTOOLS:SETTINGS``; ``take.meta["parameters"]``
+        (what :func:`read_markers` found) is written back.
+
+    Takes longer than 65,535 frames also get ``TRIAL:ACTUAL_START_FIELD`` /
+    ``ACTUAL_END_FIELD`` and ``POINT:LONG_FRAMES`` (read by this module and
+    the ``c3d`` package; ezc3d 1.7 reads only the first 65,535 frames).
+    """
+    import ezc3d
+
+    dest = Path(path)
+    pos = _check_take(take, dest)
+    n, k, _ = pos.shape
+    extra: dict[str, Any] = dict(take.meta.get("parameters", {}) or {})
+    if take.meta.get("layout"):
+        extra[f"{GROUP}:LAYOUT"] = str(take.meta["layout"])
+    if take.meta.get("simulation") is not None:
+        extra[f"{GROUP}:SETTINGS"] = take.meta["simulation"]
+    extra.update(parameters or {})
+    named = [(*_check_name(key, dest), value) for key, value in extra.items()]
+
+    c = ezc3d.c3d()
+    point = c["parameters"]["POINT"]
+    point["RATE"]["value"] = np.array([float(take.rate)])
+    point["UNITS"]["value"] = ["mm"]
+    point["LABELS"]["value"] = list(take.labels[:MAX_STRING])
+    for j, s in enumerate(range(MAX_STRING, k, MAX_STRING), start=2):
+        c.add_parameter("POINT", f"LABELS{j}", list(take.labels[s : s + MAX_STRING]))
+    missing = np.isnan(pos).any(-1)
+    data = np.ones((4, k, n))
+    data[:3] = np.where(missing[..., None], 0.0, pos * 1000.0).transpose(2, 1, 0)
+    c["data"]["points"] = data
+    c["data"]["meta_points"] = {"residuals": np.where(missing, -1.0, 0.0).T[None]}
+    size = (max(len(s) for s in take.labels) + 8) * k + 2048
+    c.add_parameter("MANUFACTURER", "SOFTWARE", ["mocaptools"])
+    for group, name, value in named:
+        size += _add_value(c, group, name, value, dest)
+    if n > EZC3D_MAX_FRAMES:
+        c.add_parameter("TRIAL", "ACTUAL_START_FIELD", 1)
+        c.add_parameter("TRIAL", "ACTUAL_END_FIELD", 1)
+        c["parameters"]["TRIAL"]["ACTUAL_START_FIELD"]["value"] = np.array([1, 0])
+        lo, hi = n & 0xFFFF, n >> 16
+        c["parameters"]["TRIAL"]["ACTUAL_END_FIELD"]["value"] = np.array([lo - 65536 if lo > 32767 else lo, hi])
+        c.add_parameter("POINT", "LONG_FRAMES", [float(n)])
+    if size > MAX_PARAMETER_BYTES:
+        raise WriteError(f"{dest}: C3D parameters too large (about {size} bytes; a file holds {MAX_PARAMETER_BYTES})")
+    with atomic_path(dest, inputs=inputs) as tmp:
+        target = tmp.with_name(tmp.name + ".c3d")
+        try:
+            c.write(str(target))
+            os.replace(target, tmp)
+        except (OSError, RuntimeError, ValueError, TypeError) as exc:
+            raise WriteError(f"{dest}: ezc3d could not write the file ({_one_line(exc)})") from None
+        finally:
+            target.unlink(missing_ok=True)
+    return dest
+
+
+FORMAT = Format("c3d", (".c3d",), readers={"markers": read_markers}, writers={"markers": write_markers})

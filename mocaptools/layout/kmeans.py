@@ -1,0 +1,381 @@
+"""The paper's K-means layout (§6.1, eq. 6), exact and fast.
+
+Observations are the trajectories of the moving vertices over a
+range-of-motion (ROM) take, each coordinate centred and divided by its
+standard deviation over the ROM; one marker per cluster, on the vertex
+nearest the centroid.
+
+Why it is fast without changing the answer: on a linear rig the trajectory of
+coordinate ``c`` of vertex ``p`` is ``x0 + W(t)·D_pc``, so its centred version
+is ``Wc D_pc`` with ``Wc`` the centred (N, L) weight matrix. With the thin QR
+``Wc = Q R`` the normalised row is ``Q (R D_pc) √N / ‖R D_pc‖`` and, ``Q``
+having orthonormal columns, distances and centroids between rows are those of
+the L-vectors ``R D_pc √N / ‖R D_pc‖``. K-means therefore runs in 3L
+dimensions instead of 3N (159 instead of 9,000 for a 100 s ROM on a 53-shape
+rig) and returns the clusters of K-means on the raw rows for the same initial
+centres, up to float rounding. Tracks that do not come from a linear rig go
+through :meth:`KMeansLayout.fit_tracks`, which uses the (optionally truncated)
+SVD of each coordinate's trajectory matrix the same way.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+from sklearn.base import BaseEstimator
+from sklearn.cluster import KMeans, kmeans_plusplus
+
+from ..errors import LayoutError
+from .constraints import (
+    LayoutParameterError,
+    Picker,
+    candidate_vertices,
+    check_choice,
+    check_number,
+    describe_candidates,
+    marker_names,
+    stabilisation_markers,
+)
+from .core import Layout, Marker, vertex_triangles
+from .geometry import mirror_frame
+
+#: A coordinate whose standard deviation over the ROM is below this (metres, 1 µm) counts as still:
+#: its eq. 6 row is zero instead of float rounding noise blown up to unit variance.
+STILL_STD = 1e-6
+
+Progress = Callable[[str, int, int], None]
+
+
+def as_rig_list(rigs: Any) -> list[Any]:
+    """One rig or a sequence of rigs → a non-empty list with one topology."""
+    out = list(rigs) if isinstance(rigs, (list, tuple)) else [rigs]
+    if not out:
+        raise LayoutError("no rig given")
+    first = out[0]
+    for r in out[1:]:
+        if r.n_vertices != first.n_vertices or not np.array_equal(r.triangles, first.triangles):
+            raise LayoutError(
+                f"rigs {first.name!r} and {r.name!r} do not share one topology "
+                f"({first.n_vertices} vs {r.n_vertices} vertices): concatenated ROMs need the same mesh"
+            )
+    return out
+
+
+def rom_weights(rigs: Sequence[Any], roms: Any) -> list[np.ndarray]:
+    """Each rig's ROM weights (N, L) in the rig's shape order (:meth:`Curves.conform`)."""
+    roms = list(roms) if isinstance(roms, (list, tuple)) else [roms]
+    if len(roms) != len(rigs):
+        raise LayoutError(f"{len(rigs)} rigs but {len(roms)} ROM takes: give one ROM per rig")
+    out = []
+    for rig, rom in zip(rigs, roms):
+        if isinstance(rom, np.ndarray):
+            W = np.asarray(rom, dtype=np.float64)
+            if W.ndim != 2 or W.shape[1] != rig.n_shapes:
+                raise LayoutError(f"ROM weights for rig {rig.name!r} must be (n_frames, {rig.n_shapes}), got {W.shape}")
+        else:
+            source = str(rom.meta.get("source", "ROM curves"))
+            W = rom.conform(rig.shape_names, source=source).weights
+        if W.shape[0] < 2:
+            raise LayoutError(f"the ROM for rig {rig.name!r} has {W.shape[0]} frame(s): a trajectory needs at least 2")
+        out.append(W)
+    return out
+
+
+def rig_features(rig, weights: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """Exact low-dimensional images (n, 3r) of the eq. 6 rows of ``candidates`` (r = rank ≤ L).
+
+    ``‖f_p − f_q‖ = ‖V_p − V_q‖`` for the raw normalised rows ``V`` of length 3N.
+    """
+    W = np.asarray(weights, dtype=np.float64)
+    Wc = W - W.mean(0)
+    R = np.linalg.qr(Wc, mode="r")
+    N = W.shape[0]
+    blocks = []
+    for c in range(3):
+        D = rig.deltas[:, candidates, c].astype(np.float64)  # (L, n)
+        G = R @ D
+        norm = np.linalg.norm(G, axis=0)
+        still = norm < STILL_STD * np.sqrt(N)
+        scale = np.where(still, 0.0, np.sqrt(N) / np.where(still, 1.0, norm))
+        blocks.append((G * scale).T)
+    return np.hstack(blocks)
+
+
+def trajectory_matrix(rigs: Any, roms: Any, candidates: np.ndarray) -> np.ndarray:
+    """The paper's matrix V (eq. 6) for ``candidates``: rows of length 3·ΣN, float64.
+
+    The plain route (positions of every frame, centred and scaled per
+    coordinate); kept for checking :class:`KMeansLayout` and for the benchmark.
+    Several rigs: each one's rows are normalised over its own ROM, then concatenated.
+    """
+    rigs = as_rig_list(rigs)
+    parts = []
+    for rig, W in zip(rigs, rom_weights(rigs, roms)):
+        D = rig.deltas[:, candidates].astype(np.float64).reshape(rig.n_shapes, -1)
+        X = (W @ D).reshape(W.shape[0], candidates.size, 3) + rig.neutral[candidates]
+        X = X - X.mean(0)
+        std = X.std(0)
+        X = np.where(std < STILL_STD, 0.0, X / np.where(std < STILL_STD, 1.0, std))
+        parts.append(X.transpose(1, 2, 0).reshape(candidates.size, -1))
+    return np.hstack(parts)
+
+
+def track_features(tracks: np.ndarray, *, rank: int | None = None) -> np.ndarray:
+    """Features (n, ≤3r) of vertex tracks (N, n, 3) from any source, via each coordinate's SVD.
+
+    Exact when ``rank`` is None (full rank); with ``rank`` the distances are
+    those of the best rank-``rank`` approximation of each coordinate's rows.
+    """
+    T = np.asarray(tracks, dtype=np.float64)
+    if T.ndim != 3 or T.shape[2] != 3:
+        raise LayoutError(f"tracks must be (n_frames, n_vertices, 3), got {T.shape}")
+    blocks = []
+    for c in range(3):
+        X = T[:, :, c] - T[:, :, c].mean(0)
+        std = X.std(0)
+        X = np.where(std < STILL_STD, 0.0, X / np.where(std < STILL_STD, 1.0, std))
+        _, s, Vt = np.linalg.svd(X, full_matrices=False)
+        keep = s > s[0] * 1e-12 if s.size and s[0] > 0 else np.zeros(s.size, dtype=bool)
+        if rank is not None:
+            keep[rank:] = False
+        blocks.append((s[keep, None] * Vt[keep]).T)
+    return np.hstack(blocks)
+
+
+class KMeansLayout(BaseEstimator):
+    """K-means marker layout (Reverdy et al. 2015, §6.1).
+
+    Parameters
+    ----------
+    n_markers : int, default=30
+        Markers in the layout (stabilisation markers included).
+    seed : int, default=0
+        Seeds the random choice of the initial centres (rows of the data).
+    move_threshold_mm : float or None, default=1.0
+        Only vertices some shape moves by more than this are observations.
+    region : str or None, default="face"
+        Rig region holding the candidate vertices (None: the whole mesh).
+    min_spacing_mm : float or None, default=None
+        Minimum marker distance; the paper has none. When the nearest vertex
+        to a centroid is too close to a placed marker, the next nearest member
+        of the cluster is taken.
+    symmetric : bool, default=False
+        Place mirror pairs: clusters are visited by size and each pick brings
+        its mirror vertex, whose cluster then counts as served.
+    exclude : sequence of str, default=()
+        Exclusion zones (rig regions or landmark zones, see
+        :func:`~mocaptools.layout.constraints.zone_vertices`).
+    stabilisation : sequence of str, default=()
+        Required head-stabilisation sites (e.g. ``("forehead", "temple_R",
+        "temple_L")``); they count in ``n_markers``.
+    n_init : int, default=1
+        Random initialisations; the run with the lowest inertia wins.
+    max_iter : int, default=300
+    tol : float, default=1e-4
+        scikit-learn's tolerance, relative to the variance of the raw eq. 6
+        rows (rescaled internally so that the stopping rule is the same).
+    init : {"random", "k-means++"}, default="random"
+        Initial centres: random rows (the paper) or k-means++ seeding.
+
+    Attributes
+    ----------
+    layout_ : Layout
+    candidates_ : int array of shape (n_candidates,)
+        Vertex ids of the observations.
+    labels_ : int array of shape (n_candidates,)
+        Cluster of each candidate vertex.
+    cluster_centers_ : array of shape (n_clusters, n_features)
+        Centroids in the exact reduced space (``n_features`` = 3 × rank of
+        each centred ROM, summed over rigs).
+    init_indices_ : int array of shape (n_clusters,)
+        Rows of the candidates used as initial centres in the winning run
+        (pass ``trajectory_matrix(...)[init_indices_]`` to a plain KMeans to
+        check the result).
+    marker_vertices_ : int array of shape (n_markers - n_stabilisation,)
+    inertia_ : float
+    n_iter_ : int
+    """
+
+    def __init__(self, n_markers: int = 30, *, seed: int = 0, move_threshold_mm: float | None = 1.0,
+                 region: str | None = "face", min_spacing_mm: float | None = None, symmetric: bool = False,
+                 exclude: Sequence[str] = (), stabilisation: Sequence[str] = (), n_init: int = 1,
+                 max_iter: int = 300, tol: float = 1e-4, init: str = "random") -> None:
+        self.n_markers = n_markers
+        self.seed = seed
+        self.move_threshold_mm = move_threshold_mm
+        self.region = region
+        self.min_spacing_mm = min_spacing_mm
+        self.symmetric = symmetric
+        self.exclude = exclude
+        self.stabilisation = stabilisation
+        self.n_init = n_init
+        self.max_iter = max_iter
+        self.tol = tol
+        self.init = init
+
+    def _validate(self) -> None:
+        check_number(self, "n_markers", self.n_markers, low=1, integer=True)
+        check_number(self, "seed", self.seed, low=0, integer=True)
+        check_number(self, "move_threshold_mm", self.move_threshold_mm, low=0, allow_none=True)
+        check_number(self, "min_spacing_mm", self.min_spacing_mm, low=0, allow_none=True)
+        check_number(self, "n_init", self.n_init, low=1, integer=True)
+        check_number(self, "max_iter", self.max_iter, low=1, integer=True)
+        check_number(self, "tol", self.tol, low=0)
+        check_choice(self, "init", self.init, ("random", "k-means++"))
+        if isinstance(self.exclude, str) or isinstance(self.stabilisation, str):
+            raise LayoutParameterError(f"{type(self).__name__}: 'exclude' and 'stabilisation' take a list of names, not a string")
+
+    def fit(self, rigs: Any, roms: Any, *, progress: Progress | None = None) -> "KMeansLayout":
+        """Cluster the ROM trajectories of one rig, or of several actors concatenated.
+
+        Parameters
+        ----------
+        rigs : Rig or list of Rig
+            Same topology for all.
+        roms : Curves, (N, L) array, or a list of them (one per rig)
+            ROM weight curves, conformed to each rig's shape names.
+        progress : callable(stage, done, total), optional
+        """
+        self._validate()
+        rigs = as_rig_list(rigs)
+        weights = rom_weights(rigs, roms)
+        self._start(rigs)
+        feats = [rig_features(r, W, self.candidates_) for r, W in zip(rigs, weights)]
+        raw_dim = 3 * sum(W.shape[0] for W in weights)
+        self._cluster(np.hstack(feats), raw_dim, progress)
+        self._place(rigs, provenance={"roms": [_source(r) for r in (roms if isinstance(roms, (list, tuple)) else [roms])]})
+        return self
+
+    def fit_tracks(self, rig, tracks: np.ndarray, *, rank: int | None = None,
+                   progress: Progress | None = None) -> "KMeansLayout":
+        """Cluster vertex tracks (N, n_vertices, 3) that do not come from the rig's shapes.
+
+        The rig gives the geometry (regions, spacing, mirror pairs); the
+        motion-threshold filter uses its shapes. Distances come from each
+        coordinate's SVD, exact unless ``rank`` truncates it.
+        """
+        self._validate()
+        rigs = as_rig_list(rig)
+        T = np.asarray(tracks, dtype=np.float64)
+        if T.ndim != 3 or T.shape[1:] != (rigs[0].n_vertices, 3):
+            raise LayoutError(f"tracks must be (n_frames, {rigs[0].n_vertices}, 3) for rig {rigs[0].name!r}, got {T.shape}")
+        self._start(rigs)
+        self._cluster(track_features(T[:, self.candidates_], rank=rank), 3 * T.shape[0], progress)
+        self._place(rigs, provenance={"tracks": list(T.shape), "rank": rank})
+        return self
+
+    # -- steps ----------------------------------------------------------------
+    def _start(self, rigs: list[Any]) -> None:
+        self.stabilisation_markers_ = stabilisation_markers(rigs[0], list(self.stabilisation))
+        self.n_clusters_ = self.n_markers - len(self.stabilisation_markers_)
+        if self.n_clusters_ < 1:
+            raise LayoutError(
+                f"{self.n_markers} markers cannot hold {len(self.stabilisation_markers_)} stabilisation markers "
+                "and at least one expression marker"
+            )
+        self._context = describe_candidates(self.region, self.exclude, self.move_threshold_mm)
+        self.candidates_ = candidate_vertices(rigs, region=self.region, exclude=list(self.exclude),
+                                              move_threshold_mm=self.move_threshold_mm)
+        if self.candidates_.size < self.n_clusters_:
+            raise LayoutError(
+                f"{self.n_clusters_} clusters requested but rig {rigs[0].name!r} has only "
+                f"{self.candidates_.size} candidate vertices{self._context}"
+            )
+
+    def _cluster(self, F: np.ndarray, raw_dim: int, progress: Progress | None) -> None:
+        rng = np.random.default_rng(self.seed)
+        k = self.n_clusters_
+        tol = self.tol * F.shape[1] / max(raw_dim, 1)
+        best = None
+        for run in range(self.n_init):
+            if progress:
+                progress("kmeans", run, self.n_init)
+            if self.init == "random":
+                idx = rng.choice(F.shape[0], size=k, replace=False)
+            else:
+                _, idx = kmeans_plusplus(F, k, random_state=int(rng.integers(2**31 - 1)))
+            km = KMeans(k, init=F[idx], n_init=1, algorithm="lloyd", max_iter=self.max_iter, tol=tol).fit(F)
+            if best is None or km.inertia_ < best[0].inertia_:
+                best = (km, np.asarray(idx, dtype=np.int64))
+        if progress:
+            progress("kmeans", self.n_init, self.n_init)
+        km, idx = best
+        self.features_ = F
+        self.labels_ = km.labels_.astype(np.int64)
+        self.cluster_centers_ = km.cluster_centers_
+        self.inertia_ = float(km.inertia_)
+        self.n_iter_ = int(km.n_iter_)
+        self.init_indices_ = idx
+
+    def _place(self, rigs: list[Any], provenance: dict[str, Any]) -> None:
+        rig = rigs[0]
+        F, labels, centres = self.features_, self.labels_, self.cluster_centers_
+        fixed = Layout(self.stabilisation_markers_).positions(rig) if self.stabilisation_markers_ else None
+        picker = Picker(rig, self.candidates_, self.min_spacing_mm, bool(self.symmetric), fixed, self._context)
+        k = self.n_clusters_
+        sizes = np.bincount(labels, minlength=k)
+        order = np.lexsort((np.arange(k), -sizes))
+        dist = {c: np.linalg.norm(F[labels == c] - centres[c], axis=1) for c in order}
+        members = {c: np.flatnonzero(labels == c)[np.argsort(dist[c], kind="stable")] for c in order}
+        served = np.zeros(k, dtype=bool)
+        picks: list[list[int]] = []
+        placed = 0
+        for _round in range(2):
+            for c in order:
+                if placed >= k:
+                    break
+                if served[c] and _round == 0:
+                    continue
+                ok = picker.feasible(k - placed)
+                in_cluster = members[c][ok[members[c]]]
+                if in_cluster.size:
+                    i = int(in_cluster[0])
+                else:
+                    pool = np.flatnonzero(ok)
+                    if not pool.size:
+                        raise picker.fail(k, placed)
+                    i = int(pool[np.argmin(np.linalg.norm(F[pool] - centres[c], axis=1))])
+                units = picker.take(i)
+                served[labels[units]] = True
+                picks.append(units)
+                placed += len(units)
+            if placed >= k:
+                break
+        if placed < k:
+            raise picker.fail(k, placed)
+        self.marker_vertices_ = self.candidates_[np.concatenate(picks)]
+        names = marker_names(picks, picker.positions, mirror_frame(rig) if self.symmetric else None,
+                             prefix="K", symmetric=bool(self.symmetric))
+        self.layout_ = _vertex_layout(rig, self.marker_vertices_, names, self.stabilisation_markers_,
+                                      name=f"kmeans{self.n_markers}",
+                                      provenance=_provenance(self, "kmeans", rigs) | provenance)
+
+
+def _vertex_layout(rig, vertices: np.ndarray, names: list[tuple[str, str | None]], extra: list[Marker], *,
+                   name: str, provenance: dict[str, Any]) -> Layout:
+    tri_of, corner_of = vertex_triangles(rig)
+    markers = []
+    for v, (label, mirror) in zip(vertices, names):
+        bary = [0.0, 0.0, 0.0]
+        bary[corner_of[v]] = 1.0
+        markers.append(Marker(label, int(tri_of[v]), tuple(bary), int(v), mirror))
+    return Layout(markers + list(extra), name, provenance)
+
+
+def _source(obj: Any) -> str:
+    meta = getattr(obj, "meta", None) or {}
+    return str(meta.get("source", meta.get("generator", type(obj).__name__)))
+
+
+def _provenance(est: BaseEstimator, method: str, rigs: list[Any]) -> dict[str, Any]:
+    params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in est.get_params().items()}
+    return {
+        "method": method,
+        "n_markers": est.n_markers,
+        "seed": params.get("seed"),
+        "params": params,
+        "rigs": [r.name for r in rigs],
+        "rig_files": [str(r.meta.get("source", "")) for r in rigs],
+    }
