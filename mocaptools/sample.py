@@ -19,7 +19,7 @@ landmarks; ``*_R`` shapes are the mirror images of ``*_L`` ones.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -194,22 +194,24 @@ def _grid(hint: int) -> _Grid:
     return _Grid(rows, 2 * half, theta, phi)
 
 
-def mirror_map(rig_or_n_rows: Rig | None = None, *, grid: _Grid | None = None) -> np.ndarray:
-    """Index of the mirror vertex of each vertex of a sample rig, (n_vertices,).
-
-    Pass the rig (its ``meta["grid"]`` holds the grid size).
-    """
-    if grid is None:
-        if rig_or_n_rows is None or "grid" not in rig_or_n_rows.meta:
-            raise MocapError("mirror_map: pass a sample rig (made by make_sample_rig)")
-        rows, cols = rig_or_n_rows.meta["grid"]
-    else:
-        rows, cols = grid.rows, grid.cols
-    j = np.arange(cols)
-    mj = (cols - j) % cols
+def _mirror(rows: int, cols: int) -> np.ndarray:
+    """Mirror vertex of each vertex of a rows × cols grid plus its two poles."""
+    mj = (cols - np.arange(cols)) % cols
     body = (np.arange(rows)[:, None] * cols + mj[None, :]).ravel()
     n = rows * cols
     return np.concatenate([body, [n, n + 1]]).astype(np.int64)
+
+
+def mirror_map(rig: Rig) -> np.ndarray:
+    """Index of the mirror vertex (x → -x) of each vertex of a sample rig, (n_vertices,).
+
+    Vertices on the midline are their own mirror. Raises :class:`MocapError`
+    for a rig not made by :func:`make_sample_rig` (its ``meta["grid"]`` is needed).
+    """
+    grid = rig.meta.get("grid", (rig.meta.get("extras") or {}).get("grid"))  # in memory, or read from a .glb
+    if not isinstance(grid, (list, tuple)) or len(grid) != 2 or int(grid[0]) * int(grid[1]) + 2 != rig.n_vertices:
+        raise MocapError(f"mirror_map: rig {rig.name!r} was not made by make_sample_rig")
+    return _mirror(int(grid[0]), int(grid[1]))
 
 
 def _build_mesh(head: _Head, grid: _Grid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -475,9 +477,9 @@ def _perturbed(seed: int) -> _Head:
     if seed == 0:
         return base
     rng = np.random.default_rng(seed)
-    fields = [f for f in base.__dataclass_fields__ if f != "y_centre"]
-    scale = 1.0 + np.clip(0.03 * rng.standard_normal(len(fields)), -0.06, 0.06)
-    return replace(base, **{f: getattr(base, f) * s for f, s in zip(fields, scale)})
+    names = [f.name for f in fields(base) if f.name != "y_centre"]
+    scale = 1.0 + np.clip(0.03 * rng.standard_normal(len(names)), -0.06, 0.06)
+    return replace(base, **{f: getattr(base, f) * s for f, s in zip(names, scale)})
 
 
 def make_sample_rig(*, n_vertices_hint: int = 3000, seed: int = 0) -> Rig:
@@ -502,7 +504,7 @@ def make_sample_rig(*, n_vertices_hint: int = 3000, seed: int = 0) -> Rig:
     if int(n_vertices_hint) < 800:
         raise MocapError(f"make_sample_rig: n_vertices_hint must be at least 800, got {n_vertices_hint}")
     grid = _grid(int(n_vertices_hint))
-    mirror = mirror_map(grid=grid)
+    mirror = _mirror(grid.rows, grid.cols)
     ref_verts, _, ref_fw = _build_mesh(_Head(), grid)
     lm = _pick_landmarks(ref_verts, ref_fw, mirror)
     verts, tris, fw = _build_mesh(_perturbed(int(seed)), grid)

@@ -131,6 +131,20 @@ def test_zero_frames(tmp_path):
     assert c.weights.shape == (0, 2)
 
 
+def test_rig_option_writes_the_rig_shape_set(tmp_path):
+    from mocaptools.rig import Rig
+
+    rig = Rig(np.zeros((3, 3)), np.array([[0, 1, 2]]), np.zeros((3, 3, 3)), ["browInnerUp_L", "browInnerUp_R", "jawOpen"])
+    c = Curves([[0.3, 0.6, 0.9]], ["BrowInnerUp", "JawOpen", "smile"], 30)
+    back = read_curves(write_curves(c, tmp_path / "r.json", rig=rig))
+    assert back.shape_names == rig.shape_names
+    np.testing.assert_array_equal(back.weights, [[0.3, 0.3, 0.6]])
+    assert back.meta["unmatched_shapes"] == ["smile"]
+    mapping = {"smile": ["jawOpen"], "JawOpen": []}  # smile drives the jaw; JawOpen is dropped
+    back = read_curves(write_curves(c, tmp_path / "m.json", rig=rig, mapping=mapping))
+    np.testing.assert_array_equal(back.weights, [[0.3, 0.3, 0.9]])
+
+
 def test_unserialisable_meta_is_a_write_error_and_leaves_no_file(tmp_path):
     c = Curves([[0.0]], ["a"], 30, meta={"thing": object()})
     with pytest.raises(WriteError, match="cannot be written as JSON"):

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import hashlib
+import importlib.util
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from mocaptools import synth
 from mocaptools.errors import MocapError
+from mocaptools.io import read_curves, read_rig
 from mocaptools.sample import LANDMARK_MIRROR, SHAPE_NAMES, load_sample_rig, make_sample_rig, mirror_map
 
 FLIP = np.array([-1.0, 1.0, 1.0])
@@ -220,3 +224,51 @@ def test_vertex_hint(sample_rig):
         assert np.unique(rig.landmarks["multipie68"]).size == 68
     with pytest.raises(MocapError, match="n_vertices_hint"):
         make_sample_rig(n_vertices_hint=100)
+
+
+SAMPLES = Path(__file__).resolve().parents[1] / "samples"
+
+
+def _load_script():
+    spec = importlib.util.spec_from_file_location("make_sample", SAMPLES / "make_sample.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_make_sample_script_writes_readable_deterministic_files(tmp_path, sample_rig):
+    script = _load_script()
+    first = script.write_samples(tmp_path / "a")
+    second = script.write_samples(tmp_path / "b")
+    assert [p.name for p in first] == ["sample_rig.glb", "sample_rom.json", "sample_take.json"]
+    for a, b in zip(first, second):
+        assert a.read_bytes() == b.read_bytes()
+    assert first[0].stat().st_size < 1.5e6
+    rig = read_rig(first[0])
+    assert rig.shape_names == sample_rig.shape_names
+    assert np.allclose(rig.neutral, sample_rig.neutral, atol=1e-7)
+    assert np.array_equal(rig.deltas, sample_rig.deltas)
+    assert np.array_equal(rig.landmarks["multipie68"], sample_rig.landmarks["multipie68"])
+    assert set(rig.regions) >= set(sample_rig.regions)
+    rom, take = read_curves(first[1]), read_curves(first[2])
+    assert rom.n_frames == 1800 and take.n_frames == 600 and rom.shape_names == sample_rig.shape_names
+    jaw, close = SHAPE_NAMES.index("jawOpen"), SHAPE_NAMES.index("mouthClose")
+    for curves in (rom, take):
+        assert curves.weights.min() >= 0 and curves.weights.max() <= 1
+        assert (curves.weights[:, close] <= curves.weights[:, jaw]).all()
+    exact = synth.rom(SHAPE_NAMES, seconds=60.0, seed=0).weights
+    assert np.abs(rom.weights - exact).max() <= 1.0001e-4
+
+
+def test_bundled_files_are_up_to_date(sample_rig):
+    """samples/ must hold what make_sample.py writes now (run it after changing the generators)."""
+    hint = "out of date: run python samples/make_sample.py"
+    rig = read_rig(SAMPLES / "sample_rig.glb")
+    assert np.allclose(rig.neutral, sample_rig.neutral, atol=1e-7), hint
+    assert np.array_equal(rig.deltas, sample_rig.deltas), hint
+    assert np.array_equal(rig.triangles, sample_rig.triangles), hint
+    rom = read_curves(SAMPLES / "sample_rom.json")
+    take = read_curves(SAMPLES / "sample_take.json")
+    script = _load_script()
+    assert np.array_equal(rom.weights, script._compact(synth.rom(SHAPE_NAMES, seconds=60.0, seed=0)).weights), hint
+    assert np.array_equal(take.weights, script._compact(synth.performance(SHAPE_NAMES, seconds=20.0, seed=1)).weights), hint

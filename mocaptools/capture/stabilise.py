@@ -2,9 +2,10 @@
 
 Per frame, a robust rigid fit (Kabsch, no scale) of the stabilisation markers
 to their neutral positions. Brow raises move forehead markers, so the fit is
-iteratively reweighted: a few Huber steps from the least-squares start, then
-Tukey's biweight, which gives markers that moved away from the rigid pattern
-zero weight. Frames where fewer than ``min_markers`` stabilisation markers
+iteratively reweighted from a start that needs no fit (markers whose
+distances to the others changed are down-weighted: rigid motion keeps
+distances), a few Huber steps, then Tukey's biweight, which gives markers
+that moved away from the rigid pattern zero weight. Frames where fewer than ``min_markers`` stabilisation markers
 are seen fall back to every visible marker with the same reweighting (the
 quasi-rigid ones dominate). All frames are fitted at once (batched SVD).
 """
@@ -90,6 +91,40 @@ def _robust_scale(r: np.ndarray, mask: np.ndarray, floor: float) -> np.ndarray:
     return np.maximum(1.4826 * med, floor)[:, None]
 
 
+def distance_consistency(reference: np.ndarray, observed: np.ndarray, used: np.ndarray, *, chunk: int = 1024) -> np.ndarray:
+    """Per frame and marker, the median change (m) of its distances to the other used markers.
+
+    Rigid motion keeps distances, so markers that deformed away from the
+    rigid pattern (a forehead marker in a brow raise) score high whatever the
+    head pose: a starting point for the robust fit that needs no fit.
+    """
+    import warnings
+
+    n, K, _ = observed.shape
+    D0 = np.linalg.norm(reference[:, None] - reference[None], axis=-1)
+    out = np.full((n, K), np.nan)
+    for s in range(0, n, chunk):
+        X = observed[s : s + chunk]
+        u = used[s : s + chunk]
+        D = np.linalg.norm(X[:, :, None] - X[:, None], axis=-1)
+        dev = np.abs(D - D0)
+        pair = u[:, :, None] & u[:, None, :]
+        pair[:, np.arange(K), np.arange(K)] = False
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            out[s : s + chunk] = np.nanmedian(np.where(pair, dev, np.nan), axis=2)
+    return np.where(used, out, np.nan)
+
+
+def _initial_weights(reference: np.ndarray, observed: np.ndarray, used: np.ndarray, floor: float) -> np.ndarray:
+    score = distance_consistency(reference, observed, used)
+    scale = _robust_scale(np.nan_to_num(score, nan=0.0), used, floor)
+    w = np.where(used, _tukey(np.nan_to_num(score, nan=np.inf), TUKEY_C * scale), 0.0)
+    few = (w > 0).sum(1) < 3
+    w[few] = used[few]
+    return w
+
+
 def robust_rigid_fit(reference: np.ndarray, observed: np.ndarray, mask: np.ndarray, *, huber_steps: int = 3,
                      tukey_steps: int = 7, noise_floor: float = 1e-5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """IRLS rigid fit of ``reference`` (K, 3) onto ``observed`` (n, K, 3) over markers in ``mask`` (n, K).
@@ -98,8 +133,8 @@ def robust_rigid_fit(reference: np.ndarray, observed: np.ndarray, mask: np.ndarr
     ``noise_floor`` (metres) bounds the robust scale from below, so a noise-free
     take does not reject markers for micrometre residuals.
     """
-    W = (mask & np.isfinite(observed).all(-1)).astype(np.float64)
-    used = W > 0
+    used = mask & np.isfinite(observed).all(-1)
+    W = _initial_weights(reference, observed, used, noise_floor)
     R, t, ok = weighted_kabsch(reference, observed, W)
     for step in range(huber_steps + tukey_steps):
         pred = np.einsum("nij,kj->nki", R, reference) + t[:, None]
@@ -109,7 +144,7 @@ def robust_rigid_fit(reference: np.ndarray, observed: np.ndarray, mask: np.ndarr
         w = np.where(used, w, 0.0)
         # keep a frame's previous fit if reweighting leaves too few markers
         enough = (w > 0).sum(1) >= 3
-        w[~enough] = W[~enough]
+        w[~enough] = used[~enough]
         W = w
         R, t, ok = weighted_kabsch(reference, observed, W)
     return R, t, W, ok

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -136,9 +137,22 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
-def write_curves(curves: Curves, path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Path:
-    """Write curves as a ``mocaptools.curves`` JSON file (atomically)."""
+def write_curves(
+    curves: Curves,
+    path: str | Path,
+    *,
+    rig: Any = None,
+    mapping: Mapping[str, Sequence[str]] | None = None,
+    inputs: tuple[str | Path, ...] = (),
+) -> Path:
+    """Write curves as a ``mocaptools.curves`` JSON file (atomically).
+
+    With a ``rig``, the curves are first expressed in the rig's shape set
+    (``curves.conform(rig.shape_names, mapping)``), as the CSV writer does.
+    """
     path = Path(path)
+    if rig is not None:
+        curves = curves.conform(rig.shape_names, mapping, source=str(path))
     doc = {
         "format": FORMAT_NAME,
         "version": VERSION,

@@ -1,0 +1,381 @@
+"""Error-driven layouts: greedy D-optimal choice and block-pivoted QR over vertices.
+
+The paper's K-means groups vertices that move alike; it never asks how well
+the weights can be recovered from the chosen markers. For a linear rig the
+markers see ``x = x0 + D w`` (D: the deltas at the markers), so a solver's
+error is governed by the normal matrix ``Σ_markers D_vᵀ D_v``. Two classic
+sensor-placement rules act on it, choosing the x, y and z of a vertex
+together:
+
+* :class:`GreedyLayout` — greedy D-optimal design (Le et al. 2013 use a
+  related error-driven choice): add the vertex that most increases
+  ``log det(Σ D_vᵀ D_v + αI)``, the log-volume of the information about the
+  weights (``α`` a small Tikhonov term, noise variance over prior variance).
+* :class:`QRLayout` — block-pivoted QR in the spirit of PySensors' QR
+  pivoting: take the vertex whose 3 columns keep the largest norm after
+  projecting out those already taken. Once the L-dimensional weight space is
+  spanned (≈ L/3 markers) the residuals vanish and a new pass starts from the
+  full columns.
+
+Both run on the blendshape deltas, optionally whitened by the ROM's weight
+covariance (``prior="rom"``: the deltas as the ROM moves them, i.e. a Bayesian
+D-optimal design with the ROM as prior), and obey the constraints of
+:mod:`~mocaptools.layout.constraints` (minimum spacing, default 10 mm;
+exclusion zones; symmetry; stabilisation markers).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+from sklearn.base import BaseEstimator
+
+from ..errors import LayoutError
+from .constraints import (
+    DEFAULT_EXCLUDE,
+    DEFAULT_SPACING_MM,
+    LayoutParameterError,
+    Picker,
+    candidate_vertices,
+    check_choice,
+    check_number,
+    describe_candidates,
+    marker_names,
+    stabilisation_markers,
+)
+from .core import Layout
+from .geometry import mirror_frame
+from .kmeans import _provenance, _source, _vertex_layout, as_rig_list, rom_weights
+
+Progress = Callable[[str, int, int], None]
+
+
+def marker_basis(rig, candidates: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Deltas at the candidates in mm, (n, 3, r): one 3 × r block per vertex.
+
+    With ROM ``weights`` (N, L) the deltas are whitened by the weight
+    covariance: block ``D_v Sᵀ`` with ``SᵀS = cov(W)``, so that
+    ``Σ (D_v Sᵀ)ᵀ(D_v Sᵀ)`` is the information in the ROM's coordinates.
+    """
+    D = rig.deltas[:, candidates].astype(np.float64) * 1e3  # (L, n, 3)
+    A = D.transpose(1, 2, 0)  # (n, 3, L)
+    if weights is None:
+        return np.ascontiguousarray(A)
+    W = np.asarray(weights, dtype=np.float64)
+    S = np.linalg.qr(W - W.mean(0), mode="r") / np.sqrt(W.shape[0])
+    return np.ascontiguousarray(A @ S.T)
+
+
+def point_basis(rig, layout: Layout, weights: np.ndarray | None = None) -> np.ndarray:
+    """:func:`marker_basis` of a layout's surface points (stabilisation markers...)."""
+    _, D = layout.point_rig(rig)
+    A = (D * 1e3).transpose(1, 2, 0)
+    if weights is None:
+        return A
+    W = np.asarray(weights, dtype=np.float64)
+    S = np.linalg.qr(W - W.mean(0), mode="r") / np.sqrt(W.shape[0])
+    return A @ S.T
+
+
+def log_det_information(blocks: np.ndarray, alpha: float) -> float:
+    """``log det(Σ_v A_vᵀ A_v + αI)`` of marker blocks (m, 3, r): the D-optimal criterion."""
+    r = blocks.shape[-1]
+    U = blocks.reshape(-1, r)
+    return float(np.linalg.slogdet(U.T @ U + alpha * np.eye(r))[1])
+
+
+class _Base(BaseEstimator):
+    """Shared validation, setup and output of the error-driven methods."""
+
+    _method = ""
+    _prefix = "G"
+
+    def _validate_common(self) -> None:
+        check_number(self, "n_markers", self.n_markers, low=1, integer=True)
+        check_number(self, "min_spacing_mm", self.min_spacing_mm, low=0, allow_none=True)
+        check_number(self, "move_threshold_mm", self.move_threshold_mm, low=0, allow_none=True)
+        check_choice(self, "prior", self.prior, ("identity", "rom"))
+        if isinstance(self.exclude, str) or isinstance(self.stabilisation, str):
+            raise LayoutParameterError(f"{type(self).__name__}: 'exclude' and 'stabilisation' take a list of names, not a string")
+
+    def _setup(self, rigs: Any, roms: Any) -> tuple[list[Any], list[np.ndarray | None]]:
+        self._validate()
+        rigs = as_rig_list(rigs)
+        if self.prior == "rom" and roms is None:
+            raise LayoutError(f"{type(self).__name__}(prior='rom') needs ROM curves")
+        weights: list[np.ndarray | None] = rom_weights(rigs, roms) if roms is not None else [None] * len(rigs)
+        if self.prior == "identity":
+            weights = [None] * len(rigs)
+        self.stabilisation_markers_ = stabilisation_markers(rigs[0], list(self.stabilisation))
+        self._n_free = self.n_markers - len(self.stabilisation_markers_)
+        if self._n_free < 1:
+            raise LayoutError(
+                f"{self.n_markers} markers cannot hold {len(self.stabilisation_markers_)} stabilisation markers "
+                "and at least one expression marker"
+            )
+        self._context = describe_candidates(self.region, self.exclude, self.move_threshold_mm)
+        self.candidates_ = candidate_vertices(rigs, region=self.region, exclude=list(self.exclude),
+                                              move_threshold_mm=self.move_threshold_mm)
+        if self.candidates_.size < self._n_free:
+            raise LayoutError(
+                f"{self._n_free} markers requested but rig {rigs[0].name!r} has only "
+                f"{self.candidates_.size} candidate vertices{self._context}"
+            )
+        return rigs, weights
+
+    def _picker(self, rig) -> Picker:
+        fixed = Layout(self.stabilisation_markers_).positions(rig) if self.stabilisation_markers_ else None
+        return Picker(rig, self.candidates_, self.min_spacing_mm, bool(self.symmetric), fixed, self._context)
+
+    def _finish(self, rigs: list[Any], picker: Picker, picks: list[list[int]], roms: Any, extra: dict[str, Any]) -> None:
+        rig = rigs[0]
+        self.marker_vertices_ = self.candidates_[np.concatenate(picks)] if picks else np.zeros(0, dtype=np.int64)
+        names = marker_names(picks, picker.positions, mirror_frame(rig) if self.symmetric else None,
+                             prefix=self._prefix, symmetric=bool(self.symmetric))
+        rom_list = [] if roms is None else (roms if isinstance(roms, (list, tuple)) else [roms])
+        prov = _provenance(self, self._method, rigs) | {"roms": [_source(r) for r in rom_list]} | extra
+        self.layout_ = _vertex_layout(rig, self.marker_vertices_, names, self.stabilisation_markers_,
+                                      name=f"{self._method}{self.n_markers}", provenance=prov)
+
+
+class GreedyLayout(_Base):
+    """Greedy D-optimal marker layout.
+
+    Parameters
+    ----------
+    n_markers : int, default=30
+        Markers in the layout (stabilisation markers included).
+    alpha : float, default=0.1
+        Tikhonov term of the normal matrix, mm² (marker noise variance over
+        the prior variance of a weight; 0.1 ≈ 0.3 mm noise on unit weights).
+    prior : {"identity", "rom"}, default="identity"
+        Weight prior: unit variance per shape, or the ROM's covariance.
+    min_spacing_mm : float or None, default=10.0
+    symmetric : bool, default=False
+        Choose mirror pairs (scored per marker) and midline vertices.
+    exclude : sequence of str, default=DEFAULT_EXCLUDE
+        Eyelid margins, inner lips, nostrils and hairline.
+    stabilisation : sequence of str, default=()
+        Required head-stabilisation sites, counted in ``n_markers``; their
+        information is included before the first choice.
+    region : str or None, default="face"
+    move_threshold_mm : float or None, default=1.0
+
+    Attributes
+    ----------
+    layout_ : Layout
+    candidates_ : int array of shape (n_candidates,)
+    marker_vertices_ : int array
+        Chosen vertices, in order of choice.
+    gains_ : float array
+        Increase of the criterion at each pick, per marker.
+    log_det_ : float
+        Final ``log det`` (summed over rigs).
+    """
+
+    _method = "greedy"
+    _prefix = "G"
+
+    def __init__(self, n_markers: int = 30, *, alpha: float = 0.1, prior: str = "identity",
+                 min_spacing_mm: float | None = DEFAULT_SPACING_MM, symmetric: bool = False,
+                 exclude: Sequence[str] = DEFAULT_EXCLUDE, stabilisation: Sequence[str] = (),
+                 region: str | None = "face", move_threshold_mm: float | None = 1.0) -> None:
+        self.n_markers = n_markers
+        self.alpha = alpha
+        self.prior = prior
+        self.min_spacing_mm = min_spacing_mm
+        self.symmetric = symmetric
+        self.exclude = exclude
+        self.stabilisation = stabilisation
+        self.region = region
+        self.move_threshold_mm = move_threshold_mm
+
+    def _validate(self) -> None:
+        self._validate_common()
+        check_number(self, "alpha", self.alpha, low=0, low_open=True)
+
+    def fit(self, rigs: Any, roms: Any = None, *, progress: Progress | None = None) -> "GreedyLayout":
+        """Choose the markers on one rig (or several actors: the sum of their log dets).
+
+        ``roms`` (Curves or (N, L) weights, one per rig) are needed for
+        ``prior="rom"`` and otherwise only recorded.
+        """
+        rigs, weights = self._setup(rigs, roms)
+        picker = self._picker(rigs[0])
+        bases = [marker_basis(r, self.candidates_, w) for r, w in zip(rigs, weights)]
+        r = bases[0].shape[-1]
+        minv = []
+        for rig, w in zip(rigs, weights):
+            M = self.alpha * np.eye(r)
+            if self.stabilisation_markers_:
+                U = point_basis(rig, Layout(self.stabilisation_markers_), w).reshape(-1, r)
+                M = M + U.T @ U
+            minv.append(np.linalg.inv(M))
+        partner = picker.partner
+        picks: list[list[int]] = []
+        gains: list[float] = []
+        placed = 0
+        while placed < self._n_free:
+            if progress:
+                progress(self._method, placed, self._n_free)
+            ok = picker.feasible(self._n_free - placed)
+            idx = np.flatnonzero(ok)
+            if not idx.size:
+                raise picker.fail(self._n_free, placed)
+            score = np.zeros(idx.size)
+            for A, Mi in zip(bases, minv):
+                score += _gain(A, Mi, idx, partner[idx])
+            units_count = np.where(partner[idx] != idx, 2, 1)
+            per_marker = score / units_count
+            best = int(idx[np.argmax(per_marker)])
+            gains.append(float(per_marker.max()))
+            units = picker.take(best)
+            for a, (A, Mi) in enumerate(zip(bases, minv)):
+                U = A[units].reshape(-1, r)
+                MU = Mi @ U.T
+                minv[a] = Mi - MU @ np.linalg.solve(np.eye(U.shape[0]) + U @ MU, MU.T)
+            picks.append(units)
+            placed += len(units)
+        if progress:
+            progress(self._method, placed, self._n_free)
+        self.gains_ = np.array(gains)
+        self.log_det_ = float(sum(-np.linalg.slogdet(Mi)[1] for Mi in minv))
+        self._finish(rigs, picker, picks, roms, {"alpha": self.alpha, "log_det": self.log_det_})
+        return self
+
+
+def _gain(A: np.ndarray, Minv: np.ndarray, idx: np.ndarray, partner: np.ndarray) -> np.ndarray:
+    """``log det(I + U M⁻¹ Uᵀ)`` for each candidate's block U (its 3 rows, plus its partner's)."""
+    T = A[idx] @ Minv  # (m, 3, r)
+    S = T @ A[idx].transpose(0, 2, 1)
+    out = np.linalg.slogdet(np.eye(3) + S)[1]
+    pair = partner != idx
+    if pair.any():
+        i, j = idx[pair], partner[pair]
+        Tj = A[j] @ Minv
+        Sij = T[pair] @ A[j].transpose(0, 2, 1)
+        Sjj = Tj @ A[j].transpose(0, 2, 1)
+        top = np.concatenate([S[pair], Sij], axis=2)
+        bottom = np.concatenate([Sij.transpose(0, 2, 1), Sjj], axis=2)
+        out[pair] = np.linalg.slogdet(np.eye(6) + np.concatenate([top, bottom], axis=1))[1]
+    return out
+
+
+class QRLayout(_Base):
+    """Block-pivoted QR marker layout (PySensors-style QR pivoting over vertices).
+
+    Parameters
+    ----------
+    n_markers : int, default=30
+    prior : {"identity", "rom"}, default="identity"
+        Columns are the deltas, or the deltas as the ROM moves them.
+    min_spacing_mm : float or None, default=10.0
+        Without spacing (None) the pivots crowd where the deltas are largest.
+    symmetric, exclude, stabilisation, region, move_threshold_mm
+        As :class:`GreedyLayout`.
+
+    Attributes
+    ----------
+    layout_ : Layout
+    candidates_ : int array
+    marker_vertices_ : int array
+        Pivots, in order.
+    residuals_ : float array
+        Squared residual norm of each pivot block when taken (per marker).
+    n_passes_ : int
+        QR passes (a new one starts when the weight space is spanned).
+    """
+
+    _method = "qr"
+    _prefix = "Q"
+
+    def __init__(self, n_markers: int = 30, *, prior: str = "identity",
+                 min_spacing_mm: float | None = DEFAULT_SPACING_MM, symmetric: bool = False,
+                 exclude: Sequence[str] = DEFAULT_EXCLUDE, stabilisation: Sequence[str] = (),
+                 region: str | None = "face", move_threshold_mm: float | None = 1.0) -> None:
+        self.n_markers = n_markers
+        self.prior = prior
+        self.min_spacing_mm = min_spacing_mm
+        self.symmetric = symmetric
+        self.exclude = exclude
+        self.stabilisation = stabilisation
+        self.region = region
+        self.move_threshold_mm = move_threshold_mm
+
+    def _validate(self) -> None:
+        self._validate_common()
+
+    def fit(self, rigs: Any, roms: Any = None, *, progress: Progress | None = None) -> "QRLayout":
+        """Pivot over the candidate vertices of one rig (several rigs: their columns stacked)."""
+        rigs, weights = self._setup(rigs, roms)
+        picker = self._picker(rigs[0])
+        B = np.concatenate([marker_basis(r, self.candidates_, w) for r, w in zip(rigs, weights)], axis=2)
+        full = B.transpose(0, 2, 1).copy()  # (n, r, 3): each vertex's 3 columns
+        r = full.shape[1]
+        res = full.copy()
+        basis = np.zeros((r, 0))
+        if self.stabilisation_markers_:
+            S = np.concatenate([point_basis(g, Layout(self.stabilisation_markers_), w)
+                                for g, w in zip(rigs, weights)], axis=2)
+            basis = _extend(basis, S.transpose(0, 2, 1).transpose(1, 0, 2).reshape(r, -1))
+            res = _project_out(full, basis)
+        scale = float((full**2).sum((1, 2)).max()) or 1.0
+        partner = picker.partner
+        picks: list[list[int]] = []
+        residuals: list[float] = []
+        passes = 1
+        placed = 0
+        while placed < self._n_free:
+            if progress:
+                progress(self._method, placed, self._n_free)
+            ok = picker.feasible(self._n_free - placed)
+            idx = np.flatnonzero(ok)
+            if not idx.size:
+                raise picker.fail(self._n_free, placed)
+            norm = (res[idx] ** 2).sum((1, 2))
+            pair = partner[idx] != idx
+            norm[pair] = 0.5 * (norm[pair] + (res[partner[idx][pair]] ** 2).sum((1, 2)))
+            if norm.max() <= 1e-10 * scale:
+                basis = np.zeros((r, 0))
+                res = full.copy()
+                passes += 1
+                continue
+            best = int(idx[np.argmax(norm)])
+            residuals.append(float(norm.max()))
+            units = picker.take(best)
+            basis = _extend(basis, res[units].transpose(1, 0, 2).reshape(r, -1))
+            res = _project_out(full, basis)
+            picks.append(units)
+            placed += len(units)
+        if progress:
+            progress(self._method, placed, self._n_free)
+        self.residuals_ = np.array(residuals)
+        self.n_passes_ = passes
+        self._finish(rigs, picker, picks, roms, {"passes": passes})
+        return self
+
+
+def _extend(basis: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """Orthonormal basis (r, k) extended by the new directions of ``columns`` (r, m)."""
+    if basis.shape[1]:
+        columns = columns - basis @ (basis.T @ columns)
+    if not columns.size:
+        return basis
+    q, s, _ = np.linalg.svd(columns, full_matrices=False)
+    ref = max(s[0] if s.size else 0.0, 1e-300)
+    keep = s > 1e-9 * ref
+    out = np.hstack([basis, q[:, keep]])
+    out = out[:, : basis.shape[0]]
+    return out
+
+
+def _project_out(columns: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """Columns (n, r, 3) minus their projection on the orthonormal ``basis`` (r, k)."""
+    if not basis.shape[1]:
+        return columns.copy()
+    return columns - np.einsum("rk,nkc->nrc", basis, np.einsum("rk,nrc->nkc", basis, columns))
+
+
+__all__ = ["GreedyLayout", "QRLayout", "log_det_information", "marker_basis", "point_basis"]
