@@ -503,6 +503,8 @@ def make_sample_rig(*, n_vertices_hint: int = 3000, seed: int = 0) -> Rig:
     """
     if int(n_vertices_hint) < 800:
         raise MocapError(f"make_sample_rig: n_vertices_hint must be at least 800, got {n_vertices_hint}")
+    if int(seed) < 0:
+        raise MocapError(f"make_sample_rig: seed must be a non-negative integer, got {seed}")
     grid = _grid(int(n_vertices_hint))
     mirror = _mirror(grid.rows, grid.cols)
     ref_verts, _, ref_fw = _build_mesh(_Head(), grid)

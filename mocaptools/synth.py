@@ -38,7 +38,7 @@ _SINGLE_S = 1.5
 _PAIR_S = 1.5
 _COMBO_S = 2.5
 # Share of a ROM kept for random co-activations when the scripted phases are compressed.
-_RANDOM_SHARE = 0.15
+_RANDOM_SHARE = 0.25
 # Fewest frames a scripted segment may have (rise, a held peak, fall).
 _MIN_SEGMENT_FRAMES = 8
 
@@ -184,6 +184,22 @@ def _gaze_into(W: np.ndarray, idx: _Index, rng: np.random.Generator, sl: slice, 
     _signed_into(W, pitch, idx.cols("eyeLookDown"), idx.cols("eyeLookUp"), sl)
 
 
+def _lateral_into(W: np.ndarray, idx: _Index, rng: np.random.Generator, sl: slice, fps: float,
+                  rate: float, amp: tuple[float, float]) -> None:
+    """Sideways jaw and mouth motion: smooth bumps to one side or the other (``rate`` per second)."""
+    n = sl.stop - sl.start
+    for a, b in (("jawLeft", "jawRight"), ("mouthLeft", "mouthRight")):
+        neg, pos = idx.cols(a), idx.cols(b)
+        if not (neg or pos):
+            continue
+        signal = np.zeros(n)
+        for _ in range(rng.poisson(rate * n / fps)):
+            length = min(n, max(4, int(round(rng.uniform(0.6, 2.0) * fps))))
+            start = int(rng.integers(0, n - length + 1))
+            signal[start : start + length] += rng.choice([-1.0, 1.0]) * rng.uniform(*amp) * _envelope(length, rest=0.0)
+        _signed_into(W, np.clip(signal, -1.0, 1.0), neg, pos, sl)
+
+
 def _blinks_into(W: np.ndarray, idx: _Index, rng: np.random.Generator, sl: slice, fps: float,
                  interval: tuple[float, float]) -> None:
     """Blinks (0.2-0.35 s, both eyes, now and then one) every ``interval`` seconds."""
@@ -293,15 +309,7 @@ def _random_phase(W: np.ndarray, idx: _Index, rng: np.random.Generator, sl: slic
             frac[start : start + length] += rng.uniform(0.5, 1.0) * _envelope(length, rest=0.0)
         W[sl, close] = W[sl, jaw] * _softclip(frac)
     _gaze_into(W, idx, rng, sl, fps)
-    for a, b in (("jawLeft", "jawRight"), ("mouthRight", "mouthLeft")):
-        neg, pos = idx.cols(a), idx.cols(b)
-        if neg or pos:
-            signal = np.zeros(n)
-            for _ in range(rng.poisson(0.25 * n / fps)):
-                length = min(n, max(4, int(round(rng.uniform(0.6, 2.0) * fps))))
-                start = int(rng.integers(0, n - length + 1))
-                signal[start : start + length] += rng.choice([-1.0, 1.0]) * rng.uniform(0.3, 0.9) * _envelope(length, rest=0.0)
-            _signed_into(W, np.clip(signal, -1, 1), neg, pos, sl)
+    _lateral_into(W, idx, rng, sl, fps, rate=0.25, amp=(0.3, 0.9))
     _blinks_into(W, idx, rng, sl, fps, (2.0, 5.0))
 
 
@@ -315,8 +323,8 @@ def rom(shape_names: Sequence[str], *, seconds: float = 100.0, fps: float = 30.0
     jaw open with closed lips, puffed cheeks, one-sided smirks, gaze left and
     right) with blinks sprinkled in, then random smooth co-activations until
     ``seconds``. The scripted phases take 1.5 s per shape or pair and 2.5 s
-    per combination; when that exceeds 85 % of ``seconds`` all their segments
-    shrink by the same factor so that 15 % is left for co-activations.
+    per combination; when that exceeds 75 % of ``seconds`` all their segments
+    shrink by the same factor so that 25 % is left for co-activations.
 
     Parameters
     ----------
@@ -415,8 +423,8 @@ def performance(shape_names: Sequence[str], *, seconds: float = 20.0, fps: float
     surprise, anger, disgust, sadness, fear, smirks; slightly asymmetric),
     brow raises at phrase onsets, blinks every 2-6 s, saccadic gaze, a slow
     low-level "tonic" activity of a few shapes, and occasional small
-    activations of shapes the models above do not use. Same rules as
-    :func:`rom`.
+    activations of shapes the models above do not use, and some sideways
+    jaw and mouth motion. Same rules as :func:`rom`.
 
     Parameters
     ----------
@@ -476,6 +484,7 @@ def performance(shape_names: Sequence[str], *, seconds: float = 20.0, fps: float
     W = _softclip(S)
     full = slice(0, n)
     _gaze_into(W, idx, rng, full, fps)
+    _lateral_into(W, idx, rng, full, fps, rate=0.1, amp=(0.1, 0.4))
     _blinks_into(W, idx, rng, full, fps, (2.0, 6.0))
     _enforce(W, idx)
     meta = {"generator": "mocaptools.synth.performance", "version": SYNTH_VERSION, "seed": int(seed),

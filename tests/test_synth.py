@@ -113,13 +113,13 @@ def test_performance_rules(label):
 
 
 def test_rom_is_deterministic_per_seed():
-    a = synth.rom(ARKIT52, seconds=30.0, seed=3)
-    b = synth.rom(ARKIT52, seconds=30.0, seed=3)
-    c = synth.rom(ARKIT52, seconds=30.0, seed=4)
+    a = synth.rom(ARKIT52, seconds=40.0, seed=3)
+    b = synth.rom(ARKIT52, seconds=40.0, seed=3)
+    c = synth.rom(ARKIT52, seconds=40.0, seed=4)
     assert np.array_equal(a.weights, b.weights)
     assert a.weights.tobytes() == b.weights.tobytes()
     assert not np.array_equal(a.weights, c.weights)
-    assert a.meta["seed"] == 3 and a.meta["seconds"] == 30.0 and a.meta["generator"] == "mocaptools.synth.rom"
+    assert a.meta["seed"] == 3 and a.meta["seconds"] == 40.0 and a.meta["generator"] == "mocaptools.synth.rom"
 
 
 def test_performance_is_deterministic_per_seed():
@@ -153,7 +153,7 @@ def test_short_rom_compresses_phases():
     short = synth.rom(ARKIT52, seconds=40.0)
     assert short.meta["compression"] < long.meta["compression"] < 1.0
     scripted_end = short.meta["segments"][-1]["stop"]
-    assert scripted_end <= 0.86 * short.n_frames  # 15 % left for co-activations
+    assert scripted_end <= 0.75 * short.n_frames + 1  # 25 % left for co-activations
     assert (short.weights.max(0) >= 0.5).all()
     loose = synth.rom(SHAPE_NAMES, seconds=200.0)
     assert loose.meta["compression"] == 1.0
