@@ -89,6 +89,8 @@ def test_vertex_set_is_mirror_symmetric(sample_rig):
     assert np.array_equal(nearest[(v[:, 0] != 0)], mirror_map(sample_rig)[v[:, 0] != 0])
     m = mirror_map(sample_rig)
     assert np.array_equal(m[m], np.arange(sample_rig.n_vertices))
+    with pytest.raises(MocapError, match="not made by make_sample_rig"):
+        mirror_map(sample_rig.subset_vertices(np.arange(100)))
 
 
 def test_landmarks_in_multipie_order_and_mirror_consistent(sample_rig):
@@ -250,6 +252,7 @@ def test_make_sample_script_writes_readable_deterministic_files(tmp_path, sample
     assert np.array_equal(rig.deltas, sample_rig.deltas)
     assert np.array_equal(rig.landmarks["multipie68"], sample_rig.landmarks["multipie68"])
     assert set(rig.regions) >= set(sample_rig.regions)
+    assert np.array_equal(mirror_map(rig), mirror_map(sample_rig))  # the grid travels in the glTF extras
     rom, take = read_curves(first[1]), read_curves(first[2])
     assert rom.n_frames == 1800 and take.n_frames == 600 and rom.shape_names == sample_rig.shape_names
     jaw, close = SHAPE_NAMES.index("jawOpen"), SHAPE_NAMES.index("mouthClose")

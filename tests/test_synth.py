@@ -212,7 +212,7 @@ def test_performance_differs_from_rom():
     blink = perf.weights[:, ARKIT52.index("eyeBlinkLeft")]
     onsets = np.flatnonzero((blink[1:] > 0.5) & (blink[:-1] <= 0.5))
     assert 60 / 6.5 <= onsets.size <= 60 / 1.8
-    # Lip rounding and jaw opening co-occur in speech more than in the ROM's isolated segments.
+    # Different activity statistics, not a reshuffled ROM.
     assert not np.allclose(rom.weights.mean(0), perf.weights.mean(0), atol=0.02)
 
 
