@@ -29,7 +29,7 @@ from .pose import RigidMotion, euler_to_matrix
 
 SKIN, RIGID, SENSOR, VISIBILITY, LABELLING = 0, 1, 2, 3, 4
 
-#: Misplacement scale per rig region (first region holding the marker wins).
+#: Misplacement scale per rig region (a marker in several regions takes the smallest).
 DEFAULT_REGION_SCALE = {"eyes": 0.5, "eyelid_margin": 0.5, "inner_lips": 0.6, "mouth": 0.6, "nose": 0.8,
                         "brows": 1.0, "cheeks": 1.5, "jaw": 1.5}
 
@@ -152,17 +152,17 @@ class Misplacement(NoiseModel):
         self._positive(sigma_mm=self.sigma_mm, **{f"region_scale[{k!r}]": v for k, v in self.region_scale.items()})
 
     def scales(self, rig: Any, layout: Any) -> np.ndarray:
-        """Per-marker offset scale from the region of its nearest triangle corner."""
-        out = np.ones(len(layout))
+        """Per-marker offset scale from the regions of its nearest triangle corner.
+
+        A marker in several regions takes the smallest scale (an eye or mouth
+        corner is easy to find again even on the cheek's edge); in none, 1.
+        """
+        out = np.full(len(layout), np.inf)
         corner = rig.triangles[layout.triangles, np.argmax(layout.barycentric, axis=1)]
-        done = np.zeros(len(layout), dtype=bool)
         for region, s in self.region_scale.items():
-            if region not in rig.regions:
-                continue
-            hit = np.isin(corner, rig.regions[region]) & ~done
-            out[hit] = s
-            done |= hit
-        return out
+            if region in rig.regions:
+                out = np.where(np.isin(corner, rig.regions[region]), np.minimum(out, s), out)
+        return np.where(np.isfinite(out), out, 1.0)
 
     def apply(self, positions: np.ndarray, rng: np.random.Generator, context: Context) -> np.ndarray:
         rig, layout, W = context.rig, context.layout, context.weights
@@ -304,7 +304,7 @@ class LabelSwap(NoiseModel):
     """``count`` label swaps: two nearby markers trade labels over a run of frames.
 
     The pair is a random marker and its nearest neighbour (at most
-    ``max_distance_mm`` apart in the first frame both are seen); the run
+    ``max_distance_mm`` apart, each where it is first seen); the run
     lasts ``mean_length_frames`` on average (exponential).
     """
 
@@ -324,7 +324,9 @@ class LabelSwap(NoiseModel):
         out = positions.copy()
         if K < 2:
             return out
-        ref = np.nanmedian(positions, axis=0) if np.isfinite(positions).any() else np.zeros((K, 3))
+        seen = np.isfinite(positions[..., 0])
+        first = np.argmax(seen, axis=0)
+        ref = np.where(seen.any(0)[:, None], positions[first, np.arange(K)], np.nan)
         D = np.linalg.norm(ref[:, None] - ref[None], axis=-1)
         D[np.arange(K), np.arange(K)] = np.inf
         D[~np.isfinite(D)] = np.inf

@@ -125,6 +125,7 @@ class Header:
     last_frame: int
     scale: float
     data_start: int
+    analog_per_channel: int
     rate: float
 
 
@@ -165,7 +166,7 @@ def read_header(buf: bytes, path: Path, size: int | None = None) -> Header:
         raise _fail(path, f"unknown C3D processor type {proc} (expected 84 Intel, 85 DEC or 86 MIPS)")
     u = np.frombuffer(buf[:24], dtype=_uint16(proc))
     scale, rate = _floats(buf[12:16], proc)[0], _floats(buf[20:24], proc)[0]
-    return Header(pblock, proc, int(u[1]), int(u[2]), int(u[3]), int(u[4]), float(scale), int(u[8]), float(rate))
+    return Header(pblock, proc, int(u[1]), int(u[2]), int(u[3]), int(u[4]), float(scale), int(u[8]), int(u[9]), float(rate))
 
 
 def read_parameters(buf: bytes, header: Header) -> Section:
@@ -349,6 +350,9 @@ def _plan(buf: bytes, path: Path, size: int) -> tuple[Section, _Layout]:
     skipped = list(sec.skipped)
     needed = ("USED", "RATE", "SCALE", "LABELS", "DATA_START")
     clean = not skipped and all(sec.get("POINT", n) is not None for n in needed)
+    unsafe = _ezc3d_unsafe(header, sec)
+    skipped.extend(unsafe)
+    clean = clean and not unsafe
     if "POINT" not in sec.groups:
         skipped.append("POINT group (absent or unreadable; header values used)")
     used = _count(sec.get("POINT", "USED"))
@@ -386,6 +390,24 @@ def _plan(buf: bytes, path: Path, size: int) -> tuple[Section, _Layout]:
     plan = _Layout(header.processor, n_points, n_frames, first, is_float, scale, float(rate), units, offset,
                    frame_words, labels, skipped, clean)
     return sec, plan
+
+
+def _ezc3d_unsafe(header: Header, sec: Section) -> list[str]:
+    """Inconsistencies that make ezc3d 1.7 crash (segfault) or misread the frames: read those without it."""
+    out = []
+    used = _count(sec.get("POINT", "USED"))
+    if used is not None and used != header.n_points:
+        out.append(f"POINT:USED {used} differs from the header's {header.n_points} points (POINT:USED used)")
+    if header.analog_words:
+        a_used = _count(sec.get("ANALOG", "USED"))
+        per = header.analog_per_channel
+        if a_used is None or a_used * per != header.analog_words:
+            out.append(f"ANALOG:USED {a_used} x {per} samples does not match the header's {header.analog_words} analog words per frame (analog data ignored)")
+        for name in ("SCALE", "OFFSET"):
+            p = sec.get("ANALOG", name)
+            if a_used and (p is None or p.type == -1 or len(p.values) < a_used):
+                out.append(f"ANALOG:{name} (absent or too short; analog data ignored)")
+    return out
 
 
 def _read_head(path: Path) -> tuple[bytes, int]:
@@ -583,7 +605,8 @@ def read_markers(path: str | Path, *, prefix_strip: bool = True, reader: str = "
     if reader == "ezc3d" and (not plan.clean or long_take):
         why = f"{plan.n_frames} frames (ezc3d reads at most {EZC3D_MAX_FRAMES})" if long_take else "unreadable parameters: " + "; ".join(skipped or ["POINT parameters missing"])
         raise _fail(path, f"ezc3d cannot read this file ({why}); use reader='auto'")
-    use_ezc3d = reader == "ezc3d" or (reader == "auto" and plan.clean and not long_take)
+    mips = plan.proc == 86  # ezc3d 1.7: "MIPS processor type not supported yet"
+    use_ezc3d = reader == "ezc3d" or (reader == "auto" and plan.clean and not long_take and not mips)
     if use_ezc3d:
         try:
             xyz, labels, rate, units = _ezc3d_points(path, plan)
@@ -596,7 +619,7 @@ def read_markers(path: str | Path, *, prefix_strip: bool = True, reader: str = "
                 return _take(path, xyz, labels or plan.raw_labels, rate, units, plan, sec, "ezc3d", skipped, prefix_strip)
             skipped.insert(0, f"ezc3d read {xyz.shape[0]} frames x {xyz.shape[1]} points, the file declares {plan.n_frames} x {plan.n_points}")
     if skipped:
-        warnings.warn(f"{path}: read with the tolerant C3D reader; skipped: {'; '.join(skipped)}", C3DWarning, stacklevel=2)
+        warnings.warn(f"{path}: read with the tolerant C3D reader: {'; '.join(skipped)}", C3DWarning, stacklevel=2)
     xyz = _numpy_points(path, plan)
     return _take(path, xyz, plan.raw_labels, plan.rate, plan.units, plan, sec, "numpy", skipped, prefix_strip)
 
@@ -613,7 +636,7 @@ def iter_markers(path: str | Path, *, chunk_frames: int = 8192, prefix_strip: bo
     buf, size = _read_head(path)
     sec, plan = _plan(buf, path, size)
     if plan.skipped:
-        warnings.warn(f"{path}: read with the tolerant C3D reader; skipped: {'; '.join(plan.skipped)}", C3DWarning, stacklevel=2)
+        warnings.warn(f"{path}: read with the tolerant C3D reader: {'; '.join(plan.skipped)}", C3DWarning, stacklevel=2)
     for s in range(0, plan.n_frames, chunk_frames):
         e = min(plan.n_frames, s + chunk_frames)
         take = _take(path, _numpy_points(path, plan, s, e), plan.raw_labels, plan.rate, plan.units, plan, sec, "numpy", plan.skipped, prefix_strip)
@@ -631,7 +654,7 @@ def _json_chunks(obj: Any) -> list[str]:
     """JSON without spaces (C3D readers strip trailing spaces) in 255-character strings."""
     from ..layout.core import _jsonable
 
-    text = json.dumps(obj, separators=(",", ":"), ensure_ascii=True, sort_keys=True, default=_jsonable)
+    text = json.dumps(obj, separators=(",", ":"), ensure_ascii=True, default=_jsonable)
     text = text.replace(" ", "\\u0020")
     return [text[i : i + MAX_STRING] for i in range(0, len(text), MAX_STRING)] or [""]
 

@@ -345,8 +345,9 @@ class QRLayout(_Base):
             best = int(idx[np.argmax(norm)])
             residuals.append(float(norm.max()))
             units = picker.take(best)
+            k = basis.shape[1]
             basis = _extend(basis, res[units].transpose(1, 0, 2).reshape(r, -1))
-            res = _project_out(full, basis)
+            res = _project_out(res, basis[:, k:])
             picks.append(units)
             placed += len(units)
         if progress:
@@ -372,10 +373,10 @@ def _extend(basis: np.ndarray, columns: np.ndarray) -> np.ndarray:
 
 
 def _project_out(columns: np.ndarray, basis: np.ndarray) -> np.ndarray:
-    """Columns (n, r, 3) minus their projection on the orthonormal ``basis`` (r, k)."""
+    """Columns (n, r, 3) minus their projection on orthonormal directions ``basis`` (r, k)."""
     if not basis.shape[1]:
         return columns.copy()
-    return columns - np.einsum("rk,nkc->nrc", basis, np.einsum("rk,nrc->nkc", basis, columns))
+    return columns - basis @ (basis.T @ columns)
 
 
 __all__ = ["GreedyLayout", "QRLayout", "log_det_information", "marker_basis", "point_basis"]

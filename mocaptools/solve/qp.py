@@ -215,36 +215,26 @@ def _matvec(H: np.ndarray, lam: np.ndarray, W: np.ndarray) -> np.ndarray:
     return (W @ H if H.ndim == 2 else np.einsum("nij,nj->ni", H, W)) + _dtd_apply(W) * lam
 
 
-def _solve_free_banded(H, lam, R, state, lo, hi, diags) -> np.ndarray:
-    """Exact minimiser over the free variables of the coupled problem (banded Cholesky)."""
-    N, L = R.shape
-    free = state == FREE
-    Wb = _bound_values(state, lo, hi)
-    W = Wb.copy()
+def _banded_solver(H, lam, free, diags):
+    """Cholesky factor of the coupled system restricted to the ``free`` variables (banded, frame-major)."""
+    N, L = free.shape
     nf = int(free.sum())
-    if nf == 0:
-        return W
-    rhs = (R - _matvec(H, lam, Wb))[free]
     pos = np.cumsum(free.ravel()).reshape(N, L) - 1  # rank of each free variable, frame-major
     rows, cols, vals = [], [], []
     # within a frame: H (shared or per frame) plus λ_l · (D₂ᵀD₂)_nn on the diagonal
     ia, ib = np.triu_indices(L)
-    both = free[:, ia] & free[:, ib]
-    n_idx, pair = np.nonzero(both)
+    n_idx, pair = np.nonzero(free[:, ia] & free[:, ib])
     a, b = ia[pair], ib[pair]
     hv = H[a, b] if H.ndim == 2 else H[n_idx, a, b]
-    hv = hv + np.where(a == b, lam[a] * diags[0][n_idx], 0.0)
     rows.append(pos[n_idx, a])
     cols.append(pos[n_idx, b])
-    vals.append(hv)
+    vals.append(hv + np.where(a == b, lam[a] * diags[0][n_idx], 0.0))
     # across frames: the same shape at n and n+k, k = 1, 2
     for k in (1, 2):
-        if N > k:
-            link = free[:-k] & free[k:]
-            n_idx, l_idx = np.nonzero(link)
-            rows.append(pos[n_idx, l_idx])
-            cols.append(pos[n_idx + k, l_idx])
-            vals.append(lam[l_idx] * diags[k][n_idx])
+        n_idx, l_idx = np.nonzero(free[:-k] & free[k:])
+        rows.append(pos[n_idx, l_idx])
+        cols.append(pos[n_idx + k, l_idx])
+        vals.append(lam[l_idx] * diags[k][n_idx])
     rows, cols, vals = (np.concatenate(x) for x in (rows, cols, vals))
     keep = vals != 0.0
     rows, cols, vals = rows[keep], cols[keep], vals[keep]
@@ -255,8 +245,7 @@ def _solve_free_banded(H, lam, R, state, lo, hi, diags) -> np.ndarray:
         cb = linalg.cholesky_banded(ab, lower=False, check_finite=False)
     except linalg.LinAlgError:
         raise SolveError("the smoothed solve's normal matrix is not positive definite; add a Tikhonov penalty (alpha > 0)") from None
-    W[free] = linalg.cho_solve_banded((cb, False), rhs, check_finite=False)
-    return W
+    return lambda rhs: linalg.cho_solve_banded((cb, False), rhs, check_finite=False)
 
 
 def smooth_box_qp(
@@ -286,28 +275,40 @@ def smooth_box_qp(
         return box_qp(H, R, lo, hi, max_iter=max_iter)
     lo, hi = _bounds(lo, hi, L)
     diags = second_difference_gram(N)
-    state = np.full((N, L), FREE, dtype=np.int8)
-    W = _solve_free_banded(H, lam, R, state, lo, hi, diags)
+    dH = np.diagonal(H, axis1=-2, axis2=-1)
+    diag = np.broadcast_to(dH, (N, L)) + lam * diags[0][:, None]
+    W = np.zeros((N, L))
+    W.ravel()[:] = _banded_solver(H, lam, np.ones((N, L), dtype=bool), diags)(R.ravel())
     if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
         return W
+    # projected Newton (Bertsekas 1982): Newton on the free variables, scaled
+    # gradient on the ε-active ones, Armijo search along the projection arc
     tol_w, tol_g = _tolerances(H, R, lo, hi)
-    state = _initial_state(W, lo, hi)
-    best, backup = N * L + 1, BACKUPS
-    for _ in range(max_iter or 10 * L + 10):
-        W = _solve_free_banded(H, lam, R, state, lo, hi, diags)
-        bad = _infeasible(state, W, _matvec(H, lam, W) - R, lo, hi, tol_w, tol_g)
-        n_bad = int(bad.sum())
-        if n_bad == 0:
+    span = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
+    W = np.clip(W, lo, hi)
+    G = _matvec(H, lam, W) - R
+    f = 0.5 * float((W * (G - R)).sum())
+    steps = max_iter or 10 * L + 10
+    for _ in range(steps):
+        pg = W - np.clip(W - G, lo, hi)
+        if np.abs(pg).max() <= tol_g * 10 or (np.abs(G[np.abs(pg) > 0]).max(initial=0.0) <= tol_g):
             return W
-        if n_bad < best:
-            best, backup = n_bad, BACKUPS
-            mask = bad
-        elif backup > 0:
-            backup -= 1
-            mask = bad
+        eps = np.minimum(1e-3 * span, float(np.abs(pg).max()))
+        active = ((W <= lo + eps) & (G > 0)) | ((W >= hi - eps) & (G < 0))
+        free = ~active
+        D = np.where(active, -G / diag, 0.0)
+        if free.any():
+            D[free] = -_banded_solver(H, lam, free, diags)(G[free])
+        step = 1.0
+        for _ls in range(40):
+            Wn = np.clip(W + step * D, lo, hi)
+            Gn = _matvec(H, lam, Wn) - R
+            fn = 0.5 * float((Wn * (Gn - R)).sum())
+            want = 1e-4 * (-step * float((G[free] * D[free]).sum()) + float((G[active] * (W - Wn)[active]).sum()))
+            if f - fn >= want:
+                break
+            step *= 0.5
         else:
-            flat = np.zeros(bad.size, dtype=bool)
-            flat[np.flatnonzero(bad.ravel())[-1]] = True
-            mask = flat.reshape(bad.shape)
-        state = _swap(state, W, lo, hi, mask)
-    raise SolveError(f"smoothed bounded solve did not converge in {max_iter or 10 * L + 10} pivoting steps")
+            return W
+        W, G, f = Wn, Gn, fn
+    raise SolveError(f"smoothed bounded solve did not converge in {steps} projected Newton steps")

@@ -1,0 +1,154 @@
+"""Head stabilisation: known rigid motions recovered despite moving brows, missing markers, fallback frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mocaptools import synth
+from mocaptools.capture import HeadMotion, Jitter, RigidMotion, simulate, stabilise, weighted_kabsch
+from mocaptools.capture.stabilise import distance_consistency
+from mocaptools.errors import MocapError
+from mocaptools.layout.constraints import STABILISATION_SITES, stabilisation_markers
+from mocaptools.layout.core import Layout, vertex_markers
+from mocaptools.markers import MarkerTake
+
+# six head points (m): forehead centre/left/right, temples, nose bridge
+HEAD = np.array([[0, 0.09, 0.08], [0.03, 0.085, 0.075], [-0.03, 0.085, 0.075],
+                 [0.07, 0.04, 0.02], [-0.07, 0.04, 0.02], [0, 0.03, 0.1]])
+
+
+def rot_error_deg(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    E = np.einsum("nji,njk->nik", A, B)
+    return np.degrees(np.arccos(np.clip((np.trace(E, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+
+
+def head_motion(n: int, seed: int = 0) -> RigidMotion:
+    rng = np.random.default_rng(seed)
+    angles = np.cumsum(rng.normal(size=(n, 3)), 0) * 0.3
+    return RigidMotion.from_euler(angles, np.cumsum(rng.normal(size=(n, 3)), 0) * 2e-4, 120.0)
+
+
+def brows(n: int, lift_mm: float = 5.0) -> np.ndarray:
+    """Two forehead markers rising with the brows (up to ``lift_mm``), the rest rigid."""
+    out = np.zeros((n, len(HEAD), 3))
+    lift = lift_mm * 1e-3 * np.clip(np.sin(np.arange(n) / 25.0), 0, None)
+    out[:, 1, 1] = lift
+    out[:, 2, 1] = 0.8 * lift
+    return out
+
+
+def test_recovers_a_known_motion_despite_moving_brows():
+    n = 1500
+    truth = head_motion(n)
+    local = HEAD + brows(n)
+    s = stabilise(truth.apply(local), HEAD)
+    err = np.linalg.norm(s.positions - local, axis=-1) * 1e3
+    assert err.max() < 0.05  # mm, every marker, every frame: the brows' own motion is kept
+    assert rot_error_deg(s.motion.rotations, truth.rotations).max() < 0.03  # lifts below the noise floor blend in
+    lifted = brows(n)[:, 1, 1] > 0.5e-3
+    assert (s.weights[lifted][:, 1] == 0).all()  # brow markers rejected while they are raised
+    # a plain least-squares fit is pulled by the brows
+    R, t, _ = weighted_kabsch(HEAD, truth.apply(local), np.ones((n, len(HEAD))))
+    ls = np.linalg.norm(RigidMotion(R, t, 120.0).remove(truth.apply(local)) - local, axis=-1) * 1e3
+    assert ls.max() > 1.0
+
+
+def test_missing_markers_per_frame():
+    n = 800
+    truth = head_motion(n, seed=1)
+    rng = np.random.default_rng(2)
+    X = truth.apply(HEAD + brows(n))
+    hide = rng.random((n, len(HEAD))) < 0.3
+    hide[(~hide).sum(1) < 3] = False  # keep at least 3 per frame
+    X[hide] = np.nan
+    s = stabilise(X, HEAD, rate=120.0)
+    seen = ~hide
+    err = np.linalg.norm(s.positions - (HEAD + brows(n)), axis=-1)[seen] * 1e3
+    # with 3 markers one of which may be a raised brow, no fit can tell: judge frames with >= 4 rigid-or-quiet markers
+    ok = (seen[:, [0, 3, 4, 5]].sum(1) >= 3)
+    assert np.isnan(s.positions[hide]).all()
+    assert (np.linalg.norm(s.positions - (HEAD + brows(n)), axis=-1)[ok][seen[ok]] * 1e3).max() < 0.05
+    assert err.size and s.valid.all()
+
+
+def test_jitter_residual_is_reported():
+    n = 2000
+    truth = head_motion(n, seed=3)
+    rng = np.random.default_rng(4)
+    X = truth.apply(HEAD) + rng.normal(size=(n, len(HEAD), 3)) * 0.1e-3
+    s = stabilise(X, HEAD)
+    summary = s.summary()
+    # RMS residual of 6 markers after a 6-dof fit: sigma * sqrt(3 * (1 - 6 / 18)) ~ 0.14 mm
+    assert 0.08 < summary["residual_median_mm"] < 0.2
+    assert summary["unfitted"] == 0 and summary["frames"] == n
+    assert rot_error_deg(s.motion.rotations, truth.rotations).mean() < 0.15
+
+
+@pytest.fixture(scope="module")
+def rig_layout(sample_rig):
+    rng = np.random.default_rng(0)
+    face = vertex_markers(sample_rig, rng.choice(sample_rig.regions["face"], 24, replace=False), name="r24")
+    return Layout(face.markers + stabilisation_markers(sample_rig, list(STABILISATION_SITES)), "r24+stab")
+
+
+def test_simulated_session(sample_rig, rig_layout):
+    curves = synth.performance(sample_rig.shape_names, seconds=4, fps=30, seed=1)
+    take, truth = simulate(sample_rig, rig_layout, curves, noise=[HeadMotion(10, 20)], rate=60, seed=0)
+    ref = rig_layout.positions(sample_rig)
+    stab = [m.name for m in rig_layout.markers if m.role == "stabilisation"]
+    s = stabilise(take, ref, stab)
+    assert np.abs(s.positions - truth.clean).max() < 0.05e-3
+    assert s.summary()["residual_max_mm"] < 0.01
+    # fallback: every other frame without any stabilisation marker → fit on all markers, robustly
+    X = take.positions.copy()
+    X[::2][:, rig_layout.stabilisation] = np.nan
+    f = stabilise(MarkerTake(X, take.labels, take.rate), ref, rig_layout.stabilisation)
+    assert f.fallback[::2].all() and not f.fallback[1::2].any()
+    err = np.linalg.norm(f.positions - truth.clean, axis=-1)[::2] * 1e3
+    R, t, _ = weighted_kabsch(ref, X[::2], np.isfinite(X[::2, :, 0]).astype(float))
+    ls = np.linalg.norm(RigidMotion(R, t, 60.0).remove(X[::2]) - truth.clean[::2], axis=-1) * 1e3
+    assert np.nanmedian(err) < 0.5 * np.nanmedian(ls)  # reweighting keeps the quasi-rigid markers
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), k=st.integers(3, 9))
+def test_weighted_kabsch_exact(seed, k):
+    rng = np.random.default_rng(seed)
+    S = rng.normal(size=(k, 3)) * 0.05
+    m = head_motion(4, seed)
+    W = rng.uniform(0.1, 1.0, size=(4, k))
+    R, t, ok = weighted_kabsch(S, m.apply(S), W)
+    assert ok.all()
+    np.testing.assert_allclose(R, m.rotations, atol=1e-9)
+    np.testing.assert_allclose(t, m.translations, atol=1e-10)
+    assert np.allclose(np.linalg.det(R), 1.0)
+
+
+def test_degenerate_frames_are_flagged():
+    X = np.broadcast_to(HEAD, (3, 6, 3)).copy()
+    X[1, 2:] = np.nan  # two markers left
+    X[2] = np.nan
+    s = stabilise(X, HEAD)
+    assert s.valid.tolist() == [True, False, False]
+    assert np.isnan(s.positions[1:]).all() and np.isnan(s.residual_mm[1:]).all()
+    line = np.zeros((1, 4, 3))
+    line[0, :, 0] = [0, 1, 2, 3]
+    assert not weighted_kabsch(line[0], line, np.ones((1, 4)))[2][0]
+
+
+def test_distance_consistency_flags_the_moved_marker():
+    X = (HEAD + brows(60, lift_mm=4.0))[None, 40]
+    score = distance_consistency(HEAD, head_motion(1).apply(X), np.ones((1, 6), dtype=bool))
+    assert np.argmax(score[0]) in (1, 2) and score[0, [0, 3, 4, 5]].max() < 1e-12
+
+
+def test_bad_input():
+    with pytest.raises(MocapError, match="do not match"):
+        stabilise(np.zeros((3, 4, 3)), HEAD)
+    with pytest.raises(MocapError, match="no markers labelled"):
+        stabilise(MarkerTake(np.zeros((2, 6, 3)), list("abcdef"), 30.0), HEAD, ["zz"])
+    with pytest.raises(MocapError, match="min_markers"):
+        stabilise(np.zeros((2, 6, 3)), HEAD, min_markers=2)
