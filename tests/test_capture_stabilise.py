@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mocaptools import synth
-from mocaptools.capture import HeadMotion, Jitter, RigidMotion, simulate, stabilise, weighted_kabsch
+from mocaptools.capture import HeadMotion, RigidMotion, simulate, stabilise, weighted_kabsch
 from mocaptools.capture.stabilise import distance_consistency
 from mocaptools.errors import MocapError
 from mocaptools.layout.constraints import STABILISATION_SITES, stabilisation_markers
@@ -64,14 +64,15 @@ def test_missing_markers_per_frame():
     hide = rng.random((n, len(HEAD))) < 0.3
     hide[(~hide).sum(1) < 3] = False  # keep at least 3 per frame
     X[hide] = np.nan
-    s = stabilise(X, HEAD, rate=120.0)
+    # noise-free data: a lower noise floor lets the fit reject even the first 0.1 mm of a brow raise
+    s = stabilise(X, HEAD, rate=120.0, noise_floor_mm=1e-3)
     seen = ~hide
-    err = np.linalg.norm(s.positions - (HEAD + brows(n)), axis=-1)[seen] * 1e3
-    # with 3 markers one of which may be a raised brow, no fit can tell: judge frames with >= 4 rigid-or-quiet markers
-    ok = (seen[:, [0, 3, 4, 5]].sum(1) >= 3)
-    assert np.isnan(s.positions[hide]).all()
-    assert (np.linalg.norm(s.positions - (HEAD + brows(n)), axis=-1)[ok][seen[ok]] * 1e3).max() < 0.05
-    assert err.size and s.valid.all()
+    assert s.valid.all() and np.isnan(s.positions[hide]).all()
+    # frames with 3 markers, one a raised brow, are ambiguous for any fit: judge those with 3 rigid ones seen
+    ok = seen[:, [0, 3, 4, 5]].sum(1) >= 3
+    assert ok.mean() > 0.6
+    err = np.linalg.norm(s.positions - (HEAD + brows(n)), axis=-1) * 1e3
+    assert err[ok][seen[ok]].max() < 0.05
 
 
 def test_jitter_residual_is_reported():
@@ -134,6 +135,7 @@ def test_degenerate_frames_are_flagged():
     s = stabilise(X, HEAD)
     assert s.valid.tolist() == [True, False, False]
     assert np.isnan(s.positions[1:]).all() and np.isnan(s.residual_mm[1:]).all()
+    assert np.isnan(s.motion.rotations[1:]).all() and np.isfinite(s.motion.rotations[0]).all()
     line = np.zeros((1, 4, 3))
     line[0, :, 0] = [0, 1, 2, 3]
     assert not weighted_kabsch(line[0], line, np.ones((1, 4)))[2][0]

@@ -420,6 +420,19 @@ def test_unreadable_point_labels_and_rate(tmp_path):
     np.testing.assert_allclose(take.positions, X / 1000, rtol=1e-6)
 
 
+def test_frame_count_parameter_beyond_the_data(tmp_path):
+    X = np.random.default_rng(3).uniform(-300, 300, size=(6, 2, 3))
+    buf = bytearray(encode_c3d(tmp_path / "g.c3d", X, ["A", "B"], 100.0).read_bytes())
+    at = buf.index(b"FRAMES", buf.index(b"POINT", 512)) + 6 + 2 + 2
+    buf[at : at + 2] = struct.pack("<h", 60)  # POINT:FRAMES says 60, the header and the data 6
+    bad = tmp_path / "frames.c3d"
+    bad.write_bytes(bytes(buf))
+    with pytest.warns(C3DWarning, match="frame count"):
+        take = read_markers(bad)
+    assert take.n_frames == 6
+    np.testing.assert_allclose(take.positions, X / 1000, rtol=1e-6)
+
+
 # -- bad files: one line naming the file --------------------------------------------
 def _bad_file(tmp_path: Path, kind: str) -> Path:
     path = tmp_path / f"{kind}.c3d"

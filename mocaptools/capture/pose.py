@@ -134,24 +134,29 @@ def weighted_kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray)
     """
     X = np.asarray(target, dtype=np.float64)
     n, K, _ = X.shape
-    S = np.broadcast_to(np.asarray(source, dtype=np.float64), (n, K, 3))
-    W = np.where(np.isfinite(X).all(-1), np.asarray(weights, dtype=np.float64), 0.0)
-    W = np.where(np.isfinite(S).all(-1), W, 0.0)
-    X = np.where(W[..., None] > 0, X, 0.0)
-    S = np.where(W[..., None] > 0, S, 0.0)
+    S = np.asarray(source, dtype=np.float64)
+    W = np.asarray(weights, dtype=np.float64)
+    bad = ~np.isfinite(X).all(-1) | ~np.isfinite(S).all(-1)
+    if bad.any():
+        W = np.where(bad, 0.0, W)
+        X = np.where(bad[..., None], 0.0, X)
+        S = np.where(bad[..., None], 0.0, np.broadcast_to(S, X.shape))
     sw = W.sum(1)
-    safe = np.where(sw > 0, sw, 1.0)
-    sbar = np.einsum("nk,nkx->nx", W, S) / safe[:, None]
-    xbar = np.einsum("nk,nkx->nx", W, X) / safe[:, None]
-    Sc, Xc = S - sbar[:, None], X - xbar[:, None]
-    H = np.einsum("nk,nki,nkj->nij", W, Sc, Xc)
+    safe = np.where(sw > 0, sw, 1.0)[:, None]
+    Wn = W / safe  # normalised weights: centroids and cross-covariance in one pass each
+    sbar = Wn @ S if S.ndim == 2 else np.einsum("nk,nkx->nx", Wn, S)
+    xbar = np.einsum("nk,nkx->nx", Wn, X)
+    if S.ndim == 2:
+        H = np.einsum("nk,ki,nkj->nij", Wn, S, X) - sbar[:, :, None] * xbar[:, None, :]
+    else:
+        H = np.einsum("nk,nki,nkj->nij", Wn, S, X) - sbar[:, :, None] * xbar[:, None, :]
     U, sv, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.transpose(0, 2, 1) @ U.transpose(0, 2, 1)))
+    V = Vt.transpose(0, 2, 1)
+    Ut = U.transpose(0, 2, 1)
+    d = np.sign(np.linalg.det(V @ Ut))
     d[d == 0] = 1.0
-    D = np.zeros((n, 3, 3))
-    D[:, 0, 0] = D[:, 1, 1] = 1.0
-    D[:, 2, 2] = d
-    R = Vt.transpose(0, 2, 1) @ D @ U.transpose(0, 2, 1)
+    V[:, :, 2] *= d[:, None]
+    R = V @ Ut
     t = xbar - np.einsum("nij,nj->ni", R, sbar)
     ok = ((W > 0).sum(1) >= 3) & (sv[:, 1] > 1e-12 * np.maximum(sv[:, 0], 1e-300))
     R[~ok] = np.eye(3)

@@ -2,10 +2,11 @@
 
 Per frame, a robust rigid fit (Kabsch, no scale) of the stabilisation markers
 to their neutral positions. Brow raises move forehead markers, so the fit is
-iteratively reweighted from a start that needs no fit (markers whose
-distances to the others changed are down-weighted: rigid motion keeps
-distances), a few Huber steps, then Tukey's biweight, which gives markers
-that moved away from the rigid pattern zero weight. Frames where fewer than ``min_markers`` stabilisation markers
+iteratively reweighted with Tukey's biweight (markers that moved away from
+the rigid pattern get zero weight), from a start that needs no fit: markers
+whose distances to the others changed are down-weighted, since rigid motion
+keeps distances. This holds while fewer than half of the markers move.
+Optional Huber steps first suit starts far from the answer. Frames where fewer than ``min_markers`` stabilisation markers
 are seen fall back to every visible marker with the same reweighting (the
 quasi-rigid ones dominate). All frames are fitted at once (batched SVD).
 """
@@ -13,6 +14,7 @@ quasi-rigid ones dominate). All frames are fitted at once (batched SVD).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -35,7 +37,8 @@ class Stabilised:
         Markers in head (reference) coordinates, metres; NaN where missing or
         where no fit was possible.
     motion : RigidMotion
-        The head pose per frame (``x_capture = R @ x_head + t``).
+        The head pose per frame (``x_capture = R @ x_head + t``); NaN where
+        no fit was possible.
     residual_mm : array (n_frames,)
         Robust RMS distance (mm) of the markers used in the fit to their
         neutral positions, weighted by the final weights; NaN without a fit.
@@ -78,81 +81,101 @@ def _huber(r: np.ndarray, c: np.ndarray) -> np.ndarray:
     return np.where(r <= c, 1.0, c / np.maximum(r, 1e-300))
 
 
-def _robust_scale(r: np.ndarray, mask: np.ndarray, floor: float) -> np.ndarray:
-    """Per-frame 1.4826 × median residual over the used markers (at least ``floor``)."""
-    rr = np.where(mask, r, np.nan)
-    with np.errstate(all="ignore"):
-        import warnings
+def lower_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per row, the lower median of the masked values (the ⌈m/2⌉-th smallest of m); NaN for empty rows.
 
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(rr, axis=1)
-    med = np.where(np.isfinite(med), med, floor)
-    return np.maximum(1.4826 * med, floor)[:, None]
+    The lower median stays at the good values as long as at most half of
+    them are outliers, even for the small even counts of a few markers.
+    """
+    v = np.sort(np.where(mask, values, np.inf), axis=-1)
+    m = mask.sum(-1)
+    idx = np.maximum((m - 1) // 2, 0)
+    out = np.take_along_axis(v, idx[..., None], axis=-1)[..., 0]
+    return np.where(m > 0, out, np.nan)
+
+
+def _robust_scale(r: np.ndarray, mask: np.ndarray, floor: float) -> np.ndarray:
+    """Per-frame 1.4826 × lower-median residual over the used markers (at least ``floor``)."""
+    med = lower_median(r, mask)
+    return np.maximum(1.4826 * np.where(np.isfinite(med), med, floor), floor)[:, None]
 
 
 def distance_consistency(reference: np.ndarray, observed: np.ndarray, used: np.ndarray, *, chunk: int = 1024) -> np.ndarray:
-    """Per frame and marker, the median change (m) of its distances to the other used markers.
+    """Per frame and marker, the lower-median change (m) of its distances to the other used markers.
 
     Rigid motion keeps distances, so markers that deformed away from the
     rigid pattern (a forehead marker in a brow raise) score high whatever the
     head pose: a starting point for the robust fit that needs no fit.
     """
-    import warnings
-
     n, K, _ = observed.shape
     D0 = np.linalg.norm(reference[:, None] - reference[None], axis=-1)
     out = np.full((n, K), np.nan)
+    off_diag = ~np.eye(K, dtype=bool)
     for s in range(0, n, chunk):
-        X = observed[s : s + chunk]
+        X = np.where(used[s : s + chunk, :, None], observed[s : s + chunk], 0.0)
         u = used[s : s + chunk]
-        D = np.linalg.norm(X[:, :, None] - X[:, None], axis=-1)
-        dev = np.abs(D - D0)
-        pair = u[:, :, None] & u[:, None, :]
-        pair[:, np.arange(K), np.arange(K)] = False
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            out[s : s + chunk] = np.nanmedian(np.where(pair, dev, np.nan), axis=2)
+        dev = np.abs(np.linalg.norm(X[:, :, None] - X[:, None], axis=-1) - D0)
+        pair = u[:, :, None] & u[:, None, :] & off_diag
+        out[s : s + chunk] = lower_median(dev, pair)
     return np.where(used, out, np.nan)
 
 
 def _initial_weights(reference: np.ndarray, observed: np.ndarray, used: np.ndarray, floor: float) -> np.ndarray:
     score = distance_consistency(reference, observed, used)
-    scale = _robust_scale(np.nan_to_num(score, nan=0.0), used, floor)
-    w = np.where(used, _tukey(np.nan_to_num(score, nan=np.inf), TUKEY_C * scale), 0.0)
+    ok = used & np.isfinite(score)
+    scale = _robust_scale(np.nan_to_num(score, nan=0.0), ok, floor)
+    w = np.where(ok, _tukey(np.nan_to_num(score, nan=np.inf), TUKEY_C * scale), 0.0)
     few = (w > 0).sum(1) < 3
     w[few] = used[few]
     return w
 
 
-def robust_rigid_fit(reference: np.ndarray, observed: np.ndarray, mask: np.ndarray, *, huber_steps: int = 3,
-                     tukey_steps: int = 7, noise_floor: float = 1e-5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def robust_rigid_fit(reference: np.ndarray, observed: np.ndarray, mask: np.ndarray, *, huber_steps: int = 0,
+                     tukey_steps: int = 8, noise_floor: float = 1e-5, tol: float = 1e-2) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """IRLS rigid fit of ``reference`` (K, 3) onto ``observed`` (n, K, 3) over markers in ``mask`` (n, K).
 
     Returns R (n, 3, 3), t (n, 3), final weights (n, K) and ok (n,).
     ``noise_floor`` (metres) bounds the robust scale from below, so a noise-free
-    take does not reject markers for micrometre residuals.
+    take does not reject markers for micrometre residuals. A frame stops
+    iterating once no weight changes by more than ``tol``: most frames need
+    one or two refits, so the batched SVDs shrink as the fit converges.
     """
     used = mask & np.isfinite(observed).all(-1)
-    W = _initial_weights(reference, observed, used, noise_floor)
-    R, t, ok = weighted_kabsch(reference, observed, W)
+    X = np.where(used[..., None], observed, 0.0)
+    W = _initial_weights(reference, X, used, noise_floor)
+    R, t, ok = weighted_kabsch(reference, X, W)
+    active = np.arange(X.shape[0])
     for step in range(huber_steps + tukey_steps):
-        pred = np.einsum("nij,kj->nki", R, reference) + t[:, None]
-        r = np.linalg.norm(pred - np.where(used[..., None], observed, 0.0), axis=-1)
-        s = _robust_scale(r, used, noise_floor)
-        w = _huber(r, HUBER_K * s) if step < huber_steps else _tukey(r, TUKEY_C * s)
-        w = np.where(used, w, 0.0)
-        # keep a frame's previous fit if reweighting leaves too few markers
-        enough = (w > 0).sum(1) >= 3
-        w[~enough] = used[~enough]
-        W = w
-        R, t, ok = weighted_kabsch(reference, observed, W)
+        Xa, ua = X[active], used[active]
+        r = np.linalg.norm(reference @ R[active].transpose(0, 2, 1) + t[active, None] - Xa, axis=-1)
+        scale = _robust_scale(r, ua, noise_floor)
+        w = _huber(r, HUBER_K * scale) if step < huber_steps else _tukey(r, TUKEY_C * scale)
+        w = np.where(ua, w, 0.0)
+        few = (w > 0).sum(1) < 3  # reweighting left too few markers: back to all of them
+        w[few] = ua[few]
+        moved = np.abs(w - W[active]).max(1) > tol
+        W[active] = w
+        active = active[moved]
+        if active.size == 0:
+            break
+        R[active], t[active], ok[active] = weighted_kabsch(reference, X[active], W[active])
     return R, t, W, ok
+
+
+def _fit_columns(ref: np.ndarray, X: np.ndarray, use: np.ndarray, cols: np.ndarray, frames: np.ndarray,
+                 R: np.ndarray, t: np.ndarray, W: np.ndarray, ok: np.ndarray, **fit: Any) -> None:
+    """Fit ``frames`` on the marker columns ``cols`` only, writing into R, t, W, ok."""
+    if frames.size == 0 or cols.size == 0:
+        return
+    sub = np.ix_(frames, cols)
+    r, tt, w, good = robust_rigid_fit(ref[cols], X[sub], use[sub], **fit)
+    R[frames], t[frames], ok[frames] = r, tt, good
+    W[sub] = w
 
 
 def stabilise(take: MarkerTake | np.ndarray, reference: np.ndarray, stable: np.ndarray | list[str] | None = None, *,
               min_markers: int = 3, rate: float | None = None, noise_floor_mm: float = 0.01,
-              huber_steps: int = 3, tukey_steps: int = 7) -> Stabilised:
+              huber_steps: int = 0, tukey_steps: int = 8) -> Stabilised:
     """Remove the rigid head motion from marker trajectories.
 
     Parameters
@@ -199,13 +222,18 @@ def stabilise(take: MarkerTake | np.ndarray, reference: np.ndarray, stable: np.n
     seen = np.isfinite(X).all(-1)
     n_stable = (seen & mask).sum(1)
     fallback = n_stable < min_markers
-    use = np.where(fallback[:, None], seen, seen & mask)
-    R, t, W, ok = robust_rigid_fit(ref, X, use, huber_steps=huber_steps, tukey_steps=tukey_steps,
-                                   noise_floor=noise_floor_mm * 1e-3)
+    n = X.shape[0]
+    R, t = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3))
+    W, ok = np.zeros((n, K)), np.zeros(n, dtype=bool)
+    fit = {"huber_steps": huber_steps, "tukey_steps": tukey_steps, "noise_floor": noise_floor_mm * 1e-3}
+    # most frames see their stabilisation markers: fit those on the stable columns only
+    _fit_columns(ref, X, seen, np.flatnonzero(mask), np.flatnonzero(~fallback), R, t, W, ok, **fit)
+    _fit_columns(ref, X, seen, np.arange(K), np.flatnonzero(fallback), R, t, W, ok, **fit)
+    R[~ok] = np.nan  # no pose rather than a made-up one: writers refuse NaN, callers can interpolate
+    t[~ok] = np.nan
     motion = RigidMotion(R, t, rate, {"method": "irls-tukey", "stable": int(mask.sum())})
     out = motion.remove(X)
-    out[~ok] = np.nan
-    pred = np.einsum("nij,kj->nki", R, ref) + t[:, None]
+    pred = np.einsum("nij,kj->nki", np.nan_to_num(R), ref) + np.nan_to_num(t)[:, None]
     r2 = np.where(W > 0, ((pred - np.where(seen[..., None], X, 0.0)) ** 2).sum(-1), 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         res = np.sqrt((W * r2).sum(1) / W.sum(1)) * 1e3

@@ -9,11 +9,15 @@ Settings travel as JSON in ``MOCAPTOOLS`` parameters, split in 255-character
 strings (a C3D dimension is one byte).
 
 Reading first parses the header and parameter section with a tolerant
-pure-numpy reader (it validates what ezc3d would crash on: truncation, rate
-0, no points), then reads the points with ezc3d. Files ezc3d rejects (some
-vendors write parameter sections it calls "not standard") and files longer
-than the 65,535 frames ezc3d 1.7 reads are read by the numpy reader, which
-skips unreadable parameters and says what it skipped.
+pure-numpy reader. It validates what ezc3d must never meet: ezc3d 1.7
+segfaults on some broken records (a dimension count past its record, a
+parameter turned into a group, analog data without ANALOG:SCALE/OFFSET) and
+reads truncated files or a rate of 0 without complaint. Only files that pass
+go to ezc3d for the points. Files ezc3d rejects (some vendors write
+parameter sections it calls "not standard"), files it cannot read (MIPS
+processor, more than 65,535 frames) and files with unreadable records are
+read by the numpy reader, which skips what it cannot decode and says so in
+a :class:`C3DWarning` and ``meta["skipped"]``.
 """
 
 from __future__ import annotations
@@ -78,19 +82,6 @@ def _floats(buf: bytes | np.ndarray, proc: int) -> np.ndarray:
     out = bits.view(np.float32).astype(np.float64) / 4.0
     out[(bits & 0x7F800000) == 0] = 0.0
     return out
-
-
-def _encode_floats(values: np.ndarray, proc: int) -> bytes:
-    """Encode float64 values as 32-bit floats in a processor's format (inverse of :func:`_floats`)."""
-    v = np.asarray(values, dtype=np.float64).ravel()
-    if proc == 86:
-        return v.astype(">f4").tobytes()
-    if proc != 85:
-        return v.astype("<f4").tobytes()
-    bits = (v * 4.0).astype(np.float32).view(np.uint32)
-    bits = np.where(v == 0, 0, bits).astype(np.uint32)
-    words = np.stack([(bits >> 16) & 0xFFFF, bits & 0xFFFF], axis=1).astype("<u2")
-    return words.tobytes()
 
 
 @dataclass
@@ -310,10 +301,12 @@ def _count(p: Param | None) -> int | None:
     return int(v)
 
 
-def _frames(header: Header, sec: Section) -> tuple[int, int]:
-    """First frame and number of frames: header, TRIAL:ACTUAL_*_FIELD, POINT:LONG_FRAMES, POINT:FRAMES."""
+def _frames(header: Header, sec: Section) -> tuple[int, int, int]:
+    """First frame, number of frames (the largest of header, TRIAL:ACTUAL_*_FIELD, POINT:LONG_FRAMES,
+    POINT:FRAMES: long takes overflow the header's 16 bits) and the header's own count."""
     first = header.first_frame
     n = header.last_frame - header.first_frame + 1 if header.last_frame >= header.first_frame else 0
+    n_header = n
     start, stop = sec.get("TRIAL", "ACTUAL_START_FIELD"), sec.get("TRIAL", "ACTUAL_END_FIELD")
     if start is not None and stop is not None and start.type == 2 and stop.type == 2 and len(start.values) >= 2 and len(stop.values) >= 2:
         a = int(start.values[0]) % 65536 + 65536 * (int(start.values[1]) % 65536)
@@ -324,7 +317,7 @@ def _frames(header: Header, sec: Section) -> tuple[int, int]:
         c = _count(sec.get("POINT", name))
         if c is not None and c > n:
             n = c
-    return first, n
+    return first, n, n_header
 
 
 def _labels(sec: Section, n_points: int) -> list[str]:
@@ -369,7 +362,7 @@ def _plan(buf: bytes, path: Path, size: int) -> tuple[Section, _Layout]:
         raise _fail(path, f"point scale is {scale:g} (POINT:SCALE must be a non-zero number)")
     units_p = sec.get("POINT", "UNITS")
     units = units_p.strings()[0].strip().lower() if units_p is not None and units_p.type == -1 and units_p.strings() else ""
-    first, n_frames = _frames(header, sec)
+    first, n_frames, n_header = _frames(header, sec)
     if n_frames <= 0:
         raise _fail(path, "the file holds no frames")
     ds = _count(sec.get("POINT", "DATA_START"))
@@ -381,6 +374,10 @@ def _plan(buf: bytes, path: Path, size: int) -> tuple[Section, _Layout]:
     frame_words = 4 * n_points + header.analog_words
     offset = (data_start - 1) * BLOCK
     need = offset + n_frames * frame_words * wb
+    if need > size and 0 < n_header < n_frames and offset + n_header * frame_words * wb <= size:
+        skipped.append(f"frame count parameters ({n_frames} frames; the data holds the header's {n_header})")
+        n_frames, need = n_header, offset + n_header * frame_words * wb
+        clean = False
     if need > size:
         have = max(0, (size - offset) // (frame_words * wb))
         raise _fail(path, f"truncated C3D file ({have} of {n_frames} frames present, {size} of {need} bytes)")
@@ -448,17 +445,25 @@ def _decode_points(words: np.ndarray, plan: _Layout) -> tuple[np.ndarray, np.nda
     return xyz, missing
 
 
-def _numpy_points(path: Path, plan: _Layout, start: int = 0, stop: int | None = None) -> np.ndarray:
-    """Point coordinates of frames ``start:stop`` (file units, NaN missing), memory-mapped."""
+def _numpy_points(path: Path, plan: _Layout, start: int = 0, stop: int | None = None, *, chunk: int = 32768) -> np.ndarray:
+    """Point coordinates of frames ``start:stop`` (file units, NaN missing), memory-mapped.
+
+    Decoded ``chunk`` frames at a time into the output, so the temporaries
+    stay small next to the result on long sessions.
+    """
     stop = plan.n_frames if stop is None else stop
     wb = 4 if plan.is_float else 2
     frame_bytes = plan.frame_words * wb
-    mm = np.memmap(path, dtype=np.uint8, mode="r", offset=plan.data_offset + start * frame_bytes, shape=((stop - start) * frame_bytes,))
+    out = np.empty((stop - start, plan.n_points, 3))
+    mm = np.memmap(path, dtype=np.uint8, mode="r", offset=plan.data_offset + start * frame_bytes,
+                   shape=((stop - start) * frame_bytes,))
     try:
-        xyz, _ = _decode_points(mm.reshape(stop - start, frame_bytes), plan)
+        frames = mm.reshape(stop - start, frame_bytes)
+        for s in range(0, stop - start, chunk):
+            out[s : s + chunk] = _decode_points(frames[s : s + chunk], plan)[0]
     finally:
         del mm
-    return xyz
+    return out
 
 
 def _ezc3d_points(path: Path, plan: _Layout) -> tuple[np.ndarray, list[str], float, str]:
@@ -587,8 +592,10 @@ def read_markers(path: str | Path, *, prefix_strip: bool = True, reader: str = "
         stay in ``meta["labels_original"]``.
     reader : {"auto", "ezc3d", "numpy"}, default="auto"
         ``"auto"`` reads with ezc3d and falls back on the tolerant numpy
-        reader when ezc3d rejects the file or the take is longer than
-        ezc3d reads; ``"numpy"`` forces the tolerant reader.
+        reader (with a :class:`C3DWarning`) when ezc3d rejects the file or
+        the parameter section has records ezc3d could crash on; MIPS files
+        and takes longer than 65,535 frames, which ezc3d cannot read, go to
+        the numpy reader silently. ``"numpy"`` forces the tolerant reader.
 
     Samples with a negative residual (or non-finite coordinates) are NaN.
     ``meta`` records the reader, processor, storage, units, subjects,

@@ -165,8 +165,10 @@ def candidate_vertices(rigs: Sequence[Any], *, region: str | None = "face", excl
         raise LayoutError(f"rig {rig.name!r} has no region {region!r} (it has: {sorted(rig.regions) or 'none'})")
     if move_threshold_mm is not None:
         moving = np.zeros(rig.n_vertices, dtype=bool)
+        limit = np.float32((move_threshold_mm * 1e-3) ** 2)
         for r in rigs:
-            moving[r.moving_vertices(move_threshold_mm * 1e-3)] = True
+            if r.n_shapes:
+                moving |= np.einsum("lpc,lpc->lp", r.deltas, r.deltas).max(0) > limit
         keep &= moving
     for name in exclude:
         for r in rigs:

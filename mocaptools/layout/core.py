@@ -122,11 +122,12 @@ class Layout:
             "markers": [{k: v for k, v in asdict(m).items() if v not in (None, "")} | {"bary": list(m.bary)} for m in self.markers],
         }
 
-    def save(self, path: str | Path, *, extra: dict[str, Any] | None = None) -> Path:
-        """Write the layout as JSON (atomically); ``extra`` adds top-level keys (e.g. per-marker mm)."""
+    def save(self, path: str | Path, *, extra: dict[str, Any] | None = None,
+             inputs: tuple[str | Path, ...] = ()) -> Path:
+        """Write the layout as JSON (atomically, never over one of ``inputs``); ``extra`` adds top-level keys."""
         path = Path(path)
         data = self.to_dict() | (extra or {})
-        with atomic_path(path) as tmp:
+        with atomic_path(path, inputs=inputs) as tmp:
             tmp.write_text(json.dumps(data, indent=1, default=_jsonable) + "\n", encoding="utf-8")
         return path
 

@@ -16,7 +16,7 @@ Two more forms build on other files:
   to another layout on the given rig — the MAN sets 46, 30, 15 (the paper
   removed "the markers that visually appeared the less useful"; the rule
   here removes, one mirror pair or midline marker at a time, the one whose
-  removal least lowers ``log det(Σ D_vᵀ D_v + αI)`` of the blendshape deltas at
+  removal least lowers (per marker removed) ``log det(Σ D_vᵀ D_v + αI)`` of the blendshape deltas at
   the markers, i.e. the one that least increases the reconstruction error of
   a least-squares solve).
 """
@@ -198,7 +198,7 @@ def place(layout: str | Definition, rig, *, check_spacing: bool = True) -> Layou
         out.name = d.name
         out.provenance = _provenance(d, rig) | {
             "pruned_from": d.prune_from, "rule": d.rule, "alpha": d.alpha,
-            "removed": [m.name for m in parent.markers if m.name not in set(out.labels)],
+            "removed": out.provenance["removed"],
         }
     else:
         frame = face_frame(rig)
@@ -233,7 +233,9 @@ def check_layout_spacing(layout: Layout, rig, min_spacing_mm: float) -> float:
 
 def prune(layout: Layout, rig, n_markers: int, *, alpha: float = 0.1) -> Layout:
     """Remove markers until ``n_markers`` remain: each step drops the mirror pair (or
-    midline marker) whose removal least lowers the D-optimal criterion.
+    midline marker) whose removal least lowers the D-optimal criterion, per marker removed.
+
+    ``provenance["removed"]`` of the result lists the removed markers in order.
 
     Stabilisation markers are kept. Midline markers go one at a time and pairs
     two at a time, so a symmetric layout stays symmetric; one midline marker
@@ -255,6 +257,7 @@ def prune(layout: Layout, rig, n_markers: int, *, alpha: float = 0.1) -> Layout:
         done.update(group)
         units.append(group)
     keep = np.ones(len(layout), dtype=bool)
+    removed: list[str] = []
     while keep.sum() > n_markers:
         excess = int(keep.sum()) - n_markers
         U = A[keep].reshape(-1, r)
@@ -268,7 +271,7 @@ def prune(layout: Layout, rig, n_markers: int, *, alpha: float = 0.1) -> Layout:
                 if len(group) > excess or not _parity_ok(excess - len(group), left, reserve):
                     continue
                 B = A[group].reshape(-1, r)
-                loss = -np.linalg.slogdet(np.eye(B.shape[0]) - B @ Minv @ B.T)[1]
+                loss = -np.linalg.slogdet(np.eye(B.shape[0]) - B @ Minv @ B.T)[1] / len(group)
                 if loss < best_loss:
                     best, best_loss = g, loss
             if best is not None:
@@ -277,11 +280,13 @@ def prune(layout: Layout, rig, n_markers: int, *, alpha: float = 0.1) -> Layout:
             raise LayoutError(
                 f"cannot prune {layout.name!r} to exactly {n_markers} markers: only mirror pairs are left to remove"
             )
-        keep[units.pop(best)] = False
+        group = units.pop(best)
+        keep[group] = False
+        removed.extend(layout.markers[i].name for i in group)
     kept = [m for m, k in zip(layout.markers, keep) if k]
     names_kept = {m.name for m in kept}
     kept = [replace(m, mirror=m.mirror if m.mirror in names_kept else None) for m in kept]
-    return Layout(kept, layout.name, dict(layout.provenance))
+    return Layout(kept, layout.name, dict(layout.provenance) | {"removed": removed})
 
 
 def _parity_ok(excess: int, singles: int, reserve: int) -> bool:

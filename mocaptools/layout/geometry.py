@@ -11,8 +11,10 @@ transfers to every rig and actor.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -192,11 +194,26 @@ class SiteRule:
         return p + offset @ frame.axes
 
 
+#: Meshes (with their rtree of triangles) already built for a rig, keyed by the triangle subset.
+_MESHES: "weakref.WeakKeyDictionary[Any, dict[bytes, Any]]" = weakref.WeakKeyDictionary()
+
+
+def _mesh(rig, tri_ids: np.ndarray):
+    import trimesh
+
+    per_rig = _MESHES.setdefault(rig, {})
+    key = tri_ids.tobytes() if tri_ids.size != rig.n_triangles else b"all"
+    if key not in per_rig:
+        per_rig[key] = trimesh.Trimesh(rig.neutral, rig.triangles[tri_ids], process=False)
+    return per_rig[key]
+
+
 def snap(rig, points: np.ndarray, triangles: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closest skin points: (triangle ids, barycentrics (K, 3), snapped positions (K, 3)).
 
     ``triangles`` restricts the search to some triangles of the rig (e.g. the
-    face region's); by default the whole mesh.
+    face region's); by default the whole mesh. The search structure is kept
+    per rig, so placing several layouts on one rig builds it once.
     """
     import trimesh
 
@@ -204,8 +221,7 @@ def snap(rig, points: np.ndarray, triangles: np.ndarray | None = None) -> tuple[
     tri_ids = np.arange(rig.n_triangles) if triangles is None else np.asarray(triangles, dtype=np.int64)
     if tri_ids.size == 0:
         raise LayoutError(f"rig {rig.name!r}: no triangles to place markers on")
-    mesh = trimesh.Trimesh(rig.neutral, rig.triangles[tri_ids], process=False)
-    closest, _, local = trimesh.proximity.closest_point(mesh, points)
+    closest, _, local = trimesh.proximity.closest_point(_mesh(rig, tri_ids), points)
     local = np.asarray(local, dtype=np.int64)
     corners = rig.neutral[rig.triangles[tri_ids[local]]]
     bary = trimesh.triangles.points_to_barycentric(corners, closest)

@@ -47,7 +47,7 @@ from .constraints import (
 )
 from .core import Layout
 from .geometry import mirror_frame
-from .kmeans import _provenance, _source, _vertex_layout, as_rig_list, rom_weights
+from .kmeans import _provenance, _source, _too_many, _vertex_layout, as_rig_list, gram_root, rom_weights
 
 Progress = Callable[[str, int, int], None]
 
@@ -64,7 +64,7 @@ def marker_basis(rig, candidates: np.ndarray, weights: np.ndarray | None = None)
     if weights is None:
         return np.ascontiguousarray(A)
     W = np.asarray(weights, dtype=np.float64)
-    S = np.linalg.qr(W - W.mean(0), mode="r") / np.sqrt(W.shape[0])
+    S = gram_root(W - W.mean(0)) / np.sqrt(W.shape[0])
     return np.ascontiguousarray(A @ S.T)
 
 
@@ -75,7 +75,7 @@ def point_basis(rig, layout: Layout, weights: np.ndarray | None = None) -> np.nd
     if weights is None:
         return A
     W = np.asarray(weights, dtype=np.float64)
-    S = np.linalg.qr(W - W.mean(0), mode="r") / np.sqrt(W.shape[0])
+    S = gram_root(W - W.mean(0)) / np.sqrt(W.shape[0])
     return A @ S.T
 
 
@@ -119,10 +119,8 @@ class _Base(BaseEstimator):
         self.candidates_ = candidate_vertices(rigs, region=self.region, exclude=list(self.exclude),
                                               move_threshold_mm=self.move_threshold_mm)
         if self.candidates_.size < self._n_free:
-            raise LayoutError(
-                f"{self._n_free} markers requested but rig {rigs[0].name!r} has only "
-                f"{self.candidates_.size} candidate vertices{self._context}"
-            )
+            raise LayoutError(_too_many(self.n_markers, len(self.stabilisation_markers_), rigs[0],
+                                        self.candidates_.size, self._context))
         return rigs, weights
 
     def _picker(self, rig) -> Picker:

@@ -10,7 +10,8 @@ coordinate ``c`` of vertex ``p`` is ``x0 + W(t)·D_pc``, so its centred version
 is ``Wc D_pc`` with ``Wc`` the centred (N, L) weight matrix. With the thin QR
 ``Wc = Q R`` the normalised row is ``Q (R D_pc) √N / ‖R D_pc‖`` and, ``Q``
 having orthonormal columns, distances and centroids between rows are those of
-the L-vectors ``R D_pc √N / ‖R D_pc‖``. K-means therefore runs in 3L
+the L-vectors ``R D_pc √N / ‖R D_pc‖`` (any R with ``RᵀR = WcᵀWc`` will do:
+it is taken from the small L × L Gram matrix). K-means therefore runs in 3L
 dimensions instead of 3N (159 instead of 9,000 for a 100 s ROM on a 53-shape
 rig) and returns the clusters of K-means on the raw rows for the same initial
 centres, up to float rounding. Tracks that do not come from a linear rig go
@@ -89,9 +90,8 @@ def rig_features(rig, weights: np.ndarray, candidates: np.ndarray) -> np.ndarray
     ``‖f_p − f_q‖ = ‖V_p − V_q‖`` for the raw normalised rows ``V`` of length 3N.
     """
     W = np.asarray(weights, dtype=np.float64)
-    Wc = W - W.mean(0)
-    R = np.linalg.qr(Wc, mode="r")
     N = W.shape[0]
+    R = gram_root(W - W.mean(0))
     blocks = []
     for c in range(3):
         D = rig.deltas[:, candidates, c].astype(np.float64)  # (L, n)
@@ -101,6 +101,18 @@ def rig_features(rig, weights: np.ndarray, candidates: np.ndarray) -> np.ndarray
         scale = np.where(still, 0.0, np.sqrt(N) / np.where(still, 1.0, norm))
         blocks.append((G * scale).T)
     return np.hstack(blocks)
+
+
+def gram_root(Wc: np.ndarray) -> np.ndarray:
+    """An (r, L) matrix R with ``RᵀR = WcᵀWc`` (r = numerical rank), from the L × L Gram matrix.
+
+    Cheaper than a QR of the (N, L) matrix and enough here: only the inner
+    products ``dᵀ WcᵀWc e`` between delta columns matter.
+    """
+    G = Wc.T @ Wc
+    lam, V = np.linalg.eigh(G)
+    keep = lam > max(lam.max(initial=0.0), 0.0) * 1e-13
+    return np.sqrt(lam[keep])[:, None] * V[:, keep].T
 
 
 def trajectory_matrix(rigs: Any, roms: Any, candidates: np.ndarray) -> np.ndarray:
@@ -279,10 +291,8 @@ class KMeansLayout(BaseEstimator):
         self.candidates_ = candidate_vertices(rigs, region=self.region, exclude=list(self.exclude),
                                               move_threshold_mm=self.move_threshold_mm)
         if self.candidates_.size < self.n_clusters_:
-            raise LayoutError(
-                f"{self.n_clusters_} clusters requested but rig {rigs[0].name!r} has only "
-                f"{self.candidates_.size} candidate vertices{self._context}"
-            )
+            raise LayoutError(_too_many(self.n_markers, len(self.stabilisation_markers_), rigs[0],
+                                        self.candidates_.size, self._context))
 
     def _cluster(self, F: np.ndarray, raw_dim: int, progress: Progress | None) -> None:
         rng = np.random.default_rng(self.seed)
@@ -351,6 +361,12 @@ class KMeansLayout(BaseEstimator):
         self.layout_ = _vertex_layout(rig, self.marker_vertices_, names, self.stabilisation_markers_,
                                       name=f"kmeans{self.n_markers}",
                                       provenance=_provenance(self, "kmeans", rigs) | provenance)
+
+
+def _too_many(k: int, n_stab: int, rig, n_candidates: int, context: str) -> str:
+    stab = f" ({n_stab} of them stabilisation)" if n_stab else ""
+    return (f"{k} markers requested{stab} but rig {rig.name!r} has only {n_candidates} "
+            f"candidate vertices{context}")
 
 
 def _vertex_layout(rig, vertices: np.ndarray, names: list[tuple[str, str | None]], extra: list[Marker], *,

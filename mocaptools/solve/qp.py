@@ -31,6 +31,9 @@ FREE, LOW, UP = 0, 1, 2
 BACKUPS = 3
 #: Frames per batched solve (bounds the (frames, L, L) temporary).
 CHUNK = 512
+#: ADMM over-relaxation (Eckstein & Bertsekas; 1.5–1.8 is the usual range).
+RELAX = 1.6
+_ADMM_LOG=[]
 
 
 def _bounds(lo, hi, L: int) -> tuple[np.ndarray, np.ndarray]:
@@ -248,18 +251,86 @@ def _banded_solver(H, lam, free, diags):
     return lambda rhs: linalg.cho_solve_banded((cb, False), rhs, check_finite=False)
 
 
+def _objective(H, lam, R, W) -> float:
+    return 0.5 * float((W * (_matvec(H, lam, W) - 2.0 * R)).sum())
+
+
+def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int) -> np.ndarray:
+    """ADMM on ``W = Z`` (Z in the box) with an exact W-step.
+
+    With ``s_l = λ_l^{-1/2}`` and ``W = W′ diag(s)`` the penalty becomes
+    ``½‖D₂W′‖²``; in the eigenbasis of ``diag(s) H diag(s)`` the W-step splits
+    into L pentadiagonal systems ``(D₂ᵀD₂ + (h_l + ρ) I) x = t``, factorised
+    once per ρ. ρ is rebalanced from the primal and dual residuals.
+    """
+    N, L = R.shape
+    sc = 1.0 / np.sqrt(lam)
+    Hs = H * sc[:, None] * sc[None, :]
+    Rs = R * sc
+    los, his = lo / sc, hi / sc
+    h, V = np.linalg.eigh(Hs)
+    d0, d1, d2 = second_difference_gram(N)
+    band = np.zeros((3, N))
+    band[0, 2:] = d2
+    band[1, 1:] = d1
+
+    def factor(rho: float) -> list[np.ndarray]:
+        out = []
+        for hl in h:
+            band[2] = d0 + hl + rho
+            out.append(linalg.cholesky_banded(band, lower=False, check_finite=False))
+        return out
+
+    rho = float(np.clip(np.sqrt(max(h.min(), 1e-12) * h.max()), 1e-2, 1e2))
+    facs = factor(rho)
+    Z = np.clip(W0 / sc, los, his)
+    U = np.zeros((N, L))
+    RV = Rs @ V
+    scale = np.sqrt(N * L)
+    for it in range(max_iter):
+        T = RV + rho * ((Z - U) @ V)
+        for l in range(L):
+            T[:, l] = linalg.cho_solve_banded((facs[l], False), T[:, l], check_finite=False)
+        Wp = T @ V.T
+        Wr = RELAX * Wp + (1.0 - RELAX) * Z
+        Zn = np.clip(Wr + U, los, his)
+        U += Wr - Zn
+        r_prim = float(np.linalg.norm(Wp - Zn))
+        r_dual = rho * float(np.linalg.norm(Zn - Z))
+        Z = Zn
+        _ADMM_LOG.append(it)
+        if r_prim <= tol * (scale + max(np.linalg.norm(Wp), np.linalg.norm(Z))) and r_dual <= tol * (scale + rho * np.linalg.norm(U)):
+            break
+        if it % 10 == 9 and (r_prim > 10 * r_dual or r_dual > 10 * r_prim):
+            new = rho * 2.0 if r_prim > r_dual else rho / 2.0
+            U *= rho / new
+            rho = new
+            facs = factor(rho)
+    return Z * sc
+
+
 def smooth_box_qp(
-    H: np.ndarray, R: np.ndarray, lam, lo=0.0, hi=1.0, *, max_iter: int | None = None
+    H: np.ndarray, R: np.ndarray, lam, lo=0.0, hi=1.0, *, W0: np.ndarray | None = None,
+    tol: float = 1e-6, max_iter: int = 2000, polish: int = 10,
 ) -> np.ndarray:
     """Solve ``min Σ_n (½w_nᵀH w_n − r_nᵀw_n) + ½ Σ_l λ_l ‖D₂ w_{:,l}‖², lo ≤ w ≤ hi``.
 
+    ADMM (cheap iterations: L pentadiagonal solves) finds the bound set; then
+    up to ``polish`` block-principal-pivoting steps with the exact banded
+    solve of the free variables make the answer exact when they settle
+    (otherwise the ADMM answer, feasible and within ``tol``, is returned).
+
     Parameters
     ----------
-    H : array of shape (L, L) or (N, L, L)
+    H : array of shape (L, L)
+        Symmetric positive definite, shared by all frames.
     R : array of shape (N, L)
     lam : float or array of shape (L,)
-        Second-difference penalty per shape (≥ 0).
+        Second-difference penalty per shape (≥ 0; zeros are floored at
+        1e-9 of the largest, i.e. no smoothing to any measurable extent).
     lo, hi : float or array of shape (L,)
+    W0 : array of shape (N, L), optional
+        Starting point (e.g. the per-frame solution).
 
     Returns
     -------
@@ -268,47 +339,45 @@ def smooth_box_qp(
     R = np.atleast_2d(np.asarray(R, dtype=np.float64))
     H = np.asarray(H, dtype=np.float64)
     N, L = R.shape
+    if H.shape != (L, L):
+        raise SolveError(f"smoothed solve needs one (L, L) normal matrix shared by all frames, got {H.shape}")
     lam = np.broadcast_to(np.asarray(lam, dtype=np.float64), (L,)).copy()
     if (lam < 0).any() or not np.isfinite(lam).all():
         raise SolveError("smoothing weights must be finite and >= 0")
     if N < 3 or not lam.any():
-        return box_qp(H, R, lo, hi, max_iter=max_iter)
+        return box_qp(H, R, lo, hi)
+    lam = np.maximum(lam, 1e-9 * lam.max())
     lo, hi = _bounds(lo, hi, L)
     diags = second_difference_gram(N)
-    dH = np.diagonal(H, axis1=-2, axis2=-1)
-    diag = np.broadcast_to(dH, (N, L)) + lam * diags[0][:, None]
-    W = np.zeros((N, L))
-    W.ravel()[:] = _banded_solver(H, lam, np.ones((N, L), dtype=bool), diags)(R.ravel())
     if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
+        W = np.empty((N, L))
+        W.ravel()[:] = _banded_solver(H, lam, np.ones((N, L), dtype=bool), diags)(R.ravel())
         return W
-    # projected Newton (Bertsekas 1982): Newton on the free variables, scaled
-    # gradient on the ε-active ones, Armijo search along the projection arc
+    if W0 is None:
+        W0 = box_qp(H, R, lo, hi)
+    Z = _admm(H, lam, R, lo, hi, np.asarray(W0, dtype=np.float64), tol=tol, max_iter=max_iter)
+    best, best_f = Z, _objective(H, lam, R, Z)
     tol_w, tol_g = _tolerances(H, R, lo, hi)
-    span = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
-    W = np.clip(W, lo, hi)
-    G = _matvec(H, lam, W) - R
-    f = 0.5 * float((W * (G - R)).sum())
-    steps = max_iter or 10 * L + 10
-    for _ in range(steps):
-        pg = W - np.clip(W - G, lo, hi)
-        if np.abs(pg).max() <= tol_g * 10 or (np.abs(G[np.abs(pg) > 0]).max(initial=0.0) <= tol_g):
+    state = _initial_state(Z, lo + tol_w, hi - tol_w)
+    for _ in range(polish):
+        W = _solve_free_banded(H, lam, R, state, lo, hi, diags)
+        bad = _infeasible(state, W, _matvec(H, lam, W) - R, lo, hi, tol_w, tol_g)
+        if not bad.any():
             return W
-        eps = np.minimum(1e-3 * span, float(np.abs(pg).max()))
-        active = ((W <= lo + eps) & (G > 0)) | ((W >= hi - eps) & (G < 0))
-        free = ~active
-        D = np.where(active, -G / diag, 0.0)
-        if free.any():
-            D[free] = -_banded_solver(H, lam, free, diags)(G[free])
-        step = 1.0
-        for _ls in range(40):
-            Wn = np.clip(W + step * D, lo, hi)
-            Gn = _matvec(H, lam, Wn) - R
-            fn = 0.5 * float((Wn * (Gn - R)).sum())
-            want = 1e-4 * (-step * float((G[free] * D[free]).sum()) + float((G[active] * (W - Wn)[active]).sum()))
-            if f - fn >= want:
-                break
-            step *= 0.5
-        else:
-            return W
-        W, G, f = Wn, Gn, fn
-    raise SolveError(f"smoothed bounded solve did not converge in {steps} projected Newton steps")
+        Wc = np.clip(W, lo, hi)
+        fc = _objective(H, lam, R, Wc)
+        if fc < best_f:
+            best, best_f = Wc, fc
+        state = _swap(state, W, lo, hi, bad)
+    return best
+
+
+def _solve_free_banded(H, lam, R, state, lo, hi, diags) -> np.ndarray:
+    """Exact minimiser over the free variables with the others at their bounds."""
+    free = state == FREE
+    Wb = _bound_values(state, lo, hi)
+    if not free.any():
+        return Wb
+    W = Wb.copy()
+    W[free] = _banded_solver(H, lam, free, diags)((R - _matvec(H, lam, Wb))[free])
+    return W

@@ -1,0 +1,173 @@
+"""Face frame, mirror plane, exclusion zones, stabilisation sites and the constrained picker."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from matplotlib.path import Path as MplPath
+
+from mocaptools.errors import LayoutError
+from mocaptools.layout import Layout
+from mocaptools.layout.constraints import (
+    LANDMARK_ZONES,
+    STABILISATION_SITES,
+    Picker,
+    candidate_vertices,
+    stabilisation_markers,
+    zone_vertices,
+)
+from mocaptools.layout.geometry import (
+    MIRROR68,
+    SiteRule,
+    face_frame,
+    inside_polygon,
+    landmark_label,
+    mirror_vertices,
+    polyline_distance,
+)
+from mocaptools.rig import Rig
+
+
+def test_landmark_mirror_table_is_an_involution_with_the_midline_fixed():
+    assert np.array_equal(MIRROR68[MIRROR68], np.arange(68))
+    assert set(np.flatnonzero(MIRROR68 == np.arange(68))) == {8, 27, 28, 29, 30, 33, 51, 57, 62, 66}
+    assert landmark_label(36) == "right eye outer corner (36)"
+    assert landmark_label(45) == "left eye outer corner (45)"
+
+
+def test_face_frame_is_orthonormal_and_points_the_right_way(sample_rig):
+    f = face_frame(sample_rig)
+    np.testing.assert_allclose(f.axes @ f.axes.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(f.left, [1, 0, 0], atol=1e-9)  # subject's left is +x
+    assert f.up[1] > 0.99 and f.forward[2] > 0.99  # chin→nose bridge tilts a few degrees
+    L = sample_rig.landmark_positions()
+    assert f.scale == pytest.approx(np.linalg.norm(L[45] - L[36]))
+    np.testing.assert_allclose(f.world(f.local(L)), L, atol=1e-12)
+    assert np.all(f.side(L[[36, 17, 48]]) < 0) and np.all(f.side(L[[45, 26, 54]]) > 0)
+
+
+def test_mirror_vertices_are_the_sample_rigs_exact_mirror_map(sample_rig):
+    from mocaptools.sample import mirror_map
+
+    np.testing.assert_array_equal(mirror_vertices(sample_rig), mirror_map(sample_rig))
+
+
+def test_landmark_zones_cover_the_sample_rigs_own_regions(sample_rig):
+    for name in ("eyelid_margin", "inner_lips"):
+        derived = LANDMARK_ZONES[name](sample_rig)
+        own = sample_rig.regions[name]
+        assert np.isin(own, derived).all(), name
+        assert derived.size < 4 * own.size
+    assert zone_vertices(sample_rig, "hairline").size == sample_rig.regions["hairline"].size  # region wins
+
+
+def test_landmark_zones_on_ict_are_where_they_should_be(ict_rig):
+    L = ict_rig.landmark_positions()
+    V = ict_rig.neutral
+    for name, near, far in (("eyelid_margin", [37, 40, 43, 46], [30, 51, 8]),
+                            ("inner_lips", [62, 66], [30, 8, 19]),
+                            ("nostrils", [32, 34], [27, 51, 8]),
+                            ("hairline", [], [19, 24, 30, 8])):
+        ids = zone_vertices(ict_rig, name)
+        assert ids.size > 20, name
+        d_near = [np.linalg.norm(V[ids] - L[i], axis=1).min() for i in near]
+        d_far = [np.linalg.norm(V[ids] - L[i], axis=1).min() for i in far]
+        assert max(d_near, default=0.0) < 4e-3, name
+        assert min(d_far) > 8e-3, name
+    top = V[zone_vertices(ict_rig, "hairline")]
+    assert top[:, 1].max() > L[19, 1] + 0.05
+
+
+def test_unknown_zone_and_missing_landmarks_are_clear_errors(sample_rig):
+    with pytest.raises(LayoutError, match="unknown exclusion zone 'scalp'.*landmark zones: eyelid_margin"):
+        zone_vertices(sample_rig, "scalp")
+    bare = Rig(sample_rig.neutral, sample_rig.triangles, sample_rig.deltas, sample_rig.shape_names, {}, {}, "bare")
+    with pytest.raises(LayoutError, match="no region 'hairline' and no 68 landmarks"):
+        zone_vertices(bare, "hairline")
+    with pytest.raises(LayoutError, match="has no region 'face'"):
+        candidate_vertices([bare])
+
+
+def test_candidates_exclude_zones_and_still_vertices(sample_rig):
+    all_moving = candidate_vertices([sample_rig], exclude=())
+    assert np.isin(all_moving, sample_rig.regions["face"]).all()
+    assert (sample_rig.motion_range()[all_moving] > 1e-3).all()
+    fewer = candidate_vertices([sample_rig], exclude=("inner_lips", "eyelid_margin"))
+    assert set(fewer) == set(all_moving) - set(sample_rig.regions["inner_lips"]) - set(sample_rig.regions["eyelid_margin"])
+
+
+def test_stabilisation_sites_are_quasi_rigid_and_paired(sample_rig, ict_rig):
+    for rig in (sample_rig, ict_rig):
+        ms = stabilisation_markers(rig, list(STABILISATION_SITES))
+        assert [m.name for m in ms] == [f"STAB_{s}" for s in STABILISATION_SITES]
+        assert all(m.role == "stabilisation" for m in ms)
+        by = {m.name: m for m in ms}
+        assert by["STAB_temple_R"].mirror == "STAB_temple_L" and by["STAB_forehead"].mirror is None
+        P = Layout(ms).positions(rig)
+        f = face_frame(rig)
+        assert f.side(P[1]) < -0.05 < 0.05 < f.side(P[2])
+        x0, D = Layout(ms).point_rig(rig)
+        motion = np.linalg.norm(D, axis=-1).max(0)
+        assert motion.max() < 0.5 * rig.motion_range().max()
+
+
+def test_stabilisation_without_landmarks_uses_the_rigs_region(sample_rig):
+    region = sample_rig.regions["brows"]
+    rig = Rig(sample_rig.neutral, sample_rig.triangles, sample_rig.deltas, sample_rig.shape_names, {},
+              {"stabilisation": region}, "no-landmarks")
+    ms = stabilisation_markers(rig, ["forehead", "temple_R", "temple_L"])
+    assert {m.vertex for m in ms} <= set(region) and len({m.vertex for m in ms}) == 3
+    assert ms[1].mirror == "STAB_temple_L"
+    bare = Rig(sample_rig.neutral, sample_rig.triangles, sample_rig.deltas, sample_rig.shape_names, {}, {}, "bare")
+    with pytest.raises(LayoutError, match="need the 68 landmarks or a 'stabilisation' region"):
+        stabilisation_markers(bare, ["forehead"])
+    with pytest.raises(LayoutError, match="unknown stabilisation sites"):
+        stabilisation_markers(sample_rig, ["chin"])
+
+
+def test_picker_keeps_spacing_pairs_partners_and_explains_failure(sample_rig):
+    cand = candidate_vertices([sample_rig])
+    p = Picker(sample_rig, cand, 12.0, True, context=" of the test")
+    mid = int(np.flatnonzero(p.midline & p.available)[0])
+    assert p.take(mid) == [mid]
+    off = int(np.flatnonzero(~p.midline & p.feasible(5))[0])
+    pair = p.take(off)
+    assert len(pair) == 2 and p.partner[pair[0]] == pair[1]
+    P = p.positions[p.chosen]
+    near = np.linalg.norm(p.positions[:, None] - P[None], axis=-1).min(1) < 12e-3
+    assert not (p.available & near).any()
+    assert not (p.feasible(1) & ~p.midline).any()
+    msg = str(p.fail(30, 3))
+    assert "only 3 of 30 markers fit at least 12 mm apart and in mirror pairs" in msg and "of the test" in msg
+
+
+def test_site_rule_mirrors_landmarks_and_lateral_offset(sample_rig):
+    rule = SiteRule({36: 0.5, 48: 0.5}, left=-0.1, up=0.05)
+    m = rule.mirrored()
+    assert dict(m.weights) == {45: 0.5, 54: 0.5} and m.left == pytest.approx(0.1)
+    f = face_frame(sample_rig)
+    L = sample_rig.landmark_positions()
+    np.testing.assert_allclose(f.reflect(rule.point(L, f)), m.point(L, f), atol=1e-9)
+    with pytest.raises(LayoutError, match="outside 0..67"):
+        SiteRule({68: 1.0})
+
+
+@settings(max_examples=40, deadline=None)
+@given(pts=st.lists(st.tuples(st.floats(-2, 2), st.floats(-2, 2)), min_size=1, max_size=20),
+       n=st.integers(3, 9), seed=st.integers(0, 1000))
+def test_polygon_and_polyline_helpers_match_brute_force(pts, n, seed):
+    rng = np.random.default_rng(seed)
+    ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+    poly = np.c_[np.cos(ang), np.sin(ang)] * rng.uniform(0.5, 1.5, (n, 1))
+    P = np.array(pts)
+    inside = inside_polygon(P, poly)
+    ref = MplPath(poly).contains_points(P)
+    on_edge = polyline_distance(P, poly, closed=True) < 1e-9
+    assert np.array_equal(inside[~on_edge], ref[~on_edge])
+    t = np.linspace(0, 1, 2001)[:, None]
+    dense = np.vstack([poly[i] + t * (poly[(i + 1) % n] - poly[i]) for i in range(n)])
+    brute = np.linalg.norm(P[:, None] - dense[None], axis=-1).min(1)
+    d = polyline_distance(P, poly, closed=True)
+    assert np.all(d <= brute + 1e-12) and np.all(brute - d < 5e-3)
