@@ -85,30 +85,36 @@ def evaluate(layout, rig, face, W, sigma_mm: float, seed: int) -> float:
 
 def kmeans_timing(rig, rom) -> None:
     from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
 
     from mocaptools.layout.kmeans import KMeansLayout, trajectory_matrix
 
     KMeansLayout(30, seed=0).fit(rig, rom)  # warm-up (imports, BLAS threads)
-    times = []
-    for _ in range(3):
-        t = time.perf_counter()
-        est = KMeansLayout(30, seed=0).fit(rig, rom)
-        times.append(time.perf_counter() - t)
-    ours = min(times)
-    t = time.perf_counter()
-    X = trajectory_matrix(rig, rom, est.candidates_)
-    km = KMeans(est.n_clusters_, init=X[est.init_indices_], n_init=1, algorithm="lloyd",
-                max_iter=est.max_iter, tol=est.tol).fit(X)
-    plain = time.perf_counter() - t
-    same = np.array_equal(km.labels_, est.labels_)
-    print(f"K-means K=30 on {est.candidates_.size:,} moving face vertices, ROM {rom.n_frames} frames "
-          f"({ROM_SECONDS:g} s), Lloyd, same initial centres:")
-    print(f"  ours (exact {est.features_.shape[1]}-dim space)  {ours:8.3f} s   ({est.n_iter_} iterations)")
-    print(f"  plain sklearn on raw {X.shape[1]:,}-long rows  {plain:8.3f} s   ({km.n_iter_} iterations)")
-    print(f"  speed-up {plain / ours:6.1f}x (target >= 40x)   identical clusters: {same} "
-          f"({int((km.labels_ != est.labels_).sum())} of {km.labels_.size} labels differ); "
-          f"inertia {est.inertia_:.6e} vs {km.inertia_:.6e}")
-    del X
+    for threads in (None, 1):
+        with threadpool_limits(threads):
+            times = []
+            for _ in range(3):
+                t = time.perf_counter()
+                est = KMeansLayout(30, seed=0).fit(rig, rom)
+                times.append(time.perf_counter() - t)
+            ours = min(times)
+            t = time.perf_counter()
+            X = trajectory_matrix(rig, rom, est.candidates_)
+            km = KMeans(est.n_clusters_, init=X[est.init_indices_], n_init=1, algorithm="lloyd",
+                        max_iter=est.max_iter, tol=est.tol).fit(X)
+            plain = time.perf_counter() - t
+        same = np.array_equal(km.labels_, est.labels_)
+        where = "default BLAS/OpenMP threads" if threads is None else "1 thread"
+        print(f"K-means K=30 on {est.candidates_.size:,} moving face vertices, ROM {rom.n_frames} frames "
+              f"({ROM_SECONDS:g} s), Lloyd, same initial centres, {where}:")
+        print(f"  ours (fit: candidates, exact {est.features_.shape[1]}-dim features, Lloyd, marker choice)"
+              f"  {ours:8.3f} s   ({est.n_iter_} iterations)")
+        print(f"  plain sklearn (build the raw {X.shape[1]:,}-long rows, Lloyd)        {plain:8.3f} s   "
+              f"({km.n_iter_} iterations)")
+        print(f"  speed-up {plain / ours:6.1f}x (target >= 40x: {'PASS' if plain / ours >= 40 else 'FAIL'})   "
+              f"identical clusters: {same} ({int((km.labels_ != est.labels_).sum())} of {km.labels_.size} "
+              f"labels differ); inertia {est.inertia_:.9e} vs {km.inertia_:.9e}")
+        del X
 
 
 def main() -> None:

@@ -126,3 +126,16 @@ def test_ict_greedy_30_markers_apart_and_outside_the_landmark_zones(ict_rig):
     banned = np.concatenate([zone_vertices(ict_rig, z) for z in DEFAULT_EXCLUDE])
     assert not np.isin(est.marker_vertices_, banned).any()
     assert np.isin(est.marker_vertices_, ict_rig.regions["face"]).all()
+
+
+def test_several_actors_sum_their_log_dets():
+    from mocaptools.rig import Rig
+
+    a = tiny_rig(4, name="A")
+    b = Rig(a.neutral, a.triangles, tiny_rig(5).deltas, a.shape_names, {}, a.regions, "B")
+    ra, rb = tiny_rom(a, seed=1), tiny_rom(b, n_frames=80, seed=2)
+    est = GreedyLayout(6, prior="rom", min_spacing_mm=None, exclude=(), move_threshold_mm=0.5).fit([a, b], [ra, rb])
+    total = sum(log_det_information(marker_basis(r, est.marker_vertices_, w.weights), 0.1) for r, w in ((a, ra), (b, rb)))
+    assert est.log_det_ == pytest.approx(total, rel=1e-9)
+    qr = QRLayout(6, min_spacing_mm=None, exclude=(), move_threshold_mm=0.5).fit([a, b])
+    assert len(set(qr.marker_vertices_)) == 6 and qr.layout_.provenance["rigs"] == ["A", "B"]

@@ -18,6 +18,7 @@ then visibility (gaps, dropouts), then labelling (swaps).
 
 from __future__ import annotations
 
+import numbers
 from abc import ABC, abstractmethod
 from dataclasses import asdict, dataclass, field
 from typing import Any, ClassVar
@@ -58,7 +59,7 @@ class NoiseModel(ABC):
 
     def _positive(self, **values: float) -> None:
         for key, v in values.items():
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
+            if not isinstance(v, numbers.Real) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
                 raise ConfigError(f"The {key!r} parameter of {type(self).__name__} must be a number >= 0. Got {v!r} instead.")
 
     @abstractmethod

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from typing import Any
 
 import click
-import numpy as np
 
 from .. import io, registry
 from ..errors import LayoutError
@@ -38,7 +38,7 @@ def _progress(label: str) -> tuple[Callable[[str, int, int], None], Callable[[],
 
     def update(stage: str, done: int, total: int) -> None:
         if "bar" not in state:
-            state["bar"] = click.progressbar(length=total, label=label, file=click.get_text_stream("stderr"))
+            state["bar"] = click.progressbar(length=total, label=label, file=sys.stderr)
             state["bar"].__enter__()
             state["done"] = 0
         state["bar"].update(done - state["done"])

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import LayoutError
-from .core import EXPRESSION, STABILISATION, Marker
+from .core import STABILISATION, Marker
 from .geometry import (
     LANDMARKS,
     FaceFrame,
@@ -393,6 +393,6 @@ def marker_names(picks: Sequence[Sequence[int]], positions: np.ndarray, frame: F
 
 __all__ = [
     "DEFAULT_EXCLUDE", "DEFAULT_SPACING_MM", "LANDMARK_ZONES", "MIDLINE_TOL_MM", "STABILISATION3",
-    "STABILISATION_SITES", "EXPRESSION", "LayoutParameterError", "Picker", "candidate_vertices",
+    "STABILISATION_SITES", "LayoutParameterError", "Picker", "candidate_vertices",
     "check_choice", "check_number", "describe_candidates", "marker_names", "stabilisation_markers", "zone_vertices",
 ]

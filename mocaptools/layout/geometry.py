@@ -225,7 +225,7 @@ def snap(rig, points: np.ndarray, triangles: np.ndarray | None = None) -> tuple[
     local = np.asarray(local, dtype=np.int64)
     corners = rig.neutral[rig.triangles[tri_ids[local]]]
     bary = trimesh.triangles.points_to_barycentric(corners, closest)
-    bary = np.clip(bary, 0.0, None)
+    bary = np.round(np.clip(bary, 0.0, None), 9)  # readable in the JSON; 1e-9 of a triangle is far below a µm
     bary /= bary.sum(1, keepdims=True)
     return tri_ids[local], bary, np.einsum("kc,kcx->kx", bary, corners)
 

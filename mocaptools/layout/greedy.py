@@ -203,9 +203,9 @@ class GreedyLayout(_Base):
         rigs, weights = self._setup(rigs, roms)
         picker = self._picker(rigs[0])
         bases = [marker_basis(r, self.candidates_, w) for r, w in zip(rigs, weights)]
-        r = bases[0].shape[-1]
         minv = []
-        for rig, w in zip(rigs, weights):
+        for rig, w, A in zip(rigs, weights, bases):
+            r = A.shape[-1]
             M = self.alpha * np.eye(r)
             if self.stabilisation_markers_:
                 U = point_basis(rig, Layout(self.stabilisation_markers_), w).reshape(-1, r)
@@ -231,7 +231,7 @@ class GreedyLayout(_Base):
             gains.append(float(per_marker.max()))
             units = picker.take(best)
             for a, (A, Mi) in enumerate(zip(bases, minv)):
-                U = A[units].reshape(-1, r)
+                U = A[units].reshape(-1, A.shape[-1])
                 MU = Mi @ U.T
                 minv[a] = Mi - MU @ np.linalg.solve(np.eye(U.shape[0]) + U @ MU, MU.T)
             picks.append(units)

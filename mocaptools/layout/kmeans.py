@@ -332,11 +332,11 @@ class KMeansLayout(BaseEstimator):
         served = np.zeros(k, dtype=bool)
         picks: list[list[int]] = []
         placed = 0
-        for _round in range(2):
+        for sweep in range(2):
             for c in order:
                 if placed >= k:
                     break
-                if served[c] and _round == 0:
+                if served[c] and sweep == 0:
                     continue
                 ok = picker.feasible(k - placed)
                 in_cluster = members[c][ok[members[c]]]

@@ -315,8 +315,9 @@ def write_sheet(layout: Layout, rig, path: str | Path, *, view: str = "front", d
     ax.text(x0 + 5.0, bar_y + 0.3 * gap, "10 mm", ha="center", va="bottom", fontsize=8)
     n_stab = int(layout.stabilisation.sum())
     hidden = int((~shown).sum())
-    title = (f"{layout.name or 'layout'} on {rig.name or 'rig'} — {view} view — {len(layout)} markers"
-             f" ({n_stab} stabilisation, blue)")
+    title = f"{layout.name or 'layout'} on {rig.name or 'rig'} — {view} view — {len(layout)} markers"
+    if n_stab:
+        title += f" (red: expression; blue: {n_stab} head stabilisation)"
     if hidden:
         title += f"\n{hidden} markers on the far side are not drawn (mirror of those shown)"
     ax.set_title(title, fontsize=10)

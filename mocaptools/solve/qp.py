@@ -33,6 +33,7 @@ BACKUPS = 3
 CHUNK = 512
 #: ADMM over-relaxation (Eckstein & Bertsekas; 1.5–1.8 is the usual range).
 RELAX = 1.6
+RHO0 = 1.0
 _ADMM_LOG=[]
 
 
@@ -281,7 +282,7 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int) -> np.ndarray:
             out.append(linalg.cholesky_banded(band, lower=False, check_finite=False))
         return out
 
-    rho = float(np.clip(np.sqrt(max(h.min(), 1e-12) * h.max()), 1e-2, 1e2))
+    rho = RHO0
     facs = factor(rho)
     Z = np.clip(W0 / sc, los, his)
     U = np.zeros((N, L))

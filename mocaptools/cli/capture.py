@@ -1,0 +1,265 @@
+"""``mocaptools capture simulate``, ``mocaptools solve`` and ``mocaptools calibrate``: sessions in, curves out."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import click
+
+from .. import io
+from ..errors import ReadError, WriteError
+from . import options
+
+CURVE_EXTENSIONS = (".glb", ".gltf", ".csv", ".json")
+
+
+@contextlib.contextmanager
+def staged(paths: list[Path], inputs: tuple[str | Path, ...] = ()) -> Iterator[dict[Path, Path]]:
+    """Temporary paths (same file names, in hidden folders next to each target) renamed over the targets at the end.
+
+    Several outputs of one command appear together or not at all: on any
+    exception (Ctrl-C included) the temporaries are removed and the targets
+    are left as they were. Never overwrites one of ``inputs``.
+    """
+    for p in paths:
+        io.check_not_input(p, *inputs)
+    dirs: dict[Path, Path] = {}
+    out: dict[Path, Path] = {}
+    try:
+        for p in paths:
+            parent = p.parent if str(p.parent) else Path(".")
+            parent.mkdir(parents=True, exist_ok=True)
+            if parent not in dirs:
+                dirs[parent] = Path(tempfile.mkdtemp(prefix=".mocaptools-", suffix=".part", dir=parent))
+            out[p] = dirs[parent] / p.name
+        yield out
+        for p, tmp in out.items():
+            if not tmp.exists():
+                raise WriteError(f"{p}: the output was not written")
+        for p, tmp in out.items():
+            os.replace(tmp, p)
+    finally:
+        for d in dirs.values():
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def _progress_bar(label: str, total: int):
+    """A click progress bar on stderr and its (done, total) callback."""
+    bar = click.progressbar(length=max(total, 1), label=label, file=sys.stderr)
+    state = {"done": 0}
+
+    def update(done: int, total_now: int) -> None:
+        if total_now > bar.length:
+            bar.length = total_now
+        bar.update(done - state["done"])
+        state["done"] = done
+
+    return bar, update
+
+
+def _layout_arg(value: str, rig) -> Any:
+    """A layout JSON file, or the name of a bundled empirical layout placed on the rig."""
+    from ..layout import empirical
+    from ..layout.core import Layout
+
+    p = Path(value)
+    if p.exists():
+        return Layout.load(p)
+    if value in empirical.names():
+        return empirical.place(value, rig)
+    raise ReadError(f"{value}: no such layout file, and not a bundled layout ({', '.join(empirical.names())})")
+
+
+# -- capture simulate -------------------------------------------------------------
+@click.group()
+def capture() -> None:
+    """Capture sessions: simulate noisy C3D takes from a rig, a layout and curves."""
+
+
+@capture.command("simulate")
+@click.argument("rig_path", metavar="RIG", type=click.Path())
+@click.argument("layout_arg", metavar="LAYOUT")
+@click.argument("curves_path", metavar="CURVES", type=click.Path())
+@options.output
+@click.option("--jitter-mm", type=click.FloatRange(min=0), default=0.0, show_default=True, help="White noise σ per axis.")
+@click.option("--drift-mm", type=click.FloatRange(min=0), default=0.0, show_default=True, help="Low-frequency drift σ per axis.")
+@click.option("--drift-hz", type=click.FloatRange(min=0, min_open=True), default=0.5, show_default=True, help="Drift cut-off.")
+@click.option("--misplacement-mm", type=click.FloatRange(min=0), default=0.0, show_default=True,
+              help="Marker offset along the skin, σ per tangent axis (scaled per region).")
+@click.option("--gaps", "n_gaps", type=click.IntRange(min=0), default=0, show_default=True, help="Occlusion gaps.")
+@click.option("--gap-frames", type=click.FloatRange(min=0, min_open=True), default=20.0, show_default=True,
+              help="Mean gap length.")
+@click.option("--dropouts", type=click.IntRange(min=0), default=0, show_default=True, help="Markers never seen.")
+@click.option("--swaps", type=click.IntRange(min=0), default=0, show_default=True, help="Label swaps of neighbour markers.")
+@click.option("--head-deg", type=click.FloatRange(min=0), default=0.0, show_default=True, help="Peak head rotation per axis.")
+@click.option("--head-mm", type=click.FloatRange(min=0), default=0.0, show_default=True, help="Peak head translation per axis.")
+@click.option("--rate", type=click.FloatRange(min=0, min_open=True), default=None, help="Capture rate, Hz (default: the curves' rate).")
+@click.option("--truth", "truth_path", type=click.Path(), default=None,
+              help="Also write the true curves at the capture rate (.glb, .csv or .json).")
+@options.seed
+@options.mesh
+@options.mapping
+def simulate_cmd(rig_path, layout_arg, curves_path, output, jitter_mm, drift_mm, drift_hz, misplacement_mm, n_gaps,
+                 gap_frames, dropouts, swaps, head_deg, head_mm, rate, truth_path, seed, mesh, mapping) -> None:
+    """Simulate a capture of RIG wearing LAYOUT (a layout file or a bundled name) performing CURVES, as a C3D file.
+
+    What was simulated (every noise model and its settings, the seed, the
+    rate, the rig, layout and curves) is written into the file's MOCAPTOOLS
+    parameters.
+    """
+    from ..capture import Drift, Dropout, Gaps, HeadMotion, Jitter, LabelSwap, Misplacement, simulate
+    from ..io.c3d import write_markers
+    from ..names import read_mapping
+
+    out = Path(output)
+    if out.suffix.lower() != ".c3d":
+        raise WriteError(f"{out}: the simulated take is written as C3D (.c3d)")
+    if truth_path is not None and Path(truth_path).suffix.lower() not in CURVE_EXTENSIONS:
+        raise WriteError(f"{truth_path}: true curves are written as {', '.join(CURVE_EXTENSIONS)}")
+    rig = io.read_rig(rig_path, **({"mesh": mesh} if mesh else {}))
+    layout = _layout_arg(layout_arg, rig)
+    curves = io.read_curves(curves_path)
+    noise: list[Any] = []
+    if misplacement_mm:
+        noise.append(Misplacement(misplacement_mm))
+    if head_deg or head_mm:
+        noise.append(HeadMotion(head_deg, head_mm))
+    if jitter_mm:
+        noise.append(Jitter(jitter_mm))
+    if drift_mm:
+        noise.append(Drift(drift_mm, drift_hz))
+    if n_gaps:
+        noise.append(Gaps(n_gaps, gap_frames))
+    if dropouts:
+        noise.append(Dropout(dropouts))
+    if swaps:
+        noise.append(LabelSwap(swaps))
+    table = read_mapping(mapping) if mapping else None
+    take, truth = simulate(rig, layout, curves, noise=noise, rate=rate, seed=seed, mapping=table)
+    take.meta["simulation"]["curves"] = str(curves_path)
+    inputs = (rig_path, curves_path) + ((layout_arg,) if Path(layout_arg).exists() else ())
+    targets = [out] + ([Path(truth_path)] if truth_path else [])
+    with staged(targets, inputs) as tmp:
+        write_markers(take, tmp[out], inputs=inputs)
+        if truth_path:
+            t = Path(truth_path)
+            io.find("curves", t, write=True)(truth.curves, tmp[t], rig=rig)
+    n_missing = int(take.missing.sum())
+    click.echo(f"wrote {out}: {take.n_markers} markers, {take.n_frames} frames at {take.rate:g} Hz, "
+               f"{n_missing} missing samples; noise: {', '.join(m['name'] for m in take.meta['simulation']['noise']) or 'none'}")
+
+
+# -- calibrate -----------------------------------------------------------------------
+@click.command("calibrate")
+@click.argument("take_path", metavar="TAKE.c3d", type=click.Path())
+@click.argument("rig_path", metavar="RIG", type=click.Path())
+@options.output
+@click.option("--neutral-frame", type=click.IntRange(min=0), default=None,
+              help="Frame where the face is neutral (default: the frame whose marker distances are closest to the take's median).")
+@click.option("--correspondences", type=click.Path(dir_okay=False), default=None,
+              help="JSON {marker label: landmark index | 'landmark:N' | 'vertex:N'} (at least 3) instead of the automatic alignment.")
+@click.option("--off-skin-mm", type=click.FloatRange(min=0, min_open=True), default=8.0, show_default=True,
+              help="Markers farther from the skin become rigid stabilisation markers (a head band).")
+@click.option("--name", default=None, help="Layout name (default: the take's name + '-calibrated').")
+@options.mesh
+def calibrate(take_path, rig_path, output, neutral_frame, correspondences, off_skin_mm, name, mesh) -> None:
+    """Fit RIG to the markers of TAKE.c3d and write the session's layout (train a model on it).
+
+    The rig is aligned to a neutral frame (rotation, translation, scale), each
+    marker is placed at its closest point on the skin, and markers off the
+    skin become stabilisation markers with their rigid offset.
+    """
+    from ..capture.calibrate import calibrate as run, read_correspondences
+    from ..io.c3d import read_markers
+
+    out = Path(output)
+    if out.suffix.lower() != ".json":
+        raise WriteError(f"{out}: a layout is written as JSON (.json)")
+    rig = io.read_rig(rig_path, **({"mesh": mesh} if mesh else {}))
+    pairs = read_correspondences(correspondences, rig) if correspondences else None
+    take = read_markers(take_path)
+    cal = run(take, rig, frame=neutral_frame, correspondences=pairs, off_skin_mm=off_skin_mm, name=name)
+    cal.layout.provenance["rig_file"] = str(rig_path)
+    inputs = (take_path, rig_path) + ((correspondences,) if correspondences else ())
+    cal.layout.save(out, inputs=inputs)
+    click.echo(cal.summary())
+    click.echo(f"wrote {out}")
+
+
+# -- solve ---------------------------------------------------------------------------
+@click.command("solve")
+@click.argument("take_path", metavar="TAKE.c3d", type=click.Path())
+@click.option("--model", "model_path", required=True, type=click.Path(dir_okay=False), help="Trained model file.")
+@options.output
+@click.option("--rig", "rig_path", type=click.Path(), default=None,
+              help="Rig for glTF output (default: the rig file recorded in the model).")
+@click.option("--bvh", "bvh_path", type=click.Path(dir_okay=False), default=None, help="Also write the head motion as a one-joint BVH.")
+@click.option("--mapping", "mapping_path", type=click.Path(dir_okay=False), default=None,
+              help="JSON label mapping {capture label: layout label}.")
+@click.option("--report", "report_path", type=click.Path(dir_okay=False), default=None, help="Write a JSON report.")
+@click.option("--filter-hz", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Zero-phase Butterworth low-pass of the weights at this cut-off.")
+@click.option("--neutral-frames", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Refine the stabilisation markers' reference from the first N frames (held neutral).")
+@click.option("--max-spline-frames", type=click.IntRange(min=0), default=10, show_default=True,
+              help="Gaps up to this long are spline-filled; longer ones rigid-filled from neighbours.")
+@click.option("--flag-mm", type=click.FloatRange(min=0, min_open=True), default=2.0, show_default=True,
+              help="Flag frames whose marker-fit residual exceeds this.")
+@click.option("--units", type=click.Choice(["mm", "cm", "m"]), default=None,
+              help="Override the units the C3D file declares.")
+@click.option("--chunk-frames", type=click.IntRange(min=16), default=8192, show_default=True,
+              help="Frames read and solved at a time (memory bound for long sessions).")
+def solve(take_path, model_path, output, rig_path, bvh_path, mapping_path, report_path, filter_hz, neutral_frames,
+          max_spline_frames, flag_mm, units, chunk_frames) -> None:
+    """Convert a C3D session into weight curves (.glb, .csv Live Link Face, .json) with a trained model."""
+    from ..capture.labels import read_label_mapping
+    from ..capture.session import SessionOptions, convert, load_session_model
+
+    out = Path(output)
+    if out.suffix.lower() not in CURVE_EXTENSIONS:
+        raise WriteError(f"{out}: curves are written as {', '.join(CURVE_EXTENSIONS)}")
+    if bvh_path is not None and Path(bvh_path).suffix.lower() != ".bvh":
+        raise WriteError(f"{bvh_path}: the head motion is written as BVH (.bvh)")
+    if report_path is not None and Path(report_path).suffix.lower() != ".json":
+        raise WriteError(f"{report_path}: the report is written as JSON (.json)")
+    targets = [out] + [Path(p) for p in (bvh_path, report_path) if p]
+    if len({p.resolve() for p in targets}) != len(targets):
+        raise WriteError(f"{out}: the curves, BVH and report outputs must be different files")
+    take_file = Path(take_path)
+    if not take_file.exists():
+        raise ReadError(f"{take_file}: no such file")
+    needs_rig = out.suffix.lower() in (".glb", ".gltf")
+    model, rig = load_session_model(model_path, rig_path, need_rig=needs_rig)
+    mapping = read_label_mapping(mapping_path) if mapping_path else None
+    opts = SessionOptions(neutral_frames=neutral_frames, max_spline_frames=max_spline_frames, filter_hz=filter_hz,
+                          flag_mm=flag_mm, units=units, chunk_frames=chunk_frames)
+    bar, update = _progress_bar("solving", 0)
+    with bar:
+        session = convert(take_file, model, options=opts, mapping=mapping, progress=update)
+    inputs = tuple(p for p in (take_path, model_path, rig_path, mapping_path, model.rig_path) if p)
+    session.report["model_file"] = str(model_path)
+    session.report["outputs"] = {"curves": str(out), "bvh": bvh_path, "report": report_path}
+    with staged(targets, inputs) as tmp:
+        writer = io.find("curves", out, write=True)
+        kw: dict[str, Any] = {"rig": rig} if needs_rig else {}
+        writer(session.curves, tmp[out], **kw)
+        if bvh_path:
+            from ..io.bvh import write_head_bvh
+
+            write_head_bvh(session.head, tmp[Path(bvh_path)])
+        if report_path:
+            tmp[Path(report_path)].write_text(json.dumps(session.report, allow_nan=False) + "\n", encoding="utf-8")
+    click.echo(session.summary())
+    wrote = ", ".join(str(p) for p in targets)
+    click.echo(f"wrote {wrote}: {session.curves.n_frames} frames at {session.curves.fps:g} fps, {session.curves.n_shapes} shapes")
+
+
+__all__ = ["calibrate", "capture", "solve"]
