@@ -1,9 +1,11 @@
 """Marker layouts on ICT actor_A: K-means speed, and which layout lets a solver recover the face best.
 
 1. K-means (paper §6.1) at K = 30 on a 100 s synthetic ROM: our exact
-   reduced-space route next to plain scikit-learn KMeans on the raw 3N-long
-   eq. 6 rows, same run, same initial centres, Lloyd for both. Prints both
-   times, the ratio (target >= 40x) and whether the clusters are identical.
+   reduced-space route (the whole ``KMeansLayout.fit``) next to plain
+   scikit-learn KMeans on the raw 3N-long eq. 6 rows (building them included),
+   same run, same initial centres, Lloyd for both; once with default settings
+   and once with every library limited to one thread. Prints both times, the
+   ratio (target >= 40x) and whether the clusters are identical.
 2. Accuracy: virtual markers of each layout on the real Live Link Face take
    ``livelinkface_performance.csv`` (conformed to the rig) plus Gaussian
    jitter (0.1 and 0.5 mm per axis), solved by bounded least squares (weights
@@ -104,7 +106,8 @@ def kmeans_timing(rig, rom) -> None:
                         max_iter=est.max_iter, tol=est.tol).fit(X)
             plain = time.perf_counter() - t
         same = np.array_equal(km.labels_, est.labels_)
-        where = "default BLAS/OpenMP threads" if threads is None else "1 thread"
+        where = ("default settings (KMeansLayout fits with n_threads=1, its default; sklearn on the raw "
+                 "rows uses the BLAS/OpenMP default threads)" if threads is None else "everything limited to 1 thread")
         print(f"K-means K=30 on {est.candidates_.size:,} moving face vertices, ROM {rom.n_frames} frames "
               f"({ROM_SECONDS:g} s), Lloyd, same initial centres, {where}:")
         print(f"  ours (fit: candidates, exact {est.features_.shape[1]}-dim features, Lloyd, marker choice)"

@@ -46,6 +46,8 @@ OFFSETS_KEY = "offsets_m"
 NEUTRAL_CANDIDATES = 2000
 #: Skin markers that move less than this (metres, any single shape) may serve as stabilisation markers.
 QUASI_RIGID_M = 3e-3
+#: A calibration whose trimmed fit RMS is above this (mm) is refused.
+MAX_FIT_RMS_MM = 5.0
 #: Actor-to-rig scales the automatic alignment considers.
 SCALE_RANGE = (0.67, 1.5)
 #: Extra start rotations about each axis (degrees), around each principal-axis assignment.
@@ -168,17 +170,16 @@ def _face_normals(rig, triangles: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
-def _surface_samples(rig, triangles: np.ndarray, subdivisions: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """Points on a barycentric grid of every skin triangle and their triangle ids: coarse ICP targets.
+def _surface_samples(rig, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The skin's vertices and unit normals (area-weighted): coarse point-to-plane ICP targets.
 
-    A sample stands for its triangle's plane (point-to-plane distances), so
-    the coarse fit sees distances to the surface, not to the nearest sample.
+    A vertex stands for the tangent plane through it, so the coarse fit sees
+    distances to the surface, not to the nearest vertex, at k-d tree speed.
     """
-    V = rig.neutral[rig.triangles[triangles]]  # (T, 3 corners, 3)
-    n = subdivisions
-    grid = np.array([(i, j, n - i - j) for i in range(n + 1) for j in range(n + 1 - i)], dtype=np.float64) / n
-    pts = np.einsum("gc,tcx->tgx", grid, V).reshape(-1, 3)
-    return pts, np.repeat(np.arange(len(triangles)), len(grid))
+    from ..layout.geometry import vertex_normals
+
+    ids = np.unique(rig.triangles[triangles])
+    return rig.neutral[ids], vertex_normals(rig)[ids]
 
 
 def _trim_weights(d: np.ndarray, keep: float) -> np.ndarray:
@@ -268,12 +269,12 @@ def align(points: np.ndarray, rig, *, correspondences: Mapping[int, int] | None 
     tris = region_triangles(rig, region)
     tris = np.arange(rig.n_triangles) if tris is None else tris
     normals = _face_normals(rig, tris)
-    samples, owner = _surface_samples(rig, tris)
+    samples, sample_normals = _surface_samples(rig, tris)
     tree = cKDTree(samples)
 
     def coarse(Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         i = tree.query(Z)[1]
-        return samples[i], normals[owner[i]]
+        return samples[i], sample_normals[i]
 
     mesh = _mesh(rig, tris)
 
@@ -394,11 +395,17 @@ def calibrate(take: MarkerTake, rig, *, frame: int | None = None, correspondence
         pairs = {labels.index(k): int(v) for k, v in correspondences.items() if k in labels}
         if len(pairs) < 3:
             raise LayoutError(f"{source}: only {len(pairs)} corresponding markers are seen in frame {frame}, 3 needed")
+    _check_spread(P, rig, region, source)
     sim, rms = align(P, rig, correspondences=pairs, region=region)
-    if not 0.5 <= sim.scale <= 2.0:
+    if not SCALE_RANGE[0] * 1.001 < sim.scale < SCALE_RANGE[1] / 1.001:
         raise LayoutError(
-            f"{source}: the markers fit the rig only at scale {sim.scale:.3g} (units wrong, or not a face "
-            "capture?); give landmark correspondences"
+            f"{source}: the markers fit the rig only at the scale limit {sim.scale:.3g} (units wrong, or not a "
+            "face capture?); give landmark correspondences"
+        )
+    if rms * 1e3 > MAX_FIT_RMS_MM:
+        raise LayoutError(
+            f"{source}: the markers do not fit the rig's skin (trimmed RMS {rms * 1e3:.1f} mm after alignment); "
+            "give landmark correspondences"
         )
     Z = sim.apply(P)
     tri, bary, closest = snap(rig, Z)
@@ -431,6 +438,20 @@ def calibrate(take: MarkerTake, rig, *, frame: int | None = None, correspondence
         provenance["skipped"] = skipped
     layout = Layout(markers, name or f"{Path(source).stem}-calibrated", provenance)
     return Calibration(layout, sim, int(frame), {l: float(d * 1e3) for l, d in zip(labels, dist)}, rms * 1e3, skipped)
+
+
+def _check_spread(P: np.ndarray, rig, region: str | None, source: str) -> None:
+    """Stop early when the markers' spread is nowhere near the face's (millimetres read as metres...)."""
+    from ..layout.geometry import region_triangles
+
+    tris = region_triangles(rig, region)
+    V = rig.neutral[np.unique(rig.triangles if tris is None else rig.triangles[tris])]
+    ratio = float(np.sqrt(((P - P.mean(0)) ** 2).sum(1).mean() / ((V - V.mean(0)) ** 2).sum(1).mean()))
+    if not 0.2 <= ratio <= 5.0:
+        raise LayoutError(
+            f"{source}: the markers spread {ratio:.3g} times as wide as the rig's face (units wrong, or not a "
+            "face capture?)"
+        )
 
 
 def _point_motion(rig, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:

@@ -200,18 +200,19 @@ class Session:
     def summary(self) -> str:
         """A few lines for the terminal."""
         r = self.report
-        q = r["quality"]
+        q, fl = r["residual_mm"], r["flagged"]
         lines = [r["labels_summary"]]
         st = r["stabilisation"]
-        if "residual_median_mm" in st:
-            lines.append(f"head: stabilised on {st['markers']} markers, residual median {st['residual_median_mm']:.3f} mm, "
-                         f"95% {st['residual_p95_mm']:.3f} mm; {st['unfitted']} frames without a pose")
+        sq = st["residual_mm"]
+        if sq:
+            lines.append(f"head: stabilised on {st['markers']} markers, residual median {sq['median']:.3f} mm, "
+                         f"95% {sq['p95']:.3f} mm; {st['unfitted']} frames without a pose")
         g = r["gaps"]
         lines.append(f"gaps: {g['spline']} samples spline-filled, {g['rigid']} rigid-filled, "
                      f"{g['from_rig']} predicted from the rig")
-        if "residual_median_mm" in q:
-            lines.append(f"fit: residual median {q['residual_median_mm']:.3f} mm, 95% {q['residual_p95_mm']:.3f} mm, "
-                         f"max {q['residual_max_mm']:.3f} mm; {q['frames_flagged']} of {r['frames']} frames flagged")
+        if q:
+            lines.append(f"fit: marker residual median {q['median']:.3f} mm, 95% {q['p95']:.3f} mm, "
+                         f"max {q['max']:.3f} mm; {fl['frames']} of {r['frames']} frames flagged")
         return "\n".join(lines)
 
 
@@ -462,12 +463,12 @@ def _interpolate_weights(W: np.ndarray, bad: np.ndarray) -> np.ndarray:
     return out
 
 
-def _quantiles(x: np.ndarray, prefix: str) -> dict[str, float]:
+def _quantiles(x: np.ndarray) -> dict[str, float]:
+    """Median, 95th percentile and maximum of the finite values ({} when there are none)."""
     x = x[np.isfinite(x)]
     if x.size == 0:
         return {}
-    return {f"{prefix}_median_mm": float(np.median(x)), f"{prefix}_p95_mm": float(np.percentile(x, 95)),
-            f"{prefix}_max_mm": float(x.max())}
+    return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95)), "max": float(x.max())}
 
 
 def _runs(mask: np.ndarray, limit: int = 1000) -> list[list[int]]:
@@ -576,20 +577,19 @@ def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: 
     curves = Curves(W, list(model.shape_names), rate, None, channels, meta)
     res, stab = acc.res[:n], acc.stab[:n]
     flagged = flags > 0
-    quality = {"frames_flagged": int(flagged.sum()), "flag_mm": opts.flag_mm, **_quantiles(res, "residual")}
-    quality["flags"] = {FLAG_NAMES[b]: int(((flags & b) > 0).sum()) for b in FLAG_NAMES}
-    quality["flagged_ranges"] = _runs(flagged)
+    flag_report = {"frames": int(flagged.sum()), "threshold_mm": opts.flag_mm,
+                   "by": {FLAG_NAMES[b]: int(((flags & b) > 0).sum()) for b in FLAG_NAMES}, "ranges": _runs(flagged)}
     stab_report = {"markers": int(stable.sum()) if stable.sum() >= 3 else int(match.n_matched),
                    "on": "stabilisation markers" if stable.sum() >= 3 else "all markers (fewer than 3 stabilisation markers matched)",
                    "labels": [l for l, s in zip(model.layout.labels, stable) if s],
                    "frames": n, "unfitted": int((~valid).sum()), "fallback": int(acc.fallback),
-                   **_quantiles(stab, "residual"), "neutral_frames": opts.neutral_frames}
+                   "residual_mm": _quantiles(stab), "neutral_frames": opts.neutral_frames}
     report = {
         "source": name, "frames": n, "rate": rate, "model": model.name, "layout": getattr(model.layout, "name", ""),
         "units": {"declared": first.meta.get("units", "mm"), "override": opts.units},
         "labels": match.to_dict(), "labels_summary": match.summary(),
         "stabilisation": stab_report, "gaps": dict(acc.counts),
-        "filter_hz": opts.filter_hz, "quality": quality,
+        "filter_hz": opts.filter_hz, "residual_mm": _quantiles(res), "flagged": flag_report,
         "per_frame": {"residual_mm": _rounded(res), "stabilisation_mm": _rounded(stab), "flags": flags.tolist()},
     }
     return Session(curves, head, res, stab, flags, report)

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans, kmeans_plusplus
+from threadpoolctl import threadpool_limits
 
 from ..errors import LayoutError
 from .constraints import (
@@ -190,6 +191,11 @@ class KMeansLayout(BaseEstimator):
         rows (rescaled internally so that the stopping rule is the same).
     init : {"random", "k-means++"}, default="random"
         Initial centres: random rows (the paper) or k-means++ seeding.
+    n_threads : int or None, default=1
+        BLAS/OpenMP threads used by ``fit`` (None: the library defaults). The
+        reduced problem is small (about 9,000 × 159 on ICT): one thread ran
+        the whole fit twice as fast as two on the project's shared 2-core
+        machine, and leaves the other cores to parallel work.
 
     Attributes
     ----------
@@ -213,7 +219,7 @@ class KMeansLayout(BaseEstimator):
     def __init__(self, n_markers: int = 30, *, seed: int = 0, move_threshold_mm: float | None = 1.0,
                  region: str | None = "face", min_spacing_mm: float | None = None, symmetric: bool = False,
                  exclude: Sequence[str] = (), stabilisation: Sequence[str] = (), n_init: int = 1,
-                 max_iter: int = 300, tol: float = 1e-4, init: str = "random") -> None:
+                 max_iter: int = 300, tol: float = 1e-4, init: str = "random", n_threads: int | None = 1) -> None:
         self.n_markers = n_markers
         self.seed = seed
         self.move_threshold_mm = move_threshold_mm
@@ -226,6 +232,7 @@ class KMeansLayout(BaseEstimator):
         self.max_iter = max_iter
         self.tol = tol
         self.init = init
+        self.n_threads = n_threads
 
     def _validate(self) -> None:
         check_number(self, "n_markers", self.n_markers, low=1, integer=True)
@@ -236,6 +243,7 @@ class KMeansLayout(BaseEstimator):
         check_number(self, "max_iter", self.max_iter, low=1, integer=True)
         check_number(self, "tol", self.tol, low=0)
         check_choice(self, "init", self.init, ("random", "k-means++"))
+        check_number(self, "n_threads", self.n_threads, low=1, integer=True, allow_none=True)
         if isinstance(self.exclude, str) or isinstance(self.stabilisation, str):
             raise LayoutParameterError(f"{type(self).__name__}: 'exclude' and 'stabilisation' take a list of names, not a string")
 
@@ -253,11 +261,13 @@ class KMeansLayout(BaseEstimator):
         self._validate()
         rigs = as_rig_list(rigs)
         weights = rom_weights(rigs, roms)
-        self._start(rigs)
-        feats = [rig_features(r, W, self.candidates_) for r, W in zip(rigs, weights)]
-        raw_dim = 3 * sum(W.shape[0] for W in weights)
-        self._cluster(np.hstack(feats), raw_dim, progress)
-        self._place(rigs, provenance={"roms": [_source(r) for r in (roms if isinstance(roms, (list, tuple)) else [roms])]})
+        with threadpool_limits(self.n_threads):
+            self._start(rigs)
+            feats = [rig_features(r, W, self.candidates_) for r, W in zip(rigs, weights)]
+            raw_dim = 3 * sum(W.shape[0] for W in weights)
+            self._cluster(np.hstack(feats), raw_dim, progress)
+            sources = [_source(r) for r in (roms if isinstance(roms, (list, tuple)) else [roms])]
+            self._place(rigs, provenance={"roms": sources})
         return self
 
     def fit_tracks(self, rig, tracks: np.ndarray, *, rank: int | None = None,
@@ -273,9 +283,10 @@ class KMeansLayout(BaseEstimator):
         T = np.asarray(tracks, dtype=np.float64)
         if T.ndim != 3 or T.shape[1:] != (rigs[0].n_vertices, 3):
             raise LayoutError(f"tracks must be (n_frames, {rigs[0].n_vertices}, 3) for rig {rigs[0].name!r}, got {T.shape}")
-        self._start(rigs)
-        self._cluster(track_features(T[:, self.candidates_], rank=rank), 3 * T.shape[0], progress)
-        self._place(rigs, provenance={"tracks": list(T.shape), "rank": rank})
+        with threadpool_limits(self.n_threads):
+            self._start(rigs)
+            self._cluster(track_features(T[:, self.candidates_], rank=rank), 3 * T.shape[0], progress)
+            self._place(rigs, provenance={"tracks": list(T.shape), "rank": rank})
         return self
 
     # -- steps ----------------------------------------------------------------

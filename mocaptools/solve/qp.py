@@ -21,8 +21,11 @@ only one weight is swapped (Murty's rule), which guarantees termination.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy import linalg
+from threadpoolctl import threadpool_limits
 
 from ..errors import SolveError
 
@@ -33,8 +36,18 @@ BACKUPS = 3
 CHUNK = 512
 #: ADMM over-relaxation (Eckstein & Bertsekas; 1.5–1.8 is the usual range).
 RELAX = 1.6
-RHO0 = 1.0
-_ADMM_LOG=[]
+
+
+def _single_blas(func):
+    """Run with one BLAS thread: these solvers issue many small products, which
+    threaded BLAS slows down several-fold on a busy machine."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        with threadpool_limits(limits=1, user_api="blas"):
+            return func(*args, **kwargs)
+
+    return wrapper
 
 
 def _bounds(lo, hi, L: int) -> tuple[np.ndarray, np.ndarray]:
@@ -113,6 +126,7 @@ def _grad_dense(H: np.ndarray, W: np.ndarray, R: np.ndarray) -> np.ndarray:
     return (W @ H if H.ndim == 2 else np.einsum("nij,nj->ni", H, W)) - R
 
 
+@_single_blas
 def box_qp(
     H: np.ndarray, R: np.ndarray, lo=0.0, hi=1.0, *, max_iter: int | None = None
 ) -> np.ndarray:
@@ -282,7 +296,7 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int) -> np.ndarray:
             out.append(linalg.cholesky_banded(band, lower=False, check_finite=False))
         return out
 
-    rho = RHO0
+    rho = 1.0  # the penalty's own scale after the change of variables
     facs = factor(rho)
     Z = np.clip(W0 / sc, los, his)
     U = np.zeros((N, L))
@@ -299,7 +313,6 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int) -> np.ndarray:
         r_prim = float(np.linalg.norm(Wp - Zn))
         r_dual = rho * float(np.linalg.norm(Zn - Z))
         Z = Zn
-        _ADMM_LOG.append(it)
         if r_prim <= tol * (scale + max(np.linalg.norm(Wp), np.linalg.norm(Z))) and r_dual <= tol * (scale + rho * np.linalg.norm(U)):
             break
         if it % 10 == 9 and (r_prim > 10 * r_dual or r_dual > 10 * r_prim):
@@ -310,9 +323,10 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int) -> np.ndarray:
     return Z * sc
 
 
+@_single_blas
 def smooth_box_qp(
     H: np.ndarray, R: np.ndarray, lam, lo=0.0, hi=1.0, *, W0: np.ndarray | None = None,
-    tol: float = 1e-6, max_iter: int = 2000, polish: int = 10,
+    tol: float = 1e-6, max_iter: int = 1000, polish: int = 5,
 ) -> np.ndarray:
     """Solve ``min Σ_n (½w_nᵀH w_n − r_nᵀw_n) + ½ Σ_l λ_l ‖D₂ w_{:,l}‖², lo ≤ w ≤ hi``.
 
