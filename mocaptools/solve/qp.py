@@ -285,27 +285,24 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int) -> np.ndarray:
     los, his = lo / sc, hi / sc
     h, V = np.linalg.eigh(Hs)
     d0, d1, d2 = second_difference_gram(N)
-    band = np.zeros((3, N))
-    band[0, 2:] = d2
-    band[1, 1:] = d1
+    # the L systems stacked into one banded matrix (component-major), factorised once per ρ
+    band = np.zeros((3, N * L))
+    band[0] = np.tile(np.r_[0.0, 0.0, d2], L)
+    band[1] = np.tile(np.r_[0.0, d1], L)
 
-    def factor(rho: float) -> list[np.ndarray]:
-        out = []
-        for hl in h:
-            band[2] = d0 + hl + rho
-            out.append(linalg.cholesky_banded(band, lower=False, check_finite=False))
-        return out
+    def factor(rho: float) -> np.ndarray:
+        band[2] = (d0[None, :] + (h + rho)[:, None]).ravel()
+        return linalg.cholesky_banded(band, lower=False, check_finite=False)
 
     rho = 1.0  # the penalty's own scale after the change of variables
-    facs = factor(rho)
+    fac = factor(rho)
     Z = np.clip(W0 / sc, los, his)
     U = np.zeros((N, L))
     RV = Rs @ V
     scale = np.sqrt(N * L)
     for it in range(max_iter):
         T = RV + rho * ((Z - U) @ V)
-        for l in range(L):
-            T[:, l] = linalg.cho_solve_banded((facs[l], False), T[:, l], check_finite=False)
+        T = linalg.cho_solve_banded((fac, False), T.T.ravel(), check_finite=False).reshape(L, N).T
         Wp = T @ V.T
         Wr = RELAX * Wp + (1.0 - RELAX) * Z
         Zn = np.clip(Wr + U, los, his)
@@ -319,14 +316,14 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int) -> np.ndarray:
             new = rho * 2.0 if r_prim > r_dual else rho / 2.0
             U *= rho / new
             rho = new
-            facs = factor(rho)
+            fac = factor(rho)
     return Z * sc
 
 
 @_single_blas
 def smooth_box_qp(
     H: np.ndarray, R: np.ndarray, lam, lo=0.0, hi=1.0, *, W0: np.ndarray | None = None,
-    tol: float = 1e-6, max_iter: int = 1000, polish: int = 5,
+    tol: float = 1e-5, max_iter: int = 500, polish: int = 2,
 ) -> np.ndarray:
     """Solve ``min Σ_n (½w_nᵀH w_n − r_nᵀw_n) + ½ Σ_l λ_l ‖D₂ w_{:,l}‖², lo ≤ w ≤ hi``.
 

@@ -1,0 +1,78 @@
+"""``mocaptools study``: run (or resume) a robustness study from a TOML config."""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import click
+
+from . import options
+
+
+def _progress() -> tuple[Any, Any]:
+    """(stage, done, total) callbacks: a line per shared-work stage, a progress bar over the cells."""
+    state: dict[str, Any] = {}
+
+    def update(stage: str, done: int, total: int) -> None:
+        if stage != "cells":
+            if done == total and total and state.get(stage) != total:
+                click.echo(f"{stage}: {total} ready", err=True)
+            elif done == 0 and total:
+                click.echo(f"{stage}: computing {total}...", err=True)
+            state[stage] = done
+            return
+        if "bar" not in state:
+            state["bar"] = click.progressbar(length=total, label="cells", file=sys.stderr, show_pos=True,
+                                             show_eta=True)
+            state["bar"].__enter__()
+            state["bar"].update(done)
+            state["done"] = done
+            return
+        state["bar"].update(done - state["done"])
+        state["done"] = done
+
+    def close() -> None:
+        if "bar" in state:
+            state["bar"].__exit__(None, None, None)
+
+    return update, close
+
+
+@click.command()
+@click.argument("config", type=click.Path(dir_okay=False))
+@options.output_dir
+@click.option("-j", "--jobs", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Parallel worker processes (a [cluster] in the config uses its Dask workers instead).")
+@click.option("--resume/--fresh", default=True, show_default=True,
+              help="Reuse the finished cells, layouts and models in the output folder, or recompute everything.")
+@click.option("--check", is_flag=True, help="Only check the config and print the size of the sweep.")
+def study(config: str, output: str, jobs: int, resume: bool, check: bool) -> None:
+    """Sweep layouts × marker counts × solvers × noise × actors × takes × seeds; write a report.
+
+    Each cell's result is stored as it finishes; a killed study resumes
+    where it stopped. Bad configs are refused before any work starts,
+    with the line and the reason.
+    """
+    from ..study import load_config, run_study
+
+    cfg = load_config(config)
+    n = len(cfg.cells())
+    click.echo(f"study {cfg.name!r}: {n} cells ({len(cfg.methods)} methods × {len(cfg.marker_counts)} marker counts × "
+               f"{len(cfg.solvers)} solvers × {len(cfg.noise)} noise conditions × {len(cfg.actors)} actors × "
+               f"{len(cfg.takes)} takes × {len(cfg.seeds)} seeds)", err=True)
+    if check:
+        click.echo("config OK")
+        return
+    update, close = _progress()
+    try:
+        run = run_study(cfg, output, jobs=jobs, fresh=not resume, progress=update)
+    finally:
+        close()
+    failed = len(run.failed)
+    click.echo(f"{run.n_cells} cells: {run.computed} computed, {run.reused} reused"
+               + (f", {failed} failed" if failed else "") + f" in {run.seconds:.1f} s; "
+               f"report: {run.root / 'report.md'}")
+
+
+__all__ = ["study"]

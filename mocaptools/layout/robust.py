@@ -1,0 +1,373 @@
+"""A layout optimised for robustness: least expected vertex error under a capture-noise model.
+
+The error-driven layouts of :mod:`~mocaptools.layout.greedy` maximise the
+information about the weights and assume perfect markers. Real markers
+jitter, drift and are glued a few millimetres off their place. Here the
+markers are chosen to minimise the *expected vertex error* of the best
+linear estimator of the weights under that noise.
+
+The model (all lengths in mm). A marker at skin point ``p`` reads
+``x = x0(p) + D(p) w + n``. Its noise ``n`` has covariance
+
+``N_p = (σ_jitter² + σ_drift²) I + (s_p σ_mis)² E_w[(T_p + J_p(w)) (T_p + J_p(w))ᵀ]``
+
+where the second term is misplacement: the marker sits at ``p + T_p δ``
+(δ ~ N(0, I₂) along the skin, ``T_p`` the 3 × 2 tangent frame, ``s_p`` the
+region scale of :class:`~mocaptools.capture.noise.Misplacement`), so its
+neutral moves by ``T_p δ`` and its motion by ``J_p(w) δ = Σ_l w_l ∂D_l/∂t δ``
+— a Jacobian-weighted term that is large where the deltas change quickly
+along the skin (lip and eyelid edges) and small on smooth regions. The
+expectation over w uses the ROM's first and second moments. With the prior
+``w ~ N(μ, Σ_w)`` (ROM covariance) the posterior covariance after markers
+``S`` is ``Σ = (Σ_w⁻¹ + Σ_{p∈S} D_pᵀ N_p⁻¹ D_p)⁻¹``, and the expected mean
+squared vertex error over the evaluation region is ``tr(G Σ)`` with
+``G = mean_v D_vᵀ D_v`` over its vertices.
+
+:class:`RobustLayout` adds markers greedily, each time the candidate (or
+mirror pair) whose rank-3 (rank-6) update lowers ``tr(G Σ)`` most per
+marker, under the constraints of the other methods (spacing, exclusion
+zones, symmetry, stabilisation markers). :func:`expected_error` evaluates
+the same criterion for any layout, so layouts from other methods can be
+compared on it before any simulation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from ..errors import LayoutError
+from .constraints import DEFAULT_EXCLUDE, DEFAULT_SPACING_MM, LayoutParameterError, check_number
+from .core import Layout
+from .greedy import _Base
+from .kmeans import as_rig_list, gram_root, rom_weights
+
+Progress = Callable[[str, int, int], None]
+
+
+def _default_scales() -> dict[str, float]:
+    from ..capture.noise import DEFAULT_REGION_SCALE
+
+    return dict(DEFAULT_REGION_SCALE)
+
+
+def _tangent_frames(normals: np.ndarray) -> np.ndarray:
+    """Orthonormal tangent frames (n, 3, 2) perpendicular to unit ``normals`` (n, 3)."""
+    ref = np.where(np.abs(normals[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    e1 = np.cross(normals, ref)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(normals, e1)
+    return np.stack([e1, e2], axis=2)
+
+
+def skin_gradients(rig, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tangent frames (n, 3, 2) and tangent derivatives of the deltas (n, L, 3, 2) at ``vertices``.
+
+    ``G[i, l, :, a]`` is how the delta of shape ``l`` (mm per unit weight)
+    changes per mm along tangent ``a`` at vertex ``vertices[i]``: a least
+    squares fit over the vertex's one-ring neighbours in its tangent plane.
+    """
+    from .geometry import vertex_normals
+
+    vertices = np.asarray(vertices, dtype=np.int64)
+    n = vertices.size
+    L = rig.n_shapes
+    index = -np.ones(rig.n_vertices, dtype=np.int64)
+    index[vertices] = np.arange(n)
+    T = rig.triangles
+    edges = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
+    edges = np.unique(np.concatenate([edges, edges[:, ::-1]]), axis=0)
+    edges = edges[index[edges[:, 0]] >= 0]
+    frames = _tangent_frames(vertex_normals(rig)[vertices])
+    a, b = edges[:, 0], edges[:, 1]
+    row = index[a]
+    d = (rig.neutral[b] - rig.neutral[a]) * 1e3  # mm
+    t = np.einsum("ec,eca->ea", d, frames[row])  # (E, 2) tangent coordinates
+    dD = (rig.deltas[:, b].astype(np.float64) - rig.deltas[:, a].astype(np.float64)) * 1e3  # (L, E, 3)
+    A = np.zeros((n, 2, 2))
+    np.add.at(A, row, t[:, :, None] * t[:, None, :])
+    B = np.zeros((n, L * 3, 2))
+    np.add.at(B, row, dD.transpose(1, 0, 2).reshape(-1, L * 3)[:, :, None] * t[:, None, :])
+    scale = np.trace(A, axis1=1, axis2=2)[:, None, None]
+    A = A + 1e-9 * np.where(scale > 0, scale, 1.0) * np.eye(2)
+    G = B @ np.linalg.inv(A)  # (n, 3L, 2)
+    return frames, G.reshape(n, L, 3, 2)
+
+
+def point_gradients(rig, triangles: np.ndarray, bary: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`skin_gradients` at surface points: corner gradients and normals interpolated (exact at a vertex)."""
+    triangles = np.asarray(triangles, dtype=np.int64)
+    corners = rig.triangles[triangles]  # (m, 3)
+    uniq, inv = np.unique(corners, return_inverse=True)
+    frames_v, G_v = skin_gradients(rig, uniq)
+    ambient = np.einsum("nlcb,nab->nlca", G_v, frames_v)  # (u, L, 3, 3): 3-D offset → delta change
+    full = np.einsum("mk,mklca->mlca", np.asarray(bary, dtype=np.float64), ambient[inv.reshape(corners.shape)])
+    from .geometry import vertex_normals
+
+    nrm = np.einsum("mk,mkc->mc", np.asarray(bary, dtype=np.float64), vertex_normals(rig)[corners])
+    frames = _tangent_frames(nrm / np.linalg.norm(nrm, axis=1, keepdims=True))
+    return frames, np.einsum("mlca,mab->mlcb", full, frames)
+
+
+def region_scales(rig, vertices: np.ndarray, table: Mapping[str, float]) -> np.ndarray:
+    """Misplacement scale per vertex: the smallest scale of its regions in ``table`` (1 in none)."""
+    out = np.full(len(vertices), np.inf)
+    for region, s in table.items():
+        if region in rig.regions:
+            out = np.where(np.isin(vertices, rig.regions[region]), np.minimum(out, s), out)
+    return np.where(np.isfinite(out), out, 1.0)
+
+
+class _ErrorModel:
+    """Posterior covariance of the weights on one rig, updated marker by marker."""
+
+    def __init__(self, rig, weights: np.ndarray | None, *, evaluate_region: str | None, prior_floor: float) -> None:
+        L = rig.n_shapes
+        if evaluate_region is not None and evaluate_region not in rig.regions:
+            raise LayoutError(f"rig {rig.name!r} has no region {evaluate_region!r} to measure the vertex error on")
+        ids = rig.regions[evaluate_region] if evaluate_region is not None else np.arange(rig.n_vertices)
+        D = rig.deltas[:, ids].astype(np.float64).reshape(L, -1) * 1e3
+        self.G = D @ D.T / len(ids)
+        if weights is None:
+            prior = np.eye(L)
+            self.moments = np.eye(L + 1)
+        else:
+            W = np.asarray(weights, dtype=np.float64)
+            prior = np.cov(W, rowvar=False).reshape(L, L)
+            Z = np.hstack([np.ones((W.shape[0], 1)), W])
+            self.moments = gram_root(Z) / np.sqrt(W.shape[0])
+        floor = prior_floor * max(float(np.trace(prior)) / L, 1e-12)
+        self.Sigma = prior + floor * np.eye(L)
+
+    def noise(self, frames: np.ndarray, grads: np.ndarray, white_var: float, mis_var: np.ndarray) -> np.ndarray:
+        """Noise covariance (m, 3, 3) mm² of markers with tangent frames and delta gradients."""
+        stack = np.concatenate([frames[:, None], grads], axis=1)  # (m, L+1, 3, 2)
+        H = np.einsum("rj,mjab->mrab", self.moments, stack)
+        C = np.einsum("mrab,mrcb->mac", H, H)
+        return white_var * np.eye(3) + mis_var[:, None, None] * C
+
+    @property
+    def mse(self) -> float:
+        return float(np.trace(self.G @ self.Sigma))
+
+    def gains(self, U: np.ndarray, N: np.ndarray, idx: np.ndarray, partner: np.ndarray) -> np.ndarray:
+        """Decrease of ``tr(G Σ)`` for each candidate's block (with its partner's for mirror pairs)."""
+        M = self.Sigma @ self.G @ self.Sigma
+        Ui = U[idx]
+        S = Ui @ self.Sigma @ Ui.transpose(0, 2, 1) + N[idx]
+        B = Ui @ M @ Ui.transpose(0, 2, 1)
+        out = np.trace(np.linalg.solve(S, B), axis1=1, axis2=2)
+        pair = partner != idx
+        if pair.any():
+            Up = np.concatenate([Ui[pair], U[partner[pair]]], axis=1)  # (q, 6, L)
+            Np = np.zeros((Up.shape[0], 6, 6))
+            Np[:, :3, :3] = N[idx[pair]]
+            Np[:, 3:, 3:] = N[partner[pair]]
+            S2 = Up @ self.Sigma @ Up.transpose(0, 2, 1) + Np
+            B2 = Up @ M @ Up.transpose(0, 2, 1)
+            out[pair] = np.trace(np.linalg.solve(S2, B2), axis1=1, axis2=2)
+        return out
+
+    def observe(self, U: np.ndarray, N: np.ndarray) -> None:
+        """Condition on markers with blocks U (m, 3, L) and noise N (m, 3, 3)."""
+        m = U.shape[0]
+        Uf = U.reshape(3 * m, -1)
+        Nf = np.zeros((3 * m, 3 * m))
+        for i in range(m):
+            Nf[3 * i:3 * i + 3, 3 * i:3 * i + 3] = N[i]
+        SU = self.Sigma @ Uf.T
+        self.Sigma = self.Sigma - SU @ np.linalg.solve(Uf @ SU + Nf, SU.T)
+        self.Sigma = 0.5 * (self.Sigma + self.Sigma.T)
+
+
+class RobustLayout(_Base):
+    """Markers that minimise the expected vertex error under jitter, drift and misplacement.
+
+    Parameters
+    ----------
+    n_markers : int, default=30
+        Markers in the layout (stabilisation markers included).
+    jitter_mm : float, default=0.5
+        Sensor noise σ per axis.
+    misplacement_mm : float, default=2.0
+        Gluing error σ per tangent axis along the skin (times the region scale).
+    drift_mm : float, default=0.0
+        Low-frequency sensor drift σ per axis (counted as extra white noise).
+    region_scale : dict or None, default=None
+        Misplacement scale per rig region; None: the
+        :class:`~mocaptools.capture.noise.Misplacement` defaults (eyes 0.5 ... jaw 1.5).
+    prior : {"rom", "identity"}, default="rom"
+        Weight prior and moments: the ROM's, or unit variance per shape around 0.
+    evaluate_region : str or None, default="face"
+        Vertices whose error is minimised (None: all).
+    prior_floor : float, default=1e-3
+        Added to the prior variance of every shape, relative to the mean
+        variance (shapes the ROM never moves still count a little).
+    min_spacing_mm, symmetric, exclude, stabilisation, region, move_threshold_mm
+        As :class:`~mocaptools.layout.greedy.GreedyLayout`.
+
+    Attributes
+    ----------
+    layout_ : Layout
+    candidates_ : int array of shape (n_candidates,)
+    marker_vertices_ : int array
+        Chosen vertices, in order of choice.
+    gains_ : float array
+        Decrease of the expected mean squared vertex error (mm², averaged
+        over rigs) per marker at each pick.
+    prior_rms_mm_ : float
+        Expected vertex RMS with no marker (the prior alone).
+    expected_rms_mm_ : float
+        Expected vertex RMS (mm) of the best linear estimator with the
+        chosen markers under the noise model (root of the mean over rigs).
+    expected_rms_path_ : float array
+        The same after each pick.
+    """
+
+    _method = "robust"
+    _prefix = "R"
+
+    def __init__(self, n_markers: int = 30, *, jitter_mm: float = 0.5, misplacement_mm: float = 2.0,
+                 drift_mm: float = 0.0, region_scale: Mapping[str, float] | None = None, prior: str = "rom",
+                 evaluate_region: str | None = "face", prior_floor: float = 1e-3,
+                 min_spacing_mm: float | None = DEFAULT_SPACING_MM, symmetric: bool = False,
+                 exclude: Sequence[str] = DEFAULT_EXCLUDE, stabilisation: Sequence[str] = (),
+                 region: str | None = "face", move_threshold_mm: float | None = 1.0) -> None:
+        self.n_markers = n_markers
+        self.jitter_mm = jitter_mm
+        self.misplacement_mm = misplacement_mm
+        self.drift_mm = drift_mm
+        self.region_scale = region_scale
+        self.prior = prior
+        self.evaluate_region = evaluate_region
+        self.prior_floor = prior_floor
+        self.min_spacing_mm = min_spacing_mm
+        self.symmetric = symmetric
+        self.exclude = exclude
+        self.stabilisation = stabilisation
+        self.region = region
+        self.move_threshold_mm = move_threshold_mm
+
+    @classmethod
+    def from_noise(cls, noise: Sequence[Any], n_markers: int = 30, **params: Any) -> "RobustLayout":
+        """A layout for the noise models a simulation uses (jitter, drift, misplacement; others ignored)."""
+        from ..capture.noise import Drift, Jitter, Misplacement, from_settings
+
+        models = [from_settings(dict(m)) if isinstance(m, Mapping) else m for m in noise]
+        kw: dict[str, Any] = {"jitter_mm": 0.0, "misplacement_mm": 0.0, "drift_mm": 0.0}
+        for m in models:
+            if isinstance(m, Jitter):
+                kw["jitter_mm"] = float(np.hypot(kw["jitter_mm"], m.sigma_mm))
+            elif isinstance(m, Drift):
+                kw["drift_mm"] = float(np.hypot(kw["drift_mm"], m.sigma_mm))
+            elif isinstance(m, Misplacement):
+                kw["misplacement_mm"] = float(m.sigma_mm)
+                kw["region_scale"] = dict(m.region_scale)
+        return cls(n_markers, **(kw | params))
+
+    def _validate(self) -> None:
+        self._validate_common()
+        check_number(self, "jitter_mm", self.jitter_mm, low=0)
+        check_number(self, "misplacement_mm", self.misplacement_mm, low=0)
+        check_number(self, "drift_mm", self.drift_mm, low=0)
+        check_number(self, "prior_floor", self.prior_floor, low=0, low_open=True)
+        if self.jitter_mm == 0 and self.drift_mm == 0 and self.misplacement_mm == 0:
+            raise LayoutParameterError("RobustLayout: with no noise at all (jitter, drift and misplacement 0) every "
+                                       "marker is exact; give some noise, or use GreedyLayout")
+        if self.region_scale is not None:
+            if not isinstance(self.region_scale, Mapping):
+                raise LayoutParameterError(f"The 'region_scale' parameter of RobustLayout must be a mapping of region "
+                                           f"to scale. Got {self.region_scale!r} instead.")
+            for k, v in self.region_scale.items():
+                check_number(self, f"region_scale[{k!r}]", v, low=0)
+
+    def fit(self, rigs: Any, roms: Any = None, *, progress: Progress | None = None) -> "RobustLayout":
+        """Choose the markers on one rig, or on several actors (their expected errors summed).
+
+        ``roms`` (Curves or (N, L) weights, one per rig) give the prior and
+        the weight moments (``prior="rom"``, the default, needs them).
+        """
+        rigs, weights = self._setup(rigs, roms)
+        picker = self._picker(rigs[0])
+        table = _default_scales() if self.region_scale is None else dict(self.region_scale)
+        white = float(self.jitter_mm) ** 2 + float(self.drift_mm) ** 2
+        models, blocks, noises = [], [], []
+        for rig, W in zip(rigs, weights):
+            em = _ErrorModel(rig, W, evaluate_region=self.evaluate_region, prior_floor=float(self.prior_floor))
+            frames, grads = skin_gradients(rig, self.candidates_)
+            mis = (float(self.misplacement_mm) * region_scales(rig, self.candidates_, table)) ** 2
+            U = (rig.deltas[:, self.candidates_].astype(np.float64) * 1e3).transpose(1, 2, 0)  # (n, 3, L)
+            if self.stabilisation_markers_:
+                _observe_points(em, rig, Layout(self.stabilisation_markers_), white,
+                                float(self.misplacement_mm), table)
+            models.append(em)
+            blocks.append(U)
+            noises.append(em.noise(frames, grads, white, mis))
+        self.prior_rms_mm_ = float(np.sqrt(np.mean([m.mse for m in models])))
+        partner = picker.partner
+        picks: list[list[int]] = []
+        gains: list[float] = []
+        path: list[float] = []
+        placed = 0
+        while placed < self._n_free:
+            if progress:
+                progress(self._method, placed, self._n_free)
+            idx = np.flatnonzero(picker.feasible(self._n_free - placed))
+            if not idx.size:
+                raise picker.fail(self._n_free, placed)
+            score = np.zeros(idx.size)
+            for em, U, N in zip(models, blocks, noises):
+                score += em.gains(U, N, idx, partner[idx])
+            per_marker = score / np.where(partner[idx] != idx, 2, 1) / len(models)
+            best = int(idx[np.argmax(per_marker)])
+            gains.append(float(per_marker.max()))
+            units = picker.take(best)
+            for em, U, N in zip(models, blocks, noises):
+                em.observe(U[units], N[units])
+            path.append(float(np.sqrt(np.mean([m.mse for m in models]))))
+            picks.append(units)
+            placed += len(units)
+        if progress:
+            progress(self._method, placed, self._n_free)
+        self.gains_ = np.array(gains)
+        self.expected_rms_path_ = np.array(path)
+        self.expected_rms_mm_ = path[-1] if path else self.prior_rms_mm_
+        self._finish(rigs, picker, picks, roms, {"jitter_mm": self.jitter_mm, "misplacement_mm": self.misplacement_mm,
+                                                 "drift_mm": self.drift_mm, "expected_rms_mm": self.expected_rms_mm_})
+        return self
+
+
+def _observe_points(em: _ErrorModel, rig, layout: Layout, white: float, misplacement_mm: float,
+                    table: Mapping[str, float]) -> None:
+    from ..capture.noise import Misplacement
+
+    frames, grads = point_gradients(rig, layout.triangles, layout.barycentric)
+    scales = Misplacement(sigma_mm=1.0, region_scale=dict(table)).scales(rig, layout)
+    _, D = layout.point_rig(rig)
+    U = (D.astype(np.float64) * 1e3).transpose(1, 2, 0)
+    em.observe(U, em.noise(frames, grads, white, (misplacement_mm * scales) ** 2))
+
+
+def expected_error(rig, layout: Layout, rom: Any = None, *, jitter_mm: float = 0.5, misplacement_mm: float = 2.0,
+                   drift_mm: float = 0.0, region_scale: Mapping[str, float] | None = None, prior: str = "rom",
+                   evaluate_region: str | None = "face", prior_floor: float = 1e-3) -> float:
+    """Expected vertex RMS (mm) of the best linear estimator for ``layout`` on ``rig`` under the noise model.
+
+    The criterion :class:`RobustLayout` minimises, for any layout (markers
+    anywhere on the surface): compare methods on it before simulating.
+    """
+    if prior not in ("rom", "identity"):
+        raise LayoutParameterError(f"The 'prior' parameter of expected_error must be one of ['rom', 'identity']. Got {prior!r} instead.")
+    if prior == "rom" and rom is None:
+        raise LayoutError("expected_error(prior='rom') needs ROM curves")
+    rig = as_rig_list(rig)[0]
+    W = rom_weights([rig], rom)[0] if prior == "rom" else None
+    em = _ErrorModel(rig, W, evaluate_region=evaluate_region, prior_floor=prior_floor)
+    table = _default_scales() if region_scale is None else dict(region_scale)
+    _observe_points(em, rig, layout, float(jitter_mm) ** 2 + float(drift_mm) ** 2, float(misplacement_mm), table)
+    return float(np.sqrt(em.mse))
+
+
+__all__ = ["RobustLayout", "expected_error", "point_gradients", "region_scales", "skin_gradients"]

@@ -1,0 +1,20 @@
+"""Marker positions → blendshape weights (paper §3.1), and trained models on disk.
+
+Solvers are scikit-learn estimators registered in the ``mocaptools.solvers``
+entry-point group: ``sogp`` (:class:`SOGPRegressor`, the paper's), ``gp``,
+``ridge`` (learned on a ROM) and ``lsq``, ``prior`` (rig-aware). A
+:class:`Model` ties one to a layout, the ROM normalisation and provenance.
+"""
+
+from .baselines import BoundedLSQSolver, ExactGPSolver, PriorLSQSolver, RidgeSolver, RigSolveResult, estimate_noise
+from .model import Model, load_model, save_model, train_model
+from .pairs import Normaliser, flatten_markers, training_pairs, unflatten_markers
+from .params import SolverParameterError
+from .qp import box_qp, smooth_box_qp
+from .sogp import SOGPRegressor
+
+__all__ = [
+    "BoundedLSQSolver", "ExactGPSolver", "Model", "Normaliser", "PriorLSQSolver", "RidgeSolver", "RigSolveResult",
+    "SOGPRegressor", "SolverParameterError", "box_qp", "estimate_noise", "flatten_markers", "load_model",
+    "save_model", "smooth_box_qp", "train_model", "training_pairs", "unflatten_markers",
+]

@@ -1,0 +1,646 @@
+"""Solvers next to SOGP, behind the same estimator interface (``fit(X, Y)``, ``predict(X)``).
+
+Learned solvers map normalised marker inputs to weights:
+
+- :class:`ExactGPSolver`: scikit-learn's exact GP on a seeded subsample
+  (hyperparameters by marginal likelihood), plus the same linear part as SOGP.
+- :class:`RidgeSolver`: a linear map learned on the ROM (penalty by GCV).
+
+Rig-aware solvers (``input_space = "metric"``) read metric marker positions
+and invert the rig itself, ``x = x0 + A w`` with ``A`` the blendshape deltas
+at the markers:
+
+- :class:`BoundedLSQSolver`: bounded least squares per frame (weights in
+  [0, 1]), with an optional Tikhonov pull towards zero and second-difference
+  temporal smoothing.
+- :class:`PriorLSQSolver`: the maximum a posteriori weights under a Gaussian
+  prior learned on the ROM and adapted to each take, a temporal smoothness
+  prior estimated from the take, the bounds, and a marker noise level
+  estimated from the take.
+
+Both learn ``x0`` and ``A`` in :meth:`fit` by regressing the ROM markers on
+the ROM weights (exact for a linear rig), or take them from the rig with
+:meth:`~_RigAwareSolver.from_basis`. Missing marker coordinates (NaN) are
+dropped frame by frame: each frame is solved from the markers it has.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.utils.validation import check_array, check_is_fitted, check_X_y
+from threadpoolctl import threadpool_limits
+
+from ..errors import SolveError
+from .linear import LinearMap, fit_ridge
+from .params import check_choice, check_number
+from .qp import box_qp, smooth_box_qp
+from .sogp import KERNELS, NOISE_FRACTION, kernel_matrix, median_length_scale
+
+#: Marker noise (metres) below which the noise estimate is floored: far below any capture's.
+NOISE_FLOOR = 1e-7
+#: Smallest temporal-prior variance, as a fraction of the raw estimate (limits smoothing to 10×).
+SMOOTH_FLOOR = 0.1
+#: Iterations re-filling missing coordinates when smoothing couples frames.
+MISSING_ITERATIONS = 4
+
+
+def _tags(est, tags, *, allow_nan: bool = False):
+    tags.target_tags.multi_output = True
+    tags.target_tags.single_output = True
+    tags.input_tags.allow_nan = allow_nan
+    return tags
+
+
+class _StateMixin:
+    """Save/restore a fitted estimator as JSON-able values plus numpy arrays (no pickle)."""
+
+    _json_state: tuple[str, ...] = ()
+    _array_state: tuple[str, ...] = ()
+
+    def to_state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        check_is_fitted(self)
+        meta = {"params": self.get_params()} | {k: _plain(getattr(self, k)) for k in self._json_state}
+        arrays = {k: np.asarray(getattr(self, k)) for k in self._array_state}
+        if getattr(self, "linear_", None) is not None:
+            lin = self.linear_
+            meta["linear_alpha"] = lin.alpha
+            arrays |= {"lin_x_mean": lin.x_mean, "lin_y_mean": lin.y_mean, "lin_coef": lin.coef}
+        return meta, arrays
+
+    @classmethod
+    def from_state(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]):
+        est = cls(**meta["params"])
+        for k in cls._json_state:
+            setattr(est, k, meta[k])
+        for k in cls._array_state:
+            setattr(est, k, np.asarray(arrays[k], dtype=np.float64))
+        if "linear_alpha" in meta:
+            est.linear_ = LinearMap(arrays["lin_x_mean"], arrays["lin_y_mean"], arrays["lin_coef"], float(meta["linear_alpha"]))
+        elif "linear_" in cls._json_state or hasattr(cls, "_has_linear"):
+            est.linear_ = None
+        return est
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, tuple):
+        return list(v)
+    return v
+
+
+def _as_2d_y(Y: np.ndarray) -> tuple[np.ndarray, bool]:
+    return (Y[:, None], True) if Y.ndim == 1 else (Y, False)
+
+
+# -- learned solvers ------------------------------------------------------------------
+
+
+class RidgeSolver(_StateMixin, RegressorMixin, BaseEstimator):
+    """Ridge regression from (normalised) marker inputs to weights, learned on a ROM.
+
+    Parameters
+    ----------
+    alpha : float or None, default=None
+        Penalty; None = chosen by generalised cross-validation.
+    """
+
+    input_space = "normalised"
+    _json_state = ("n_features_in_", "n_outputs_", "y_1d_")
+    _array_state = ()
+    _has_linear = True
+
+    def __init__(self, *, alpha: float | None = None) -> None:
+        self.alpha = alpha
+
+    def __sklearn_tags__(self):
+        return _tags(self, super().__sklearn_tags__())
+
+    def fit(self, X: np.ndarray, Y: np.ndarray) -> "RidgeSolver":
+        check_number(self, "alpha", self.alpha, low=0, allow_none=True)
+        X, Y = check_X_y(X, Y, dtype=np.float64, multi_output=True, y_numeric=True)
+        Y, self.y_1d_ = _as_2d_y(Y)
+        self.n_features_in_, self.n_outputs_ = X.shape[1], Y.shape[1]
+        self.linear_ = fit_ridge(X, Y, self.alpha)
+        return self
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        check_is_fitted(self)
+        X = _check_features(self, X)
+        out = self.linear_.predict(X)
+        return out[:, 0] if self.y_1d_ else out
+
+
+class ExactGPSolver(_StateMixin, RegressorMixin, BaseEstimator):
+    """Exact GP regression (scikit-learn) on a seeded subsample of the ROM.
+
+    Same model as :class:`~mocaptools.solve.sogp.SOGPRegressor` (linear part,
+    common target scale, one kernel) with the basis replaced by a random
+    subsample and the hyperparameters fitted by marginal likelihood.
+
+    Parameters
+    ----------
+    n_subsample : int, default=500
+        Training frames kept (the cost grows as its cube).
+    kernel : {"rbf", "matern52"}, default="rbf"
+    length_scale : float or None, default=None
+        Start (or, with ``optimize=False``, value) of the length scale; None = median heuristic.
+    noise : float or None, default=None
+        Start (or fixed value) of the noise variance; None = 1e-2 of the target variance.
+    optimize : bool, default=True
+        Fit length scale, signal variance and noise by marginal likelihood
+        (L-BFGS-B, at most 50 iterations).
+    linear : bool, default=True
+    seed : int, default=0
+    """
+
+    input_space = "normalised"
+    _json_state = ("n_features_in_", "n_outputs_", "y_1d_", "length_scale_", "signal_variance_", "noise_", "y_scale_")
+    _array_state = ("X_train_", "dual_coef_", "chol_", "y_mean_")
+    _has_linear = True
+
+    def __init__(
+        self, *, n_subsample: int = 500, kernel: str = "rbf", length_scale: float | None = None,
+        noise: float | None = None, optimize: bool = True, linear: bool = True, seed: int = 0,
+    ) -> None:
+        self.n_subsample = n_subsample
+        self.kernel = kernel
+        self.length_scale = length_scale
+        self.noise = noise
+        self.optimize = optimize
+        self.linear = linear
+        self.seed = seed
+
+    def __sklearn_tags__(self):
+        return _tags(self, super().__sklearn_tags__())
+
+    def fit(self, X: np.ndarray, Y: np.ndarray) -> "ExactGPSolver":
+        from scipy import linalg
+        from sklearn.gaussian_process import GaussianProcessRegressor
+        from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
+
+        check_number(self, "n_subsample", self.n_subsample, low=1, integer=True)
+        check_choice(self, "kernel", self.kernel, KERNELS)
+        check_number(self, "length_scale", self.length_scale, low=0, low_open=True, allow_none=True)
+        check_number(self, "noise", self.noise, low=0, low_open=True, allow_none=True)
+        check_number(self, "seed", self.seed, low=0, integer=True)
+        X, Y = check_X_y(X, Y, dtype=np.float64, multi_output=True, y_numeric=True)
+        Y, self.y_1d_ = _as_2d_y(Y)
+        self.n_features_in_, self.n_outputs_ = X.shape[1], Y.shape[1]
+        self.linear_ = fit_ridge(X, Y) if self.linear else None
+        self.y_mean_ = Y.mean(0)
+        R = Y - (self.linear_.predict(X) if self.linear_ is not None else self.y_mean_)
+        rms = float(np.sqrt((R * R).mean()))
+        self.y_scale_ = rms if rms > 0 else 1.0
+        T = R / self.y_scale_
+        rng = np.random.default_rng(self.seed)
+        idx = np.sort(rng.choice(X.shape[0], min(self.n_subsample, X.shape[0]), replace=False))
+        Xs, Ts = X[idx], T[idx]
+        ls0 = float(self.length_scale) if self.length_scale is not None else median_length_scale(Xs, seed=self.seed)
+        s0 = float(self.noise) if self.noise is not None else NOISE_FRACTION
+        fixed = not self.optimize
+        ls_b = "fixed" if fixed else (ls0 * 1e-2, ls0 * 1e2)
+        shape = RBF(ls0, ls_b) if self.kernel == "rbf" else Matern(ls0, ls_b, nu=2.5)
+        kern = ConstantKernel(1.0, "fixed" if fixed else (1e-3, 1e3)) * shape + WhiteKernel(s0, "fixed" if fixed else (1e-8, 1e1))
+        gp = GaussianProcessRegressor(kern, optimizer=_lbfgs if self.optimize else None, random_state=self.seed)
+        gp.fit(Xs, Ts)
+        p = gp.kernel_.get_params()
+        self.length_scale_ = float(p["k1__k2__length_scale"])
+        self.signal_variance_ = float(p["k1__k1__constant_value"])
+        self.noise_ = float(p["k2__noise_level"])
+        K = kernel_matrix(Xs, Xs, kind=self.kernel, length_scale=self.length_scale_, signal_variance=self.signal_variance_)
+        K[np.diag_indices_from(K)] += self.noise_
+        self.chol_ = linalg.cholesky(K, lower=True)
+        self.dual_coef_ = linalg.cho_solve((self.chol_, True), Ts)
+        self.X_train_ = Xs
+        return self
+
+    def predict(self, X: np.ndarray, return_std: bool = False):
+        """Posterior mean (and latent standard deviation), one kernel block per 2,048 frames."""
+        from scipy import linalg
+
+        check_is_fitted(self)
+        X = _check_features(self, X)
+        n = X.shape[0]
+        mean = np.empty((n, self.n_outputs_))
+        std = np.empty(n) if return_std else None
+        with threadpool_limits(limits=1, user_api="blas"):
+            for s in range(0, n, 2048):
+                Kx = kernel_matrix(X[s : s + 2048], self.X_train_, kind=self.kernel,
+                                   length_scale=self.length_scale_, signal_variance=self.signal_variance_)
+                mean[s : s + 2048] = Kx @ self.dual_coef_
+                if return_std:
+                    v = linalg.solve_triangular(self.chol_, Kx.T, lower=True)
+                    std[s : s + 2048] = np.sqrt(np.maximum(self.signal_variance_ - (v * v).sum(0), 0.0))
+        mean *= self.y_scale_
+        mean += self.linear_.predict(X) if self.linear_ is not None else self.y_mean_
+        out = mean[:, 0] if self.y_1d_ else mean
+        if not return_std:
+            return out
+        std *= self.y_scale_
+        return out, (std if self.y_1d_ else np.repeat(std[:, None], self.n_outputs_, axis=1))
+
+
+def _lbfgs(obj_func, initial_theta, bounds):
+    """Marginal-likelihood optimiser for scikit-learn's GP, capped at 50 iterations."""
+    from scipy.optimize import minimize
+
+    res = minimize(obj_func, initial_theta, method="L-BFGS-B", jac=True, bounds=bounds, options={"maxiter": 50})
+    return res.x, res.fun
+
+
+def _check_features(est, X: np.ndarray, *, allow_nan: bool = False) -> np.ndarray:
+    X = check_array(X, dtype=np.float64, ensure_all_finite="allow-nan" if allow_nan else True)
+    if X.shape[1] != est.n_features_in_:
+        raise ValueError(f"X has {X.shape[1]} features, but {type(est).__name__} is expecting {est.n_features_in_} features as input")
+    return X
+
+
+# -- rig-aware solvers --------------------------------------------------------------------
+
+
+def estimate_noise(A: np.ndarray, B: np.ndarray) -> float:
+    """Marker noise σ (per coordinate, input units) from the least-squares residual of a take.
+
+    Each frame's residual ``b − A ŵ`` (unbounded fit) is noise projected on
+    the ``m − rank(A)`` directions the rig cannot produce, so
+    ``E‖r‖² = σ² (m − rank)``. The median over frames (with the χ² median
+    correction) ignores frames spoilt by a swapped or misplaced marker.
+    Frames with missing coordinates use their own observed rows. Returns
+    NaN when no frame has more observed coordinates than the rig's rank.
+    """
+    B = np.asarray(B, dtype=np.float64)
+    obs = ~np.isnan(B)
+    ss, dof = [], []
+    full = obs.all(1)
+    if full.any():
+        U, s, _ = np.linalg.svd(A, full_matrices=False)
+        U = U[:, s > s.max() * 1e-10]
+        Bf = B[full]
+        r = Bf - (Bf @ U) @ U.T
+        ss.append((r * r).sum(1))
+        dof.append(np.full(r.shape[0], A.shape[0] - U.shape[1]))
+    for n in np.flatnonzero(~full):
+        o = obs[n]
+        Ao = A[o]
+        if not o.any():
+            continue
+        U, s, _ = np.linalg.svd(Ao, full_matrices=False)
+        U = U[:, s > (s.max() if s.size else 0) * 1e-10] if s.size and s.max() > 0 else U[:, :0]
+        k = int(o.sum()) - U.shape[1]
+        if k > 0:
+            r = B[n, o] - U @ (U.T @ B[n, o])
+            ss.append(np.array([float(r @ r)]))
+            dof.append(np.array([k]))
+    if not ss:
+        return float("nan")
+    ss, dof = np.concatenate(ss), np.concatenate(dof)
+    good = dof > 0
+    if not good.any():
+        return float("nan")
+    ratio = ss[good] / (dof[good] * (1 - 2 / (9 * dof[good])) ** 3)
+    return float(np.sqrt(np.median(ratio)))
+
+
+@dataclass
+class RigSolveResult:
+    """What a rig-aware solve found, besides the weights (for reports and diagnostics)."""
+
+    weights: np.ndarray
+    noise: float
+    smooth: np.ndarray
+    prior_mean: np.ndarray | None = None
+    prior_cov: np.ndarray | None = None
+
+
+class _RigAwareSolver(_StateMixin, RegressorMixin, BaseEstimator):
+    """Shared part of the rig-aware solvers: the marker basis ``x = x0 + A w``."""
+
+    input_space = "metric"
+    _json_state = ("n_features_in_", "n_outputs_", "y_1d_")
+    _array_state = ("x0_", "A_")
+
+    def __sklearn_tags__(self):
+        return _tags(self, super().__sklearn_tags__(), allow_nan=True)
+
+    def _check_bounds(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        b = self.bounds
+        if b is None:
+            return None, None
+        try:
+            lo, hi = (np.asarray(v, dtype=np.float64) for v in b)
+        except (TypeError, ValueError):
+            raise SolveError(f"The 'bounds' parameter of {type(self).__name__} must be a (low, high) pair or None. Got {b!r} instead.") from None
+        if (lo > hi).any():
+            raise SolveError(f"The 'bounds' parameter of {type(self).__name__} must have low <= high. Got {b!r} instead.")
+        return lo, hi
+
+    def _fit_basis(self, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        X, Y = check_X_y(X, Y, dtype=np.float64, multi_output=True, y_numeric=True, ensure_all_finite="allow-nan")
+        if np.isnan(Y).any():
+            raise ValueError("Input Y contains NaN.")
+        Y, self.y_1d_ = _as_2d_y(Y)
+        self.n_features_in_, self.n_outputs_ = X.shape[1], Y.shape[1]
+        design = np.hstack([np.ones((Y.shape[0], 1)), Y])
+        miss = np.isnan(X)
+        if not miss.any():
+            coef, *_ = np.linalg.lstsq(design, X, rcond=None)
+        else:  # missing ROM samples: each coordinate from the frames that have it
+            coef = np.zeros((design.shape[1], X.shape[1]))
+            for c in range(X.shape[1]):
+                ok = ~miss[:, c]
+                if ok.any():
+                    coef[:, c] = np.linalg.lstsq(design[ok], X[ok, c], rcond=None)[0]
+        self.x0_ = coef[0]
+        self.A_ = coef[1:].T.copy()
+        return Y
+
+    @classmethod
+    def from_basis(cls, x0: np.ndarray, deltas: np.ndarray, **params: Any):
+        """A solver for a known rig: marker neutral ``x0`` (K, 3) and deltas (L, K, 3), metres."""
+        x0 = np.asarray(x0, dtype=np.float64)
+        deltas = np.asarray(deltas, dtype=np.float64)
+        if x0.ndim != 2 or x0.shape[1] != 3 or deltas.ndim != 3 or deltas.shape[1:] != x0.shape:
+            raise SolveError(f"from_basis needs x0 (K, 3) and deltas (L, K, 3), got {x0.shape} and {deltas.shape}")
+        est = cls(**params)
+        est.x0_ = x0.ravel()
+        est.A_ = deltas.reshape(deltas.shape[0], -1).T.copy()
+        est.n_features_in_, est.n_outputs_ = est.A_.shape
+        est.y_1d_ = False
+        return est
+
+    def _gram(self) -> np.ndarray:
+        return self.A_.T @ self.A_
+
+    def _scale(self) -> float:
+        """Mean diagonal of AᵀA: the unit of the relative penalties."""
+        d = float(np.mean(np.einsum("ij,ij->j", self.A_, self.A_)))
+        return d if d > 0 else 1.0
+
+    def _displacements(self, X: np.ndarray) -> np.ndarray:
+        check_is_fitted(self, "A_")
+        X = _check_features(self, X, allow_nan=True)
+        return X - self.x0_
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        """Weights (N, L) for marker inputs (N, 3K); NaN coordinates are missing."""
+        W = self.solve(X).weights
+        return W[:, 0] if self.y_1d_ else W
+
+    def _per_frame(self, Hc: np.ndarray, B: np.ndarray, obs: np.ndarray, prior_h: np.ndarray, prior_r: np.ndarray,
+                   inv_s2: float, lo, hi) -> np.ndarray:
+        """Per-frame bounded solve; frames with missing coordinates get their own normal matrix."""
+        N = B.shape[0]
+        W = np.empty((N, self.A_.shape[1]))
+        full = obs.all(1)
+        Bz = np.where(obs, B, 0.0)
+        R = (Bz @ self.A_) * inv_s2 + prior_r
+        if full.any():
+            W[full] = box_qp(Hc, R[full], lo, hi)
+        part = np.flatnonzero(~full)
+        for s in range(0, part.size, 256):
+            rows = part[s : s + 256]
+            Am = obs[rows][:, :, None] * self.A_[None]
+            Hn = np.einsum("nmi,mj->nij", Am, self.A_) * inv_s2 + prior_h
+            W[rows] = box_qp(Hn, R[rows], lo, hi)
+        return W
+
+    def _smoothed(self, Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W) -> np.ndarray:
+        """Frames coupled by smoothing; missing coordinates re-filled from the current fit (a majorise-minimise step)."""
+        missing = ~obs
+        for _ in range(MISSING_ITERATIONS if missing.any() else 1):
+            Bf = np.where(missing, W @ self.A_.T, B)
+            R = (Bf @ self.A_) * inv_s2 + prior_r
+            W = smooth_box_qp(Hc, R, lam, lo, hi, W0=W)
+        return W
+
+
+class BoundedLSQSolver(_RigAwareSolver):
+    """Rig-aware bounded least squares: ``min ‖A w − (x − x0)‖² + α‖w‖² + λ‖D₂W‖²``, lo ≤ w ≤ hi.
+
+    Parameters
+    ----------
+    alpha : float, default=0.0
+        Tikhonov pull towards zero, relative to the mean diagonal of AᵀA.
+    bounds : (low, high) or None, default=(0.0, 1.0)
+    smooth : float, default=0.0
+        Second-difference penalty over time, relative to the mean diagonal
+        of AᵀA (0 = frames independent).
+
+    Frames are solved together: one batched block-principal-pivoting solve
+    (exact, no per-frame Python loop) or, with ``smooth > 0``, one coupled
+    banded problem (:func:`~mocaptools.solve.qp.smooth_box_qp`).
+    """
+
+    def __init__(self, *, alpha: float = 0.0, bounds: tuple[float, float] | None = (0.0, 1.0), smooth: float = 0.0) -> None:
+        self.alpha = alpha
+        self.bounds = bounds
+        self.smooth = smooth
+
+    def fit(self, X: np.ndarray, Y: np.ndarray) -> "BoundedLSQSolver":
+        """Learn x0 and the marker deltas by regressing the markers ``X`` on the weights ``Y``."""
+        self._validate()
+        self._fit_basis(X, Y)
+        return self
+
+    def _validate(self) -> None:
+        check_number(self, "alpha", self.alpha, low=0)
+        check_number(self, "smooth", self.smooth, low=0)
+        self._check_bounds()
+
+    def solve(self, X: np.ndarray) -> RigSolveResult:
+        self._validate()
+        B = self._displacements(X)
+        lo, hi = self._check_bounds()
+        obs = ~np.isnan(B)
+        L = self.A_.shape[1]
+        scale = self._scale()
+        reg = (self.alpha + 1e-12) * scale * np.eye(L)
+        Hc = self._gram() + reg
+        zero = np.zeros(L)
+        W = self._per_frame(Hc, B, obs, reg, zero, 1.0, lo, hi)
+        lam = np.full(L, self.smooth * scale)
+        if self.smooth > 0 and B.shape[0] >= 3:
+            W = self._smoothed(Hc, B, obs, zero, 1.0, lam, lo, hi, W)
+        return RigSolveResult(W, float("nan"), lam)
+
+
+class PriorLSQSolver(_RigAwareSolver):
+    """Maximum a posteriori weights: rig-aware likelihood, ROM prior, smoothness, bounds.
+
+    The model of a take of N frames::
+
+        x_n = x0 + A w_n + ε_n,        ε_n ~ N(0, σ² I)            (markers)
+        w_n ~ N(μ, Σ)                                                (pose prior)
+        (w_{n−1} − 2 w_n + w_{n+1})_l ~ N(0, τ_l²)                   (smoothness)
+        lo ≤ w_n ≤ hi                                                (bounds)
+
+    and the answer is the most probable W, found exactly frame by frame and
+    then with the frames coupled (:func:`~mocaptools.solve.qp.smooth_box_qp`).
+    Every scale comes from the data:
+
+    - σ from the take: the residual of the rig fit (:func:`estimate_noise`),
+      floored at 0.1 µm; or ``noise`` (metres) if given.
+    - μ, Σ from the ROM (:meth:`fit`), then adapted to the take by EM
+      (empirical Bayes): the ROM acts as an inverse-Wishart hyperprior
+      worth ``prior_strength`` frames, so a short take keeps the ROM's prior
+      and a long one its own statistics.
+    - τ_l² from the take: the mean squared second difference of the
+      per-frame posterior means minus the part the noise explains
+      (``6·diag(P AᵀA P)/σ²``), floored at 10 % of the raw value; or
+      ``smooth`` (a number, relative to the mean diagonal of AᵀA/σ²) or 0.
+
+    Parameters
+    ----------
+    noise : float or None, default=None
+        Marker noise σ in metres; None = estimated per take.
+    prior_strength : float, default=10.0
+        Weight of the ROM prior, in frames, against the take's own statistics;
+        ``inf`` keeps the ROM prior unchanged.
+    smooth : "auto", float or 0, default="auto"
+    bounds : (low, high) or None, default=(0.0, 1.0)
+    em_iter : int, default=30
+    """
+
+    _array_state = ("x0_", "A_", "prior_mean_", "prior_cov_")
+
+    def __init__(
+        self, *, noise: float | None = None, prior_strength: float = 10.0, smooth: float | str = "auto",
+        bounds: tuple[float, float] | None = (0.0, 1.0), em_iter: int = 30,
+    ) -> None:
+        self.noise = noise
+        self.prior_strength = prior_strength
+        self.smooth = smooth
+        self.bounds = bounds
+        self.em_iter = em_iter
+
+    def _validate(self) -> None:
+        check_number(self, "noise", self.noise, low=0, low_open=True, allow_none=True)
+        check_number(self, "prior_strength", self.prior_strength, low=0)
+        check_number(self, "smooth", self.smooth, low=0, choices=("auto",))
+        check_number(self, "em_iter", self.em_iter, low=0, integer=True)
+        self._check_bounds()
+
+    def fit(self, X: np.ndarray, Y: np.ndarray) -> "PriorLSQSolver":
+        """Learn the marker basis and the weight prior (mean, covariance) from ROM pairs."""
+        self._validate()
+        Y = self._fit_basis(X, Y)
+        self._set_prior(Y)
+        return self
+
+    @classmethod
+    def from_basis(cls, x0: np.ndarray, deltas: np.ndarray, *, weights: np.ndarray | None = None, **params: Any):
+        """A solver for a known rig; ``weights`` (N, L) of a ROM give the prior (else a flat one)."""
+        est = super().from_basis(x0, deltas, **params)
+        L = est.A_.shape[1]
+        if weights is None:
+            lo, hi = est._check_bounds()
+            lo = np.zeros(L) if lo is None else np.broadcast_to(lo, (L,))
+            hi = np.ones(L) if hi is None else np.broadcast_to(hi, (L,))
+            est.prior_mean_ = (lo + hi) / 2.0
+            est.prior_cov_ = np.diag(((hi - lo) ** 2) / 12.0)
+        else:
+            W = np.asarray(weights, dtype=np.float64)
+            if W.ndim != 2 or W.shape[1] != L:
+                raise SolveError(f"prior weights must be (n_frames, {L}), got {W.shape}")
+            est._set_prior(W)
+        return est
+
+    def _set_prior(self, Y: np.ndarray) -> None:
+        self.prior_mean_ = Y.mean(0)
+        C = np.atleast_2d(np.cov(Y.T, bias=True)) if Y.shape[0] > 1 else np.zeros((Y.shape[1], Y.shape[1]))
+        var = np.diag(C)
+        floor = max(1e-4 * float(var.max(initial=0.0)), 1e-8)
+        C[np.diag_indices_from(C)] = np.maximum(var, floor)
+        self.prior_cov_ = C
+
+    def solve(self, X: np.ndarray) -> RigSolveResult:
+        """Weights and the noise, prior and smoothness the solve used."""
+        self._validate()
+        B = self._displacements(X)
+        lo, hi = self._check_bounds()
+        obs = ~np.isnan(B)
+        N, L = B.shape[0], self.A_.shape[1]
+        if self.noise is not None:
+            sigma = float(self.noise)
+        else:
+            est = estimate_noise(self.A_, B)
+            if not np.isfinite(est):
+                raise SolveError(
+                    f"cannot estimate the marker noise: no frame has more than {L} observed coordinates "
+                    "(too few markers for the rig's shapes); pass noise= in metres"
+                )
+            sigma = max(est, NOISE_FLOOR)
+        inv_s2 = 1.0 / sigma**2
+        AtA = self._gram() * inv_s2
+        mu, cov, M, Pc = self._adapt_prior(B, obs, AtA, inv_s2)
+        prec = _inv_spd(cov)
+        Hc = AtA + prec
+        prior_r = prec @ mu
+        W = self._per_frame(Hc, B, obs, prec, prior_r, inv_s2, lo, hi)
+        lam = self._smoothness(M, Pc, AtA)
+        if lam.any() and N >= 3:
+            W = self._smoothed(Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W)
+        return RigSolveResult(W, sigma, lam, mu, cov)
+
+    def _adapt_prior(self, B, obs, AtA, inv_s2):
+        """EM for the take's Gaussian weight prior, with the ROM prior as an inverse-Wishart hyperprior."""
+        mu0, cov0 = self.prior_mean_, self.prior_cov_
+        mu, cov = mu0.copy(), cov0.copy()
+        N, L = B.shape[0], self.A_.shape[1]
+        nu = float(self.prior_strength)
+        full = obs.all(1)
+        Bz = np.where(obs, B, 0.0)
+        AtB = (Bz @ self.A_) * inv_s2
+        part = np.flatnonzero(~full)
+        Hpart = None
+        if part.size:
+            Am = obs[part][:, :, None] * self.A_[None]
+            Hpart = np.einsum("nmi,mj->nij", Am, self.A_) * inv_s2
+        iters = self.em_iter if np.isfinite(nu) else 0
+        for _ in range(iters + 1):
+            prec = _inv_spd(cov)
+            Pc = _inv_spd(AtA + prec)
+            M = np.empty((N, L))
+            M[full] = (AtB[full] + prec @ mu) @ Pc
+            P_sum = Pc * int(full.sum())
+            if part.size:
+                Pn = np.linalg.inv(Hpart + prec)
+                M[part] = np.einsum("nij,nj->ni", Pn, AtB[part] + prec @ mu)
+                P_sum = P_sum + Pn.sum(0)
+            if _ == iters:
+                break
+            mu = (nu * mu0 + M.sum(0)) / (nu + N)
+            dM = M - mu
+            d0 = mu - mu0
+            cov = (nu * (cov0 + np.outer(d0, d0)) + dM.T @ dM + P_sum) / (nu + N)
+            cov = (cov + cov.T) / 2.0
+        return mu, cov, M, Pc
+
+    def _smoothness(self, M: np.ndarray, Pc: np.ndarray, AtA: np.ndarray) -> np.ndarray:
+        L = self.A_.shape[1]
+        if self.smooth == "auto":
+            if M.shape[0] < 3:
+                return np.zeros(L)
+            d2 = M[:-2] - 2.0 * M[1:-1] + M[2:]
+            raw = (d2 * d2).mean(0)
+            noise = 6.0 * np.diag(Pc @ AtA @ Pc)
+            tau2 = np.maximum(raw - noise, SMOOTH_FLOOR * raw)
+            tau2 = np.maximum(tau2, 1e-12)
+            return 1.0 / tau2
+        return np.full(L, float(self.smooth) * float(np.mean(np.diag(AtA))))
+
+
+def _inv_spd(M: np.ndarray) -> np.ndarray:
+    from scipy import linalg
+
+    try:
+        c = linalg.cho_factor(M)
+    except linalg.LinAlgError:
+        raise SolveError("a covariance matrix of the solve is not positive definite (degenerate ROM or rig)") from None
+    out = linalg.cho_solve(c, np.eye(M.shape[0]))
+    return (out + out.T) / 2.0

@@ -1,0 +1,317 @@
+"""A trained marker → weight model: layout, ROM normalisation, solver state, provenance.
+
+On disk a model is one ``.npz`` file read with ``allow_pickle=False``: a
+JSON header (format tag, version, solver name and settings, the layout,
+rig name, shape names, provenance) stored as UTF-8 bytes under ``header``,
+and plain float arrays (``normaliser/…``, ``solver/…``, ``neutral``).
+Loading never executes code from the file.
+
+Missing markers (NaN samples) at prediction time:
+
+- rig-aware solvers (``lsq``, ``prior``) drop the missing coordinates frame
+  by frame (a frame with no marker at all gets the prior or, with
+  smoothing, is bridged by its neighbours);
+- learned solvers (``sogp``, ``gp``, ``ridge``) refuse with a
+  :class:`~mocaptools.errors.SolveError` unless ``missing="neutral"``,
+  which fills a missing marker with its neutral position (the model then
+  reads that marker as "not moving").
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import zipfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import __version__, registry
+from ..curves import Curves
+from ..errors import ConfigError, ReadError, SolveError, WriteError
+from ..io import atomic_path
+from ..layout import Layout
+from ..markers import MarkerTake
+from .pairs import Normaliser, flatten_markers
+
+FORMAT_TAG = "mocaptools.model"
+FORMAT_VERSION = 1
+GROUP = "mocaptools.solvers"
+#: Markers further than this (metres, median) from the model's neutral are not in the rig's frame.
+MAX_MEDIAN_OFFSET = 0.5
+
+
+def solver_class(name: str):
+    """The solver class registered as ``name`` in ``mocaptools.solvers``."""
+    return registry.get(GROUP, name)
+
+
+def is_rig_aware(solver: Any) -> bool:
+    """True for solvers that read metric marker positions (``input_space = "metric"``)."""
+    return getattr(solver, "input_space", "normalised") == "metric"
+
+
+@dataclass
+class Model:
+    """A solver trained for one rig and one layout.
+
+    Parameters
+    ----------
+    layout : Layout
+    normaliser : Normaliser
+        ROM statistics of the marker inputs (paper §4.3).
+    solver : estimator
+        Fitted; learned solvers see normalised inputs, rig-aware ones metres.
+    solver_name : str
+        Its name in the ``mocaptools.solvers`` registry.
+    rig_name : str
+    shape_names : list of str
+    neutral : array of shape (n_markers, 3)
+        Neutral marker positions on the training rig, metres.
+    provenance : dict
+        ROM files, jitter, seed, mocaptools version...
+    """
+
+    layout: Layout
+    normaliser: Normaliser
+    solver: Any
+    solver_name: str
+    rig_name: str
+    shape_names: list[str]
+    neutral: np.ndarray
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def labels(self) -> list[str]:
+        return self.layout.labels
+
+    @property
+    def n_markers(self) -> int:
+        return len(self.layout)
+
+    def check_rig(self, rig) -> None:
+        """Raise :class:`SolveError` unless ``rig`` has this model's shapes."""
+        if list(rig.shape_names) != list(self.shape_names):
+            extra = sorted(set(rig.shape_names) - set(self.shape_names))[:3]
+            lacking = sorted(set(self.shape_names) - set(rig.shape_names))[:3]
+            raise SolveError(
+                f"model was trained for rig {self.rig_name!r} with {len(self.shape_names)} shapes; rig {rig.name!r} has "
+                f"{rig.n_shapes} with different names or order (only in rig: {extra}, only in model: {lacking})"
+            )
+
+    def marker_array(self, markers: MarkerTake | np.ndarray, *, source: str = "markers") -> np.ndarray:
+        """Marker positions (N, K, 3) in this model's label order; raises on another layout."""
+        if isinstance(markers, MarkerTake):
+            missing = [l for l in self.labels if l not in markers.labels]
+            if missing:
+                raise SolveError(
+                    f"{source}: no markers labelled {missing[:5]}{' ...' if len(missing) > 5 else ''} "
+                    f"({len(missing)} of the model's {self.n_markers}): the model was trained for layout "
+                    f"{self.layout.name!r}, these markers come from another layout"
+                )
+            P = markers.select(self.labels).positions
+        else:
+            P = np.asarray(markers, dtype=np.float64)
+            if P.ndim == 2 and P.shape[1] == 3 * self.n_markers:
+                P = P.reshape(P.shape[0], -1, 3)
+            if P.ndim != 3 or P.shape[1:] != (self.n_markers, 3):
+                raise SolveError(
+                    f"{source}: expected (n_frames, {self.n_markers}, 3) marker positions for this model, got {P.shape}"
+                )
+        finite = np.isfinite(P).all(-1)
+        if np.isinf(P).any():
+            raise SolveError(f"{source}: marker positions contain infinite values")
+        if finite.any():
+            offset = float(np.median(np.linalg.norm(P[finite] - np.broadcast_to(self.neutral, P.shape)[finite], axis=-1)))
+            if offset > MAX_MEDIAN_OFFSET:
+                raise SolveError(
+                    f"{source}: markers are a median {offset:.3g} m from the model's neutral markers: not in the rig's "
+                    "frame or not in metres (stabilise and align the take first)"
+                )
+        return P
+
+    def inputs(self, markers: MarkerTake | np.ndarray, *, missing: str = "error", source: str = "markers") -> np.ndarray:
+        """The solver's input matrix for a take (normalised unless the solver is rig-aware)."""
+        P = self.marker_array(markers, source=source)
+        gone = np.isnan(P).any(-1)
+        if gone.any() and not is_rig_aware(self.solver):
+            if missing == "neutral":
+                P = np.where(gone[..., None], self.neutral[None], P)
+            elif missing == "error":
+                frames = np.flatnonzero(gone.any(1))
+                which = [self.labels[k] for k in np.flatnonzero(gone.any(0))][:5]
+                raise SolveError(
+                    f"{source}: {int(gone.sum())} marker samples are missing (frames {frames[0]}–{frames[-1]}, markers "
+                    f"{which}); solver {self.solver_name!r} needs every marker: fill gaps first, pass missing='neutral', "
+                    "or use a rig-aware solver ('lsq', 'prior')"
+                )
+            else:
+                raise SolveError(f"missing must be 'error' or 'neutral', got {missing!r}")
+        X = flatten_markers(P)
+        return X if is_rig_aware(self.solver) else self.normaliser.transform(X)
+
+    def predict(self, markers: MarkerTake | np.ndarray, *, missing: str = "error", source: str = "markers") -> np.ndarray:
+        """Weights (N, L), clipped to [0, 1] (the range of every rig weight)."""
+        X = self.inputs(markers, missing=missing, source=source)
+        if X.shape[0] == 0:
+            return np.zeros((0, len(self.shape_names)))
+        W = np.asarray(self.solver.predict(X), dtype=np.float64).reshape(X.shape[0], -1)
+        if not np.isfinite(W).all():
+            raise SolveError(f"{source}: solver {self.solver_name!r} returned non-finite weights")
+        return np.clip(W, 0.0, 1.0)
+
+    def predict_curves(self, take: MarkerTake, *, missing: str = "error", source: str = "markers") -> Curves:
+        """Weight curves at the take's rate."""
+        W = self.predict(take, missing=missing, source=source)
+        meta = {"source": source, "solver": self.solver_name, "rig": self.rig_name, "layout": self.layout.name}
+        return Curves(W, list(self.shape_names), take.rate, meta=meta)
+
+
+def _rom_weights(rig, roms: Sequence[Curves]) -> np.ndarray:
+    if not roms:
+        raise SolveError("training needs at least one ROM curve file")
+    parts = []
+    for c in roms:
+        src = str(c.meta.get("source", "ROM curves"))
+        parts.append(c.conform(rig.shape_names, source=src).weights)
+    W = np.vstack(parts)
+    if W.shape[0] < 2:
+        raise SolveError(f"ROM has {W.shape[0]} frame(s); training needs at least 2")
+    return W
+
+
+def train_model(
+    rig,
+    layout: Layout,
+    roms: Curves | Sequence[Curves],
+    *,
+    solver: str = "sogp",
+    params: dict[str, Any] | None = None,
+    jitter_mm: float = 0.0,
+    seed: int = 0,
+    rom_files: Sequence[str] = (),
+) -> Model:
+    """Train a model on virtual markers of ``layout`` on ``rig`` driven by ROM curves.
+
+    ``jitter_mm`` adds seeded Gaussian noise (per axis, millimetres) to the
+    training markers: learned solvers trained on noisy markers are more robust
+    to noisy captures. Rig-aware solvers take the marker basis from the rig
+    itself (``from_basis``) and, when they have one, their prior from the ROM.
+    """
+    roms = [roms] if isinstance(roms, Curves) else list(roms)
+    W = _rom_weights(rig, roms)
+    x0, deltas = layout.point_rig(rig)
+    X = flatten_markers(layout.tracks(rig, W))
+    if jitter_mm < 0 or not np.isfinite(jitter_mm):
+        raise SolveError(f"jitter must be a number of millimetres >= 0, got {jitter_mm}")
+    if jitter_mm > 0:
+        X = X + np.random.default_rng(seed).normal(scale=jitter_mm / 1000.0, size=X.shape)
+    norm = Normaliser.fit(X)
+    cls = solver_class(solver)
+    params = dict(params or {})
+    try:
+        if getattr(cls, "input_space", "normalised") == "metric" and hasattr(cls, "from_basis"):
+            extra = {"weights": W} if "weights" in inspect.signature(cls.from_basis).parameters else {}
+            est = cls.from_basis(x0, deltas, **extra, **params)
+        else:
+            est = cls(**params).fit(norm.transform(X), W)
+    except TypeError as exc:
+        raise SolveError(f"solver {solver!r}: bad parameters {sorted(params)} ({exc})") from None
+    provenance = {
+        "rom_files": [str(f) for f in rom_files],
+        "rom_frames": int(W.shape[0]),
+        "jitter_mm": float(jitter_mm),
+        "seed": int(seed),
+        "mocaptools": __version__,
+        "params": params,
+    }
+    return Model(layout, norm, est, solver, rig.name, list(rig.shape_names), x0, provenance)
+
+
+# -- files -------------------------------------------------------------------------------
+
+
+def save_model(model: Model, path: str | Path, *, inputs: Sequence[str | Path] = ()) -> Path:
+    """Write ``model`` as one ``.npz`` (atomically; never over one of ``inputs``)."""
+    path = Path(path)
+    to_state = getattr(model.solver, "to_state", None)
+    if to_state is None:
+        raise WriteError(f"{path}: solver {model.solver_name!r} has no to_state(), so it cannot be saved without pickle")
+    meta, arrays = to_state()
+    header = {
+        "format": FORMAT_TAG,
+        "version": FORMAT_VERSION,
+        "solver": model.solver_name,
+        "solver_meta": meta,
+        "layout": model.layout.to_dict(),
+        "rig_name": model.rig_name,
+        "shape_names": list(model.shape_names),
+        "n_markers": model.n_markers,
+        "labels": model.labels,
+        "provenance": model.provenance,
+    }
+    try:
+        blob = json.dumps(header, default=_jsonable).encode("utf-8")
+    except TypeError as exc:
+        raise WriteError(f"{path}: model settings are not JSON-serialisable ({exc})") from None
+    data = {"header": np.frombuffer(blob, dtype=np.uint8), "neutral": model.neutral}
+    data |= {f"normaliser/{k}": v for k, v in model.normaliser.to_arrays().items()}
+    for k, v in arrays.items():
+        v = np.asarray(v)
+        if v.dtype == object:
+            raise WriteError(f"{path}: solver array {k!r} is not numeric")
+        data[f"solver/{k}"] = v
+    with atomic_path(path, inputs=tuple(inputs)) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **data)
+    return path
+
+
+def load_model(path: str | Path) -> Model:
+    """Read a model written by :func:`save_model` (no pickle: arrays and JSON only)."""
+    path = Path(path)
+    if not path.exists():
+        raise ReadError(f"{path}: no such file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            files = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise ReadError(f"{path}: not a mocaptools model file ({exc})") from None
+    if "header" not in files:
+        raise ReadError(f"{path}: not a mocaptools model file (no header)")
+    try:
+        header = json.loads(files["header"].tobytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ReadError(f"{path}: model header is not valid JSON ({exc})") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT_TAG:
+        raise ReadError(f"{path}: not a mocaptools model file (format is {header.get('format') if isinstance(header, dict) else None!r})")
+    if int(header.get("version", 0)) > FORMAT_VERSION:
+        raise ReadError(f"{path}: model format version {header['version']} is newer than this mocaptools reads ({FORMAT_VERSION})")
+    try:
+        layout = Layout.from_dict(header["layout"], source=str(path))
+        norm = Normaliser.from_arrays({k.split("/", 1)[1]: v for k, v in files.items() if k.startswith("normaliser/")})
+        arrays = {k.split("/", 1)[1]: v for k, v in files.items() if k.startswith("solver/")}
+        cls = solver_class(header["solver"])
+        solver = cls.from_state(header["solver_meta"], arrays)
+        model = Model(layout, norm, solver, header["solver"], header["rig_name"], list(header["shape_names"]),
+                      np.asarray(files["neutral"], dtype=np.float64), dict(header.get("provenance", {})))
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ReadError(f"{path}: damaged model file ({type(exc).__name__}: {exc})") from None
+    except (SolveError, ConfigError) as exc:
+        raise ReadError(f"{path}: {exc}") from None
+    if model.neutral.shape != (model.n_markers, 3):
+        raise ReadError(f"{path}: damaged model file (neutral markers {model.neutral.shape} for {model.n_markers} markers)")
+    return model
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, (Path, tuple)):
+        return str(obj) if isinstance(obj, Path) else list(obj)
+    raise TypeError(f"cannot write {type(obj).__name__} to JSON")

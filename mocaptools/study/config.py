@@ -1,0 +1,818 @@
+"""Study configuration: a TOML sweep, checked completely before any work starts.
+
+A study crosses layouts (methods × marker counts), solvers, noise
+conditions, actors, test takes and seeds; every combination is a *cell*.
+The file (see ``samples/study_sample.toml``)::
+
+    [study]
+    name = "robustness"
+    actors = ["sample:0", "sample:1"]        # rig files, or sample actors "sample:SEED"
+    takes = ["performance:7"]                # curve files, or synthetic "performance:SEED"
+    seeds = [0, 1, 2]                        # noise draws (or a count: seeds = 3)
+
+    [rom]                                    # training / layout ROM: synth.rom, or file = "rom.csv"
+    seconds = 30.0
+
+    [layouts]
+    methods = ["kmeans", "greedy", "robust"] # mocaptools.layouts entry points (plugins too)
+    n_markers = [12, 20, 28]
+    [layouts.greedy]                         # estimator keywords of one method
+    prior = "rom"
+
+    [solvers]
+    names = ["ridge"]                        # mocaptools.solvers entry points
+
+    [[noise]]                                # one table per noise model, applied together
+    name = "jitter"
+    sigma_mm = 0.5
+    [[noise]]
+    name = "misplacement"
+    levels.sigma_mm = [0.0, 1.0, 2.0]        # a factor: one noise condition per level
+
+Swept parameters (``levels``) of all noise tables are crossed; each
+combination is a noise condition. Paths are relative to the config file.
+Every mistake raises :class:`~mocaptools.errors.ConfigError` as one line
+``FILE:LINE: reason`` — tomllib gives no key positions, so the line is found
+by searching the raw text for the key (and the offending value) inside its
+table.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import itertools
+import json
+import re
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..errors import ConfigError, MocapError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10 needs the tomli backport
+    try:
+        import tomli as tomllib
+    except ImportError:  # the error is raised when a config is read
+        tomllib = None
+
+#: Bump when what a cell computes changes: old results then no longer match.
+STUDY_VERSION = 1
+SOLVE_WITH = ("auto", "direct", "session")
+#: Noise models the direct path cannot handle (missing samples, head motion, wrong labels).
+NEEDS_SESSION = ("head", "gaps", "dropout", "swap")
+
+_SECTIONS: dict[str | None, tuple[str, ...]] = {
+    None: ("study", "rom", "layouts", "solvers", "noise", "session", "cluster"),
+    "study": ("name", "actors", "takes", "seeds", "rate", "take_seconds", "take_fps", "sample_vertices",
+              "solve_with", "evaluate_region"),
+    "rom": ("seconds", "fps", "seed", "file"),
+    "cluster": ("scheduler",),
+}
+
+
+# -- where a key is in the raw text ---------------------------------------------------
+
+_HEADER = re.compile(r"^\s*(\[\[?)\s*([^\[\]]+?)\s*\]\]?\s*(#.*)?$")
+
+
+def _norm(name: str) -> str:
+    return ".".join(p.strip().strip("\"'") for p in name.split("."))
+
+
+class Locator:
+    """Finds the line of a key (and of one of its values) in a TOML text."""
+
+    def __init__(self, text: str) -> None:
+        self.lines = text.splitlines()
+        self.headers: list[tuple[int, str]] = []
+        for i, line in enumerate(self.lines):
+            m = _HEADER.match(line)
+            if m and not line.lstrip().startswith("#"):
+                self.headers.append((i, _norm(m.group(2))))
+
+    def span(self, section: str | None, index: int | None = None) -> tuple[int, int] | None:
+        """0-based [start, end) lines of a table (``index``: which ``[[array]]`` entry)."""
+        if section is None:
+            end = self.headers[0][0] if self.headers else len(self.lines)
+            return 0, end
+        found = [k for k, (_, name) in enumerate(self.headers) if name == section]
+        if not found:
+            return None
+        k = found[index if index is not None and index < len(found) else 0]
+        start = self.headers[k][0]
+        end = self.headers[k + 1][0] if k + 1 < len(self.headers) else len(self.lines)
+        return start, end
+
+    def line(self, section: str | None = None, key: str | None = None, value: Any = None,
+             index: int | None = None) -> int:
+        """1-based line of ``key`` in ``section`` (at ``value`` if given); falls back to the table header, then 1."""
+        span = self.span(section, index)
+        if span is None and section and "." in section:
+            parent, leaf = section.rsplit(".", 1)
+            return self.line(parent, leaf, None, index) if key is None else self.line(parent, key, value, index)
+        if span is None:
+            return 1
+        start, end = span
+        if key is None:
+            return start + 1 if section else 1
+        pat = re.compile(r"(^|[\s.{,])[\"']?" + re.escape(key) + r"[\"']?\s*=")
+        for i in range(start, end):
+            if pat.search(self.lines[i].split("#", 1)[0]):
+                if value is not None:
+                    hit = self._value_line(i, end, value)
+                    if hit is not None:
+                        return hit + 1
+                return i + 1
+        return start + 1 if section else 1
+
+    def _value_line(self, start: int, end: int, value: Any) -> int | None:
+        if isinstance(value, str):
+            tokens = [re.compile(re.escape(f'"{value}"')), re.compile(re.escape(f"'{value}'"))]
+        else:
+            forms = {str(value), repr(value)}
+            if isinstance(value, float) and value.is_integer():
+                forms.add(str(int(value)))
+            tokens = [re.compile(r"(?<![\w.])" + re.escape(f) + r"(?![\w.])") for f in forms]
+        for i in range(start, end):
+            text = self.lines[i].split("#", 1)[0]
+            if any(t.search(text) for t in tokens):
+                return i
+        return None
+
+
+# -- the parsed study -----------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Source:
+    """An actor or a take: a file, or a generated one (``sample:SEED`` / ``performance:SEED``)."""
+
+    spec: str
+    path: Path | None = None
+    seed: int | None = None
+    fingerprint: str = ""
+
+    @property
+    def label(self) -> str:
+        return self.path.stem if self.path is not None else self.spec
+
+
+@dataclass(frozen=True)
+class LayoutSpec:
+    """A layout method at one marker count with its estimator keywords."""
+
+    method: str
+    n_markers: int
+    params: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def label(self) -> str:
+        return f"{self.method}{self.n_markers}"
+
+    def kwargs(self) -> dict[str, Any]:
+        return {k: _unfreeze(v) for k, v in self.params}
+
+
+@dataclass(frozen=True)
+class SolverSpec:
+    name: str
+    params: tuple[tuple[str, Any], ...] = ()
+
+    def kwargs(self) -> dict[str, Any]:
+        return {k: _unfreeze(v) for k, v in self.params}
+
+
+@dataclass(frozen=True)
+class NoiseCondition:
+    """The noise models of one condition (full settings) and the swept values that define it."""
+
+    models: tuple[str, ...]  # canonical JSON of each model's settings
+    factors: tuple[tuple[str, float], ...] = ()
+
+    @property
+    def settings(self) -> list[dict[str, Any]]:
+        return [json.loads(m) for m in self.models]
+
+    @property
+    def label(self) -> str:
+        if self.factors:
+            return ", ".join(factor_text(k, v) for k, v in self.factors)
+        names = [json.loads(m)["name"] for m in self.models]
+        return "+".join(names) if names else "clean"
+
+    def names(self) -> list[str]:
+        return [json.loads(m)["name"] for m in self.models]
+
+
+_UNITS = {"_mm": "mm", "_deg": "°", "_hz": "Hz", "_frames": "frames"}
+_WORDS = {"sigma": "σ", "mean_length": "mean length"}
+
+
+def _split_factor(name: str) -> tuple[str, str]:
+    model, _, param = name.partition(".")
+    unit = ""
+    for suffix, u in _UNITS.items():
+        if param.endswith(suffix):
+            param, unit = param[: -len(suffix)], u
+            break
+    return f"{model} {_WORDS.get(param, param.replace('_', ' '))}", unit
+
+
+def factor_axis(name: str) -> str:
+    """Axis label of a swept noise parameter: ``misplacement.sigma_mm`` → ``misplacement σ (mm)``."""
+    text, unit = _split_factor(name)
+    return f"{text} ({unit})" if unit else text
+
+
+def factor_text(name: str, value: float) -> str:
+    """One level of a swept parameter: ``misplacement σ 2 mm``."""
+    text, unit = _split_factor(name)
+    return f"{text} {value:g}" + (f" {unit}" if unit and unit != "°" else unit)
+
+
+@dataclass(frozen=True)
+class RomSpec:
+    seconds: float = 60.0
+    fps: float = 30.0
+    seed: int = 0
+    path: Path | None = None
+    fingerprint: str = ""
+
+    def key(self) -> dict[str, Any]:
+        if self.path is not None:
+            return {"file": self.fingerprint}
+        return {"synth": "rom", "seconds": self.seconds, "fps": self.fps, "seed": self.seed}
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One run: an actor, a take, a layout, a solver, a noise condition and a seed."""
+
+    actor: Source
+    take: Source
+    layout: LayoutSpec
+    solver: SolverSpec
+    noise: NoiseCondition
+    seed: int
+
+    def describe(self) -> dict[str, Any]:
+        """Human-readable parameters (stored in the cell's result)."""
+        return {
+            "actor": self.actor.label, "take": self.take.label, "method": self.layout.method,
+            "n_markers": self.layout.n_markers, "solver": self.solver.name, "noise": self.noise.label,
+            "factors": dict(self.noise.factors), "seed": self.seed,
+        }
+
+
+@dataclass
+class StudyConfig:
+    """A checked study: what to sweep and how to run each cell."""
+
+    path: Path
+    name: str
+    actors: list[Source]
+    takes: list[Source]
+    rom: RomSpec
+    layouts: list[LayoutSpec]
+    solvers: list[SolverSpec]
+    noise: list[NoiseCondition]
+    seeds: list[int]
+    rate: float | None = None
+    take_seconds: float = 20.0
+    take_fps: float = 30.0
+    sample_vertices: int = 3000
+    solve_with: str = "direct"
+    evaluate_region: str | None = "face"
+    session: dict[str, Any] = field(default_factory=dict)
+    scheduler: str | None = None
+    text: str = ""
+
+    @property
+    def methods(self) -> list[str]:
+        return list(dict.fromkeys(l.method for l in self.layouts))
+
+    @property
+    def marker_counts(self) -> list[int]:
+        return sorted({l.n_markers for l in self.layouts})
+
+    @property
+    def factors(self) -> list[str]:
+        """Swept noise parameters, in config order (``misplacement.sigma_mm``...)."""
+        out: dict[str, None] = {}
+        for c in self.noise:
+            for k, _ in c.factors:
+                out[k] = None
+        return list(out)
+
+    def cells(self) -> list[Cell]:
+        """Every cell, in a fixed order (actors, takes, layouts, solvers, noise, seeds)."""
+        return [Cell(a, t, l, s, n, seed)
+                for a in self.actors for t in self.takes for l in self.layouts
+                for s in self.solvers for n in self.noise for seed in self.seeds]
+
+    # -- stable keys of the shared work ------------------------------------------------
+    def layout_key(self, actor: Source, layout: LayoutSpec) -> str:
+        return stable_hash({"v": STUDY_VERSION, "actor": actor.fingerprint, "sample_vertices": self._sample_n(actor),
+                            "rom": self.rom.key(), "method": layout.method, "n_markers": layout.n_markers,
+                            "params": dict(layout.params)})
+
+    def model_key(self, actor: Source, layout: LayoutSpec, solver: SolverSpec) -> str:
+        return stable_hash({"layout": self.layout_key(actor, layout), "solver": solver.name,
+                            "params": dict(solver.params)})
+
+    def cell_key(self, cell: Cell) -> str:
+        return stable_hash({
+            "model": self.model_key(cell.actor, cell.layout, cell.solver), "take": cell.take.fingerprint,
+            "take_seconds": self.take_seconds if cell.take.path is None else None,
+            "take_fps": self.take_fps if cell.take.path is None else None,
+            "noise": list(cell.noise.models), "seed": cell.seed, "rate": self.rate, "solve_with": self.solve_with,
+            "session": self.session if self.solve_with == "session" else None, "region": self.evaluate_region,
+        })
+
+    def _sample_n(self, actor: Source) -> int | None:
+        return self.sample_vertices if actor.path is None else None
+
+
+def stable_hash(obj: Any) -> str:
+    """16 hex digits of the SHA-256 of ``obj`` as canonical JSON: the same parameters, the same name."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, (tuple, set)):
+        return list(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    if hasattr(obj, "item"):
+        return obj.item()
+    raise TypeError(f"cannot hash {type(obj).__name__}")
+
+
+def _freeze(v: Any) -> Any:
+    if isinstance(v, list):
+        return tuple(_freeze(x) for x in v)
+    if isinstance(v, dict):
+        return tuple(sorted((k, _freeze(x)) for k, x in v.items()))
+    return v
+
+
+def _unfreeze(v: Any) -> Any:
+    if isinstance(v, tuple) and v and all(isinstance(x, tuple) and len(x) == 2 and isinstance(x[0], str) for x in v):
+        return {k: _unfreeze(x) for k, x in v}
+    if isinstance(v, tuple):
+        return [_unfreeze(x) for x in v]
+    return v
+
+
+def file_fingerprint(path: Path) -> str:
+    """SHA-256 of a file's bytes: a changed input file gives new cells, never stale ones."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+# -- reading and checking ----------------------------------------------------------------
+
+class _Checker:
+    """Raises the one-line errors, with the line found by :class:`Locator`."""
+
+    def __init__(self, path: Path, text: str) -> None:
+        self.path = path
+        self.where = Locator(text)
+
+    def fail(self, reason: str, section: str | None = None, key: str | None = None, value: Any = None,
+             index: int | None = None) -> ConfigError:
+        return ConfigError(f"{self.path}:{self.where.line(section, key, value, index)}: {reason}")
+
+    def table(self, data: Any, section: str, index: int | None = None) -> dict[str, Any]:
+        if not isinstance(data, dict):
+            raise self.fail(f"[{section}] must be a table", section.rsplit(".", 1)[0] if "." in section else None,
+                            section.rsplit(".", 1)[-1])
+        return data
+
+    def known(self, data: dict[str, Any], section: str | None, allowed: tuple[str, ...], index: int | None = None) -> None:
+        for key in data:
+            if key not in allowed:
+                where = f"[{section}]" if section else "the top level"
+                raise self.fail(f"unknown key {key!r} in {where} (expected one of: {', '.join(allowed)})",
+                                section, key, None, index)
+
+    def strings(self, data: dict[str, Any], section: str, key: str, *, required: bool = True) -> list[str]:
+        if key not in data:
+            if required:
+                raise self.fail(f"[{section}] needs {key!r}", section)
+            return []
+        value = data[key]
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise self.fail(f"{key!r} must be a list of strings, got {value!r}", section, key)
+        if not value:
+            raise self.fail(f"{key!r} is empty: the sweep would have no cells", section, key)
+        dup = sorted({v for v in value if value.count(v) > 1})
+        if dup:
+            raise self.fail(f"{key!r} lists {dup[0]!r} twice", section, key, dup[0])
+        return value
+
+    def integers(self, data: dict[str, Any], section: str, key: str, *, low: int) -> list[int]:
+        if key not in data:
+            raise self.fail(f"[{section}] needs {key!r}", section)
+        value = data[key]
+        if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+            raise self.fail(f"{key!r} must be a list of whole numbers, got {value!r}", section, key)
+        if not value:
+            raise self.fail(f"{key!r} is empty: the sweep would have no cells", section, key)
+        for v in value:
+            if v < low:
+                raise self.fail(f"{key!r} holds {v}: values must be >= {low}", section, key, v)
+        dup = sorted({v for v in value if value.count(v) > 1})
+        if dup:
+            raise self.fail(f"{key!r} lists {dup[0]} twice", section, key, dup[0])
+        return value
+
+    def number(self, data: dict[str, Any], section: str, key: str, default: float | None, *, low: float = 0.0,
+               open_low: bool = True, integer: bool = False) -> Any:
+        if key not in data:
+            return default
+        v = data[key]
+        ok = isinstance(v, int) if integer else isinstance(v, (int, float))
+        if isinstance(v, bool) or not ok:
+            kind = "a whole number" if integer else "a number"
+            raise self.fail(f"{key!r} must be {kind}, got {v!r}", section, key)
+        if v < low or (open_low and v == low):
+            raise self.fail(f"{key!r} must be {'>' if open_low else '>='} {low:g}, got {v!r}", section, key)
+        return v
+
+
+def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
+    """Read and check a study config; every mistake is a one-line :class:`ConfigError`.
+
+    Parameters
+    ----------
+    path : str or Path
+        The TOML file.
+    check_rigs : bool, default=True
+        Also load every actor rig and check that each marker count fits the
+        candidate vertices of each layout method (the only check that reads
+        the rigs).
+    """
+    path = Path(path)
+    if tomllib is None:
+        raise ConfigError("reading a study config on Python 3.10 needs the 'tomli' package (pip install tomli)")
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a UTF-8 text file") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        msg = str(exc)
+        m = re.search(r"\(at line (\d+), column \d+\)", msg)
+        line = m.group(1) if m else "1"
+        reason = re.sub(r" ?\(at line.*", "", msg)
+        raise ConfigError(f"{path}:{line}: not valid TOML ({reason})") from None
+    ck = _Checker(path, text)
+    base = path.resolve().parent
+    ck.known(data, None, _SECTIONS[None])
+    if "study" not in data:
+        raise ck.fail("no [study] table (it names the actors, takes and seeds)")
+    st = ck.table(data["study"], "study")
+    ck.known(st, "study", _SECTIONS["study"])
+    sample_vertices = ck.number(st, "study", "sample_vertices", 3000, low=800, open_low=False, integer=True)
+    actors = [_source(ck, base, s, "actors", "sample") for s in ck.strings(st, "study", "actors")]
+    takes = [_source(ck, base, s, "takes", "performance") for s in ck.strings(st, "study", "takes")]
+    seeds = _seeds(ck, st)
+    rate = ck.number(st, "study", "rate", None)
+    take_seconds = float(ck.number(st, "study", "take_seconds", 20.0))
+    take_fps = float(ck.number(st, "study", "take_fps", 30.0))
+    solve_with = st.get("solve_with", "auto")
+    if solve_with not in SOLVE_WITH:
+        raise ck.fail(f"'solve_with' must be one of {', '.join(SOLVE_WITH)}, got {solve_with!r}", "study", "solve_with")
+    region = st.get("evaluate_region", "face")
+    if region is not None and not isinstance(region, str):
+        raise ck.fail(f"'evaluate_region' must be a rig region name, got {region!r}", "study", "evaluate_region")
+    name = st.get("name", path.stem)
+    if not isinstance(name, str):
+        raise ck.fail(f"'name' must be a string, got {name!r}", "study", "name")
+
+    rom = _rom(ck, base, data.get("rom", {}))
+    layouts = _layouts(ck, data)
+    solvers = _solvers(ck, data)
+    noise = _noise(ck, data)
+    if solve_with == "auto":
+        needs = any(n in NEEDS_SESSION for c in noise for n in c.names())
+        solve_with = "session" if needs else "direct"
+    session = _session(ck, data.get("session", {}))
+    scheduler = None
+    if "cluster" in data:
+        cl = ck.table(data["cluster"], "cluster")
+        ck.known(cl, "cluster", _SECTIONS["cluster"])
+        scheduler = cl.get("scheduler")
+        if not isinstance(scheduler, str) or not scheduler:
+            raise ck.fail(f"'scheduler' must be a Dask scheduler address (\"tcp://host:8786\") or \"local\", got {scheduler!r}",
+                          "cluster", "scheduler")
+    cfg = StudyConfig(path, name, actors, takes, rom, layouts, solvers, noise, seeds, rate, take_seconds, take_fps,
+                      int(sample_vertices), solve_with, region, session, scheduler, text)
+    if check_rigs:
+        _check_rigs(ck, cfg)
+    return cfg
+
+
+def _source(ck: _Checker, base: Path, spec: str, key: str, generator: str) -> Source:
+    kind, sep, seed = spec.partition(":")
+    if sep and kind in ("sample", "performance"):
+        if kind != generator:
+            raise ck.fail(f"{key!r} entry {spec!r}: use {generator}:SEED here, or a file", "study", key, spec)
+        if not seed.isdigit():
+            raise ck.fail(f"{key!r} entry {spec!r}: the seed after '{generator}:' must be a whole number >= 0",
+                          "study", key, spec)
+        from ..sample import SAMPLE_VERSION
+
+        tag = f"{generator}:{int(seed)}" + (f":v{SAMPLE_VERSION}" if generator == "sample" else "")
+        return Source(spec, None, int(seed), tag)
+    p = Path(spec)
+    p = p if p.is_absolute() else base / p
+    if not p.is_file():
+        raise ck.fail(f"{key!r} entry {spec!r}: no such file ({p})", "study", key, spec)
+    from .. import io
+
+    try:
+        io.find("rig" if key == "actors" else "curves", p)
+    except MocapError as exc:
+        raise ck.fail(f"{key!r} entry {spec!r}: {exc}", "study", key, spec) from None
+    return Source(spec, p, None, f"file:{file_fingerprint(p)}")
+
+
+def _seeds(ck: _Checker, st: dict[str, Any]) -> list[int]:
+    value = st.get("seeds", [0])
+    if isinstance(value, int) and not isinstance(value, bool):
+        if value < 1:
+            raise ck.fail(f"'seeds' as a count must be >= 1, got {value}", "study", "seeds")
+        return list(range(value))
+    return ck.integers({"seeds": value}, "study", "seeds", low=0)
+
+
+def _rom(ck: _Checker, base: Path, data: Any) -> RomSpec:
+    data = ck.table(data, "rom")
+    ck.known(data, "rom", _SECTIONS["rom"])
+    seconds = float(ck.number(data, "rom", "seconds", 60.0))
+    fps = float(ck.number(data, "rom", "fps", 30.0))
+    seed = int(ck.number(data, "rom", "seed", 0, low=0, open_low=False, integer=True))
+    if "file" in data:
+        f = data["file"]
+        if not isinstance(f, str):
+            raise ck.fail(f"'file' must be a path, got {f!r}", "rom", "file")
+        p = Path(f) if Path(f).is_absolute() else base / f
+        if not p.is_file():
+            raise ck.fail(f"ROM file {f!r}: no such file ({p})", "rom", "file")
+        return RomSpec(seconds, fps, seed, p, f"file:{file_fingerprint(p)}")
+    if seconds * fps < 2:
+        raise ck.fail(f"a {seconds:g} s ROM at {fps:g} fps has fewer than 2 frames", "rom", "seconds")
+    return RomSpec(seconds, fps, seed)
+
+
+def _layouts(ck: _Checker, data: dict[str, Any]) -> list[LayoutSpec]:
+    from .. import registry
+
+    if "layouts" not in data:
+        raise ck.fail("no [layouts] table (methods and n_markers)")
+    lt = ck.table(data["layouts"], "layouts")
+    methods = ck.strings(lt, "layouts", "methods")
+    counts = ck.integers(lt, "layouts", "n_markers", low=1)
+    installed = registry.names("mocaptools.layouts")
+    for m in methods:
+        if m not in installed:
+            raise ck.fail(f"unknown layout method {m!r} (installed: {', '.join(installed)})", "layouts", "methods", m)
+    tables: dict[str, dict[str, Any]] = {}
+    for key, value in lt.items():
+        if key in ("methods", "n_markers"):
+            continue
+        if not isinstance(value, dict):
+            raise ck.fail(f"unknown key {key!r} in [layouts] (expected methods, n_markers, or a [layouts.METHOD] table)",
+                          "layouts", key)
+        if key not in methods:
+            raise ck.fail(f"[layouts.{key}] sets parameters of {key!r}, which is not in 'methods'", f"layouts.{key}")
+        tables[key] = value
+    out = []
+    for m in methods:
+        params = tables.get(m, {})
+        cls = _load(ck, "mocaptools.layouts", m, "layouts", "methods")
+        for k in counts:
+            est = _construct(ck, cls, f"layouts.{m}", params, n_markers=k)
+            out.append(LayoutSpec(m, k, _freeze_params(est, params, skip=("n_markers",))))
+    return out
+
+
+def _solvers(ck: _Checker, data: dict[str, Any]) -> list[SolverSpec]:
+    from .. import registry
+
+    if "solvers" not in data:
+        raise ck.fail("no [solvers] table (names = [\"ridge\"], ...)")
+    sv = ck.table(data["solvers"], "solvers")
+    names = ck.strings(sv, "solvers", "names")
+    installed = registry.names("mocaptools.solvers")
+    for n in names:
+        if n not in installed:
+            raise ck.fail(f"unknown solver {n!r} (installed: {', '.join(installed)})", "solvers", "names", n)
+    for key, value in sv.items():
+        if key == "names":
+            continue
+        if not isinstance(value, dict):
+            raise ck.fail(f"unknown key {key!r} in [solvers] (expected names, or a [solvers.NAME] table)", "solvers", key)
+        if key not in names:
+            raise ck.fail(f"[solvers.{key}] sets parameters of {key!r}, which is not in 'names'", f"solvers.{key}")
+    out = []
+    for n in names:
+        params = sv.get(n, {})
+        cls = _load(ck, "mocaptools.solvers", n, "solvers", "names")
+        est = _construct(ck, cls, f"solvers.{n}", params)
+        check = getattr(est, "_validate_params", None)
+        if callable(check):
+            try:
+                check()
+            except AttributeError:
+                pass
+            except (ValueError, TypeError, MocapError) as exc:
+                key = _quoted_key(str(exc), params)
+                raise ck.fail(f"solver {n!r}: {exc}", f"solvers.{n}", key) from None
+        out.append(SolverSpec(n, _freeze_params(est, params)))
+    return out
+
+
+def _load(ck: _Checker, group: str, name: str, section: str, key: str) -> Any:
+    from .. import registry
+
+    try:
+        return registry.get(group, name)
+    except ConfigError as exc:
+        raise ck.fail(str(exc), section, key, name) from None
+
+
+def _construct(ck: _Checker, cls: Any, section: str, params: dict[str, Any], **fixed: Any) -> Any:
+    """An estimator from config keywords: unknown names and bad values are refused at their line."""
+    try:
+        inspect.signature(cls).bind(**fixed, **params)
+    except TypeError as exc:
+        bad = [k for k in params if k not in inspect.signature(cls).parameters]
+        key = bad[0] if bad else None
+        allowed = [p for p in inspect.signature(cls).parameters if p not in fixed]
+        what = f"unknown parameter {key!r}" if key else str(exc)
+        raise ck.fail(f"{cls.__name__}: {what} (it takes: {', '.join(allowed)})", section, key) from None
+    try:
+        est = cls(**fixed, **params)
+        check = getattr(est, "_validate", None)
+        if callable(check):
+            check()
+    except (ValueError, TypeError, MocapError) as exc:
+        key = _quoted_key(str(exc), params)
+        raise ck.fail(f"{exc}", section, key) from None
+    return est
+
+
+def _quoted_key(message: str, params: dict[str, Any]) -> str | None:
+    for m in re.finditer(r"'([A-Za-z_][\w]*)'", message):
+        if m.group(1) in params:
+            return m.group(1)
+    return None
+
+
+def _freeze_params(est: Any, given: dict[str, Any], skip: tuple[str, ...] = ()) -> tuple[tuple[str, Any], ...]:
+    """Every hyperparameter (defaults included), so that spelling a default changes no hash."""
+    params = dict(est.get_params(deep=False)) if hasattr(est, "get_params") else dict(given)
+    params.update(given)
+    return tuple(sorted((k, _freeze(_plain(v))) for k, v in params.items() if k not in skip))
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_plain(x) for x in v]
+    if isinstance(v, list):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    return v
+
+
+def _noise(ck: _Checker, data: dict[str, Any]) -> list[NoiseCondition]:
+    from ..capture.noise import from_settings
+
+    entries = data.get("noise", [])
+    if isinstance(entries, dict):
+        raise ck.fail("noise models are [[noise]] tables (double brackets), one per model", "noise")
+    if not isinstance(entries, list):
+        raise ck.fail("'noise' must be a list of [[noise]] tables", None, "noise")
+    per_entry: list[list[tuple[dict[str, Any], tuple[tuple[str, float], ...]]]] = []
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, dict):
+            raise ck.fail("each noise entry must be a [[noise]] table", "noise", None, None, i)
+        name = entry.get("name")
+        if not isinstance(name, str):
+            raise ck.fail("a [[noise]] table needs name = \"jitter\" (or drift, misplacement, gaps, head...)",
+                          "noise", None, None, i)
+        levels = entry.get("levels", {})
+        if not isinstance(levels, dict):
+            raise ck.fail("'levels' must be a table: levels.sigma_mm = [0.0, 1.0]", "noise", "levels", None, i)
+        fixed = {k: v for k, v in entry.items() if k not in ("name", "levels")}
+        for k, vals in levels.items():
+            if not isinstance(vals, list):
+                raise ck.fail(f"levels.{k} must be a list of values, got {vals!r}", "noise", k, None, i)
+            if not vals:
+                raise ck.fail(f"levels.{k} is empty: the sweep would have no cells", "noise", k, None, i)
+            if k in fixed:
+                raise ck.fail(f"{k!r} is both fixed and swept in this [[noise]] table", "noise", k, None, i)
+            for v in vals:
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    raise ck.fail(f"levels.{k} must hold numbers, got {v!r}", "noise", k, v, i)
+                if v < 0:
+                    raise ck.fail(f"negative noise: levels.{k} holds {v!r} for {name!r} (values must be >= 0)",
+                                  "noise", k, v, i)
+            dup = sorted({v for v in vals if vals.count(v) > 1})
+            if dup:
+                raise ck.fail(f"levels.{k} lists {dup[0]} twice", "noise", k, dup[0], i)
+        keys = list(levels)
+        combos = []
+        for values in itertools.product(*(levels[k] for k in keys)):
+            settings = {"name": name, **fixed, **dict(zip(keys, values))}
+            try:
+                model = from_settings(settings)
+            except ConfigError as exc:
+                key = _quoted_key(str(exc), {**fixed, **levels}) or ("name" if "unknown" in str(exc) else None)
+                value = name if key == "name" else None
+                raise ck.fail(f"noise {name!r}: {exc}", "noise", key, value, i) from None
+            canon = json.dumps(model.settings() if hasattr(model, "settings") else settings, sort_keys=True,
+                               default=_json_default)
+            combos.append((canon, tuple((f"{name}.{k}", float(v)) for k, v in zip(keys, values))))
+        per_entry.append(combos)
+    conditions = []
+    for combo in itertools.product(*per_entry):
+        models = tuple(c[0] for c in combo)
+        factors = tuple(f for c in combo for f in c[1])
+        conditions.append(NoiseCondition(models, factors))
+    return conditions or [NoiseCondition(())]
+
+
+def _session(ck: _Checker, data: Any) -> dict[str, Any]:
+    from dataclasses import fields
+
+    from ..capture.session import SessionOptions
+
+    data = ck.table(data, "session")
+    allowed = tuple(f.name for f in fields(SessionOptions))
+    ck.known(data, "session", allowed)
+    try:
+        SessionOptions(**data).check(1e9)
+    except (ConfigError, TypeError) as exc:
+        key = _quoted_key(str(exc), data) or next(iter(data), None)
+        raise ck.fail(f"[session]: {exc}", "session", key) from None
+    return dict(data)
+
+
+def _check_rigs(ck: _Checker, cfg: StudyConfig) -> None:
+    """Marker counts against each actor's candidate vertices; the evaluation region exists."""
+    from ..layout.constraints import candidate_vertices
+    from .run import load_actor
+
+    for actor in cfg.actors:
+        try:
+            rig = load_actor(actor, cfg.sample_vertices)
+        except MocapError as exc:
+            raise ck.fail(f"actor {actor.spec!r}: {exc}", "study", "actors", actor.spec) from None
+        if cfg.evaluate_region is not None and cfg.evaluate_region not in rig.regions:
+            raise ck.fail(f"actor {actor.spec!r} has no region {cfg.evaluate_region!r} to evaluate on "
+                          f"(it has: {', '.join(sorted(rig.regions)) or 'none'})", "study", "evaluate_region")
+        seen: dict[tuple[Any, ...], int] = {}
+        for spec in cfg.layouts:
+            p = spec.kwargs()
+            region = p.get("region", "face")
+            exclude = tuple(p.get("exclude", ()) or ())
+            threshold = p.get("move_threshold_mm", 1.0)
+            key = (region, exclude, threshold)
+            if key not in seen:
+                try:
+                    seen[key] = int(candidate_vertices([rig], region=region, exclude=list(exclude),
+                                                       move_threshold_mm=threshold).size)
+                except MocapError as exc:
+                    raise ck.fail(f"layout {spec.method!r} on actor {actor.spec!r}: {exc}", f"layouts.{spec.method}") from None
+            n_stab = len(p.get("stabilisation", ()) or ())
+            if spec.n_markers - n_stab > seen[key]:
+                raise ck.fail(
+                    f"impossible sweep: {spec.n_markers} markers for {spec.method!r} but actor {actor.spec!r} has only "
+                    f"{seen[key]} candidate vertices (region {region!r}, moving > {threshold} mm, outside "
+                    f"{', '.join(exclude) or 'no zone'})", "layouts", "n_markers", spec.n_markers)
+            if spec.n_markers <= n_stab:
+                raise ck.fail(f"impossible sweep: {spec.n_markers} markers cannot hold {n_stab} stabilisation markers "
+                              "and an expression marker", "layouts", "n_markers", spec.n_markers)
+
+
+__all__ = ["Cell", "LayoutSpec", "Locator", "factor_axis", "factor_text", "NoiseCondition", "RomSpec", "Source", "SolverSpec", "StudyConfig",
+           "load_config", "stable_hash"]

@@ -1,0 +1,474 @@
+"""Running a study: shared work cached once, cells in parallel, every result kept as it finishes.
+
+Three phases, each parallel (joblib: loky processes, or a Dask cluster):
+
+1. **layouts** — one per (actor, method, marker count), fitted on the
+   actor's ROM, cached as ``cache/layouts/KEY.json``;
+2. **models** — one per (actor, layout, solver), trained on virtual markers
+   of the ROM, cached as ``cache/models/KEY.npz``;
+3. **cells** — simulate the capture of a test take with the cell's noise
+   and seed, solve it, measure the vertex error against the truth; each
+   result is written as ``cells/KEY.json`` by the worker that computed it.
+
+Every file is named by a stable hash of everything that determines it and
+written atomically (temporary file, fsync, rename), so a study killed at any
+moment resumes with every finished file reused and none half-written: a
+rerun only computes what is missing. Noise draws depend on the cell's seed
+only (``simulate`` seeds each model by name), so at one seed every layout
+and noise level sees the same random numbers (common random numbers: the
+differences between layouts are not drowned by the draw).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigError, MocapError
+from ..io import atomic_path
+from .config import Cell, LayoutSpec, SolverSpec, Source, StudyConfig
+
+Progress = Callable[[str, int, int], None]
+MANIFEST = "study.json"
+FORMAT_TAG = "mocaptools.study"
+
+#: Per-process memo of rigs, ROMs and takes (loky workers live across tasks).
+_MEMO: dict[tuple[Any, ...], Any] = {}
+
+
+# -- inputs ---------------------------------------------------------------------------------
+
+def load_actor(actor: Source, sample_vertices: int = 3000):
+    """The actor's rig: a rig file, or ``make_sample_rig(seed=SEED)`` for ``sample:SEED``."""
+    key = ("rig", actor.fingerprint, sample_vertices if actor.path is None else None)
+    if key not in _MEMO:
+        if actor.path is None:
+            from ..sample import make_sample_rig
+
+            rig = make_sample_rig(seed=int(actor.seed or 0), n_vertices_hint=sample_vertices)
+        else:
+            from .. import io
+
+            rig = io.read_rig(actor.path)
+        _MEMO[key] = rig
+    return _MEMO[key]
+
+
+def load_rom(cfg: StudyConfig, rig) -> Any:
+    """The ROM curves of one actor, in the rig's shapes."""
+    key = ("rom", id(rig), json.dumps(cfg.rom.key(), sort_keys=True))
+    if key not in _MEMO:
+        if cfg.rom.path is None:
+            from .. import synth
+
+            rom = synth.rom(rig.shape_names, seconds=cfg.rom.seconds, fps=cfg.rom.fps, seed=cfg.rom.seed)
+        else:
+            from .. import io
+
+            rom = io.read_curves(cfg.rom.path).conform(rig.shape_names, source=str(cfg.rom.path))
+        _MEMO[key] = rom
+    return _MEMO[key]
+
+
+def load_take(cfg: StudyConfig, take: Source, rig) -> Any:
+    """A test take's curves: a curve file, or ``synth.performance(seed=SEED)``."""
+    key = ("take", id(rig), take.fingerprint, cfg.take_seconds, cfg.take_fps)
+    if key not in _MEMO:
+        if take.path is None:
+            from .. import synth
+
+            curves = synth.performance(rig.shape_names, seconds=cfg.take_seconds, fps=cfg.take_fps,
+                                       seed=int(take.seed or 0))
+        else:
+            from .. import io
+
+            curves = io.read_curves(take.path).conform(rig.shape_names, source=str(take.path))
+        _MEMO[key] = curves
+    return _MEMO[key]
+
+
+# -- atomic, durable writes ----------------------------------------------------------------------
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write JSON atomically and durably: temporary file, fsync, rename."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(data, fh, indent=1, sort_keys=True, default=_plain)
+            fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, tuple):
+        return list(obj)
+    raise TypeError(f"cannot write {type(obj).__name__} to JSON")
+
+
+def read_json(path: Path) -> dict[str, Any] | None:
+    """A finished result, or None when the file is missing or unreadable (then it is recomputed)."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+# -- the three kinds of work ----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Paths:
+    """Where a study keeps its files inside RESULTS_DIR."""
+
+    root: Path
+
+    @property
+    def cells(self) -> Path:
+        return self.root / "cells"
+
+    def layout(self, key: str) -> Path:
+        return self.root / "cache" / "layouts" / f"{key}.json"
+
+    def model(self, key: str) -> Path:
+        return self.root / "cache" / "models" / f"{key}.npz"
+
+    def failure(self, kind: str, key: str) -> Path:
+        return self.root / "cache" / kind / f"{key}.error.json"
+
+    def cell(self, key: str) -> Path:
+        return self.cells / f"{key}.json"
+
+
+def fit_layout(cfg: StudyConfig, actor: Source, spec: LayoutSpec, paths: Paths) -> str:
+    """Fit one layout on the actor's ROM and cache it (a failure is cached too, with its reason)."""
+    from .. import registry
+
+    key = cfg.layout_key(actor, spec)
+    t0 = time.perf_counter()
+    try:
+        rig = load_actor(actor, cfg.sample_vertices)
+        rom = load_rom(cfg, rig)
+        cls = registry.get("mocaptools.layouts", spec.method)
+        est = cls(n_markers=spec.n_markers, **spec.kwargs()).fit(rig, rom)
+        layout = est.layout_
+    except MocapError as exc:
+        write_json(paths.failure("layouts", key), {"error": f"layout {spec.label} on {actor.label}: {exc}"})
+        return key
+    layout.save(paths.layout(key), extra={"study": {"actor": actor.spec, "seconds": time.perf_counter() - t0}})
+    return key
+
+
+def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: SolverSpec, paths: Paths) -> str:
+    """Train one solver on virtual markers of the actor's ROM and cache the model."""
+    from ..layout.core import Layout
+
+    lkey = cfg.layout_key(actor, layout_spec)
+    key = cfg.model_key(actor, layout_spec, solver)
+    failed = read_json(paths.failure("layouts", lkey))
+    if failed is not None:
+        write_json(paths.failure("models", key), failed)
+        return key
+    try:
+        rig = load_actor(actor, cfg.sample_vertices)
+        layout = Layout.load(paths.layout(lkey))
+        model = _train_model(rig, layout, load_rom(cfg, rig), solver)
+    except MocapError as exc:
+        write_json(paths.failure("models", key), {"error": f"solver {solver.name} on {layout_spec.label}: {exc}"})
+        return key
+    _save_model(model, paths.model(key))
+    return key
+
+
+def run_cell(cfg: StudyConfig, cell: Cell, paths: Paths) -> dict[str, Any]:
+    """Simulate, solve and measure one cell; the worker writes its result file before returning."""
+    from ..capture.noise import from_settings
+    from ..capture.simulate import simulate
+    from ..layout.core import Layout
+
+    key = cfg.cell_key(cell)
+    lkey = cfg.layout_key(cell.actor, cell.layout)
+    mkey = cfg.model_key(cell.actor, cell.layout, cell.solver)
+    result: dict[str, Any] = {"format": "mocaptools.study.cell", "key": key, "layout_key": lkey, "model_key": mkey,
+                              **cell.describe(), "noise_settings": cell.noise.settings}
+    t0 = time.perf_counter()
+    failed = read_json(paths.failure("models", mkey))
+    if failed is not None:
+        result["error"] = failed.get("error", "model failed")
+    else:
+        try:
+            rig = load_actor(cell.actor, cfg.sample_vertices)
+            layout = Layout.load(paths.layout(lkey))
+            model = _load_model(paths.model(mkey))
+            curves = load_take(cfg, cell.take, rig)
+            noise = [from_settings(s) for s in cell.noise.settings]
+            take, truth = simulate(rig, layout, curves, noise=noise, rate=cfg.rate, seed=cell.seed)
+            W = _solve(cfg, rig, layout, model, take)
+            result["metrics"] = _metrics(rig, truth.curves.weights, W, cfg.evaluate_region)
+            result["n_frames"] = int(W.shape[0])
+        except MocapError as exc:
+            result["error"] = f"cell {cell.layout.label}/{cell.noise.label}/seed {cell.seed}: {exc}"
+    result["seconds"] = round(time.perf_counter() - t0, 4)
+    result["pid"] = os.getpid()
+    write_json(paths.cell(key), result)
+    return result
+
+
+def _solve(cfg: StudyConfig, rig, layout, model, take) -> np.ndarray:
+    """Weights from a simulated take: straight through the model, or the full session conversion."""
+    if cfg.solve_with == "session":
+        from ..capture.session import SessionModel, SessionOptions, convert
+
+        sm = SessionModel.from_rig(rig, layout, model.predict_tracks, name="study")
+        return convert(take, sm, options=SessionOptions(**cfg.session)).curves.weights
+    return np.clip(np.asarray(model.predict_tracks(take.positions), dtype=np.float64), 0.0, 1.0)
+
+
+# -- STAND-IN until mocaptools.solve.model and mocaptools.evaluate land (replace, then delete) --------
+
+class _StandInModel:
+    """STAND-IN for ``mocaptools.solve.model``: a registry solver fitted on flattened ROM marker pairs."""
+
+    def __init__(self, solver: Any, n_markers: int) -> None:
+        self.solver = solver
+        self.n_markers = n_markers
+
+    def predict_tracks(self, positions: np.ndarray) -> np.ndarray:
+        P = np.asarray(positions, dtype=np.float64)
+        return self.solver.predict(P.reshape(P.shape[0], -1))
+
+
+def _train_model(rig, layout, rom, solver: SolverSpec) -> Any:
+    from .. import registry
+    from ..solve.pairs import training_pairs
+
+    X, Y = training_pairs(rig, layout, rom)
+    est = registry.get("mocaptools.solvers", solver.name)(**solver.kwargs())
+    return _StandInModel(est.fit(X, Y), len(layout))
+
+
+def _save_model(model: Any, path: Path) -> None:
+    import pickle
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, pickle=np.frombuffer(pickle.dumps(model), dtype=np.uint8))
+
+
+def _load_model(path: Path) -> Any:
+    import pickle
+
+    with np.load(path) as z:
+        return pickle.loads(z["pickle"].tobytes())
+
+
+def _metrics(rig, W_true: np.ndarray, W_est: np.ndarray, region: str | None) -> dict[str, float]:
+    """STAND-IN for ``mocaptools.evaluate``: vertex RMS (mm) over the region, its per-frame 95th percentile, weight RMS."""
+    ids = np.asarray(rig.regions[region]) if region is not None else np.arange(rig.n_vertices)
+    D = rig.deltas[:, ids].astype(np.float64).reshape(rig.n_shapes, -1)
+    dW = np.asarray(W_est, dtype=np.float64) - np.asarray(W_true, dtype=np.float64)
+    frame_ms = np.empty(dW.shape[0])
+    for s in range(0, dW.shape[0], 512):
+        E = dW[s:s + 512] @ D
+        frame_ms[s:s + 512] = (E * E).sum(1) / ids.size
+    return {"vertex_rms_mm": float(np.sqrt(frame_ms.mean()) * 1e3),
+            "frame_rms_p95_mm": float(np.percentile(np.sqrt(frame_ms), 95) * 1e3),
+            "weight_rms": float(np.sqrt(np.mean(dW * dW)))}
+
+
+# -- orchestration ---------------------------------------------------------------------------------
+
+@dataclass
+class StudyRun:
+    """What one ``run_study`` call did."""
+
+    root: Path
+    n_cells: int
+    reused: int
+    computed: int
+    layouts_fitted: int
+    models_trained: int
+    seconds: float
+    results: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def failed(self) -> list[dict[str, Any]]:
+        return [r for r in self.results if "error" in r]
+
+
+def _manifest(cfg: StudyConfig, root: Path, n_cells: int) -> dict[str, Any]:
+    from .. import __version__
+
+    return {"format": FORMAT_TAG, "version": __version__, "name": cfg.name, "config": str(cfg.path),
+            "cells": n_cells, "methods": cfg.methods, "marker_counts": cfg.marker_counts,
+            "solvers": [s.name for s in cfg.solvers], "noise": [c.label for c in cfg.noise],
+            "actors": [a.spec for a in cfg.actors], "takes": [t.spec for t in cfg.takes], "seeds": cfg.seeds,
+            "solve_with": cfg.solve_with}
+
+
+def prepare(root: Path, *, fresh: bool) -> None:
+    """Make RESULTS_DIR; ``fresh`` removes the cells and caches of an earlier study there (nothing else)."""
+    if root.exists() and not root.is_dir():
+        raise ConfigError(f"{root}: exists and is not a folder")
+    has_manifest = (root / MANIFEST).is_file()
+    ours = [root / "cells", root / "cache"]
+    if not has_manifest and any(p.exists() for p in ours):
+        raise ConfigError(f"{root}: holds cells/ or cache/ but no {MANIFEST}: not a study results folder, choose another -o")
+    if fresh and has_manifest:
+        for p in ours:
+            if p.exists():
+                shutil.rmtree(p)
+    root.mkdir(parents=True, exist_ok=True)
+
+
+def run_study(cfg: StudyConfig, root: str | Path, *, jobs: int = 2, fresh: bool = False,
+              progress: Progress | None = None, report: bool = True) -> StudyRun:
+    """Run (or resume) a study into ``root``; returns what was done and every cell's result.
+
+    Parameters
+    ----------
+    cfg : StudyConfig
+        From :func:`~mocaptools.study.config.load_config`.
+    root : path
+        RESULTS_DIR: ``cells/``, ``cache/``, ``study.json``, and the report.
+    jobs : int, default=2
+        Parallel worker processes (ignored with a Dask cluster: its workers).
+    fresh : bool, default=False
+        Recompute everything instead of resuming.
+    progress : callable(stage, done, total), optional
+        Called for the stages "layouts", "models", "cells".
+    report : bool, default=True
+        Write ``report.md``, ``results.csv`` and the plots at the end.
+    """
+    t0 = time.perf_counter()
+    root = Path(root)
+    prepare(root, fresh=fresh)
+    paths = Paths(root)
+    cells = cfg.cells()
+    keys = [cfg.cell_key(c) for c in cells]
+    if len(set(keys)) != len(keys):
+        raise ConfigError(f"{cfg.path}: two cells of the sweep have the same parameters (a value is listed twice)")
+    write_json(root / MANIFEST, _manifest(cfg, root, len(cells)))
+    done = {k: r for k in keys if (r := read_json(paths.cell(k))) is not None and r.get("key") == k}
+    todo = [c for c, k in zip(cells, keys) if k not in done]
+
+    layout_jobs: dict[str, tuple[Source, LayoutSpec]] = {}
+    model_jobs: dict[str, tuple[Source, LayoutSpec, SolverSpec]] = {}
+    for c in todo:
+        lk = cfg.layout_key(c.actor, c.layout)
+        if not paths.layout(lk).exists() and not paths.failure("layouts", lk).exists():
+            layout_jobs.setdefault(lk, (c.actor, c.layout))
+        mk = cfg.model_key(c.actor, c.layout, c.solver)
+        if not paths.model(mk).exists() and not paths.failure("models", mk).exists():
+            model_jobs.setdefault(mk, (c.actor, c.layout, c.solver))
+
+    with _Backend(cfg, jobs) as parallel:
+        _stage(parallel, "layouts", [(fit_layout, (cfg, a, s, paths)) for a, s in layout_jobs.values()], progress)
+        _stage(parallel, "models", [(train, (cfg, a, l, s, paths)) for a, l, s in model_jobs.values()], progress)
+        new = _stage(parallel, "cells", [(run_cell, (cfg, c, paths)) for c in todo], progress, offset=len(done),
+                     total=len(cells))
+    for r in new:
+        done[r["key"]] = r
+    results = [done[k] for k in keys if k in done]
+    run = StudyRun(root, len(cells), len(cells) - len(todo), len(new), len(layout_jobs), len(model_jobs),
+                   time.perf_counter() - t0, results)
+    _log_run(root, run)
+    if report:
+        from .report import write_report
+
+        write_report(cfg, root, results, run)
+    return run
+
+
+def _log_run(root: Path, run: StudyRun) -> None:
+    """Append one line per run to ``runs.jsonl`` (what was reused and what was computed)."""
+    line = json.dumps({"at": time.strftime("%Y-%m-%dT%H:%M:%S"), "cells": run.n_cells, "reused": run.reused,
+                       "computed": run.computed, "layouts_fitted": run.layouts_fitted,
+                       "models_trained": run.models_trained, "seconds": round(run.seconds, 3)})
+    with open(root / "runs.jsonl", "a", encoding="utf-8") as fh:
+        fh.write(line + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _stage(parallel: Callable[[Iterable[tuple[Callable[..., Any], tuple[Any, ...]]]], Iterator[Any]], stage: str,
+           tasks: list[tuple[Callable[..., Any], tuple[Any, ...]]], progress: Progress | None, *, offset: int = 0,
+           total: int | None = None) -> list[Any]:
+    total = len(tasks) + offset if total is None else total
+    out: list[Any] = []
+    if progress:
+        progress(stage, offset, total)
+    if not tasks:
+        return out
+    for result in parallel(tasks):
+        out.append(result)
+        if progress:
+            progress(stage, offset + len(out), total)
+    return out
+
+
+class _Backend:
+    """Context manager yielding ``parallel(tasks) -> iterator of results`` as they finish."""
+
+    def __init__(self, cfg: StudyConfig, jobs: int) -> None:
+        self.cfg = cfg
+        self.jobs = int(jobs)
+        self.client = None
+        self.cluster = None
+
+    def __enter__(self) -> Callable[[Iterable[tuple[Callable[..., Any], tuple[Any, ...]]]], Iterator[Any]]:
+        from joblib import Parallel, delayed, parallel_config
+
+        if self.cfg.scheduler:
+            self.client, self.cluster = _dask_client(self.cfg.scheduler, self.jobs)
+            backend, n_jobs = "dask", -1
+        else:
+            backend, n_jobs = "loky", self.jobs
+
+        def parallel(tasks: Iterable[tuple[Callable[..., Any], tuple[Any, ...]]]) -> Iterator[Any]:
+            tasks = list(tasks)
+            if backend == "loky" and (n_jobs == 1 or len(tasks) == 1):
+                for fn, args in tasks:
+                    yield fn(*args)
+                return
+            with parallel_config(backend=backend, n_jobs=n_jobs):
+                yield from Parallel(return_as="generator_unordered")(delayed(fn)(*args) for fn, args in tasks)
+
+        return parallel
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.client is not None:
+            self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+def _dask_client(scheduler: str, jobs: int) -> tuple[Any, Any]:
+    """A distributed client for ``[cluster] scheduler`` ("tcp://host:8786", or "local" for a local cluster)."""
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        raise ConfigError("[cluster] scheduler needs Dask: pip install 'mocaptools[study]' "
+                          "(dask[distributed]), or remove the [cluster] table to run on this machine") from None
+    if scheduler == "local":
+        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None)
+        return Client(cluster), cluster
+    try:
+        return Client(scheduler, timeout="10s"), None
+    except (OSError, TimeoutError) as exc:
+        raise ConfigError(f"[cluster] scheduler {scheduler!r}: cannot connect ({exc})") from None
+
+
+__all__ = ["Paths", "StudyRun", "fit_layout", "load_actor", "load_rom", "load_take", "prepare", "run_cell",
+           "run_study", "train"]
