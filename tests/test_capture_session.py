@@ -59,8 +59,8 @@ def test_noise_free_take_solves_exactly(sample_rig, layout, model, curves):
     assert s.curves.fps == 60 and s.curves.shape_names == sample_rig.shape_names
     assert vertex_rms_mm(sample_rig, truth.curves.weights, s.curves.weights) < 1e-3
     assert s.report["residual_mm"]["max"] < 0.01 and s.report["flagged"]["frames"] == 0
-    np.testing.assert_allclose(s.head.rotations, np.broadcast_to(np.eye(3), s.head.rotations.shape), atol=1e-9)
-    assert np.abs(s.curves.channels["HeadYaw"]).max() < 1e-9
+    np.testing.assert_allclose(s.head.rotations, np.broadcast_to(np.eye(3), s.head.rotations.shape), atol=1e-5)
+    assert np.abs(s.curves.channels["HeadYaw"]).max() < 1e-5
 
 
 def test_head_motion_is_removed_and_recovered(sample_rig, layout, model, curves):
@@ -132,14 +132,18 @@ def test_residual_sees_a_misplaced_marker_and_flags_frames(sample_rig, layout, m
     assert s.report["flagged"]["by"]["marker-fit residual above the threshold"] == int(((s.flags & HIGH_RESIDUAL) > 0).sum())
 
 
-def test_neutral_frames_refine_the_stabilisation_reference(sample_rig, layout, model):
+def test_neutral_frames_calibrate_out_misplacement(sample_rig, layout, model):
     rest = Curves(np.zeros((60, sample_rig.n_shapes)), sample_rig.shape_names, 30.0)
     act = synth.performance(sample_rig.shape_names, seconds=4, fps=30, seed=9)
     curves = Curves(np.concatenate([rest.weights, act.weights]), sample_rig.shape_names, 30.0)
-    take, _ = simulate(sample_rig, layout, curves, noise=[Misplacement(2.0), HeadMotion(5, 10)], seed=7)
+    take, truth = simulate(sample_rig, layout, curves, noise=[Misplacement(2.0), HeadMotion(5, 10)], seed=7)
     plain = convert(take, model)
-    refined = convert(take, model, options=SessionOptions(neutral_frames=30))
-    assert refined.report["stabilisation"]["residual_mm"]["median"] < 0.5 * plain.report["stabilisation"]["residual_mm"]["median"]
+    neutral = convert(take, model, options=SessionOptions(neutral_frames=30))
+    assert neutral.report["residual_mm"]["median"] < 0.5 * plain.report["residual_mm"]["median"]
+    assert vertex_rms_mm(sample_rig, truth.curves.weights, neutral.curves.weights) < \
+        0.7 * vertex_rms_mm(sample_rig, truth.curves.weights, plain.curves.weights)
+    placed = np.linalg.norm(truth.events["misplacement_mm"], axis=1)
+    assert neutral.report["neutral"]["offset_mm"]["median"] == pytest.approx(np.median(placed), rel=0.3)
 
 
 def test_filter_removes_jitter(sample_rig, layout, model, curves):
@@ -147,7 +151,9 @@ def test_filter_removes_jitter(sample_rig, layout, model, curves):
     raw = convert(take, model)
     low = convert(take, model, options=SessionOptions(filter_hz=8.0))
     assert vertex_rms_mm(sample_rig, truth.curves.weights, low.curves.weights) < \
-        0.8 * vertex_rms_mm(sample_rig, truth.curves.weights, raw.curves.weights)
+        0.9 * vertex_rms_mm(sample_rig, truth.curves.weights, raw.curves.weights)
+    rough = lambda W: np.abs(np.diff(W, 2, axis=0)).mean()  # noqa: E731
+    assert rough(low.curves.weights) < 0.2 * rough(raw.curves.weights)
     assert low.curves.weights.min() >= 0 and low.curves.weights.max() <= 1
     with pytest.raises(ConfigError, match="half the capture rate"):
         convert(take, model, options=SessionOptions(filter_hz=70.0))

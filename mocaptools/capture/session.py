@@ -31,6 +31,7 @@ own frames are kept. Weights accumulate as float32 (an hour at 120 Hz with
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from collections.abc import Callable, Iterable, Iterator
@@ -56,6 +57,12 @@ FLAG_NAMES = {NO_POSE: "no head pose (interpolated)", FILLED_FROM_RIG: "markers 
 SPLINE_CONTEXT = 10
 #: Tikhonov pull (relative to the mean diagonal) of the rig fit that predicts missing markers.
 RIG_FIT_ALPHA = 1e-4
+#: Ridge term of the expression space behind the pose refinement (relative to the mean diagonal of AᵀA).
+POSE_ALPHA = 1e-5
+#: Gauss-Newton steps of the pose refinement (one is usually enough: the problem is nearly linear).
+POSE_STEPS = 1
+#: Largest pose correction (degrees, millimetres) the refinement may make to the stabilisation fit.
+POSE_MAX_DEG, POSE_MAX_MM = 5.0, 10.0
 #: Marker spacings this many times the layout's (or less than its inverse) mean wrong units.
 UNITS_RATIO = 3.0
 UNIT_FACTORS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
@@ -109,6 +116,11 @@ class SessionModel:
     def stable(self) -> np.ndarray:
         return np.asarray(self.layout.stabilisation, dtype=bool)
 
+    @functools.cached_property
+    def pose_basis(self) -> "PoseBasis":
+        """The markers' expression space, for the head-pose refinement."""
+        return PoseBasis.of(self.neutral, self.deltas)
+
     @classmethod
     def from_rig(cls, rig, layout, predict: Predict, *, lo: Any = 0.0, hi: Any = 1.0, name: str = "model",
                  rig_path: str | None = None, **meta: Any) -> "SessionModel":
@@ -121,6 +133,74 @@ class SessionModel:
         return cls(layout, list(rig.shape_names), predict, x0, D, skin, xi, Di,
                    np.broadcast_to(np.asarray(lo, dtype=np.float64), (L,)).copy(),
                    np.broadcast_to(np.asarray(hi, dtype=np.float64), (L,)).copy(), name, rig_path, dict(meta))
+
+
+    @classmethod
+    def from_model(cls, model, rig, *, rig_path: str | None = None) -> "SessionModel":
+        """The session model of a trained :class:`~mocaptools.solve.model.Model` and the rig it was trained on.
+
+        The rig gives the layout's point rig (gap prediction and the
+        marker-fit residual): it must have the model's shapes and put the
+        layout's markers where the model's neutral has them.
+        """
+        model.check_rig(rig)
+        model.layout.check(rig)
+        neutral = model.layout.positions(rig)
+        off = float(np.abs(neutral - model.neutral).max()) if neutral.shape == model.neutral.shape else np.inf
+        if off > RIG_MATCH_M:
+            raise SolveError(
+                f"rig {rig.name!r} is not the rig model was trained on ({model.rig_name!r}): its layout markers sit up to "
+                f"{off * 1e3:.2f} mm from the model's; pass the training rig"
+            )
+
+        def predict(P: np.ndarray) -> np.ndarray:
+            return model.predict(P, source=str(rig_path or "markers"))
+
+        name = f"{model.solver_name} ({model.layout.name or 'layout'}, {model.rig_name or 'rig'})"
+        return cls.from_rig(rig, model.layout, predict, name=name, rig_path=rig_path, solver=model.solver_name)
+
+
+#: Largest distance (m) between the model's neutral markers and the layout on the given rig.
+RIG_MATCH_M = 1e-6
+
+
+def model_rig_path(model) -> str | None:
+    """The rig file a model records (``model.rig_path``, or ``rig_file`` in its provenance), if any."""
+    value = getattr(model, "rig_path", None)
+    if not value and isinstance(getattr(model, "provenance", None), dict):
+        value = model.provenance.get("rig_file") or model.provenance.get("rig_path")
+    return str(value) if value else None
+
+
+def load_session_model(model_path: str | Path, rig_path: str | Path | None = None, *,
+                       need_rig: bool = True) -> tuple[SessionModel, Any]:
+    """Read a model file and its rig (``rig_path``, else the rig file the model records).
+
+    Returns the session model and the rig. The rig is always needed (its
+    deltas at the markers predict what the capture misses and measure the
+    fit); ``need_rig`` only words the error for outputs that embed it.
+    """
+    from ..io import read_rig
+    from ..solve.model import load_model
+
+    model = load_model(model_path)
+    path = str(rig_path) if rig_path is not None else model_rig_path(model)
+    if path is None:
+        why = "glTF output and the marker fit need it" if need_rig else "the marker fit and gap prediction need it"
+        raise ReadError(f"{model_path}: the model records no rig file and none was given ({why}): pass --rig RIG")
+    if rig_path is None and not Path(path).exists():
+        beside = Path(model_path).parent / path
+        if Path(path).is_absolute() or not beside.exists():
+            raise ReadError(f"{model_path}: the model's rig file {path} does not exist: pass --rig RIG")
+        path = str(beside)
+    rig = read_rig(path)
+    return SessionModel.from_model(model, rig, rig_path=path), rig
+
+
+def solve_take(source: MarkerTake | str | Path, model, *, rig, options: "SessionOptions | None" = None,
+               mapping: dict[str, str] | None = None, progress: "Progress | None" = None) -> "Session":
+    """:func:`convert` with a trained :class:`~mocaptools.solve.model.Model` and its rig."""
+    return convert(source, SessionModel.from_model(model, rig), options=options, mapping=mapping, progress=progress)
 
 
 @dataclass
@@ -137,6 +217,7 @@ class SessionOptions:
     overlap_frames: int | None = None
     units: str | None = None
     min_stable: int = 3
+    refine_pose: bool = True
 
     def check(self, rate: float) -> None:
         if self.neutral_frames < 0:
@@ -279,17 +360,25 @@ def _rig_fill(inputs: np.ndarray, need: np.ndarray, seen: np.ndarray, model: Ses
     return inputs, bad
 
 
-def _refine_reference(X: np.ndarray, model: SessionModel, stable: np.ndarray, n: int, rate: float) -> np.ndarray:
-    """Stabilisation reference with the stable markers moved to where the first ``n`` frames see them."""
-    ref = model.neutral.copy()
-    first = X[:n]
-    s = stabilise(first, ref, stable if stable.sum() >= 3 else None, rate=rate)
+def neutral_offsets(X: np.ndarray, model: SessionModel, stable: np.ndarray | None, opts: "SessionOptions",
+                    rate: float) -> np.ndarray:
+    """Per-marker offsets (K, 3), head frame, of where frames ``X`` (held neutral) see the markers from the layout.
+
+    Markers are never glued exactly where the layout puts them: subtracting
+    these offsets from every frame makes the model see the markers where it
+    was trained to (a neutral-frame calibration). Markers not seen get 0.
+    """
+    R, t, _, valid, _ = _head_poses(X, model.neutral, stable, opts.min_stable, rate)
+    S = np.matmul(X - t[:, None], R)
+    if opts.refine_pose:
+        rows = np.flatnonzero(valid & np.isfinite(S).all((1, 2)))
+        if rows.size:
+            E, d, _ = refine_poses(S[rows], model.pose_basis)
+            S[rows] = np.matmul(S[rows] - d[:, None], E)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(s.positions, axis=0)
-    rows = stable & np.isfinite(med).all(1)
-    ref[rows] = med[rows]
-    return ref
+        warnings.simplefilter("ignore", RuntimeWarning)  # markers never seen: NaN, then 0
+        off = np.nanmedian(S - model.neutral, axis=0)
+    return np.where(np.isfinite(off), off, 0.0)
 
 
 def _lowpass(W: np.ndarray, rate: float, hz: float, order: int) -> np.ndarray:
@@ -391,11 +480,119 @@ def _head_poses(X: np.ndarray, ref: np.ndarray, stable: np.ndarray | None, min_s
     return R, t, res, valid, fallback
 
 
-def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, ref: np.ndarray, stable_mask: np.ndarray | None,
+@dataclass(frozen=True)
+class PoseBasis:
+    """The layout's expression space, factored for :func:`refine_poses`.
+
+    ``Q = C⁻¹ Aᵀ`` with ``C Cᵀ = AᵀA + λI`` and ``A`` (3K, L) the marker deltas,
+    so ``QᵀQ`` projects marker offsets onto what the rig's shapes can explain.
+    """
+
+    neutral: np.ndarray
+    Q: np.ndarray
+    Q_by_axis: np.ndarray
+    Q_sums: np.ndarray
+
+    @classmethod
+    def of(cls, neutral: np.ndarray, deltas: np.ndarray, alpha: float = POSE_ALPHA) -> "PoseBasis":
+        from scipy import linalg
+
+        L = deltas.shape[0]
+        A = deltas.reshape(L, -1).T
+        G = A.T @ A
+        G += alpha * max(np.trace(G) / max(L, 1), 1e-30) * np.eye(L)
+        Q = linalg.solve_triangular(linalg.cholesky(G, lower=True), A.T, lower=True)
+        by_axis = np.concatenate([Q[:, c::3] for c in range(3)], axis=0)  # (3L, K): x, y, z blocks
+        sums = np.stack([Q[:, c::3].sum(1) for c in range(3)], axis=1)  # (L, 3)
+        return cls(np.asarray(neutral, dtype=np.float64), Q, by_axis, sums)
+
+
+def _pose_step(S: np.ndarray, basis: PoseBasis) -> np.ndarray:
+    """One Gauss-Newton step (n, 6): rotation vector and head-frame translation that best explain
+    complete head-frame markers ``S`` (n, K, 3) as the neutral plus any expression of the rig.
+
+    Minimises ``eᵀ M e`` over a rigid correction, ``e = s − x0`` and ``M = I − QᵀQ``
+    the residual after the best (ridge) blendshape fit: the expression is
+    projected out, so markers that move with the face (a forehead in a brow
+    raise) no longer pull the head pose. All frames at once, closed-form
+    Jacobian blocks, one batched 6 × 6 solve.
+    """
+    n, K, _ = S.shape
+    Lq = basis.Q.shape[0]
+    St = np.ascontiguousarray(S.transpose(0, 2, 1))  # (n, 3, K)
+    e = S - basis.neutral
+    Qe = e.reshape(n, -1) @ basis.Q.T
+    p = (St.reshape(n * 3, K) @ basis.Q_by_axis.T).reshape(n, 3, 3, Lq)  # p[:, c, d] = s_c Q_dᵀ
+    Qr = np.empty((n, 3, Lq))  # rotation columns of Q·J; the translation columns are the constant −Q_sums
+    Qr[:, 0] = p[:, 2, 1] - p[:, 1, 2]
+    Qr[:, 1] = p[:, 0, 2] - p[:, 2, 0]
+    Qr[:, 2] = p[:, 1, 0] - p[:, 0, 1]
+    SS = St @ S
+    H = np.zeros((n, 6, 6))
+    H[:, :3, :3] = np.trace(SS, axis1=1, axis2=2)[:, None, None] * np.eye(3) - SS
+    m = St.sum(2)
+    sk = np.zeros((n, 3, 3))
+    sk[:, 0, 1], sk[:, 0, 2], sk[:, 1, 2] = -m[:, 2], m[:, 1], -m[:, 0]
+    sk[:, 1, 0], sk[:, 2, 0], sk[:, 2, 1] = m[:, 2], -m[:, 1], m[:, 0]
+    rt = sk + (Qr.reshape(n * 3, Lq) @ basis.Q_sums).reshape(n, 3, 3)
+    H[:, :3, 3:] = rt
+    H[:, 3:, :3] = rt.transpose(0, 2, 1)
+    H[:, 3:, 3:] = K * np.eye(3) - basis.Q_sums.T @ basis.Q_sums
+    for i in range(3):
+        for j in range(i, 3):
+            H[:, i, j] -= np.einsum("nl,nl->n", Qr[:, i], Qr[:, j])
+            H[:, j, i] = H[:, i, j]
+    et = np.ascontiguousarray(e.transpose(0, 2, 1))
+    g = np.empty((n, 6))
+    g[:, 0] = (et[:, 1] * St[:, 2] - et[:, 2] * St[:, 1]).sum(1)
+    g[:, 1] = (et[:, 2] * St[:, 0] - et[:, 0] * St[:, 2]).sum(1)
+    g[:, 2] = (et[:, 0] * St[:, 1] - et[:, 1] * St[:, 0]).sum(1)
+    g[:, 3:] = -et.sum(2) + Qe @ basis.Q_sums
+    g[:, :3] -= np.einsum("nil,nl->ni", Qr, Qe)
+    return -np.linalg.solve(H, g[..., None])[..., 0]
+
+
+def refine_poses(S: np.ndarray, basis: PoseBasis, *, steps: int = POSE_STEPS, max_deg: float = POSE_MAX_DEG,
+                 max_mm: float = POSE_MAX_MM) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Expression-aware correction of head poses from complete head-frame markers ``S`` (n, K, 3).
+
+    Returns ``E`` (n, 3, 3), ``d`` (n, 3) and ``ok`` (n,): the corrected
+    markers are ``(s − d) @ E`` and the corrected pose ``R' = R E``,
+    ``t' = t + R d``. A frame whose correction exceeds ``max_deg`` or
+    ``max_mm`` (an outlier the robust first fit handled better) keeps its pose.
+    """
+    from scipy.spatial.transform import Rotation
+
+    n = S.shape[0]
+    E = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    d = np.zeros((n, 3))
+    cur = S
+    for _ in range(steps):
+        step = _pose_step(cur, basis)
+        if not np.isfinite(step).all():
+            step = np.where(np.isfinite(step).all(1, keepdims=True), step, 0.0)
+        Ei = Rotation.from_rotvec(step[:, :3]).as_matrix()
+        d = d + np.einsum("nji,nj->ni", E, step[:, 3:])  # accumulated translation, first head frame
+        E = E @ Ei
+        cur = np.matmul(S - d[:, None], E)
+        if np.abs(step).max() < 1e-9:
+            break
+    ang = np.degrees(np.linalg.norm(Rotation.from_matrix(E).as_rotvec(), axis=1))
+    ok = (ang <= max_deg) & (np.linalg.norm(d, axis=1) <= max_mm * 1e-3)
+    E[~ok] = np.eye(3)
+    d[~ok] = 0.0
+    return E, d, ok
+
+
+def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.ndarray, stable_mask: np.ndarray | None,
              matched: np.ndarray, opts: SessionOptions, rate: float) -> dict[str, Any]:
-    """One window (n, K, 3) in layout order → results for its core frames ``lo:hi``."""
-    R, t, stab_res, valid, fallback = _head_poses(X, ref, stable_mask, opts.min_stable, rate)
-    S = np.matmul(X - t[:, None], R)  # x_head = R.T (x - t), row-vector form; NaN where missing or no pose
+    """One window (n, K, 3) in layout order → results for its core frames ``lo:hi``.
+
+    ``offsets`` (K, 3): where the markers sit from the layout (head frame,
+    :func:`neutral_offsets`), removed before anything reads the markers.
+    """
+    R, t, _, valid, fallback = _head_poses(X, model.neutral + offsets, stable_mask, opts.min_stable, rate)
+    S = np.matmul(X - t[:, None], R) - offsets  # x_head = R.T (x - t), row-vector form; NaN where missing or no pose
     filled = fill_gaps(S, max_spline_frames=opts.max_spline_frames, max_rigid_frames=opts.max_rigid_frames)
     F = filled.positions
     seen = np.isfinite(S[..., 0])
@@ -405,6 +602,17 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, ref: np.ndarr
     inputs[:, ~skin] = np.nan
     inputs, no_data = _rig_fill(inputs, need, seen & skin[None], model)
     ok = ~no_data
+    if opts.refine_pose:
+        # every marker, the expression projected out: a better head pose than the stabilisation markers alone
+        phys = inputs.copy()
+        phys[:, ~skin] = np.where(np.isfinite(F[:, ~skin]), F[:, ~skin], model.neutral[~skin])
+        rows = np.flatnonzero(ok & valid)
+        if rows.size:
+            E, d, _ = refine_poses(phys[rows], model.pose_basis)
+            for A in (S, inputs):
+                A[rows] = np.matmul(A[rows] - d[:, None], E)
+            t[rows] = t[rows] + np.einsum("nij,nj->ni", R[rows], d)
+            R[rows] = R[rows] @ E
     W = np.zeros((X.shape[0], len(model.shape_names)))
     if ok.any():
         W[ok] = np.asarray(model.predict(inputs[ok]), dtype=np.float64)
@@ -417,10 +625,13 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, ref: np.ndarr
     Wc = W[c]
     D = model.deltas.reshape(model.deltas.shape[0], -1)
     fit = (Wc @ D).reshape(Wc.shape[0], -1, 3) + model.neutral
-    use = seen[c] & skin[None]
-    d2 = np.where(use, ((fit - np.nan_to_num(S[c])) ** 2).sum(-1), 0.0)
+    d2 = np.where(seen[c], ((fit - np.nan_to_num(S[c])) ** 2).sum(-1), 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        res = np.sqrt(d2.sum(1) / use.sum(1)) * 1e3
+        use = seen[c] & skin[None]
+        res = np.sqrt((d2 * use).sum(1) / use.sum(1)) * 1e3
+        st = seen[c] & model.stable[None]
+        stab = np.sqrt((d2 * st).sum(1) / st.sum(1)) * 1e3
+    stab[~valid[c]] = np.nan
     flags = np.zeros(hi - lo, dtype=np.uint8)
     flags[~valid[c]] |= NO_POSE
     rig_filled = need[c] & (skin & matched)[None]  # markers the capture lacks altogether are in the label report
@@ -428,8 +639,10 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, ref: np.ndarr
     flags[res > opts.flag_mm] |= HIGH_RESIDUAL
     flags[no_data[c]] |= NO_DATA
     m = filled.method[c]
+    R[~valid] = np.nan
+    t[~valid] = np.nan
     return {
-        "W": Wc, "R": R[c], "t": t[c], "stab": stab_res[c], "res": res,
+        "W": Wc, "R": R[c], "t": t[c], "stab": stab, "res": res,
         "flags": flags, "observed": int((m == 0).sum()), "spline": int((m == SPLINE).sum()),
         "rigid": int((m == RIGID).sum()), "unfilled": int((m == UNFILLED).sum()),
         "from_rig": int(rig_filled.sum()), "fallback": int(fallback[c].sum()),
@@ -516,7 +729,7 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
     stable_mask = stable if stable.sum() >= 3 else None
     overlap = opts.overlap(rate)
     acc = _Accumulator(n_total, len(model.shape_names), len(model.layout))
-    state: dict[str, Any] = {"ref": None}
+    state: dict[str, Any] = {"offsets": None}
 
     def layout_chunks() -> Iterator[np.ndarray]:
         for part in _prepend(first, chunks):
@@ -527,11 +740,11 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
 
     done = 0
     for X, lo, hi in _windows(layout_chunks(), overlap):
-        if state["ref"] is None:
+        if state["offsets"] is None:
             _check_spacing(X, model, name, str(first.meta.get("units", "mm")) if opts.units is None else opts.units)
-            state["ref"] = (_refine_reference(X, model, stable, opts.neutral_frames, rate)
-                            if opts.neutral_frames else model.neutral)
-        out = _process(X, lo, hi, model, state["ref"], stable_mask, match.matched, opts, rate)
+            state["offsets"] = (neutral_offsets(X[: opts.neutral_frames], model, stable_mask, opts, rate)
+                                if opts.neutral_frames else np.zeros_like(model.neutral))
+        out = _process(X, lo, hi, model, state["offsets"], stable_mask, match.matched, opts, rate)
         s, e = done, done + (hi - lo)
         acc.grow(e)
         acc.W[s:e] = out["W"]
@@ -547,7 +760,7 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
     n = done
     if acc.counts["observed"] == 0:
         raise ReadError(f"{name}: every sample of the {match.n_matched} matched markers is missing")
-    return _finish(acc, n, rate, model, match, opts, name, stable, first_take)
+    return _finish(acc, n, rate, model, match, opts, name, stable, first_take, state["offsets"])
 
 
 def _prepend(first: MarkerTake, rest: Iterator[MarkerTake]) -> Iterator[MarkerTake]:
@@ -556,7 +769,7 @@ def _prepend(first: MarkerTake, rest: Iterator[MarkerTake]) -> Iterator[MarkerTa
 
 
 def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: LabelMatch, opts: SessionOptions,
-            name: str, stable: np.ndarray, first: MarkerTake) -> Session:
+            name: str, stable: np.ndarray, first: MarkerTake, offsets: np.ndarray | None) -> Session:
     flags = acc.flags[:n]
     valid = np.isfinite(acc.R[:n]).all((1, 2))
     if not valid.any():
@@ -583,12 +796,14 @@ def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: 
                    "on": "stabilisation markers" if stable.sum() >= 3 else "all markers (fewer than 3 stabilisation markers matched)",
                    "labels": [l for l, s in zip(model.layout.labels, stable) if s],
                    "frames": n, "unfitted": int((~valid).sum()), "fallback": int(acc.fallback),
-                   "residual_mm": _quantiles(stab), "neutral_frames": opts.neutral_frames}
+                   "residual_mm": _quantiles(stab)}
+    off_mm = np.linalg.norm(offsets, axis=1) * 1e3 if offsets is not None else np.zeros(0)
+    neutral = {"frames": opts.neutral_frames, "offset_mm": _quantiles(off_mm) if opts.neutral_frames else {}}
     report = {
         "source": name, "frames": n, "rate": rate, "model": model.name, "layout": getattr(model.layout, "name", ""),
         "units": {"declared": first.meta.get("units", "mm"), "override": opts.units},
         "labels": match.to_dict(), "labels_summary": match.summary(),
-        "stabilisation": stab_report, "gaps": dict(acc.counts),
+        "stabilisation": stab_report, "neutral": neutral, "gaps": dict(acc.counts),
         "filter_hz": opts.filter_hz, "residual_mm": _quantiles(res), "flagged": flag_report,
         "per_frame": {"residual_mm": _rounded(res), "stabilisation_mm": _rounded(stab), "flags": flags.tolist()},
     }

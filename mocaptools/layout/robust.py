@@ -120,10 +120,31 @@ def region_scales(rig, vertices: np.ndarray, table: Mapping[str, float]) -> np.n
     return np.where(np.isfinite(out), out, 1.0)
 
 
-class _ErrorModel:
-    """Posterior covariance of the weights on one rig, updated marker by marker."""
+ESTIMATORS = ("isotropic", "bayes")
 
-    def __init__(self, rig, weights: np.ndarray | None, *, evaluate_region: str | None, prior_floor: float) -> None:
+
+def _block_noise(N: np.ndarray, parts: list[np.ndarray]) -> np.ndarray:
+    """Block-diagonal noise (q, 3m, 3m) of m markers per row from their (q, 3, 3) covariances."""
+    m = len(parts)
+    out = np.zeros((parts[0].shape[0], 3 * m, 3 * m))
+    for i, idx in enumerate(parts):
+        out[:, 3 * i:3 * i + 3, 3 * i:3 * i + 3] = N[idx]
+    return out
+
+
+class _ErrorModel:
+    """Expected vertex error of a linear MAP estimate of the weights on one rig, updated marker by marker.
+
+    ``estimator="bayes"``: the estimate knows each marker's noise covariance
+    (the best linear estimator); the error covariance is the posterior ``Σ``.
+    ``estimator="isotropic"``: the estimate assumes the same noise ``s²`` on
+    every coordinate, as the rig-aware solvers do; with ``P`` its posterior
+    under that assumption and ``Q = Σ_w⁻¹ + Σ Uᵀ N U / s⁴`` the error
+    covariance is ``P Q P``. The mean squared vertex error is ``tr(G · cov)``.
+    """
+
+    def __init__(self, rig, weights: np.ndarray | None, *, evaluate_region: str | None, prior_floor: float,
+                 estimator: str = "bayes") -> None:
         L = rig.n_shapes
         if evaluate_region is not None and evaluate_region not in rig.regions:
             raise LayoutError(f"rig {rig.name!r} has no region {evaluate_region!r} to measure the vertex error on")
@@ -140,6 +161,9 @@ class _ErrorModel:
             self.moments = gram_root(Z) / np.sqrt(W.shape[0])
         floor = prior_floor * max(float(np.trace(prior)) / L, 1e-12)
         self.Sigma = prior + floor * np.eye(L)
+        self.estimator = estimator
+        self.Q = np.linalg.inv(self.Sigma)
+        self.s2 = 1.0
 
     def noise(self, frames: np.ndarray, grads: np.ndarray, white_var: float, mis_var: np.ndarray) -> np.ndarray:
         """Noise covariance (m, 3, 3) mm² of markers with tangent frames and delta gradients."""
@@ -149,36 +173,54 @@ class _ErrorModel:
         return white_var * np.eye(3) + mis_var[:, None, None] * C
 
     @property
+    def covariance(self) -> np.ndarray:
+        """Error covariance of the weights (L, L)."""
+        if self.estimator == "bayes":
+            return self.Sigma
+        return self.Sigma @ self.Q @ self.Sigma
+
+    @property
     def mse(self) -> float:
-        return float(np.trace(self.G @ self.Sigma))
+        return float(np.trace(self.G @ self.covariance))
+
+    def _block_gains(self, U: np.ndarray, N: np.ndarray) -> np.ndarray:
+        """Decrease of the mean squared vertex error for blocks U (q, b, L) with noise N (q, b, b)."""
+        P, G = self.Sigma, self.G
+        A = U @ P  # (q, b, L)
+        if self.estimator == "bayes":
+            S = A @ U.transpose(0, 2, 1) + N
+            B = A @ G @ A.transpose(0, 2, 1)
+            return np.trace(np.linalg.solve(S, B), axis1=1, axis2=2)
+        At = A.transpose(0, 2, 1)
+        S = self.s2 * np.eye(U.shape[1]) + A @ U.transpose(0, 2, 1)
+        X1 = A @ (self.Q @ P @ G) @ At
+        Y = A @ self.Q @ At
+        Z = A @ G @ At
+        SiZ = np.linalg.solve(S, Z)
+        SiYN = np.linalg.solve(S, Y + N)
+        delta = -2.0 * np.trace(np.linalg.solve(S, X1), axis1=1, axis2=2) + np.einsum("qij,qji->q", SiYN, SiZ)
+        return -delta
 
     def gains(self, U: np.ndarray, N: np.ndarray, idx: np.ndarray, partner: np.ndarray) -> np.ndarray:
-        """Decrease of ``tr(G Σ)`` for each candidate's block (with its partner's for mirror pairs)."""
-        M = self.Sigma @ self.G @ self.Sigma
-        Ui = U[idx]
-        S = Ui @ self.Sigma @ Ui.transpose(0, 2, 1) + N[idx]
-        B = Ui @ M @ Ui.transpose(0, 2, 1)
-        out = np.trace(np.linalg.solve(S, B), axis1=1, axis2=2)
+        """Decrease of the error for each candidate (with its partner's block for mirror pairs)."""
+        out = self._block_gains(U[idx], N[idx])
         pair = partner != idx
         if pair.any():
-            Up = np.concatenate([Ui[pair], U[partner[pair]]], axis=1)  # (q, 6, L)
-            Np = np.zeros((Up.shape[0], 6, 6))
-            Np[:, :3, :3] = N[idx[pair]]
-            Np[:, 3:, 3:] = N[partner[pair]]
-            S2 = Up @ self.Sigma @ Up.transpose(0, 2, 1) + Np
-            B2 = Up @ M @ Up.transpose(0, 2, 1)
-            out[pair] = np.trace(np.linalg.solve(S2, B2), axis1=1, axis2=2)
+            Up = np.concatenate([U[idx[pair]], U[partner[pair]]], axis=1)
+            out[pair] = self._block_gains(Up, _block_noise(N, [idx[pair], partner[pair]]))
         return out
 
     def observe(self, U: np.ndarray, N: np.ndarray) -> None:
         """Condition on markers with blocks U (m, 3, L) and noise N (m, 3, 3)."""
         m = U.shape[0]
         Uf = U.reshape(3 * m, -1)
-        Nf = np.zeros((3 * m, 3 * m))
-        for i in range(m):
-            Nf[3 * i:3 * i + 3, 3 * i:3 * i + 3] = N[i]
+        Nf = _block_noise(N, [np.array([i]) for i in range(m)])[0]
         SU = self.Sigma @ Uf.T
-        self.Sigma = self.Sigma - SU @ np.linalg.solve(Uf @ SU + Nf, SU.T)
+        if self.estimator == "bayes":
+            self.Sigma = self.Sigma - SU @ np.linalg.solve(Uf @ SU + Nf, SU.T)
+        else:
+            self.Sigma = self.Sigma - SU @ np.linalg.solve(Uf @ SU + self.s2 * np.eye(3 * m), SU.T)
+            self.Q = self.Q + Uf.T @ Nf @ Uf / self.s2**2
         self.Sigma = 0.5 * (self.Sigma + self.Sigma.T)
 
 

@@ -38,7 +38,7 @@ from ..errors import SolveError
 from .linear import LinearMap, fit_ridge
 from .params import check_choice, check_number
 from .qp import box_qp, smooth_box_qp
-from .sogp import KERNELS, NOISE_FRACTION, kernel_matrix, median_length_scale
+from .sogp import KERNELS, NOISE_FRACTION, kernel_matrix, lbfgs_capped, median_length_scale
 
 #: Marker noise (metres) below which the noise estimate is floored: far below any capture's.
 NOISE_FLOOR = 1e-7
@@ -206,7 +206,7 @@ class ExactGPSolver(_StateMixin, RegressorMixin, BaseEstimator):
         ls_b = "fixed" if fixed else (ls0 * 1e-2, ls0 * 1e2)
         shape = RBF(ls0, ls_b) if self.kernel == "rbf" else Matern(ls0, ls_b, nu=2.5)
         kern = ConstantKernel(1.0, "fixed" if fixed else (1e-3, 1e3)) * shape + WhiteKernel(s0, "fixed" if fixed else (1e-8, 1e1))
-        gp = GaussianProcessRegressor(kern, optimizer=_lbfgs if self.optimize else None, random_state=self.seed)
+        gp = GaussianProcessRegressor(kern, optimizer=lbfgs_capped if self.optimize else None, random_state=self.seed)
         gp.fit(Xs, Ts)
         p = gp.kernel_.get_params()
         self.length_scale_ = float(p["k1__k2__length_scale"])
@@ -243,14 +243,6 @@ class ExactGPSolver(_StateMixin, RegressorMixin, BaseEstimator):
             return out
         std *= self.y_scale_
         return out, (std if self.y_1d_ else np.repeat(std[:, None], self.n_outputs_, axis=1))
-
-
-def _lbfgs(obj_func, initial_theta, bounds):
-    """Marginal-likelihood optimiser for scikit-learn's GP, capped at 50 iterations."""
-    from scipy.optimize import minimize
-
-    res = minimize(obj_func, initial_theta, method="L-BFGS-B", jac=True, bounds=bounds, options={"maxiter": 50})
-    return res.x, res.fun
 
 
 def _check_features(est, X: np.ndarray, *, allow_nan: bool = False) -> np.ndarray:

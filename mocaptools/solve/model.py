@@ -92,6 +92,11 @@ class Model:
     def n_markers(self) -> int:
         return len(self.layout)
 
+    @property
+    def rig_path(self) -> str | None:
+        """The rig file the model was trained on, when training recorded it."""
+        return self.provenance.get("rig_file")
+
     def check_rig(self, rig) -> None:
         """Raise :class:`SolveError` unless ``rig`` has this model's shapes."""
         if list(rig.shape_names) != list(self.shape_names):
@@ -193,6 +198,7 @@ def train_model(
     jitter_mm: float = 0.0,
     seed: int = 0,
     rom_files: Sequence[str] = (),
+    rig_path: str | None = None,
 ) -> Model:
     """Train a model on virtual markers of ``layout`` on ``rig`` driven by ROM curves.
 
@@ -200,6 +206,7 @@ def train_model(
     training markers: learned solvers trained on noisy markers are more robust
     to noisy captures. Rig-aware solvers take the marker basis from the rig
     itself (``from_basis``) and, when they have one, their prior from the ROM.
+    ``rom_files`` and ``rig_path`` are recorded in the provenance.
     """
     roms = [roms] if isinstance(roms, Curves) else list(roms)
     W = _rom_weights(rig, roms)
@@ -222,6 +229,7 @@ def train_model(
         raise SolveError(f"solver {solver!r}: bad parameters {sorted(params)} ({exc})") from None
     provenance = {
         "rom_files": [str(f) for f in rom_files],
+        "rig_file": None if rig_path is None else str(rig_path),
         "rom_frames": int(W.shape[0]),
         "jitter_mm": float(jitter_mm),
         "seed": int(seed),

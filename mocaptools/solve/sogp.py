@@ -101,6 +101,14 @@ def median_length_scale(X: np.ndarray, *, n_subsample: int = MEDIAN_SUBSAMPLE, s
     return med if med > 0 else 1.0
 
 
+def lbfgs_capped(obj_func, initial_theta, bounds, maxiter: int = 50):
+    """Marginal-likelihood optimiser for scikit-learn's GP: L-BFGS-B capped at ``maxiter`` iterations."""
+    from scipy.optimize import minimize
+
+    res = minimize(obj_func, initial_theta, method="L-BFGS-B", jac=True, bounds=bounds, options={"maxiter": maxiter})
+    return res.x, res.fun
+
+
 class SOGPRegressor(RegressorMixin, BaseEstimator):
     """Sparse online GP regression from inputs (N, d) to outputs (N, D).
 
@@ -351,7 +359,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         shape = RBF(ls0, (ls0 * 1e-2, ls0 * 1e2)) if self.kernel == "rbf" else Matern(ls0, (ls0 * 1e-2, ls0 * 1e2), nu=2.5)
         white = WhiteKernel(self.noise_, "fixed" if self.noise is not None else (1e-8, 1e1))
         kern = ConstantKernel(self.signal_variance_, "fixed") * shape + white
-        gp = GaussianProcessRegressor(kern, normalize_y=False, random_state=self.seed).fit(X[idx], T[idx])
+        gp = GaussianProcessRegressor(kern, optimizer=lbfgs_capped, normalize_y=False, random_state=self.seed).fit(X[idx], T[idx])
         params = gp.kernel_.get_params()
         return float(params["k1__k2__length_scale"]), float(params["k2__noise_level"])
 
@@ -394,7 +402,8 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         refresh = self.refresh_every
         # one BLAS thread: the steps are tiny matrix-vector operations, which
         # threaded BLAS slows down by an order of magnitude
-        with threadpool_limits(limits=1, user_api="blas"):
+        # numerical trouble is reported by the explicit checks (SolveError), not by numpy warnings
+        with threadpool_limits(limits=1, user_api="blas"), np.errstate(invalid="ignore", over="ignore", divide="ignore"):
             for i in range(X.shape[0]):
                 self._step(X[i], T[i])
                 self.n_seen_ += 1
@@ -426,6 +435,10 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         q = (y - m) / denom
         e = blas.dsymv(1.0, self.Q_buffer_, kp)
         gamma = max(kstar - float(kp @ e), 0.0)
+        if not (np.isfinite(gamma) and np.isfinite(q).all()):
+            raise SolveError(
+                f"SOGP state became non-finite at training frame {self.n_seen_ + 1}; raise 'novelty' (e.g. 1e-3) or 'noise'"
+            )
         if gamma < max(self.novelty, GAMMA_FLOOR) * kstar:
             eta = 1.0 / (1.0 + gamma * r)
             s = Ck + e
@@ -560,11 +573,11 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         t = arrays["basis"].shape[0]
         cap = max(t + 1, 16 if est.capacity is None else est.capacity + 1)
         est.basis_buffer_ = np.zeros((cap, arrays["basis"].shape[1]))
-        est.alpha_buffer_ = np.zeros((cap, arrays["alpha"].shape[1]))
+        est.alpha_buffer_ = np.zeros((cap, arrays["alpha"].shape[1]), order="F")
         est.basis_buffer_[:t] = arrays["basis"]
         est.alpha_buffer_[:t] = arrays["alpha"]
         for name, key in (("C_buffer_", "C"), ("Q_buffer_", "Q"), ("gram_buffer_", "gram")):
-            buf = np.zeros((cap, cap))
+            buf = np.zeros((cap, cap), order="F")
             buf[:t, :t] = arrays[key]
             setattr(est, name, buf)
         est._t = t

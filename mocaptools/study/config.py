@@ -289,6 +289,8 @@ class StudyConfig:
     session: dict[str, Any] = field(default_factory=dict)
     scheduler: str | None = None
     text: str = ""
+    noise_text: list[str] = field(default_factory=list)
+    training_jitter_mm: float = 0.0
 
     @property
     def methods(self) -> list[str]:
@@ -321,7 +323,7 @@ class StudyConfig:
 
     def model_key(self, actor: Source, layout: LayoutSpec, solver: SolverSpec) -> str:
         return stable_hash({"layout": self.layout_key(actor, layout), "solver": solver.name,
-                            "params": dict(solver.params)})
+                            "params": dict(solver.params), "training_jitter_mm": self.training_jitter_mm})
 
     def cell_key(self, cell: Cell) -> str:
         return stable_hash({
@@ -507,8 +509,8 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
 
     rom = _rom(ck, base, data.get("rom", {}))
     layouts = _layouts(ck, data)
-    solvers = _solvers(ck, data)
-    noise = _noise(ck, data)
+    solvers, training_jitter = _solvers(ck, data)
+    noise, noise_text = _noise(ck, data)
     if solve_with == "auto":
         needs = any(n in NEEDS_SESSION for c in noise for n in c.names())
         solve_with = "session" if needs else "direct"
@@ -522,7 +524,7 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
             raise ck.fail(f"'scheduler' must be a Dask scheduler address (\"tcp://host:8786\") or \"local\", got {scheduler!r}",
                           "cluster", "scheduler")
     cfg = StudyConfig(path, name, actors, takes, rom, layouts, solvers, noise, seeds, rate, take_seconds, take_fps,
-                      int(sample_vertices), solve_with, region, session, scheduler, text)
+                      int(sample_vertices), solve_with, region, session, scheduler, text, noise_text, training_jitter)
     if check_rigs:
         _check_rigs(ck, cfg)
     return cfg
@@ -613,7 +615,7 @@ def _layouts(ck: _Checker, data: dict[str, Any]) -> list[LayoutSpec]:
     return out
 
 
-def _solvers(ck: _Checker, data: dict[str, Any]) -> list[SolverSpec]:
+def _solvers(ck: _Checker, data: dict[str, Any]) -> tuple[list[SolverSpec], float]:
     from .. import registry
 
     if "solvers" not in data:
@@ -625,10 +627,11 @@ def _solvers(ck: _Checker, data: dict[str, Any]) -> list[SolverSpec]:
         if n not in installed:
             raise ck.fail(f"unknown solver {n!r} (installed: {', '.join(installed)})", "solvers", "names", n)
     for key, value in sv.items():
-        if key == "names":
+        if key in ("names", "training_jitter_mm"):
             continue
         if not isinstance(value, dict):
-            raise ck.fail(f"unknown key {key!r} in [solvers] (expected names, or a [solvers.NAME] table)", "solvers", key)
+            raise ck.fail(f"unknown key {key!r} in [solvers] (expected names, training_jitter_mm, or a [solvers.NAME] table)",
+                          "solvers", key)
         if key not in names:
             raise ck.fail(f"[solvers.{key}] sets parameters of {key!r}, which is not in 'names'", f"solvers.{key}")
     out = []
@@ -646,7 +649,8 @@ def _solvers(ck: _Checker, data: dict[str, Any]) -> list[SolverSpec]:
                 key = _quoted_key(str(exc), params)
                 raise ck.fail(f"solver {n!r}: {exc}", f"solvers.{n}", key) from None
         out.append(SolverSpec(n, _freeze_params(est, params)))
-    return out
+    jitter = float(ck.number(sv, "solvers", "training_jitter_mm", 0.0, open_low=False))
+    return out, jitter
 
 
 def _load(ck: _Checker, group: str, name: str, section: str, key: str) -> Any:
@@ -703,7 +707,8 @@ def _plain(v: Any) -> Any:
     return v
 
 
-def _noise(ck: _Checker, data: dict[str, Any]) -> list[NoiseCondition]:
+def _noise(ck: _Checker, data: dict[str, Any]) -> tuple[list[NoiseCondition], list[str]]:
+    """The noise conditions (levels of all tables crossed) and a description of each table."""
     from ..capture.noise import from_settings
 
     entries = data.get("noise", [])
@@ -711,7 +716,8 @@ def _noise(ck: _Checker, data: dict[str, Any]) -> list[NoiseCondition]:
         raise ck.fail("noise models are [[noise]] tables (double brackets), one per model", "noise")
     if not isinstance(entries, list):
         raise ck.fail("'noise' must be a list of [[noise]] tables", None, "noise")
-    per_entry: list[list[tuple[dict[str, Any], tuple[tuple[str, float], ...]]]] = []
+    per_entry: list[list[tuple[str, tuple[tuple[str, float], ...]]]] = []
+    descriptions: list[str] = []
     for i, entry in enumerate(entries):
         if not isinstance(entry, dict):
             raise ck.fail("each noise entry must be a [[noise]] table", "noise", None, None, i)
@@ -753,12 +759,16 @@ def _noise(ck: _Checker, data: dict[str, Any]) -> list[NoiseCondition]:
                                default=_json_default)
             combos.append((canon, tuple((f"{name}.{k}", float(v)) for k, v in zip(keys, values))))
         per_entry.append(combos)
+        parts = [factor_text(f"{name}.{k}", v) if isinstance(v, (int, float)) and not isinstance(v, bool)
+                 else f"{name} {k}={v}" for k, v in fixed.items()]
+        parts += [f"{factor_axis(f'{name}.{k}')} swept" for k in keys]
+        descriptions.append(", ".join(parts) if parts else f"{name} (defaults)")
     conditions = []
     for combo in itertools.product(*per_entry):
         models = tuple(c[0] for c in combo)
         factors = tuple(f for c in combo for f in c[1])
         conditions.append(NoiseCondition(models, factors))
-    return conditions or [NoiseCondition(())]
+    return conditions or [NoiseCondition(())], descriptions
 
 
 def _session(ck: _Checker, data: Any) -> dict[str, Any]:
@@ -778,15 +788,24 @@ def _session(ck: _Checker, data: Any) -> dict[str, Any]:
 
 
 def _check_rigs(ck: _Checker, cfg: StudyConfig) -> None:
-    """Marker counts against each actor's candidate vertices; the evaluation region exists."""
+    """Each actor's rig, ROM and takes can be made; marker counts fit its candidate vertices; the region exists."""
     from ..layout.constraints import candidate_vertices
-    from .run import load_actor
+    from .run import load_actor, load_rom, load_take
 
     for actor in cfg.actors:
         try:
             rig = load_actor(actor, cfg.sample_vertices)
         except MocapError as exc:
             raise ck.fail(f"actor {actor.spec!r}: {exc}", "study", "actors", actor.spec) from None
+        try:
+            load_rom(cfg, rig)
+        except MocapError as exc:
+            raise ck.fail(f"ROM for actor {actor.spec!r}: {exc}", "rom", "file" if cfg.rom.path else "seconds") from None
+        for take in cfg.takes:
+            try:
+                load_take(cfg, take, rig)
+            except MocapError as exc:
+                raise ck.fail(f"take {take.spec!r} for actor {actor.spec!r}: {exc}", "study", "takes", take.spec) from None
         if cfg.evaluate_region is not None and cfg.evaluate_region not in rig.regions:
             raise ck.fail(f"actor {actor.spec!r} has no region {cfg.evaluate_region!r} to evaluate on "
                           f"(it has: {', '.join(sorted(rig.regions)) or 'none'})", "study", "evaluate_region")

@@ -230,6 +230,7 @@ def write_report(cfg: Any, root: Path, results: Sequence[dict[str, Any]], run: A
         f"{compute:.1f} s of cell compute in total.", "",
         f"Config `{cfg.path.name}`. Actors: {', '.join(a.label for a in cfg.actors)}. Takes: "
         f"{', '.join(t.label for t in cfg.takes)}. Capture solved {'through the session conversion (stabilise, fill gaps, solve)' if cfg.solve_with == 'session' else 'directly by the model'}.",
+        f"Noise: {'; '.join(cfg.noise_text) or 'none (clean virtual markers)'}.",
         f"Metric: vertex RMS error over region `{region}`, in mm; mean ± std over {len(cfg.seeds)} seeds "
         "(each seed's value averages the actors and takes).", "",
     ]

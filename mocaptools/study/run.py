@@ -184,7 +184,7 @@ def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: Solv
     try:
         rig = load_actor(actor, cfg.sample_vertices)
         layout = Layout.load(paths.layout(lkey))
-        model = _train_model(rig, layout, load_rom(cfg, rig), solver)
+        model = _train_model(cfg, rig, layout, load_rom(cfg, rig), solver)
     except MocapError as exc:
         write_json(paths.failure("models", key), {"error": f"solver {solver.name} on {layout_spec.label}: {exc}"})
         return key
@@ -231,60 +231,39 @@ def _solve(cfg: StudyConfig, rig, layout, model, take) -> np.ndarray:
     if cfg.solve_with == "session":
         from ..capture.session import SessionModel, SessionOptions, convert
 
-        sm = SessionModel.from_rig(rig, layout, model.predict_tracks, name="study")
+        sm = SessionModel.from_rig(rig, layout, model.predict, name="study")
         return convert(take, sm, options=SessionOptions(**cfg.session)).curves.weights
-    return np.clip(np.asarray(model.predict_tracks(take.positions), dtype=np.float64), 0.0, 1.0)
+    return model.predict(take.positions, source=str(take.meta.get("layout", "take")))
 
 
-# -- STAND-IN until mocaptools.solve.model and mocaptools.evaluate land (replace, then delete) --------
+def _train_model(cfg: StudyConfig, rig, layout, rom, solver: SolverSpec) -> Any:
+    from ..solve.model import train_model
 
-class _StandInModel:
-    """STAND-IN for ``mocaptools.solve.model``: a registry solver fitted on flattened ROM marker pairs."""
-
-    def __init__(self, solver: Any, n_markers: int) -> None:
-        self.solver = solver
-        self.n_markers = n_markers
-
-    def predict_tracks(self, positions: np.ndarray) -> np.ndarray:
-        P = np.asarray(positions, dtype=np.float64)
-        return self.solver.predict(P.reshape(P.shape[0], -1))
-
-
-def _train_model(rig, layout, rom, solver: SolverSpec) -> Any:
-    from .. import registry
-    from ..solve.pairs import training_pairs
-
-    X, Y = training_pairs(rig, layout, rom)
-    est = registry.get("mocaptools.solvers", solver.name)(**solver.kwargs())
-    return _StandInModel(est.fit(X, Y), len(layout))
+    return train_model(rig, layout, rom, solver=solver.name, params=solver.kwargs(),
+                       jitter_mm=cfg.training_jitter_mm, seed=cfg.rom.seed)
 
 
 def _save_model(model: Any, path: Path) -> None:
-    import pickle
+    from ..solve.model import save_model
 
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, pickle=np.frombuffer(pickle.dumps(model), dtype=np.uint8))
+    save_model(model, path)
 
 
 def _load_model(path: Path) -> Any:
-    import pickle
+    from ..solve.model import load_model
 
-    with np.load(path) as z:
-        return pickle.loads(z["pickle"].tobytes())
+    return load_model(path)
 
 
 def _metrics(rig, W_true: np.ndarray, W_est: np.ndarray, region: str | None) -> dict[str, float]:
-    """STAND-IN for ``mocaptools.evaluate``: vertex RMS (mm) over the region, its per-frame 95th percentile, weight RMS."""
-    ids = np.asarray(rig.regions[region]) if region is not None else np.arange(rig.n_vertices)
-    D = rig.deltas[:, ids].astype(np.float64).reshape(rig.n_shapes, -1)
-    dW = np.asarray(W_est, dtype=np.float64) - np.asarray(W_true, dtype=np.float64)
-    frame_ms = np.empty(dW.shape[0])
-    for s in range(0, dW.shape[0], 512):
-        E = dW[s:s + 512] @ D
-        frame_ms[s:s + 512] = (E * E).sum(1) / ids.size
-    return {"vertex_rms_mm": float(np.sqrt(frame_ms.mean()) * 1e3),
-            "frame_rms_p95_mm": float(np.percentile(np.sqrt(frame_ms), 95) * 1e3),
-            "weight_rms": float(np.sqrt(np.mean(dW * dW)))}
+    """Vertex RMS (mm) over the region, the 95th percentile of its per-frame value (mm), weight RMS."""
+    from ..evaluate import frame_errors, vertex_rms, weight_errors, weight_rmse
+
+    ids = np.asarray(rig.regions[region]) if region is not None else None
+    per_frame = frame_errors(rig, weight_errors(rig, W_true, W_est), ids)
+    return {"vertex_rms_mm": vertex_rms(rig, W_true, W_est, ids) * 1e3,
+            "frame_rms_p95_mm": float(np.percentile(per_frame, 95)) * 1e3,
+            "weight_rms": weight_rmse(W_true, W_est)}
 
 
 # -- orchestration ---------------------------------------------------------------------------------

@@ -1,0 +1,195 @@
+"""``mocaptools train``, ``predict`` and ``evaluate``: models from ROMs, weights from markers, errors.
+
+Markers come from a C3D file (through :mod:`mocaptools.io`) or from an
+``.npz`` of plain arrays: ``positions`` (n_frames, n_markers, 3) in metres
+(NaN = missing), ``labels`` (n_markers strings) and ``rate`` (frames per
+second; ``fps`` is accepted too).
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from .. import io
+from ..errors import ReadError, SolveError, WriteError
+from ..markers import MarkerTake
+from ..names import read_mapping
+from . import options
+
+SOLVERS = ("sogp", "gp", "ridge", "lsq", "prior")
+GLTF = (".glb", ".gltf")
+
+
+def _read_rig(path: str, mesh: str | None):
+    return io.read_rig(path, **({"mesh": mesh} if mesh else {}))
+
+
+def _parse_params(values: tuple[str, ...]) -> dict[str, Any]:
+    """``-p key=value`` pairs; values are JSON (numbers, true/false, null, lists) or else strings."""
+    out: dict[str, Any] = {}
+    for item in values:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise click.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint="'-p/--param'")
+        try:
+            out[key.strip()] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key.strip()] = raw
+    return out
+
+
+def _refuse_overwrite(out: Path, inputs) -> None:
+    for src in inputs:
+        if src and Path(src).exists() and out.exists() and out.resolve() == Path(src).resolve():
+            raise WriteError(f"{out}: refusing to overwrite an input file")
+
+
+def read_marker_npz(path: str | Path) -> MarkerTake:
+    """Markers from an ``.npz`` of arrays (read without pickle)."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise ReadError(f"{path}: not an .npz of marker arrays ({exc})") from None
+    if "positions" not in data:
+        raise ReadError(f"{path}: no 'positions' array (have: {sorted(data)})")
+    P = np.asarray(data["positions"], dtype=np.float64)
+    if P.ndim != 3 or P.shape[2] != 3:
+        raise ReadError(f"{path}: 'positions' must be (n_frames, n_markers, 3), got {P.shape}")
+    labels = [str(s) for s in data["labels"]] if "labels" in data else [f"M{i + 1:02d}" for i in range(P.shape[1])]
+    if len(labels) != P.shape[1]:
+        raise ReadError(f"{path}: {len(labels)} labels for {P.shape[1]} markers")
+    rate_key = "rate" if "rate" in data else "fps" if "fps" in data else None
+    if rate_key is None:
+        raise ReadError(f"{path}: no 'rate' (frames per second)")
+    rate = float(np.asarray(data[rate_key]).ravel()[0])
+    if not np.isfinite(rate) or rate <= 0:
+        raise ReadError(f"{path}: rate must be a positive number, got {rate}")
+    return MarkerTake(P, labels, rate, {"source": str(path)})
+
+
+def read_markers(path: str | Path) -> MarkerTake:
+    """A marker take from ``.npz`` arrays or any format :mod:`mocaptools.io` reads markers from."""
+    path = Path(path)
+    if not path.exists():
+        raise ReadError(f"{path}: no such file")
+    if path.suffix.lower() == ".npz":
+        return read_marker_npz(path)
+    return io.find("markers", path)(path)
+
+
+@click.command("train")
+@click.argument("rig_path", metavar="RIG", type=click.Path())
+@click.argument("layout_path", metavar="LAYOUT", type=click.Path())
+@click.option("--rom", "rom_paths", multiple=True, required=True, type=click.Path(dir_okay=False),
+              help="ROM weight curves (repeat to concatenate takes).")
+@options.output
+@click.option("--solver", type=click.Choice(SOLVERS), default="sogp", show_default=True,
+              help="sogp (the paper's), gp (exact, subsample), ridge, lsq (bounded least squares), prior (MAP).")
+@click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE",
+              help="Solver setting, e.g. -p capacity=500 -p novelty=1e-3 (repeat).")
+@click.option("--jitter-mm", type=click.FloatRange(min=0), default=0.0, show_default=True,
+              help="Gaussian noise (mm per axis) added to the training markers: makes learned solvers robust to capture noise.")
+@options.seed
+@options.mesh
+@options.mapping
+def train(rig_path, layout_path, rom_paths, output, solver, params, jitter_mm, seed, mesh, mapping) -> None:
+    """Train a marker → weight model on virtual markers of LAYOUT on RIG, driven by the ROM curves."""
+    from ..layout import Layout
+    from ..solve.model import save_model, train_model
+
+    out = Path(output)
+    if out.suffix.lower() != ".npz":
+        raise WriteError(f"{out}: a model is written as .npz")
+    rig = _read_rig(rig_path, mesh)
+    layout = Layout.load(layout_path)
+    table = read_mapping(mapping) if mapping else None
+    roms = []
+    for p in rom_paths:
+        c = io.read_curves(p)
+        c.meta.setdefault("source", str(p))
+        roms.append(c.conform(rig.shape_names, table, source=str(p)))
+    model = train_model(rig, layout, roms, solver=solver, params=_parse_params(params), jitter_mm=jitter_mm,
+                        seed=seed, rom_files=rom_paths, rig_path=str(rig_path))
+    save_model(model, out, inputs=(rig_path, layout_path, *rom_paths))
+    frames = model.provenance["rom_frames"]
+    click.echo(f"wrote {out}: {solver} model, {model.n_markers} markers → {len(model.shape_names)} shapes, "
+               f"trained on {frames} ROM frames")
+
+
+@click.command("predict")
+@click.argument("model_path", metavar="MODEL", type=click.Path())
+@click.argument("markers_path", metavar="MARKERS", type=click.Path())
+@options.output
+@click.option("--missing", type=click.Choice(["error", "neutral"]), default="error", show_default=True,
+              help="Learned solvers only: refuse missing markers, or read them at their neutral position.")
+@click.option("--rig", "rig_path", type=click.Path(), default=None,
+              help="Rig for glTF output (default: the rig file recorded in the model).")
+@options.mesh
+def predict(model_path, markers_path, output, missing, rig_path, mesh) -> None:
+    """Solve the weight curves of MARKERS (.c3d or .npz arrays, rig coordinates) with MODEL."""
+    from ..solve.model import load_model
+
+    out = Path(output)
+    model = load_model(model_path)
+    take = read_markers(markers_path)
+    curves = model.predict_curves(take, missing=missing, source=str(markers_path))
+    kwargs: dict[str, Any] = {}
+    if out.suffix.lower() in GLTF:
+        src = rig_path or model.rig_path
+        if not src:
+            raise WriteError(f"{out}: glTF output needs the rig: pass --rig")
+        rig = _read_rig(src, mesh)
+        model.check_rig(rig)
+        kwargs["rig"] = rig
+    _refuse_overwrite(out, (model_path, markers_path, rig_path, model.rig_path))
+    io.write_curves(curves, out, **kwargs)
+    missing_n = int(take.missing.sum())
+    gaps = f", {missing_n} missing samples" if missing_n else ""
+    click.echo(f"wrote {out}: {curves.n_frames} frames at {curves.fps:g} fps, {curves.n_shapes} shapes{gaps}")
+
+
+@click.command("evaluate")
+@click.argument("rig_path", metavar="RIG", type=click.Path())
+@click.option("--truth", "truth_path", required=True, type=click.Path(dir_okay=False), help="Ground-truth weight curves.")
+@click.option("--estimate", "estimate_path", required=True, type=click.Path(dir_okay=False), help="Solved weight curves.")
+@options.output_dir
+@click.option("--layout", "layout_path", type=click.Path(dir_okay=False), default=None, help="Draw this layout's markers on the heat map.")
+@click.option("--title", default=None, help="Report title (default: the estimate's file name).")
+@options.mesh
+@options.mapping
+def evaluate(rig_path, truth_path, estimate_path, output, layout_path, title, mesh, mapping) -> None:
+    """Compare solved curves with the truth on RIG: report.md, report.json and heatmap.png in the folder."""
+    from ..evaluate import evaluate as run, write_report
+
+    rig = _read_rig(rig_path, mesh)
+    table = read_mapping(mapping) if mapping else None
+    truth = io.read_curves(truth_path).conform(rig.shape_names, table, source=str(truth_path))
+    estimate = io.read_curves(estimate_path).conform(rig.shape_names, table, source=str(estimate_path))
+    if abs(truth.fps - estimate.fps) > 1e-6:
+        raise SolveError(f"{estimate_path}: {estimate.fps:g} fps, the truth {truth_path} is at {truth.fps:g} fps")
+    if truth.n_frames != estimate.n_frames:
+        raise SolveError(f"{estimate_path}: {estimate.n_frames} frames, the truth {truth_path} has {truth.n_frames}")
+    ev = run(rig, truth, estimate)
+    markers = None
+    if layout_path:
+        from ..layout import Layout
+
+        markers = Layout.load(layout_path).positions(rig)
+    sources = {"rig": str(rig_path), "truth": str(truth_path), "estimate": str(estimate_path)}
+    out = Path(output)
+    paths = write_report(ev, rig, out, title=title or Path(estimate_path).name, sources=sources, markers=markers,
+                         inputs=(rig_path, truth_path, estimate_path))
+    click.echo(f"per-vertex RMS {ev.vertex_rms_mm:.4f} mm, mesh RMSE (eq. 5) {ev.mesh_rmse_mm:.3f} mm, "
+               f"weight RMSE {ev.weight_rmse:.5f} over {ev.n_frames} frames")
+    click.echo(f"wrote {paths['markdown']}, {paths['json'].name}, {paths['heatmap'].name}")
+
+
+__all__ = ["evaluate", "predict", "read_marker_npz", "read_markers", "train"]

@@ -1,0 +1,240 @@
+"""Baseline solvers and the batched bounded solvers behind them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import lsq_linear
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel
+from sklearn.linear_model import Ridge
+from sklearn.utils.estimator_checks import parametrize_with_checks
+from threadpoolctl import threadpool_limits
+
+from mocaptools import registry
+from mocaptools.errors import SolveError
+from mocaptools.solve import (BoundedLSQSolver, ExactGPSolver, PriorLSQSolver, RidgeSolver, SOGPRegressor, box_qp,
+                              estimate_noise, smooth_box_qp, training_pairs)
+from mocaptools.solve.qp import second_difference_gram
+from solve_helpers import jittered, per_shape_layout, rom, take
+
+
+def bvls(A, b, lo=0.0, hi=1.0):
+    with threadpool_limits(limits=1):  # threaded BLAS crawls on these tiny problems on a busy machine
+        return lsq_linear(A, b, bounds=(lo, hi), method="bvls", tol=1e-13, lsmr_tol=None).x
+
+
+def ill_posed(seed, n=40, m=30, L=12):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(m, L)) * np.logspace(0, -2, L)
+    W = np.clip(rng.normal(0.2, 0.5, size=(n, L)), 0, 1)
+    B = W @ A.T + rng.normal(scale=0.02, size=(n, m))
+    return A, B
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 30), st.integers(1, 10), st.floats(0.0, 1e-2))
+def test_box_qp_matches_scipy_per_frame(seed, n, L, ridge):
+    A, B = ill_posed(seed, n=n, m=L + 5, L=L)
+    H = A.T @ A + ridge * np.eye(L) + 1e-9 * np.eye(L)
+    W = box_qp(H, B @ A)
+    Aa = np.vstack([A, np.sqrt(ridge + 1e-9) * np.eye(L)])
+    want = np.array([bvls(Aa, np.r_[b, np.zeros(L)]) for b in B])
+    np.testing.assert_allclose(W, want, atol=1e-7)
+    assert W.min() >= 0.0 and W.max() <= 1.0
+
+
+def test_box_qp_with_a_normal_matrix_per_frame_and_other_bounds():
+    A, B = ill_posed(1, n=25)
+    rng = np.random.default_rng(2)
+    masks = rng.random(B.shape) > 0.3
+    H = np.einsum("mi,nm,mj->nij", A, masks.astype(float), A) + 1e-6 * np.eye(A.shape[1])
+    R = (B * masks) @ A
+    lo, hi = -0.2, np.linspace(0.5, 1.0, A.shape[1])
+    W = box_qp(H, R, lo, hi)
+    for n in range(len(B)):
+        o = masks[n]
+        Aa = np.vstack([A[o], 1e-3 * np.eye(A.shape[1])])
+        np.testing.assert_allclose(W[n], bvls(Aa, np.r_[B[n, o], np.zeros(A.shape[1])], lo, hi), atol=1e-7)
+
+
+def stacked_smooth_reference(A, B, lam, ridge):
+    """The coupled problem written as one bounded least-squares problem over all frames (small N only)."""
+    n, L = B.shape[0], A.shape[1]
+    rows = [np.kron(np.eye(n), A), np.sqrt(ridge) * np.eye(n * L)]
+    D = np.zeros((n - 2, n))
+    for i in range(n - 2):
+        D[i, i : i + 3] = (1.0, -2.0, 1.0)
+    rows.append(np.kron(D, np.diag(np.sqrt(lam))))
+    M = np.vstack(rows)
+    rhs = np.r_[B.ravel(), np.zeros(n * L), np.zeros((n - 2) * L)]
+    return bvls(M, rhs).reshape(n, L)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_smooth_box_qp_matches_the_stacked_problem(seed):
+    A, B = ill_posed(seed, n=24, m=10, L=5)
+    lam = np.array([0.0, 0.3, 1.0, 5.0, 20.0])
+    ridge = 1e-3
+    H = A.T @ A + ridge * np.eye(5)
+    W = smooth_box_qp(H, B @ A, lam, tol=1e-8, max_iter=3000, polish=10)
+    want = stacked_smooth_reference(A, B, np.maximum(lam, 1e-9 * lam.max()), ridge)
+    np.testing.assert_allclose(W, want, atol=1e-6)
+
+
+def test_second_difference_gram_is_dtd():
+    n = 7
+    D = np.zeros((n - 2, n))
+    for i in range(n - 2):
+        D[i, i : i + 3] = (1.0, -2.0, 1.0)
+    G = D.T @ D
+    d0, d1, d2 = second_difference_gram(n)
+    np.testing.assert_array_equal(d0, np.diag(G))
+    np.testing.assert_array_equal(d1, np.diag(G, 1))
+    np.testing.assert_array_equal(d2, np.diag(G, 2))
+
+
+@pytest.fixture(scope="module")
+def pairs(sample_rig):
+    layout = per_shape_layout(sample_rig)
+    X, Y = training_pairs(sample_rig, layout, rom(sample_rig, 30.0))
+    test = take(sample_rig).weights
+    x0, deltas = layout.point_rig(sample_rig)
+    return layout, X, Y, test, layout.tracks(sample_rig, test), x0, deltas
+
+
+def test_bounded_lsq_learns_the_rig_and_inverts_it(pairs):
+    layout, X, Y, Wt, tracks, x0, deltas = pairs
+    fitted = BoundedLSQSolver().fit(X, Y)
+    np.testing.assert_allclose(fitted.x0_, x0.ravel(), atol=1e-12)
+    np.testing.assert_allclose(fitted.A_, deltas.reshape(len(deltas), -1).T, atol=1e-12)
+    exact = BoundedLSQSolver.from_basis(x0, deltas)
+    np.testing.assert_allclose(exact.predict(tracks.reshape(len(Wt), -1)), Wt, atol=1e-8)
+    np.testing.assert_allclose(fitted.predict(tracks.reshape(len(Wt), -1)), Wt, atol=1e-8)
+
+
+def test_tikhonov_and_smoothing_reduce_noise(pairs, sample_rig):
+    layout, X, Y, Wt, tracks, x0, deltas = pairs
+    noisy = jittered(tracks, 0.3).reshape(len(Wt), -1)
+    err = {}
+    for name, kw in {"plain": {}, "tikhonov": {"alpha": 1e-2}, "smooth": {"smooth": 1.0}}.items():
+        W = BoundedLSQSolver.from_basis(x0, deltas, **kw).predict(noisy)
+        assert W.min() >= 0 and W.max() <= 1
+        err[name] = np.sqrt(np.mean((W - Wt) ** 2))
+    assert err["tikhonov"] < err["plain"] and err["smooth"] < err["plain"]
+
+
+def test_missing_coordinates_are_dropped_per_frame(pairs):
+    layout, X, Y, Wt, tracks, x0, deltas = pairs
+    Xn = jittered(tracks, 0.2).reshape(len(Wt), -1)
+    rng = np.random.default_rng(5)
+    K = len(layout)
+    gone = rng.random((len(Wt), K)) < 0.2
+    blind = 5 + int(np.argmax(Wt[5:-5].sum(1)))
+    gone[blind] = True  # one frame, mid-expression, with no marker at all
+    Xm = Xn.copy()
+    Xm[np.repeat(gone, 3, axis=1)] = np.nan
+    solver = BoundedLSQSolver.from_basis(x0, deltas, alpha=1e-3)
+    W = solver.predict(Xm)
+    assert np.isfinite(W).all()
+    A = solver.A_
+    reg = np.sqrt((1e-3 + 1e-12) * np.mean((A * A).sum(0)))
+    for n in (0, 1, 2, blind + 1):
+        o = ~np.isnan(Xm[n])
+        Aa = np.vstack([A[o], reg * np.eye(A.shape[1])])
+        np.testing.assert_allclose(W[n], bvls(Aa, np.r_[Xm[n, o] - solver.x0_[o], np.zeros(A.shape[1])]), atol=1e-6)
+    np.testing.assert_allclose(W[blind], 0.0, atol=1e-9)  # no data, Tikhonov prior: rest pose
+    smooth = BoundedLSQSolver.from_basis(x0, deltas, alpha=1e-3, smooth=1.0).predict(Xm)
+    assert np.isfinite(smooth).all()
+    assert np.abs(smooth[blind] - Wt[blind]).mean() < 0.3 * np.abs(W[blind] - Wt[blind]).mean()  # bridged by its neighbours
+
+
+def test_noise_estimate_from_the_residual(pairs):
+    layout, X, Y, Wt, tracks, x0, deltas = pairs
+    A = deltas.reshape(len(deltas), -1).T
+    for mm in (0.05, 0.5):
+        B = jittered(tracks, mm, seed=3).reshape(len(Wt), -1) - x0.ravel()
+        assert estimate_noise(A, B) == pytest.approx(mm / 1000, rel=0.1)
+        B[::3, :6] = np.nan
+        assert estimate_noise(A, B) == pytest.approx(mm / 1000, rel=0.1)
+    A_wide = np.random.default_rng(0).normal(size=(5, 8))  # fewer coordinates than shapes: nothing left over
+    assert np.isnan(estimate_noise(A_wide, np.random.default_rng(1).normal(size=(10, 5))))
+
+
+def test_prior_solver_beats_plain_bounded_lsq_under_noise(pairs):
+    layout, X, Y, Wt, tracks, x0, deltas = pairs
+    prior = PriorLSQSolver().fit(X, Y)
+    exact = prior.solve(tracks.reshape(len(Wt), -1))
+    assert np.sqrt(np.mean((exact.weights - Wt) ** 2)) < 1e-3
+    noisy = jittered(tracks, 0.5).reshape(len(Wt), -1)
+    res = prior.solve(noisy)
+    assert res.noise == pytest.approx(5e-4, rel=0.15)
+    plain = BoundedLSQSolver().fit(X, Y).predict(noisy)
+    tik = BoundedLSQSolver(alpha=1e-2).fit(X, Y).predict(noisy)
+    err = lambda W: np.sqrt(np.mean((W - Wt) ** 2))  # noqa: E731
+    assert err(res.weights) < 0.8 * min(err(plain), err(tik))
+    fixed = PriorLSQSolver(noise=5e-4, smooth=0.0, prior_strength=float("inf")).fit(X, Y).solve(noisy)
+    assert fixed.noise == 5e-4 and not fixed.smooth.any()
+    np.testing.assert_allclose(fixed.prior_mean, Y.mean(0))
+
+
+def test_prior_solver_needs_redundant_markers_to_estimate_noise():
+    rng = np.random.default_rng(0)
+    x0, deltas = np.zeros((2, 3)), rng.normal(scale=0.01, size=(8, 2, 3))  # 6 coordinates, 8 shapes
+    W = rng.uniform(size=(30, 8))
+    X = W @ deltas.reshape(8, -1)
+    with pytest.raises(SolveError, match="noise"):
+        PriorLSQSolver.from_basis(x0, deltas, weights=W).predict(X)
+    assert np.isfinite(PriorLSQSolver.from_basis(x0, deltas, weights=W, noise=1e-4).predict(X)).all()
+
+
+def test_ridge_and_exact_gp_match_scikit_learn(pairs):
+    layout, X, Y, Wt, tracks, x0, deltas = pairs
+    Xt = tracks.reshape(len(Wt), -1)
+    ours = RidgeSolver(alpha=1e-6).fit(X, Y).predict(Xt)
+    np.testing.assert_allclose(ours, Ridge(alpha=1e-6).fit(X, Y).predict(Xt), atol=1e-8)
+    gp = ExactGPSolver(n_subsample=80, optimize=False, linear=False, length_scale=0.05, noise=1e-2, seed=1).fit(X, Y)
+    idx = np.sort(np.random.default_rng(1).choice(len(X), 80, replace=False))
+    T = (Y - gp.y_mean_) / gp.y_scale_
+    ref = GaussianProcessRegressor(ConstantKernel(1.0, "fixed") * RBF(0.05, "fixed"), alpha=1e-2, optimizer=None).fit(X[idx], T[idx])
+    mean, std = gp.predict(Xt[:50], return_std=True)
+    want, want_std = ref.predict(Xt[:50], return_std=True)
+    np.testing.assert_allclose(mean, want * gp.y_scale_ + gp.y_mean_, atol=1e-8)
+    np.testing.assert_allclose(std / gp.y_scale_, want_std, atol=1e-8)
+
+
+@pytest.mark.parametrize("name, cls", [("sogp", SOGPRegressor), ("gp", ExactGPSolver), ("ridge", RidgeSolver),
+                                       ("lsq", BoundedLSQSolver), ("prior", PriorLSQSolver)])
+def test_solvers_are_registered(name, cls):
+    assert registry.get("mocaptools.solvers", name) is cls
+
+
+def test_bad_bounds_and_parameters(pairs):
+    layout, X, Y, *_ = pairs
+    with pytest.raises(SolveError, match="'bounds'"):
+        BoundedLSQSolver(bounds=(1.0, 0.0)).fit(X, Y)
+    with pytest.raises(SolveError, match="'alpha'"):
+        BoundedLSQSolver(alpha=-1).fit(X, Y)
+    with pytest.raises(SolveError, match="'smooth'"):
+        PriorLSQSolver(smooth="lots").fit(X, Y)
+    with pytest.raises(SolveError, match="x0 \\(K, 3\\)"):
+        BoundedLSQSolver.from_basis(np.zeros((3, 2)), np.zeros((2, 3, 2)))
+
+
+ORDER_DEPENDENT = {
+    "check_methods_sample_order_invariance": "adapts its prior to the take and couples frames over time",
+    "check_methods_subset_invariance": "adapts its prior to the take and couples frames over time",
+    "check_regressors_train": "models markers as a linear function of the weights, not the reverse",
+}
+
+
+@parametrize_with_checks(
+    [RidgeSolver(), ExactGPSolver(n_subsample=40, optimize=False), BoundedLSQSolver(bounds=None), BoundedLSQSolver(),
+     PriorLSQSolver(bounds=None)],
+    expected_failed_checks=lambda est: ORDER_DEPENDENT if isinstance(est, PriorLSQSolver)
+    else {"check_regressors_train": "weights are bounded to [0, 1]"} if getattr(est, "bounds", None) else {},
+)
+def test_sklearn_estimator_contract(estimator, check):
+    check(estimator)

@@ -1,0 +1,170 @@
+"""Running studies: shared work done once, results kept per cell, resume after SIGKILL with nothing lost."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mocaptools.errors import ConfigError
+from mocaptools.study import load_config, run_study
+
+TINY = """\
+[study]
+name = "tiny"
+actors = ["sample:0", "sample:2"]
+takes = ["performance:5"]
+seeds = [0, 1]
+take_seconds = 4.0
+sample_vertices = 1200
+
+[rom]
+seconds = 20.0
+
+[layouts]
+methods = ["kmeans", "greedy"]
+n_markers = [8, 12]
+
+[solvers]
+names = ["ridge"]
+
+[[noise]]
+name = "jitter"
+levels.sigma_mm = [0.05, 1.0]
+"""
+
+
+def config(tmp_path: Path, text: str = TINY, name: str = "study.toml"):
+    p = tmp_path / name
+    p.write_text(text, encoding="utf-8")
+    return load_config(p)
+
+
+def cell_files(root: Path) -> dict[str, tuple[int, bytes]]:
+    return {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in (root / "cells").glob("*.json")}
+
+
+def test_tiny_study_shares_work_and_resumes_without_recomputing(tmp_path):
+    cfg = config(tmp_path)
+    root = tmp_path / "out"
+    stages = []
+    run = run_study(cfg, root, jobs=1, progress=lambda s, d, t: stages.append((s, d, t)))
+    assert run.n_cells == 32 and run.computed == 32 and run.reused == 0 and not run.failed
+    # one layout per (actor, method, K), one model per (actor, layout, solver): not one per cell
+    assert run.layouts_fitted == 2 * 2 * 2 and run.models_trained == 8
+    assert len(list((root / "cache" / "layouts").glob("*.json"))) == 8
+    assert len(list((root / "cache" / "models").glob("*.npz"))) == 8
+    assert stages[-1] == ("cells", 32, 32)
+    rms = {(r["method"], r["n_markers"], r["factors"]["jitter.sigma_mm"], r["actor"], r["seed"]): r["metrics"]["vertex_rms_mm"]
+           for r in run.results}
+    assert all(np.isfinite(v) and v > 0 for v in rms.values())
+    # 20× more jitter costs accuracy in every (layout, actor, seed)
+    for (m, k, j, a, s), v in rms.items():
+        if j == 0.05:
+            assert rms[(m, k, 1.0, a, s)] > v
+    before = cell_files(root)
+    again = run_study(cfg, root, jobs=1)
+    assert again.computed == 0 and again.reused == 32 and again.layouts_fitted == 0 and again.models_trained == 0
+    assert cell_files(root) == before  # same bytes, same mtimes: nothing recomputed
+    log = [json.loads(line) for line in (root / "runs.jsonl").read_text().splitlines()]
+    assert [(e["computed"], e["reused"]) for e in log] == [(32, 0), (0, 32)]
+    # the report and the CSV cover every cell
+    csv_rows = (root / "results.csv").read_text().splitlines()
+    assert len(csv_rows) == 33 and "jitter.sigma_mm" in csv_rows[0]
+    assert (root / "report.md").read_text().count("| kmeans |") >= 2
+    fresh = run_study(cfg, root, jobs=1, fresh=True, report=False)
+    assert fresh.computed == 32 and fresh.layouts_fitted == 8
+    assert {r["key"]: r["metrics"] for r in fresh.results} == {r["key"]: r["metrics"] for r in run.results}
+
+
+def test_two_jobs_give_the_same_cells_as_one(tmp_path):
+    text = TINY.replace('actors = ["sample:0", "sample:2"]', 'actors = ["sample:0"]')
+    cfg = config(tmp_path, text)
+    one = run_study(cfg, tmp_path / "one", jobs=1, report=False)
+    two = run_study(cfg, tmp_path / "two", jobs=2, report=False)
+    assert {r["key"]: r["metrics"] for r in one.results} == {r["key"]: r["metrics"] for r in two.results}
+    assert len({r["pid"] for r in two.results}) >= 1
+
+
+KILLABLE = TINY.replace("seeds = [0, 1]", "seeds = [0, 1, 2, 3, 4, 5, 6, 7]").replace(
+    "levels.sigma_mm = [0.05, 1.0]", "levels.sigma_mm = [0.05, 0.5, 1.0]").replace(
+    'actors = ["sample:0", "sample:2"]', 'actors = ["sample:0"]')
+
+
+def test_killed_study_resumes_with_no_cell_lost_or_recomputed(tmp_path):
+    """SIGKILL the whole study (process group) mid-run, rerun, compare with an uninterrupted run."""
+    cfg_path = tmp_path / "study.toml"
+    cfg_path.write_text(KILLABLE, encoding="utf-8")
+    cfg = load_config(cfg_path)
+    total = len(cfg.cells())
+    root = tmp_path / "killed"
+    cmd = [sys.executable, "-c", "from mocaptools.cli.main import cli; cli()", "study", str(cfg_path), "-o", str(root),
+           "--jobs", "2"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (root / "cells").is_dir() and len(list((root / "cells").glob("*.json"))) >= 6:
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, f"the study ended before it could be killed: {proc.stderr.read().decode()[-500:]}"
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    time.sleep(0.5)
+    survived = cell_files(root)
+    assert 6 <= len(survived) < total, len(survived)
+    for name, (_, data) in survived.items():  # every file there is a whole result
+        assert json.loads(data)["key"] == name[:-5]
+    run = run_study(cfg, root, jobs=1, report=False)
+    assert run.reused == len(survived) and run.computed == total - len(survived)
+    after = cell_files(root)
+    assert {k: after[k] for k in survived} == survived  # finished cells untouched
+    assert len(after) == total
+    clean = run_study(cfg, tmp_path / "clean", jobs=1, report=False)
+    assert {r["key"]: r["metrics"] for r in run.results} == {r["key"]: r["metrics"] for r in clean.results}
+
+
+def test_failing_layout_is_recorded_not_fatal(tmp_path):
+    text = TINY.replace("[solvers]", "[layouts.greedy]\nmin_spacing_mm = 300.0\n\n[solvers]").replace(
+        'actors = ["sample:0", "sample:2"]', 'actors = ["sample:0"]')
+    cfg = config(tmp_path, text)
+    run = run_study(cfg, tmp_path / "out", jobs=1)
+    failed = run.failed
+    assert len(failed) == 8 and all(r["method"] == "greedy" for r in failed)
+    assert all("constraints cannot be met" in r["error"] for r in failed)
+    assert "**8 cell(s) failed**" in (tmp_path / "out" / "report.md").read_text()
+    assert run_study(cfg, tmp_path / "out", jobs=1, report=False).computed == 0
+
+
+def test_session_path_with_gaps_and_head_motion(tmp_path):
+    text = TINY.replace('actors = ["sample:0", "sample:2"]', 'actors = ["sample:0"]').replace(
+        'methods = ["kmeans", "greedy"]', 'methods = ["greedy"]').replace("seeds = [0, 1]", "seeds = [0]")
+    text += '\n[[noise]]\nname = "gaps"\ncount = 4\nmean_length_frames = 5\n\n[[noise]]\nname = "head"\nrotation_deg = 3.0\n'
+    cfg = config(tmp_path, text)
+    assert cfg.solve_with == "session"
+    run = run_study(cfg, tmp_path / "out", jobs=1, report=False)
+    assert not run.failed and run.computed == 4
+    for r in run.results:
+        assert [s["name"] for s in r["noise_settings"]] == ["jitter", "gaps", "head"]
+        assert 0 < r["metrics"]["vertex_rms_mm"] < 20
+
+
+def test_results_folder_of_something_else_is_refused(tmp_path):
+    cfg = config(tmp_path)
+    other = tmp_path / "other"
+    (other / "cells").mkdir(parents=True)
+    (other / "cells" / "keep.txt").write_text("not ours")
+    with pytest.raises(ConfigError, match="not a study results folder"):
+        run_study(cfg, other, jobs=1, fresh=True)
+    assert (other / "cells" / "keep.txt").exists()
