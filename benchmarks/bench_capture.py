@@ -6,11 +6,13 @@
    match labels, stabilise, fill gaps, solve, write the glTF animation and
    the head BVH. Target: ≥ 12,000 frames/s (100× real time). Baselines
    measured in the same run: the bare model prediction on the same frames
-   (complete, noise-free markers), and reading the C3D alone.
+   (complete, noise-free markers), and reading the C3D alone (the chunked
+   memory-mapped reader ``solve`` uses).
 2. Memory: a 1-hour session (432,000 frames × 60 markers, made by tiling the
    simulated take forwards and backwards into a C3D file in a temporary
    folder) is solved to a glTF file in a subprocess; its peak resident
-   memory (``ru_maxrss``) must stay ≤ 1 GB. Baseline: the peak of a
+   memory (``VmHWM``, the high-water mark of its own address space; ``ru_maxrss``
+   would include the parent's, as it survives ``exec``) must stay ≤ 1 GB. Baseline: the peak of a
    subprocess that only loads the model and the rig.
 
 Uses ICT actor_A from ../shared when present, else the bundled sample rig.
@@ -139,7 +141,7 @@ def _hour_c3d(take, path: Path) -> int:
 
 
 _CHILD = """
-import resource, sys, json, time
+import sys, json, time
 sys.path.insert(0, {bench!r})
 from pathlib import Path
 t = time.perf_counter()
@@ -150,8 +152,8 @@ else:
     from mocaptools.capture.session import load_session_model
     load_session_model(Path({model!r}), Path({rig!r}), need_rig=True)
     n = 0
-print(json.dumps({{"maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "frames": n,
-                  "seconds": time.perf_counter() - t}}))
+hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")][0].split()[1]
+print(json.dumps({{"peak_mb": int(hwm) / 1024, "frames": n, "seconds": time.perf_counter() - t}}))
 """
 
 
@@ -164,7 +166,7 @@ def _child(solve: bool, take: Path, model: Path, rig: Path, out: Path) -> dict:
 
 def main() -> None:
     from mocaptools.capture.session import convert, load_session_model
-    from mocaptools.io.c3d import read_markers
+    from mocaptools.io.c3d import iter_markers
 
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
@@ -175,14 +177,14 @@ def main() -> None:
         sm, _ = load_session_model(model_path, rig_path, need_rig=True)
         clean = truth.clean
         t_pred, _ = best_time(lambda: sm.predict(clean))
-        t_read, _ = best_time(lambda: read_markers(take_path))
+        t_read, _ = best_time(lambda: [c.n_frames for c in iter_markers(take_path)])
         t_conv, _ = best_time(lambda: convert(take_path, sm))
         out = tmp / "out"
         out.mkdir()
         t_e2e, _ = best_time(lambda: _solve_once(take_path, model_path, rig_path, out))
         fps = n / t_e2e
         print(f"bare model predict (baseline)   {n / t_pred:12,.0f} frames/s")
-        print(f"read C3D alone                  {n / t_read:12,.0f} frames/s")
+        print(f"read C3D alone (chunked)        {n / t_read:12,.0f} frames/s")
         print(f"convert (read..solve, no write) {n / t_conv:12,.0f} frames/s")
         print(f"end-to-end solve + glb + bvh    {fps:12,.0f} frames/s   = {fps / RATE:,.0f}x real time   "
               f"{fps / (n / t_pred):.2f}x the bare predict   target >= {TARGET_FPS:,}: {'PASS' if fps >= TARGET_FPS else 'FAIL'}")
@@ -195,9 +197,9 @@ def main() -> None:
         base = _child(False, hour, model_path, rig_path, out)
         run = _child(True, hour, model_path, rig_path, out)
         assert run["frames"] == HOUR_FRAMES, run
-        mb = run["maxrss_mb"]
-        print(f"peak RSS, load model + rig only (baseline) {base['maxrss_mb']:8.0f} MB")
-        print(f"peak RSS, solve 1 hour to glb + bvh        {mb:8.0f} MB   (+{mb - base['maxrss_mb']:.0f} MB; "
+        mb = run["peak_mb"]
+        print(f"peak RSS, load model + rig only (baseline) {base['peak_mb']:8.0f} MB")
+        print(f"peak RSS, solve 1 hour to glb + bvh        {mb:8.0f} MB   (+{mb - base['peak_mb']:.0f} MB; "
               f"{run['seconds']:.1f} s = {HOUR_FRAMES / run['seconds']:,.0f} frames/s)   "
               f"target <= {TARGET_MB:,.0f} MB: {'PASS' if mb <= TARGET_MB else 'FAIL'}")
 

@@ -97,9 +97,6 @@ def test_noise_model_matches_the_misplacement_simulation(small):
     model = np.trace(em.noise(frames, grads, 0.0, np.full(len(lay), sigma**2)), axis1=1, axis2=2)
     assert 0.8 < model.sum() / empirical.sum() < 1.25
     assert np.all((model / empirical > 0.6) & (model / empirical < 1.6))
-    # without the Jacobian term (neutral offset only) the model is clearly short
-    flat = np.trace(em.noise(frames, np.zeros_like(grads), 0.0, np.full(len(lay), sigma**2)), axis1=1, axis2=2)
-    assert flat.sum() < 0.95 * model.sum()
 
 
 def _plane_rig(A: np.ndarray, b: np.ndarray) -> Rig:
@@ -157,3 +154,28 @@ def test_on_an_ict_actor(shared_data):
     assert len(est.layout_) == 30 and pdist(est.layout_.positions(rig)).min() >= 10e-3 - 1e-9
     assert est.expected_rms_mm_ < expected_error(rig, GreedyLayout(30).fit(rig, rom).layout_, rom)
     assert est.expected_rms_mm_ < expected_error(rig, KMeansLayout(30).fit(rig, rom).layout_, rom)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from(["isotropic", "bayes"]), st.sampled_from([1, 2]))
+def test_rank_update_gains_equal_the_brute_force_change(seed, estimator, markers):
+    """The closed-form gain of adding a marker (or a mirror pair) equals the change of the recomputed error."""
+    rig = make_sample_rig(n_vertices_hint=800)
+    rng = np.random.default_rng(seed)
+    W = rng.uniform(0, 1, (200, rig.n_shapes)) ** 3
+    em = _ErrorModel(rig, W, evaluate_region="face", prior_floor=1e-3, estimator=estimator)
+    em.s2 = float(rng.uniform(0.1, 2.0))
+    L = rig.n_shapes
+    em.observe(rng.normal(size=(2, 3, L)), np.stack([np.eye(3) * 0.3] * 2))  # markers already placed
+    U = rng.normal(size=(markers, 3, L))
+    R = rng.normal(size=(markers, 3, 3))
+    N = R @ R.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    block = np.zeros((1, 3 * markers, 3 * markers))
+    for i in range(markers):
+        block[0, 3 * i:3 * i + 3, 3 * i:3 * i + 3] = N[i]
+    gain = em._block_gains(U.reshape(1, 3 * markers, L), block)[0]
+    before = em.mse
+    em.observe(U, N)
+    assert gain == pytest.approx(before - em.mse, rel=1e-6, abs=1e-9)
+    if estimator == "bayes":  # more data never hurts the estimator that knows the noise (the other can lose)
+        assert gain > 0

@@ -142,6 +142,8 @@ def test_hyperparameter_rules_and_overrides():
     assert (fixed.length_scale_, fixed.noise_, fixed.signal_variance_) == (2.5, 0.3, 2.0)
     ml = SOGPRegressor(capacity=30, length_scale="ml").fit(X[:120], Y[:120])
     assert ml.length_scale_ > 0 and 0 < ml.noise_ < 10
+    twice = SOGPRegressor(capacity=30, n_passes=2).fit(X, Y)
+    assert twice.n_seen_ == 2 * len(X) and twice.n_full_updates_ >= m.n_full_updates_
 
 
 @pytest.mark.parametrize("params, word", [({"capacity": 0}, "capacity"), ({"novelty": -1.0}, "novelty"),

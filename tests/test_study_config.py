@@ -100,6 +100,16 @@ def test_keys_are_stable_and_defaults_do_not_change_them(tmp_path):
     assert not set(a.cell_key(x) for x in a.cells()) & set(d.cell_key(x) for x in d.cells())
 
 
+def test_a_method_under_another_name_compares_variants(tmp_path):
+    text = GOOD.replace('    "greedy",\n]', '    "greedy",\n    "greedy_id",\n]') + '\n[layouts.greedy_id]\nmethod = "greedy"\nprior = "identity"\n'
+    cfg = load_config(write(tmp_path, text))
+    assert cfg.methods == ["kmeans", "greedy", "greedy_id"]
+    spec = next(l for l in cfg.layouts if l.method == "greedy_id")
+    assert spec.registered == "greedy" and spec.kwargs()["prior"] == "identity"
+    line, msg = refused(tmp_path, text.replace('method = "greedy"', 'method = "greedie"'))
+    assert "unknown layout method 'greedie'" in msg and line == line_of(text, 'method = "greedy"')
+
+
 def test_session_is_chosen_when_noise_needs_it(tmp_path):
     text = GOOD + '\n[[noise]]\nname = "gaps"\ncount = 3\n'
     assert load_config(write(tmp_path, text)).solve_with == "session"

@@ -168,3 +168,15 @@ def test_results_folder_of_something_else_is_refused(tmp_path):
     with pytest.raises(ConfigError, match="not a study results folder"):
         run_study(cfg, other, jobs=1, fresh=True)
     assert (other / "cells" / "keep.txt").exists()
+
+
+def test_dask_cluster_gives_the_same_cells(tmp_path):
+    pytest.importorskip("distributed", reason="dask[distributed] not installed (pip install 'mocaptools[study]')")
+    text = TINY.replace('actors = ["sample:0", "sample:2"]', 'actors = ["sample:0"]').replace(
+        'methods = ["kmeans", "greedy"]', 'methods = ["greedy"]')
+    local = run_study(config(tmp_path, text), tmp_path / "loky", jobs=1, report=False)
+    cfg = config(tmp_path, text + '\n[cluster]\nscheduler = "local"\n', "dask.toml")
+    assert cfg.scheduler == "local"
+    run = run_study(cfg, tmp_path / "dask", jobs=2, report=False)
+    assert run.computed == 8
+    assert {r["key"]: r["metrics"] for r in run.results} == {r["key"]: r["metrics"] for r in local.results}

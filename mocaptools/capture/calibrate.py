@@ -454,6 +454,39 @@ def _check_spread(P: np.ndarray, rig, region: str | None, source: str) -> None:
         )
 
 
+def calibration_frames(path: str | Path, *, frame: int | None = None, max_frames: int = 4 * NEUTRAL_CANDIDATES,
+                       chunk_frames: int = 8192) -> tuple[MarkerTake, np.ndarray]:
+    """The frames of a C3D file calibration looks at, read in chunks (bounded memory on long sessions).
+
+    With ``frame``, that frame only; otherwise every k-th frame, at most
+    ``max_frames`` of them. Returns the take of those frames and their
+    indices in the file.
+    """
+    from ..io.c3d import iter_markers
+
+    parts: list[np.ndarray] = []
+    index: list[np.ndarray] = []
+    first = None
+    step = 1
+    for chunk in iter_markers(path, chunk_frames=chunk_frames):
+        if first is None:
+            first = chunk
+            total = int(chunk.meta.get("n_frames_total", chunk.n_frames))
+            if frame is not None and not 0 <= frame < total:
+                raise LayoutError(f"{path}: neutral frame {frame} is outside the take's {total} frames")
+            step = max(1, -(-total // max_frames))
+        s = int(chunk.meta["frame_offset"])
+        g = np.arange(s, s + chunk.n_frames)
+        keep = g == frame if frame is not None else g % step == 0
+        if keep.any():
+            parts.append(chunk.positions[keep])
+            index.append(g[keep])
+    if first is None:
+        raise LayoutError(f"{path}: the take holds no frames")
+    meta = {k: v for k, v in first.meta.items() if k not in ("frame_offset", "n_frames_total")}
+    return MarkerTake(np.concatenate(parts), first.labels, first.rate, meta), np.concatenate(index)
+
+
 def _point_motion(rig, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
     """Largest displacement (m) of each surface point under any single shape."""
     _, D = rig.at_points(tri, bary)

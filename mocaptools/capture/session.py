@@ -8,25 +8,36 @@ For every chunk of frames (a long session streams through in bounded memory):
    are missing throughout;
 2. **units** — the reader gives metres; ``units=`` overrides what the file
    declares, and marker spacings far from the layout's stop the conversion;
-3. **head stabilisation** — a robust rigid fit (:func:`~mocaptools.capture.stabilise`)
-   of the layout's stabilisation markers to their positions as placed on the
-   rig (the reference; optionally refined from the session's first frames,
-   held neutral), which takes every frame into rig coordinates;
-4. **gap filling** in head coordinates (:func:`~mocaptools.capture.fill_gaps`):
+3. **head stabilisation**, in two steps. First a rigid fit of the layout's
+   stabilisation markers to their positions as placed on the rig (robust,
+   :func:`~mocaptools.capture.stabilise`, with four or more of them; with
+   three nothing can be rejected and one plain fit is made; frames that see
+   fewer fall back to every marker). Stabilisation markers on skin still
+   move with the face (on ICT actors the forehead and temples move up to
+   1.6 mm), and three of them turn that into head-pose errors of up to
+   2.5°. So, second, :func:`refine_poses` corrects every pose with all the
+   markers, the rig's expression space projected out: the correction
+   leaves only what no expression explains, the head's own motion;
+4. **neutral calibration** (``neutral_frames``): markers are never glued
+   exactly where the layout says; the offsets seen over the first frames,
+   held neutral, are removed from every frame;
+5. **gap filling** in head coordinates (:func:`~mocaptools.capture.fill_gaps`):
    smoothing spline for short gaps, rigid fill from neighbours for long ones;
    samples still missing (and markers the capture lacks, and markers off
    the skin that the model reads as skin points) are predicted by a bounded
    least-squares fit of the layout's point rig to the markers that were seen,
    and their frames are flagged;
-5. **solve** — the model maps the markers to weights, clipped to its bounds,
+6. **solve** — the model maps the markers to weights, clipped to its bounds,
    optionally low-passed (zero-phase Butterworth, ``filter_hz``);
-6. **quality** — per frame, the RMS distance (mm) between the point rig at
-   the solved weights and the stabilised markers that were seen.
+7. **quality** — per frame, the RMS distance (mm) between the point rig at
+   the solved weights and the stabilised markers that were seen (all skin
+   markers: the marker-fit residual; the stabilisation markers alone: the
+   stabilisation residual).
 
-Chunks overlap by ``overlap_frames`` on each side, so gap fills, the filter
-and the stabiliser see context across chunk boundaries; only each chunk's
-own frames are kept. Weights accumulate as float32 (an hour at 120 Hz with
-53 shapes is 92 MB).
+Chunks overlap by ``overlap_frames`` on each side, so gap fills and the
+filter see context across chunk boundaries (poses are per frame); only each
+chunk's own frames are kept. Weights accumulate as float32 (an hour at
+120 Hz with 53 shapes is 92 MB).
 """
 
 from __future__ import annotations
@@ -46,7 +57,7 @@ from ..errors import ConfigError, ReadError, SolveError
 from ..markers import MarkerTake
 from .gaps import METHODS, RIGID, SPLINE, UNFILLED, fill_gaps
 from .labels import LabelMatch, match_labels
-from .pose import RigidMotion, matrix_to_euler
+from .pose import RigidMotion, matrix_to_euler, weighted_kabsch
 from .stabilise import stabilise
 
 #: Per-frame flags (bits of ``Session.flags``).
@@ -153,8 +164,17 @@ class SessionModel:
                 f"{off * 1e3:.2f} mm from the model's; pass the training rig"
             )
 
+        from ..solve.model import is_rig_aware
+        from ..solve.pairs import flatten_markers
+
+        metric = is_rig_aware(model.solver)
+
         def predict(P: np.ndarray) -> np.ndarray:
-            return model.predict(P, source=str(rig_path or "markers"))
+            # Model.predict without its per-call checks of the marker frame: the session
+            # checked the spacing once, and stabilised markers are in the rig's frame by construction
+            X = flatten_markers(P)
+            W = np.asarray(model.solver.predict(X if metric else model.normaliser.transform(X)), dtype=np.float64)
+            return np.clip(W.reshape(X.shape[0], -1), 0.0, 1.0)
 
         name = f"{model.solver_name} ({model.layout.name or 'layout'}, {model.rig_name or 'rig'})"
         return cls.from_rig(rig, model.layout, predict, name=name, rig_path=rig_path, solver=model.solver_name)
@@ -205,7 +225,29 @@ def solve_take(source: MarkerTake | str | Path, model, *, rig, options: "Session
 
 @dataclass
 class SessionOptions:
-    """Settings of a conversion (defaults suit a 60–240 Hz facial capture)."""
+    """Settings of a conversion (defaults suit a 60–240 Hz facial capture).
+
+    Parameters
+    ----------
+    neutral_frames : int, default=0
+        Remove the marker offsets seen over the first N frames (the actor
+        holds a neutral face there; at most one chunk is used). 0: off.
+    max_spline_frames, max_rigid_frames : int
+        Gap lengths for spline and rigid fills (:func:`fill_gaps`).
+    filter_hz, filter_order : float, int
+        Zero-phase Butterworth low-pass of the weights (None: no filter).
+    flag_mm : float, default=2.0
+        Frames whose marker-fit residual exceeds this are flagged.
+    chunk_frames, overlap_frames : int
+        Frames solved at a time, and context on each side (None: enough
+        for the gap filler and the filter, see :meth:`overlap`).
+    units : {"mm", "cm", "m"}, optional
+        What the file's numbers really are, whatever it declares.
+    min_stable : int, default=3
+        Frames seeing fewer stabilisation markers are stabilised on all.
+    refine_pose : bool, default=True
+        Correct the head poses with every marker (:func:`refine_poses`).
+    """
 
     neutral_frames: int = 0
     max_spline_frames: int = 10
@@ -264,7 +306,8 @@ class Session:
     residual_mm : float32 array (n_frames,)
         Marker-fit residual of the solved rig (NaN where no marker was seen).
     stabilisation_mm : float32 array (n_frames,)
-        Residual of the stabilisation fit (NaN where there was none).
+        RMS distance of the stabilisation markers seen to the solved rig
+        (NaN without a pose): what rigid motion and expression leave unexplained.
     flags : uint8 array (n_frames,)
         Bits ``NO_POSE``, ``FILLED_FROM_RIG``, ``HIGH_RESIDUAL``, ``NO_DATA``.
     report : dict
@@ -468,9 +511,17 @@ def _head_poses(X: np.ndarray, ref: np.ndarray, stable: np.ndarray | None, min_s
         R, t = st.motion.rotations, st.motion.translations
         return R, t, st.residual_mm, st.valid, st.fallback & st.valid
     cols = np.flatnonzero(stable)
-    st = stabilise(X[:, cols], ref[cols], None, rate=rate, min_markers=3)
-    R, t = st.motion.rotations.copy(), st.motion.translations.copy()
-    res, valid = st.residual_mm.copy(), st.valid.copy()
+    if cols.size == 3:
+        # three markers leave a robust reweighting nothing to reject: one plain fit (the pose refinement follows)
+        Xs = X[:, cols]
+        seen = np.isfinite(Xs).all(-1)
+        R, t, valid = weighted_kabsch(ref[cols], np.where(seen[..., None], Xs, 0.0), seen.astype(np.float64))
+        R[~valid], t[~valid] = np.nan, np.nan
+        res = np.full(n, np.nan)
+    else:
+        st = stabilise(X[:, cols], ref[cols], None, rate=rate, min_markers=3)
+        R, t = st.motion.rotations.copy(), st.motion.translations.copy()
+        res, valid = st.residual_mm.copy(), st.valid.copy()
     few = np.isfinite(X[:, cols, 0]).sum(1) < min_stable
     fallback = np.zeros(n, dtype=bool)
     if few.any():
@@ -486,6 +537,8 @@ class PoseBasis:
 
     ``Q = C⁻¹ Aᵀ`` with ``C Cᵀ = AᵀA + λI`` and ``A`` (3K, L) the marker deltas,
     so ``QᵀQ`` projects marker offsets onto what the rig's shapes can explain.
+    ``Q`` is kept in float32: the products with it dominate the cost, and
+    their rounding (1e-7 relative) is far below marker noise.
     """
 
     neutral: np.ndarray
@@ -504,7 +557,7 @@ class PoseBasis:
         Q = linalg.solve_triangular(linalg.cholesky(G, lower=True), A.T, lower=True)
         by_axis = np.concatenate([Q[:, c::3] for c in range(3)], axis=0)  # (3L, K): x, y, z blocks
         sums = np.stack([Q[:, c::3].sum(1) for c in range(3)], axis=1)  # (L, 3)
-        return cls(np.asarray(neutral, dtype=np.float64), Q, by_axis, sums)
+        return cls(np.asarray(neutral, dtype=np.float64), Q.astype(np.float32), by_axis.astype(np.float32), sums)
 
 
 def _pose_step(S: np.ndarray, basis: PoseBasis) -> np.ndarray:
@@ -515,15 +568,16 @@ def _pose_step(S: np.ndarray, basis: PoseBasis) -> np.ndarray:
     the residual after the best (ridge) blendshape fit: the expression is
     projected out, so markers that move with the face (a forehead in a brow
     raise) no longer pull the head pose. All frames at once, closed-form
-    Jacobian blocks, one batched 6 × 6 solve.
+    Jacobian blocks, one batched 6 × 6 solve; products with ``Q`` in float32,
+    sums in float64.
     """
     n, K, _ = S.shape
     Lq = basis.Q.shape[0]
     St = np.ascontiguousarray(S.transpose(0, 2, 1))  # (n, 3, K)
-    e = S - basis.neutral
-    Qe = e.reshape(n, -1) @ basis.Q.T
-    p = (St.reshape(n * 3, K) @ basis.Q_by_axis.T).reshape(n, 3, 3, Lq)  # p[:, c, d] = s_c Q_dᵀ
-    Qr = np.empty((n, 3, Lq))  # rotation columns of Q·J; the translation columns are the constant −Q_sums
+    x0 = basis.neutral
+    Qe = (S.reshape(n, -1).astype(np.float32) @ basis.Q.T).astype(np.float64) - x0.reshape(-1) @ basis.Q.T.astype(np.float64)
+    p = (St.reshape(n * 3, K).astype(np.float32) @ basis.Q_by_axis.T).reshape(n, 3, 3, Lq)  # p[:, c, d] = s_c Q_dᵀ
+    Qr = np.empty((n, 3, Lq), dtype=np.float32)  # rotation columns of Q·J; the translation ones are −Q_sums
     Qr[:, 0] = p[:, 2, 1] - p[:, 1, 2]
     Qr[:, 1] = p[:, 0, 2] - p[:, 2, 0]
     Qr[:, 2] = p[:, 1, 0] - p[:, 0, 1]
@@ -534,21 +588,20 @@ def _pose_step(S: np.ndarray, basis: PoseBasis) -> np.ndarray:
     sk = np.zeros((n, 3, 3))
     sk[:, 0, 1], sk[:, 0, 2], sk[:, 1, 2] = -m[:, 2], m[:, 1], -m[:, 0]
     sk[:, 1, 0], sk[:, 2, 0], sk[:, 2, 1] = m[:, 2], -m[:, 1], m[:, 0]
-    rt = sk + (Qr.reshape(n * 3, Lq) @ basis.Q_sums).reshape(n, 3, 3)
+    rt = sk + (Qr.reshape(n * 3, Lq) @ basis.Q_sums.astype(np.float32)).reshape(n, 3, 3)
     H[:, :3, 3:] = rt
     H[:, 3:, :3] = rt.transpose(0, 2, 1)
     H[:, 3:, 3:] = K * np.eye(3) - basis.Q_sums.T @ basis.Q_sums
     for i in range(3):
         for j in range(i, 3):
-            H[:, i, j] -= np.einsum("nl,nl->n", Qr[:, i], Qr[:, j])
+            H[:, i, j] -= np.einsum("nl,nl->n", Qr[:, i], Qr[:, j], dtype=np.float64)
             H[:, j, i] = H[:, i, j]
-    et = np.ascontiguousarray(e.transpose(0, 2, 1))
-    g = np.empty((n, 6))
-    g[:, 0] = (et[:, 1] * St[:, 2] - et[:, 2] * St[:, 1]).sum(1)
-    g[:, 1] = (et[:, 2] * St[:, 0] - et[:, 0] * St[:, 2]).sum(1)
-    g[:, 2] = (et[:, 0] * St[:, 1] - et[:, 1] * St[:, 0]).sum(1)
-    g[:, 3:] = -et.sum(2) + Qe @ basis.Q_sums
-    g[:, :3] -= np.einsum("nil,nl->ni", Qr, Qe)
+    g = np.empty((n, 6))  # Jᵀe with e = s − x0: Σ e_k × s_k = Σ s_k × x0_k, and −Σ e_k
+    g[:, 0] = St[:, 1] @ x0[:, 2] - St[:, 2] @ x0[:, 1]
+    g[:, 1] = St[:, 2] @ x0[:, 0] - St[:, 0] @ x0[:, 2]
+    g[:, 2] = St[:, 0] @ x0[:, 1] - St[:, 1] @ x0[:, 0]
+    g[:, 3:] = x0.sum(0) - m + Qe @ basis.Q_sums
+    g[:, :3] -= np.einsum("nil,nl->ni", Qr, Qe.astype(np.float32), dtype=np.float64)
     return -np.linalg.solve(H, g[..., None])[..., 0]
 
 
@@ -604,13 +657,16 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     ok = ~no_data
     if opts.refine_pose:
         # every marker, the expression projected out: a better head pose than the stabilisation markers alone
-        phys = inputs.copy()
-        phys[:, ~skin] = np.where(np.isfinite(F[:, ~skin]), F[:, ~skin], model.neutral[~skin])
-        rows = np.flatnonzero(ok & valid)
-        if rows.size:
+        phys = inputs
+        if not skin.all():
+            phys = inputs.copy()
+            phys[:, ~skin] = np.where(np.isfinite(F[:, ~skin]), F[:, ~skin], model.neutral[~skin])
+        use = ok & valid
+        rows = slice(None) if use.all() else np.flatnonzero(use)
+        if use.any():
             E, d, _ = refine_poses(phys[rows], model.pose_basis)
-            for A in (S, inputs):
-                A[rows] = np.matmul(A[rows] - d[:, None], E)
+            S[rows] = np.matmul(S[rows] - d[:, None], E)
+            inputs[rows] = np.matmul(inputs[rows] - d[:, None], E)
             t[rows] = t[rows] + np.einsum("nij,nj->ni", R[rows], d)
             R[rows] = R[rows] @ E
     W = np.zeros((X.shape[0], len(model.shape_names)))

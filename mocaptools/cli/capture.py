@@ -51,18 +51,29 @@ def staged(paths: list[Path], inputs: tuple[str | Path, ...] = ()) -> Iterator[d
             shutil.rmtree(d, ignore_errors=True)
 
 
-def _progress_bar(label: str, total: int):
-    """A click progress bar on stderr and its (done, total) callback."""
-    bar = click.progressbar(length=max(total, 1), label=label, file=sys.stderr)
-    state = {"done": 0}
+class _Progress:
+    """A click progress bar on stderr when it is a terminal (nothing otherwise), fed (done, total)."""
 
-    def update(done: int, total_now: int) -> None:
-        if total_now > bar.length:
-            bar.length = total_now
-        bar.update(done - state["done"])
-        state["done"] = done
+    def __init__(self, label: str) -> None:
+        self.label = label
+        self.bar = None
+        self.done = 0
 
-    return bar, update
+    def __enter__(self) -> "_Progress":
+        return self
+
+    def __call__(self, done: int, total: int) -> None:
+        if not sys.stderr.isatty():
+            return
+        if self.bar is None:
+            self.bar = click.progressbar(length=max(total, 1), label=self.label, file=sys.stderr)
+            self.bar.__enter__()
+        self.bar.update(done - self.done)
+        self.done = done
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.bar is not None:
+            self.bar.__exit__(*exc)
 
 
 def _layout_arg(value: str, rig) -> Any:
@@ -177,16 +188,18 @@ def calibrate(take_path, rig_path, output, neutral_frame, correspondences, off_s
     marker is placed at its closest point on the skin, and markers off the
     skin become stabilisation markers with their rigid offset.
     """
-    from ..capture.calibrate import calibrate as run, read_correspondences
-    from ..io.c3d import read_markers
+    from ..capture.calibrate import calibrate as run, calibration_frames, read_correspondences
 
     out = Path(output)
     if out.suffix.lower() != ".json":
         raise WriteError(f"{out}: a layout is written as JSON (.json)")
     rig = io.read_rig(rig_path, **({"mesh": mesh} if mesh else {}))
     pairs = read_correspondences(correspondences, rig) if correspondences else None
-    take = read_markers(take_path)
-    cal = run(take, rig, frame=neutral_frame, correspondences=pairs, off_skin_mm=off_skin_mm, name=name)
+    take, frames = calibration_frames(take_path, frame=neutral_frame)
+    cal = run(take, rig, frame=0 if neutral_frame is not None else None, correspondences=pairs,
+              off_skin_mm=off_skin_mm, name=name)
+    cal.frame = int(frames[cal.frame])  # index in the file, not in the frames looked at
+    cal.layout.provenance["frame"] = cal.frame
     cal.layout.provenance["rig_file"] = str(rig_path)
     inputs = (take_path, rig_path) + ((correspondences,) if correspondences else ())
     cal.layout.save(out, inputs=inputs)
@@ -241,9 +254,8 @@ def solve(take_path, model_path, output, rig_path, bvh_path, mapping_path, repor
     mapping = read_label_mapping(mapping_path) if mapping_path else None
     opts = SessionOptions(neutral_frames=neutral_frames, max_spline_frames=max_spline_frames, filter_hz=filter_hz,
                           flag_mm=flag_mm, units=units, chunk_frames=chunk_frames)
-    bar, update = _progress_bar("solving", 0)
-    with bar:
-        session = convert(take_file, model, options=opts, mapping=mapping, progress=update)
+    with _Progress("solving") as progress:
+        session = convert(take_file, model, options=opts, mapping=mapping, progress=progress)
     inputs = tuple(p for p in (take_path, model_path, rig_path, mapping_path, model.rig_path) if p)
     session.report["model_file"] = str(model_path)
     session.report["outputs"] = {"curves": str(out), "bvh": bvh_path, "report": report_path}

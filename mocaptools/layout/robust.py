@@ -273,6 +273,7 @@ class RobustLayout(_Base):
 
     def __init__(self, n_markers: int = 30, *, jitter_mm: float = 0.5, misplacement_mm: float = 2.0,
                  drift_mm: float = 0.0, region_scale: Mapping[str, float] | None = None, prior: str = "rom",
+                 estimator: str = "isotropic", assumed_noise_mm: float | None = None,
                  evaluate_region: str | None = "face", prior_floor: float = 1e-3,
                  min_spacing_mm: float | None = DEFAULT_SPACING_MM, symmetric: bool = False,
                  exclude: Sequence[str] = DEFAULT_EXCLUDE, stabilisation: Sequence[str] = (),
@@ -283,6 +284,8 @@ class RobustLayout(_Base):
         self.drift_mm = drift_mm
         self.region_scale = region_scale
         self.prior = prior
+        self.estimator = estimator
+        self.assumed_noise_mm = assumed_noise_mm
         self.evaluate_region = evaluate_region
         self.prior_floor = prior_floor
         self.min_spacing_mm = min_spacing_mm
@@ -315,6 +318,10 @@ class RobustLayout(_Base):
         check_number(self, "misplacement_mm", self.misplacement_mm, low=0)
         check_number(self, "drift_mm", self.drift_mm, low=0)
         check_number(self, "prior_floor", self.prior_floor, low=0, low_open=True)
+        check_number(self, "assumed_noise_mm", self.assumed_noise_mm, low=0, low_open=True, allow_none=True)
+        if self.estimator not in ESTIMATORS:
+            raise LayoutParameterError(f"The 'estimator' parameter of RobustLayout must be one of {list(ESTIMATORS)}. "
+                                       f"Got {self.estimator!r} instead.")
         if self.jitter_mm == 0 and self.drift_mm == 0 and self.misplacement_mm == 0:
             raise LayoutParameterError("RobustLayout: with no noise at all (jitter, drift and misplacement 0) every "
                                        "marker is exact; give some noise, or use GreedyLayout")
@@ -336,8 +343,11 @@ class RobustLayout(_Base):
         table = _default_scales() if self.region_scale is None else dict(self.region_scale)
         white = float(self.jitter_mm) ** 2 + float(self.drift_mm) ** 2
         models, blocks, noises = [], [], []
+        s2 = assumed_variance(self.jitter_mm, self.drift_mm, self.misplacement_mm, self.assumed_noise_mm)
         for rig, W in zip(rigs, weights):
-            em = _ErrorModel(rig, W, evaluate_region=self.evaluate_region, prior_floor=float(self.prior_floor))
+            em = _ErrorModel(rig, W, evaluate_region=self.evaluate_region, prior_floor=float(self.prior_floor),
+                             estimator=self.estimator)
+            em.s2 = s2
             frames, grads = skin_gradients(rig, self.candidates_)
             mis = (float(self.misplacement_mm) * region_scales(rig, self.candidates_, table)) ** 2
             U = (rig.deltas[:, self.candidates_].astype(np.float64) * 1e3).transpose(1, 2, 0)  # (n, 3, L)
@@ -381,6 +391,14 @@ class RobustLayout(_Base):
         return self
 
 
+def assumed_variance(jitter_mm: float, drift_mm: float, misplacement_mm: float, assumed_noise_mm: float | None) -> float:
+    """Noise variance (mm² per axis) an isotropic estimator assumes: given, or the per-axis variance of the noise
+    model's white part plus a tangent offset of ``misplacement_mm`` per tangent axis (2/3 of it per axis)."""
+    if assumed_noise_mm is not None:
+        return float(assumed_noise_mm) ** 2
+    return float(jitter_mm) ** 2 + float(drift_mm) ** 2 + 2.0 / 3.0 * float(misplacement_mm) ** 2 or 1e-6
+
+
 def _observe_points(em: _ErrorModel, rig, layout: Layout, white: float, misplacement_mm: float,
                     table: Mapping[str, float]) -> None:
     from ..capture.noise import Misplacement
@@ -394,6 +412,7 @@ def _observe_points(em: _ErrorModel, rig, layout: Layout, white: float, misplace
 
 def expected_error(rig, layout: Layout, rom: Any = None, *, jitter_mm: float = 0.5, misplacement_mm: float = 2.0,
                    drift_mm: float = 0.0, region_scale: Mapping[str, float] | None = None, prior: str = "rom",
+                   estimator: str = "isotropic", assumed_noise_mm: float | None = None,
                    evaluate_region: str | None = "face", prior_floor: float = 1e-3) -> float:
     """Expected vertex RMS (mm) of the best linear estimator for ``layout`` on ``rig`` under the noise model.
 
@@ -406,7 +425,10 @@ def expected_error(rig, layout: Layout, rom: Any = None, *, jitter_mm: float = 0
         raise LayoutError("expected_error(prior='rom') needs ROM curves")
     rig = as_rig_list(rig)[0]
     W = rom_weights([rig], rom)[0] if prior == "rom" else None
-    em = _ErrorModel(rig, W, evaluate_region=evaluate_region, prior_floor=prior_floor)
+    if estimator not in ESTIMATORS:
+        raise LayoutParameterError(f"The 'estimator' parameter of expected_error must be one of {list(ESTIMATORS)}. Got {estimator!r} instead.")
+    em = _ErrorModel(rig, W, evaluate_region=evaluate_region, prior_floor=prior_floor, estimator=estimator)
+    em.s2 = assumed_variance(jitter_mm, drift_mm, misplacement_mm, assumed_noise_mm)
     table = _default_scales() if region_scale is None else dict(region_scale)
     _observe_points(em, rig, layout, float(jitter_mm) ** 2 + float(drift_mm) ** 2, float(misplacement_mm), table)
     return float(np.sqrt(em.mse))

@@ -37,7 +37,7 @@ from threadpoolctl import threadpool_limits
 from ..errors import SolveError
 from .linear import LinearMap, fit_ridge
 from .params import check_choice, check_number
-from .qp import box_qp, smooth_box_qp
+from .qp import box_qp, single_blas, smooth_box_qp
 from .sogp import KERNELS, NOISE_FRACTION, kernel_matrix, lbfgs_capped, median_length_scale
 
 #: Marker noise (metres) below which the noise estimate is floored: far below any capture's.
@@ -444,7 +444,9 @@ class BoundedLSQSolver(_RigAwareSolver):
         check_number(self, "smooth", self.smooth, low=0)
         self._check_bounds()
 
+    @single_blas
     def solve(self, X: np.ndarray) -> RigSolveResult:
+        """Weights of every frame (and the smoothing used)."""
         self._validate()
         B = self._displacements(X)
         lo, hi = self._check_bounds()
@@ -550,6 +552,7 @@ class PriorLSQSolver(_RigAwareSolver):
         C[np.diag_indices_from(C)] = np.maximum(var, floor)
         self.prior_cov_ = C
 
+    @single_blas
     def solve(self, X: np.ndarray) -> RigSolveResult:
         """Weights and the noise, prior and smoothness the solve used."""
         self._validate()

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 #: Penalty grid, relative to the mean squared singular value of the centred inputs.
 RELATIVE_ALPHAS = np.logspace(-10, 1, 23)
@@ -41,7 +42,8 @@ def fit_ridge(X: np.ndarray, Y: np.ndarray, alpha: float | None = None) -> Linea
     y_mean = Y.mean(0)
     Xc = X - x_mean
     Yc = Y - y_mean
-    U, s, Vt = np.linalg.svd(Xc, full_matrices=False)
+    with threadpool_limits(limits=1, user_api="blas"):  # a tall-thin SVD: threads only contend
+        U, s, Vt = np.linalg.svd(Xc, full_matrices=False)
     UtY = U.T @ Yc
     s2 = s * s
     if alpha is None:

@@ -38,7 +38,7 @@ CHUNK = 512
 RELAX = 1.6
 
 
-def _single_blas(func):
+def single_blas(func):
     """Run with one BLAS thread: these solvers issue many small products, which
     threaded BLAS slows down several-fold on a busy machine."""
 
@@ -126,7 +126,7 @@ def _grad_dense(H: np.ndarray, W: np.ndarray, R: np.ndarray) -> np.ndarray:
     return (W @ H if H.ndim == 2 else np.einsum("nij,nj->ni", H, W)) - R
 
 
-@_single_blas
+@single_blas
 def box_qp(
     H: np.ndarray, R: np.ndarray, lo=0.0, hi=1.0, *, max_iter: int | None = None
 ) -> np.ndarray:
@@ -320,10 +320,10 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int) -> np.ndarray:
     return Z * sc
 
 
-@_single_blas
+@single_blas
 def smooth_box_qp(
     H: np.ndarray, R: np.ndarray, lam, lo=0.0, hi=1.0, *, W0: np.ndarray | None = None,
-    tol: float = 1e-5, max_iter: int = 500, polish: int = 2,
+    tol: float = 1e-5, max_iter: int = 300, polish: int = 1,
 ) -> np.ndarray:
     """Solve ``min Σ_n (½w_nᵀH w_n − r_nᵀw_n) + ½ Σ_l λ_l ‖D₂ w_{:,l}‖², lo ≤ w ≤ hi``.
 

@@ -18,6 +18,9 @@ The file (see ``samples/study_sample.toml``)::
     n_markers = [12, 20, 28]
     [layouts.greedy]                         # estimator keywords of one method
     prior = "rom"
+    [layouts.robust_bayes]                   # a variant under its own name: methods = [..., "robust_bayes"]
+    method = "robust"
+    estimator = "bayes"
 
     [solvers]
     names = ["ridge"]                        # mocaptools.solvers entry points
@@ -167,6 +170,11 @@ class LayoutSpec:
     method: str
     n_markers: int
     params: tuple[tuple[str, Any], ...] = ()
+    entry: str = ""  # the registered method when ``method`` is an alias ([layouts.NAME] method = "...")
+
+    @property
+    def registered(self) -> str:
+        return self.entry or self.method
 
     @property
     def label(self) -> str:
@@ -291,6 +299,7 @@ class StudyConfig:
     text: str = ""
     noise_text: list[str] = field(default_factory=list)
     training_jitter_mm: float = 0.0
+    noise_fixed: list[str] = field(default_factory=list)
 
     @property
     def methods(self) -> list[str]:
@@ -318,7 +327,7 @@ class StudyConfig:
     # -- stable keys of the shared work ------------------------------------------------
     def layout_key(self, actor: Source, layout: LayoutSpec) -> str:
         return stable_hash({"v": STUDY_VERSION, "actor": actor.fingerprint, "sample_vertices": self._sample_n(actor),
-                            "rom": self.rom.key(), "method": layout.method, "n_markers": layout.n_markers,
+                            "rom": self.rom.key(), "method": layout.registered, "n_markers": layout.n_markers,
                             "params": dict(layout.params)})
 
     def model_key(self, actor: Source, layout: LayoutSpec, solver: SolverSpec) -> str:
@@ -510,7 +519,7 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
     rom = _rom(ck, base, data.get("rom", {}))
     layouts = _layouts(ck, data)
     solvers, training_jitter = _solvers(ck, data)
-    noise, noise_text = _noise(ck, data)
+    noise, noise_text, noise_fixed = _noise(ck, data)
     if solve_with == "auto":
         needs = any(n in NEEDS_SESSION for c in noise for n in c.names())
         solve_with = "session" if needs else "direct"
@@ -524,7 +533,8 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
             raise ck.fail(f"'scheduler' must be a Dask scheduler address (\"tcp://host:8786\") or \"local\", got {scheduler!r}",
                           "cluster", "scheduler")
     cfg = StudyConfig(path, name, actors, takes, rom, layouts, solvers, noise, seeds, rate, take_seconds, take_fps,
-                      int(sample_vertices), solve_with, region, session, scheduler, text, noise_text, training_jitter)
+                      int(sample_vertices), solve_with, region, session, scheduler, text, noise_text, training_jitter,
+                      noise_fixed)
     if check_rigs:
         _check_rigs(ck, cfg)
     return cfg
@@ -593,7 +603,8 @@ def _layouts(ck: _Checker, data: dict[str, Any]) -> list[LayoutSpec]:
     counts = ck.integers(lt, "layouts", "n_markers", low=1)
     installed = registry.names("mocaptools.layouts")
     for m in methods:
-        if m not in installed:
+        aliased = isinstance(lt.get(m), dict) and "method" in lt[m]
+        if m not in installed and not aliased:
             raise ck.fail(f"unknown layout method {m!r} (installed: {', '.join(installed)})", "layouts", "methods", m)
     tables: dict[str, dict[str, Any]] = {}
     for key, value in lt.items():
@@ -604,14 +615,22 @@ def _layouts(ck: _Checker, data: dict[str, Any]) -> list[LayoutSpec]:
                           "layouts", key)
         if key not in methods:
             raise ck.fail(f"[layouts.{key}] sets parameters of {key!r}, which is not in 'methods'", f"layouts.{key}")
-        tables[key] = value
+        tables[key] = dict(value)
+    entries: dict[str, str] = {}
+    for m in methods:
+        entry = tables.get(m, {}).pop("method", m)
+        if not isinstance(entry, str) or entry not in installed:
+            where = ("layouts." + m, "method", entry) if entry != m else ("layouts", "methods", m)
+            raise ck.fail(f"unknown layout method {entry!r} (installed: {', '.join(installed)})", *where)
+        entries[m] = entry
     out = []
     for m in methods:
         params = tables.get(m, {})
-        cls = _load(ck, "mocaptools.layouts", m, "layouts", "methods")
+        cls = _load(ck, "mocaptools.layouts", entries[m], "layouts", "methods")
         for k in counts:
             est = _construct(ck, cls, f"layouts.{m}", params, n_markers=k)
-            out.append(LayoutSpec(m, k, _freeze_params(est, params, skip=("n_markers",))))
+            out.append(LayoutSpec(m, k, _freeze_params(est, params, skip=("n_markers",)),
+                                  entries[m] if entries[m] != m else ""))
     return out
 
 
@@ -707,8 +726,8 @@ def _plain(v: Any) -> Any:
     return v
 
 
-def _noise(ck: _Checker, data: dict[str, Any]) -> tuple[list[NoiseCondition], list[str]]:
-    """The noise conditions (levels of all tables crossed) and a description of each table."""
+def _noise(ck: _Checker, data: dict[str, Any]) -> tuple[list[NoiseCondition], list[str], list[str]]:
+    """The noise conditions (levels of all tables crossed), a description of each table, and of its fixed part."""
     from ..capture.noise import from_settings
 
     entries = data.get("noise", [])
@@ -718,6 +737,7 @@ def _noise(ck: _Checker, data: dict[str, Any]) -> tuple[list[NoiseCondition], li
         raise ck.fail("'noise' must be a list of [[noise]] tables", None, "noise")
     per_entry: list[list[tuple[str, tuple[tuple[str, float], ...]]]] = []
     descriptions: list[str] = []
+    fixed_parts: list[str] = []
     for i, entry in enumerate(entries):
         if not isinstance(entry, dict):
             raise ck.fail("each noise entry must be a [[noise]] table", "noise", None, None, i)
@@ -761,6 +781,7 @@ def _noise(ck: _Checker, data: dict[str, Any]) -> tuple[list[NoiseCondition], li
         per_entry.append(combos)
         parts = [factor_text(f"{name}.{k}", v) if isinstance(v, (int, float)) and not isinstance(v, bool)
                  else f"{name} {k}={v}" for k, v in fixed.items()]
+        fixed_parts.append(", ".join(parts) if parts or keys else f"{name} (defaults)")
         parts += [f"{factor_axis(f'{name}.{k}')} swept" for k in keys]
         descriptions.append(", ".join(parts) if parts else f"{name} (defaults)")
     conditions = []
@@ -768,7 +789,7 @@ def _noise(ck: _Checker, data: dict[str, Any]) -> tuple[list[NoiseCondition], li
         models = tuple(c[0] for c in combo)
         factors = tuple(f for c in combo for f in c[1])
         conditions.append(NoiseCondition(models, factors))
-    return conditions or [NoiseCondition(())], descriptions
+    return conditions or [NoiseCondition(())], descriptions, [f for f in fixed_parts if f]
 
 
 def _session(ck: _Checker, data: Any) -> dict[str, Any]:

@@ -107,7 +107,7 @@ def _save(fig: Any, path: Path) -> Path:
 
 def plot_markers(rows: Sequence[dict[str, Any]], methods: Sequence[str], conditions: Sequence[str], path: Path,
                  *, title: str) -> Path:
-    """Vertex RMS against the marker count, one panel per noise condition, one line per method."""
+    """Vertex RMS against the marker count, one panel per noise condition, one line per method (bars: ± std)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -117,27 +117,29 @@ def plot_markers(rows: Sequence[dict[str, Any]], methods: Sequence[str], conditi
     colours = _colours(methods)
     nr, nc = _grid(len(conditions))
     fig, axes = plt.subplots(nr, nc, figsize=(4.6 * nc + 0.4, 3.7 * nr + 0.9), sharey=True, squeeze=False)
+    all_k = sorted({k for (_, _, k) in stats})
+    step = 0.012 * ((all_k[-1] - all_k[0]) or 1.0)
     for ax, cond in zip(axes.flat, conditions):
-        for m in methods:
+        for i, m in enumerate(methods):
             ks = sorted(k for (c, mm, k) in stats if c == cond and mm == m)
             if not ks:
                 continue
             mean = np.array([stats[(cond, m, k)].mean for k in ks])
             std = np.array([stats[(cond, m, k)].std for k in ks])
-            ax.errorbar(ks, mean, yerr=std, marker="o", ms=4, capsize=3, lw=1.6, color=colours[m], label=m)
-            ax.fill_between(ks, mean - std, mean + std, color=colours[m], alpha=0.15, lw=0)
+            x = np.array(ks, dtype=float) + (i - (len(methods) - 1) / 2) * step  # side by side, bars apart
+            ax.errorbar(x, mean, yerr=std, marker="o", ms=4, capsize=3, lw=1.6, color=colours[m], label=m)
         ax.set_title(f"noise: {cond}", fontsize=10)
         ax.set_xlabel("markers in the layout (K)")
         ax.grid(True, alpha=0.3)
-        ax.set_xticks(sorted({k for (_, _, k) in stats}))
+        ax.set_xticks(all_k)
     for ax in axes[:, 0]:
         ax.set_ylabel("vertex RMS error (mm)")
     for ax in list(axes.flat)[len(conditions):]:
         ax.set_visible(False)
     handles, labels = axes.flat[0].get_legend_handles_labels()
     fig.legend(handles, labels, title="layout method", loc="upper right", fontsize=9, title_fontsize=9)
-    fig.suptitle(title, fontsize=12)
-    fig.tight_layout(rect=(0, 0, 0.86 if nc > 1 else 0.78, 0.95))
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout(rect=(0, 0, 0.86 if nc > 1 else 0.76, 0.93 if "\n" in title else 0.95))
     out = _save(fig, path)
     plt.close(fig)
     return out
@@ -174,8 +176,8 @@ def plot_factor(rows: Sequence[dict[str, Any]], methods: Sequence[str], factor: 
         ax.set_visible(False)
     handles, labels = axes.flat[0].get_legend_handles_labels()
     fig.legend(handles, labels, title="layout method", loc="upper right", fontsize=9, title_fontsize=9)
-    fig.suptitle(title, fontsize=12)
-    fig.tight_layout(rect=(0, 0, 0.86 if nc > 1 else 0.78, 0.95))
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout(rect=(0, 0, 0.86 if nc > 1 else 0.76, 0.93 if "\n" in title else 0.95))
     out = _save(fig, path)
     plt.close(fig)
     return out
@@ -253,12 +255,16 @@ def write_report(cfg: Any, root: Path, results: Sequence[dict[str, Any]], run: A
                 mean_all = np.mean([c.mean for c in cells if c is not None])
                 body.append([m, str(k), *[c.text() if c else "—" for c in cells], f"{mean_all:.3f}"])
         lines += _md_table(["method", "K", *conditions, "mean"], body) + [""]
+        fixed = getattr(cfg, "noise_fixed", [])
+        every = f"in every cell: {'; '.join(fixed)}" if fixed else ("no fixed noise" if cfg.noise_text else "clean markers")
         p = plot_markers(srows, methods, conditions, root / f"rms_vs_markers{suffix}.png",
-                         title=f"{cfg.name}: vertex RMS vs marker count (solver {solver}; mean ± std over seeds)")
+                         title=f"{cfg.name}\nvertex RMS vs marker count, solver {solver}, mean ± std over "
+                               f"{len(cfg.seeds)} seeds ({every})")
         plots.append((f"Vertex RMS against the marker count, solver {solver}", p))
         for f in factors:
             p = plot_factor(srows, methods, f, root / f"rms_vs_{f.replace('.', '_')}{suffix}.png",
-                            title=f"{cfg.name}: vertex RMS vs {factor_axis(f)} (solver {solver}; band: ± std over seeds)")
+                            title=f"{cfg.name}\nvertex RMS vs {factor_axis(f)}, solver {solver}, band: ± std over "
+                                  f"{len(cfg.seeds)} seeds ({every})")
             plots.append((f"Vertex RMS against {factor_axis(f)}, solver {solver}"
                           + (" (other factors averaged)" if len(factors) > 1 else ""), p))
     lines += ["## Most robust layout per marker count", "",

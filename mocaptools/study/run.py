@@ -161,7 +161,7 @@ def fit_layout(cfg: StudyConfig, actor: Source, spec: LayoutSpec, paths: Paths) 
     try:
         rig = load_actor(actor, cfg.sample_vertices)
         rom = load_rom(cfg, rig)
-        cls = registry.get("mocaptools.layouts", spec.method)
+        cls = registry.get("mocaptools.layouts", spec.registered)
         est = cls(n_markers=spec.n_markers, **spec.kwargs()).fit(rig, rom)
         layout = est.layout_
     except MocapError as exc:
@@ -332,27 +332,25 @@ def run_study(cfg: StudyConfig, root: str | Path, *, jobs: int = 2, fresh: bool 
     """
     t0 = time.perf_counter()
     root = Path(root)
-    prepare(root, fresh=fresh)
-    paths = Paths(root)
     cells = cfg.cells()
     keys = [cfg.cell_key(c) for c in cells]
     if len(set(keys)) != len(keys):
         raise ConfigError(f"{cfg.path}: two cells of the sweep have the same parameters (a value is listed twice)")
-    write_json(root / MANIFEST, _manifest(cfg, root, len(cells)))
-    done = {k: r for k in keys if (r := read_json(paths.cell(k))) is not None and r.get("key") == k}
-    todo = [c for c, k in zip(cells, keys) if k not in done]
-
-    layout_jobs: dict[str, tuple[Source, LayoutSpec]] = {}
-    model_jobs: dict[str, tuple[Source, LayoutSpec, SolverSpec]] = {}
-    for c in todo:
-        lk = cfg.layout_key(c.actor, c.layout)
-        if not paths.layout(lk).exists() and not paths.failure("layouts", lk).exists():
-            layout_jobs.setdefault(lk, (c.actor, c.layout))
-        mk = cfg.model_key(c.actor, c.layout, c.solver)
-        if not paths.model(mk).exists() and not paths.failure("models", mk).exists():
-            model_jobs.setdefault(mk, (c.actor, c.layout, c.solver))
-
-    with _Backend(cfg, jobs) as parallel:
+    with _Backend(cfg, jobs) as parallel:  # connect to a cluster before touching RESULTS_DIR
+        prepare(root, fresh=fresh)
+        paths = Paths(root)
+        write_json(root / MANIFEST, _manifest(cfg, root, len(cells)))
+        done = {k: r for k in keys if (r := read_json(paths.cell(k))) is not None and r.get("key") == k}
+        todo = [c for c, k in zip(cells, keys) if k not in done]
+        layout_jobs: dict[str, tuple[Source, LayoutSpec]] = {}
+        model_jobs: dict[str, tuple[Source, LayoutSpec, SolverSpec]] = {}
+        for c in todo:
+            lk = cfg.layout_key(c.actor, c.layout)
+            if not paths.layout(lk).exists() and not paths.failure("layouts", lk).exists():
+                layout_jobs.setdefault(lk, (c.actor, c.layout))
+            mk = cfg.model_key(c.actor, c.layout, c.solver)
+            if not paths.model(mk).exists() and not paths.failure("models", mk).exists():
+                model_jobs.setdefault(mk, (c.actor, c.layout, c.solver))
         _stage(parallel, "layouts", [(fit_layout, (cfg, a, s, paths)) for a, s in layout_jobs.values()], progress)
         _stage(parallel, "models", [(train, (cfg, a, l, s, paths)) for a, l, s in model_jobs.values()], progress)
         new = _stage(parallel, "cells", [(run_cell, (cfg, c, paths)) for c in todo], progress, offset=len(done),
