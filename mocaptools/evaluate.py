@@ -433,7 +433,7 @@ def write_report(
         f"# {title}",
         "",
         *(f"- {k}: `{v}`" for k, v in (sources or {}).items()),
-        f"- rig: `{ev.rig}`, {ev.n_frames} frames, {ev.n_vertices} vertices",
+        f"- {ev.n_frames} frames, {ev.n_vertices} vertices of rig `{ev.rig}`",
         "",
         "| measure | value |",
         "|---|---|",

@@ -43,7 +43,7 @@ Two cells of one actor, solver and jitter (same test frames) are *the same*
 unless their vertex RMS differ by more than :data:`SAME_RATIO` (10 %) *and*
 the 95 % paired block-bootstrap interval of their ratio (blocks of one
 second of test frames, :data:`N_BOOTSTRAP` resamples, seeded) excludes 1;
-two errors both below :data:`EXACT_MM` are the same (exact solves). See
+two errors both below :data:`NEGLIGIBLE_MM` (1 µm) are the same. See
 :func:`compare`.
 
 Files in REPORT_DIR
@@ -83,13 +83,16 @@ MAN_SETS = ("man15-like", "man30-like", "man46-like", "man62-like")
 DEFAULT_COUNTS = (10, 15, 20, 30, 40, 60)
 DEFAULT_JITTERS_MM = (0.0, 0.1, 0.5)
 #: What ``--quick`` changes (the solvers' own defaults otherwise).
-QUICK = {"marker_counts": (10, 20, 30), "rom_seconds": 30.0, "take_seconds": 10.0, "n_synthetic_takes": 1,
-         "solver_params": {"gp": {"n_subsample": 200}, "sogp": {"capacity": 100}}}
+QUICK = {"marker_counts": (10, 30, 50), "rom_seconds": 20.0, "take_seconds": 8.0, "n_synthetic_takes": 1,
+         "solver_params": {"gp": {"n_subsample": 100}, "sogp": {"capacity": 50}}}
 #: Relative difference below which two errors count as the same, whatever the statistics say.
 SAME_RATIO = 0.10
-#: Errors (mm) below this are exact solves (float rounding): all equal.
-EXACT_MM = 1e-4
+#: Errors (mm) below this (1 µm, far below any capture's noise) are negligible: all equal.
+NEGLIGIBLE_MM = 1e-3
 N_BOOTSTRAP = 400
+#: Fig. 8 compares a set with K-means at the same count, interpolated inside the sweep, or at the sweep's end
+#: when that is at most this many markers away (62 vs 60); sets further outside are not compared.
+NEAREST_MARKERS = 3
 #: Bootstrap block length, seconds of test frames.
 BLOCK_SECONDS = 1.0
 #: Rough relative cost of the solvers (longest first, to balance the workers).
@@ -497,11 +500,21 @@ def build_layouts(plan: Plan, inputs: Inputs, settings: PaperSettings, root: Pat
             layout = KMeansLayout(lp.n_markers, seed=settings.seed).fit(rigs, roms).layout_
             layout.name = lp.label
         else:
-            layout = empirical.place(lp.name, load_rig(by[lp.placed_on].rig, settings))
+            rig = load_rig(by[lp.placed_on].rig, settings)
+            layout = empirical.place(lp.name, rig, check_spacing=False)
+            try:
+                empirical.check_layout_spacing(layout, rig, empirical.definition(lp.name).min_spacing_mm)
+            except LayoutError as exc:
+                layout.provenance["spacing_warning"] = str(exc)
         layout.save(path, extra={"paper": {"signature": sig, "plan": asdict(lp)}})
         out[lp.id] = layout
     if progress:
         progress("layouts", len(todo), len(todo))
+    for lid, layout in out.items():
+        warn = layout.provenance.get("spacing_warning")
+        if warn:
+            plan.notes.append(f"actor {plan.layouts[lid].placed_on}: {warn} (placed anyway: the experiment puts "
+                              "markers on the skin whatever their spacing).")
     return out
 
 
@@ -741,14 +754,14 @@ class Comparison:
 def compare(a: dict[str, Any], b: dict[str, Any], *, seed: int = 0) -> Comparison:
     """Is cell ``a`` lower, higher or the same as cell ``b`` (same actor, so the same test frames)?
 
-    Same when both are exact (≤ :data:`EXACT_MM`), when the ratio is within
+    Same when both are negligible (≤ :data:`NEGLIGIBLE_MM`), when the ratio is within
     :data:`SAME_RATIO` of 1, or when the 95 % paired block-bootstrap
     interval of the ratio (blocks of :data:`BLOCK_SECONDS` of test frames,
     resampled together for both cells) contains 1.
     """
     ea, eb = float(a["metrics"]["vertex_rms_mm"]), float(b["metrics"]["vertex_rms_mm"])
     ratio = ea / eb if eb > 0 else (1.0 if ea == 0 else np.inf)
-    if ea <= EXACT_MM and eb <= EXACT_MM:
+    if ea <= NEGLIGIBLE_MM and eb <= NEGLIGIBLE_MM:
         return Comparison(ratio, ratio, ratio, "same")
     sa = np.asarray(a["blocks"]["sq_sums_mm2"], dtype=np.float64)
     sb = np.asarray(b["blocks"]["sq_sums_mm2"], dtype=np.float64)
@@ -796,12 +809,11 @@ class _Cells:
 
 
 def _mm(x: float) -> str:
+    """An error in mm for tables: 3 significant decimals, negligible ones as ``<0.001``."""
     if not np.isfinite(x):
         return "—"
-    if x == 0:
-        return "0"
-    if x < EXACT_MM:
-        return f"{x:.1e}"
+    if x < NEGLIGIBLE_MM:
+        return f"<{NEGLIGIBLE_MM:g}"
     return f"{x:.3f}" if x >= 0.01 else f"{x:.4f}"
 
 
@@ -813,7 +825,7 @@ def _assess_star(c: _Cells, actors: list[str], s: str, j: float) -> Finding:
         if len(got) < 2:
             continue
         e = [float(r["metrics"]["vertex_rms_mm"]) for _, r in got]
-        ratios.append(max(e) / min(e) if min(e) > EXACT_MM else (1.0 if max(e) <= EXACT_MM else np.inf))
+        ratios.append(max(e) / min(e) if min(e) > NEGLIGIBLE_MM else (1.0 if max(e) <= NEGLIGIBLE_MM else np.inf))
         for i in range(len(got)):
             for k in range(i + 1, len(got)):
                 n_pairs += 1
@@ -825,15 +837,22 @@ def _assess_star(c: _Cells, actors: list[str], s: str, j: float) -> Finding:
                                        f"(×{cmp.ratio:.2f}, 95 % CI {cmp.low:.2f}–{cmp.high:.2f})")
     if not ratios:
         return Finding("star", s, j, "n/a", "no STAR results")
-    exact = all(r == 1.0 for r in ratios) and all(c.rms(a, f"{n}@{a}", s, j) <= EXACT_MM for a in actors for n in STAR_SETS)
-    numbers = ("every STAR set solved exactly (< 1e-4 mm)" if exact else
+    exact = all(r == 1.0 for r in ratios) and all(c.rms(a, f"{n}@{a}", s, j) <= NEGLIGIBLE_MM for a in actors for n in STAR_SETS)
+    numbers = (f"every STAR set below {NEGLIGIBLE_MM:g} mm (solved exactly up to float rounding)" if exact else
                f"worst/best STAR set ×{min(ratios):.2f}–×{max(ratios):.2f} over actors; "
                f"{sig} of {n_pairs} pairs significantly different")
     return Finding("star", s, j, "agrees" if sig == 0 else "differs", numbers, details)
 
 
+def _n_markers(name: str) -> int:
+    from .layout import empirical
+
+    return empirical.definition(name).n_markers
+
+
 def _assess_man(c: _Cells, actors: list[str], s: str, j: float) -> Finding:
-    names = sorted(MAN_SETS, key=lambda n: int("".join(ch for ch in n if ch.isdigit())))
+    names = sorted(MAN_SETS, key=_n_markers)
+    k = [_n_markers(n) for n in names]
     decrease_ok, plateau_ok, n_act, details = 0, 0, 0, []
     means = {n: [] for n in names}
     gains, gains_30 = [], []
@@ -867,10 +886,10 @@ def _assess_man(c: _Cells, actors: list[str], s: str, j: float) -> Finding:
     verdict = ("agrees" if decrease_ok == n_act and plateau_ok == n_act else
                "partly" if decrease_ok == n_act or plateau_ok == n_act else "differs")
     mean_txt = " / ".join(_mm(float(np.mean(means[n]))) for n in names)
-    numbers = (f"mean over actors {'/'.join(n.split('-')[0][3:] for n in names)} markers: {mean_txt} mm; "
-               f"gain {names[-3][3:5]}→{names[-2][3:5]} {100 * np.mean(gains_30):.0f} %, "
-               f"{names[-2][3:5]}→{names[-1][3:5]} {100 * np.mean(gains):.0f} % (mean); "
-               f"decreasing on {decrease_ok}/{n_act} actors, no significant gain beyond 46 on {plateau_ok}/{n_act}")
+    numbers = (f"mean over actors, {'/'.join(map(str, k))} markers: {mean_txt} mm; "
+               f"gain {k[-3]}→{k[-2]} {100 * np.mean(gains_30):.0f} %, {k[-2]}→{k[-1]} {100 * np.mean(gains):.0f} % "
+               f"(mean); decreasing on {decrease_ok}/{n_act} actors, no significant gain beyond {k[-2]} on "
+               f"{plateau_ok}/{n_act}")
     return Finding("man", s, j, verdict, numbers, details[:4])
 
 
@@ -916,6 +935,8 @@ def _assess_minimum(c: _Cells, plan: Plan, actors: list[str], counts: Sequence[i
     if len(counts) < 2:
         return Finding("kmeans_minimum", s, j, "n/a", "one marker count only")
     ref = min(counts, key=lambda k: (abs(k - 30), k))
+    if ref == counts[-1] or ref == counts[0]:
+        return Finding("kmeans_minimum", s, j, "n/a", f"needs marker counts below and above 30 (got {counts})")
     rapid_ok = flat_ok = n = 0
     argmins, changes, details = [], [], []
     for a, tr in curves:
@@ -926,7 +947,7 @@ def _assess_minimum(c: _Cells, plan: Plan, actors: list[str], counts: Sequence[i
         e = {k: float(r["metrics"]["vertex_rms_mm"]) for k, r in got.items()}
         argmins.append(min(e, key=e.get))
         label = f"K-means_{'+'.join(tr)} on {a}"
-        if ref == counts[0] or c.compare(got[ref], got[counts[0]]).verdict == "lower":
+        if c.compare(got[ref], got[counts[0]]).verdict == "lower":
             rapid_ok += 1
         else:
             details.append(f"{label}: {ref} markers not below {counts[0]} ({_mm(e[ref])} vs {_mm(e[counts[0]])} mm)")
@@ -958,10 +979,10 @@ def _interpolated(c: _Cells, a: str, tr: Sequence[str], counts: Sequence[int], n
     pts = [(k, e) for k, e in pts if np.isfinite(e) and e > 0]
     if not pts:
         return float("nan"), None, "none"
-    if n <= pts[0][0]:
-        return pts[0][1], None, f"nearest ({pts[0][0]})"
-    if n >= pts[-1][0]:
-        return pts[-1][1], None, f"nearest ({pts[-1][0]})"
+    (k_lo, e_lo), (k_hi, e_hi) = pts[0], pts[-1]
+    if n < k_lo or n > k_hi:
+        k, e = (k_lo, e_lo) if n < k_lo else (k_hi, e_hi)
+        return (e, None, f"nearest ({k})") if abs(n - k) <= NEAREST_MARKERS else (float("nan"), None, "none")
     for (k0, e0), (k1, e1) in zip(pts, pts[1:]):
         if k0 <= n <= k1:
             t = (n - k0) / (k1 - k0)
@@ -973,6 +994,7 @@ def _assess_best(c: _Cells, plan: Plan, actors: list[str], counts: Sequence[int]
     from .layout import empirical
 
     better = same = worse = 0
+    skipped: list[str] = []
     worst: list[tuple[float, str]] = []
     for a in actors:
         for name in STAR_SETS + MAN_SETS:
@@ -982,11 +1004,13 @@ def _assess_best(c: _Cells, plan: Plan, actors: list[str], counts: Sequence[int]
             n = empirical.definition(name).n_markers
             e_km, r_km, how = _interpolated(c, a, plan.combined, counts, n, s, j)
             if not np.isfinite(e_km):
+                if name not in skipped:
+                    skipped.append(name)
                 continue
             e = float(r["metrics"]["vertex_rms_mm"])
             if r_km is not None:
                 v = c.compare(r_km, r).verdict
-            elif e <= EXACT_MM and e_km <= EXACT_MM:
+            elif e <= NEGLIGIBLE_MM and e_km <= NEGLIGIBLE_MM:
                 v = "same"
             else:
                 ratio = e_km / e if e > 0 else np.inf
@@ -1005,7 +1029,9 @@ def _assess_best(c: _Cells, plan: Plan, actors: list[str], counts: Sequence[int]
         return Finding("kmeans_best", s, j, "n/a", "no results to compare")
     verdict = "agrees" if better == total else "partly" if worse == 0 else "differs"
     numbers = (f"K-means lower in {better}, the same in {same}, higher in {worse} of {total} "
-               f"(actor, STAR/MAN set) comparisons at equal marker count")
+               "(actor, STAR/MAN set) comparisons at equal marker count")
+    if skipped:
+        numbers += f"; not compared (outside the K-means counts {min(counts)}–{max(counts)}): {', '.join(skipped)}"
     worst.sort(key=lambda t: -t[0])
     return Finding("kmeans_best", s, j, verdict, numbers, [w for _, w in worst[:4]])
 
@@ -1022,3 +1048,414 @@ def assess(plan: Plan, done: dict[tuple[str, str, str, float], dict[str, Any]], 
                     _assess_minimum(c, plan, actors, settings.marker_counts, s, j),
                     _assess_best(c, plan, actors, settings.marker_counts, s, j)]
     return out
+
+
+# -- plots ---------------------------------------------------------------------------------------------
+
+YLABEL = "vertex RMS (mm)"
+_STAR_SHORT = {"mpeg4-53": "MPEG4 53", "facerobot35-like": "FaceRobot 35", "signcom41-like": "SignCom 41",
+               "sign3d60-like": "Sign3D 60"}
+
+
+def _figure(nrows: int, ncols: int, w: float, h: float):
+    """A figure of nrows × ncols panels of w × h inches, with fixed margins (tight_layout is slow on log axes)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    W, H = w * ncols, h * nrows + 0.8
+    fig = Figure(figsize=(W, H), dpi=110)
+    FigureCanvasAgg(fig)
+    fig.subplots_adjust(left=0.75 / W, right=1 - 0.15 / W, bottom=0.55 / H, top=1 - 1.0 / H,
+                        wspace=0.85 / w, hspace=0.95 / h)
+    axes = np.array([[fig.add_subplot(nrows, ncols, r * ncols + k + 1) for k in range(ncols)] for r in range(nrows)])
+    return fig, axes
+
+
+def _floor(values: Sequence[float]) -> np.ndarray:
+    """Errors for drawing: negligible ones (< NEGLIGIBLE_MM, e.g. exact solves up to rounding) drawn at NEGLIGIBLE_MM."""
+    v = np.asarray(values, dtype=np.float64)
+    return np.where(np.isfinite(v), np.maximum(v, NEGLIGIBLE_MM), np.nan)
+
+
+def _scale(ax, values: Sequence[float]) -> None:
+    """Log y axis when the values span more than a factor of 20; a dotted line marks the negligible-error floor."""
+    v = _floor(values)
+    v = v[np.isfinite(v)]
+    exact = bool(v.size) and v.min() <= NEGLIGIBLE_MM
+    if exact or (v.size and v.max() / v.min() > 20):
+        ax.set_yscale("log")
+        ax.minorticks_off()
+        if v.size and v.max() / v.min() < 10:
+            ax.set_ylim(v.min() / 3, v.max() * 3)
+    else:
+        ax.set_ylim(bottom=0)
+    if exact:
+        ax.axhline(NEGLIGIBLE_MM, color="0.4", linestyle=":", linewidth=1.0)
+    ax.grid(True, alpha=0.3)
+
+
+def _save(fig, axes, path: Path, title: str, *, floor_note: bool) -> Path:
+    """One legend for the figure (under the title), then write the PNG atomically."""
+    from .io import atomic_path
+
+    H = fig.get_size_inches()[1]
+    handles, labels = [], []
+    for ax in axes.ravel():
+        for hd, lb in zip(*ax.get_legend_handles_labels()):
+            if lb not in labels:
+                handles.append(hd)
+                labels.append(lb)
+    if floor_note:
+        from matplotlib.lines import Line2D
+
+        handles.append(Line2D([], [], color="0.4", linestyle=":"))
+        labels.append(f"negligible error (< {NEGLIGIBLE_MM:g} mm, drawn at the line)")
+    fig.suptitle(title, fontsize=11, y=1 - 0.12 / H, va="top")
+    fig.legend(handles, labels, loc="upper center", ncol=min(len(labels), 5), fontsize=8, frameon=False,
+               bbox_to_anchor=(0.5, 1 - 0.42 / H))
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", facecolor="white")
+    return path
+
+
+def _grid(n: int, ncols: int = 3) -> tuple[int, int]:
+    ncols = max(1, min(ncols, n))
+    return (n + ncols - 1) // ncols, ncols
+
+
+def _hide_unused(axes, n: int) -> None:
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+
+
+def _exact_any(values: Sequence[float]) -> bool:
+    v = np.asarray(values, dtype=np.float64)
+    return bool((v[np.isfinite(v)] <= NEGLIGIBLE_MM).any())
+
+
+def _counts_axis(ax, ticks: Sequence[int]) -> None:
+    ax.set_xticks(sorted(set(int(t) for t in ticks)))
+    ax.set_xlabel("number of markers")
+
+
+def plot_fig4(c: _Cells, actors: list[str], solvers: Sequence[str], j: float, path: Path) -> Path:
+    """Grouped bars: vertex RMS of each STAR set on each actor, one panel per solver."""
+    nr, nc = _grid(len(solvers))
+    fig, axes = _figure(nr, nc, 4.4, 3.0)
+    x = np.arange(len(actors))
+    width = 0.8 / len(STAR_SETS)
+    everything: list[float] = []
+    for ax, s in zip(axes.ravel(), solvers):
+        vals = []
+        for i, name in enumerate(STAR_SETS):
+            e = [c.rms(a, f"{name}@{a}", s, j) for a in actors]
+            vals += e
+            ax.bar(x + (i - (len(STAR_SETS) - 1) / 2) * width, np.nan_to_num(_floor(e), nan=0.0), width,
+                   label=_STAR_SHORT[name])
+        ax.set_xticks(x, [f"actor {a}" for a in actors])
+        ax.set_ylabel(YLABEL)
+        ax.set_title(s, fontsize=10)
+        _scale(ax, vals)
+        everything += vals
+    _hide_unused(axes, len(solvers))
+    return _save(fig, axes, path, f"Fig. 4 — STAR sets, trained and tested on the same actor; marker jitter {j:g} mm",
+                 floor_note=_exact_any(everything))
+
+
+def plot_fig6(c: _Cells, actors: list[str], solvers: Sequence[str], j: float, path: Path) -> Path:
+    """Vertex RMS against the number of markers of the MAN sets, one line per actor, one panel per solver."""
+    from .layout import empirical
+
+    names = sorted(MAN_SETS, key=lambda n: empirical.definition(n).n_markers)
+    ks = [empirical.definition(n).n_markers for n in names]
+    nr, nc = _grid(len(solvers))
+    fig, axes = _figure(nr, nc, 4.4, 3.0)
+    everything: list[float] = []
+    for ax, s in zip(axes.ravel(), solvers):
+        vals = []
+        for a in actors:
+            e = [c.rms(a, f"{n}@{a}", s, j) for n in names]
+            vals += e
+            ax.plot(ks, _floor(e), marker="o", ms=4, label=f"actor {a}")
+        _counts_axis(ax, ks)
+        ax.set_xlabel("number of markers (MAN set)")
+        ax.set_ylabel(YLABEL)
+        ax.set_title(s, fontsize=10)
+        _scale(ax, vals)
+        everything += vals
+    _hide_unused(axes, len(solvers))
+    return _save(fig, axes, path, f"Fig. 6 — MAN sets 15/30/46/62, same actor in training and test; marker jitter "
+                 f"{j:g} mm", floor_note=_exact_any(everything))
+
+
+def plot_fig7(c: _Cells, plan: Plan, counts: Sequence[int], solvers: Sequence[str], j: float, path: Path) -> Path:
+    """K-means trained on one actor (blue) vs on the combined actors (red), evaluated on A and B."""
+    actors = list(dict.fromkeys(cp.actor for cp in plan.figure("fig7")))
+    fig, axes = _figure(len(solvers), len(actors), 4.6, 2.8)
+    comb = "+".join(plan.combined)
+    everything: list[float] = []
+    for r, s in enumerate(solvers):
+        for k, a in enumerate(actors):
+            ax = axes[r, k]
+            one = [c.rms(a, _kmeans_id(n, (a,)), s, j) for n in counts]
+            three = [c.rms(a, _kmeans_id(n, plan.combined), s, j) for n in counts]
+            ax.plot(counts, _floor(one), "o-", color="tab:blue", ms=4, label="K-means on the tested actor alone")
+            ax.plot(counts, _floor(three), "s--", color="tab:red", ms=4,
+                    label=f"K-means on {comb} combined ({len(plan.combined)} actors)")
+            _counts_axis(ax, counts)
+            ax.set_ylabel(YLABEL)
+            ax.set_title(f"{s}: K-means_{a} vs K-means_{comb}, tested on {a}", fontsize=9)
+            _scale(ax, one + three)
+            everything += one + three
+    return _save(fig, axes, path, f"Fig. 7 — K-means from one actor vs from {comb} combined; marker jitter {j:g} mm",
+                 floor_note=_exact_any(everything))
+
+
+def plot_fig8(c: _Cells, plan: Plan, actors: list[str], counts: Sequence[int], solvers: Sequence[str], j: float,
+              path: Path) -> Path:
+    """Per solver (rows) and actor (columns): the K-means curve, the MAN curve and the STAR points."""
+    from .layout import empirical
+
+    man = sorted(MAN_SETS, key=lambda n: empirical.definition(n).n_markers)
+    fig, axes = _figure(len(solvers), len(actors), 3.6, 2.7)
+    comb = "+".join(plan.combined)
+    everything: list[float] = []
+    k_man = [empirical.definition(n).n_markers for n in man]
+    k_star = [empirical.definition(n).n_markers for n in STAR_SETS]
+    for r, s in enumerate(solvers):
+        for k, a in enumerate(actors):
+            ax = axes[r, k]
+            km = [c.rms(a, _kmeans_id(n, plan.combined), s, j) for n in counts]
+            me = [c.rms(a, f"{n}@{a}", s, j) for n in man]
+            st = [c.rms(a, f"{n}@{a}", s, j) for n in STAR_SETS]
+            ax.plot(counts, _floor(km), "o-", color="tab:red", ms=4, label=f"K-means from {comb}")
+            ax.plot(k_man, _floor(me), "^-", color="tab:green", ms=5, label="MAN 15/30/46/62")
+            ax.plot(k_star, _floor(st), "s", color="tab:purple", ms=6, linestyle="none",
+                    label="STAR (MPEG4 53, FaceRobot 35, SignCom 41, Sign3D 60)")
+            ax.set_xlabel("number of markers")
+            ax.set_ylabel(YLABEL)
+            ax.set_title(f"{s}: actor {a}", fontsize=10)
+            _scale(ax, km + me + st)
+            everything += km + me + st
+    return _save(fig, axes, path, f"Fig. 8 — STAR vs MAN vs K-means from {comb}, on every actor; marker jitter "
+                 f"{j:g} mm", floor_note=_exact_any(everything))
+
+
+# -- report ---------------------------------------------------------------------------------------------
+
+
+def _jtag(j: float) -> str:
+    return f"j{j:g}"
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
+    out = ["| " + " | ".join(str(h) for h in header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(str(x) for x in r) + " |" for r in rows]
+    return out + [""]
+
+
+def _spread(values: Sequence[float]) -> str:
+    v = [x for x in values if np.isfinite(x)]
+    if not v:
+        return "—"
+    if len(v) == 1:
+        return _mm(v[0])
+    return f"{_mm(float(np.mean(v)))} ({_mm(min(v))}–{_mm(max(v))})"
+
+
+def result_rows(plan: Plan, done: dict[tuple[str, str, str, float], dict[str, Any]]) -> list[dict[str, Any]]:
+    """One flat row per (figure, cell): every number of the run."""
+    rows = []
+    for fig in ("fig4", "fig6", "fig7", "fig8"):
+        for cp in plan.figure(fig):
+            r = done.get(cp.key, {})
+            m = r.get("metrics", {})
+            row = {"figure": fig, "actor": cp.actor, "rig": r.get("rig", ""), "layout": cp.layout.label,
+                   "layout_id": cp.layout.id, "group": cp.layout.group, "trained_on": "+".join(cp.layout.trained_on),
+                   "n_markers": r.get("n_markers", cp.layout.n_markers), "solver": cp.solver, "jitter_mm": cp.jitter_mm,
+                   "train_jitter_mm": r.get("train_jitter_mm", ""), "vertex_rms_mm": m.get("vertex_rms_mm", ""),
+                   "mesh_rmse_mm": m.get("mesh_rmse_mm", ""), "max_vertex_rms_mm": m.get("max_vertex_rms_mm", ""),
+                   "frame_rms_p95_mm": m.get("frame_rms_p95_mm", ""), "weight_rmse": m.get("weight_rmse", "")}
+            row |= {f"{k}_mm": v for k, v in m.get("regions_mm", {}).items()}
+            row |= {f"take:{t['name']}_mm": t["vertex_rms_mm"] for t in r.get("takes", [])}
+            row |= {"n_frames": r.get("n_frames", ""), "train_s": r.get("seconds", {}).get("train", ""),
+                    "solve_s": r.get("seconds", {}).get("solve", ""), "error": r.get("error", "")}
+            rows.append(row)
+    return rows
+
+
+def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan: Plan,
+                       done: dict[tuple[str, str, str, float], dict[str, Any]], findings: list[Finding],
+                       manifest: dict[str, Any]) -> Path:
+    """``results.csv``, ``findings.csv``, the figures and ``report.md``; returns the report's path."""
+    from .evaluate import write_curve_csv
+    from .io import atomic_path
+    from .layout import empirical
+
+    c = _Cells(done, settings.seed)
+    actors = [a.label for a in inputs.actors]
+    solvers, jitters, counts = settings.solvers, settings.jitters_mm, settings.marker_counts
+    write_curve_csv(result_rows(plan, done), root / "results.csv")
+    write_curve_csv([{"finding": f.key, "solver": f.solver, "jitter_mm": f.jitter_mm, "verdict": f.verdict,
+                      "numbers": f.numbers, "details": " | ".join(f.details)} for f in findings], root / "findings.csv")
+    pngs: dict[str, list[tuple[float, str]]] = defaultdict(list)
+    for j in jitters:
+        pngs["fig4"].append((j, plot_fig4(c, actors, solvers, j, root / f"fig4_star_{_jtag(j)}.png").name))
+        pngs["fig6"].append((j, plot_fig6(c, actors, solvers, j, root / f"fig6_man_{_jtag(j)}.png").name))
+        if plan.figure("fig7"):
+            pngs["fig7"].append((j, plot_fig7(c, plan, counts, solvers, j,
+                                              root / f"fig7_kmeans_training_{_jtag(j)}.png").name))
+        pngs["fig8"].append((j, plot_fig8(c, plan, actors, counts, solvers, j,
+                                          root / f"fig8_comparison_{_jtag(j)}.png").name))
+
+    comb = "+".join(plan.combined)
+    errors = [r["error"] for r in done.values() if "error" in r]
+    runs = manifest.get("runs", [])
+    cell_s = sum(float(r.get("seconds", {}).get("train", 0)) + float(r.get("seconds", {}).get("solve", 0))
+                 for r in done.values())
+    L = []
+    L += ["# Reverdy et al. 2015, \"Optimal Marker Set for Motion Capture of Dynamical Facial Expressions\": "
+          "Figs. 4, 6, 7, 8 reproduced", ""]
+    L += ["## Setup", ""]
+    for a in inputs.actors:
+        rig = load_rig(a.rig, settings)
+        L.append(f"- actor {a.label}: `{a.rig.path or a.rig.name}` ({rig.n_vertices} vertices, {rig.n_shapes} shapes); "
+                 f"ROM: {('`' + a.rom.path + '`') if a.rom.path else a.rom.name}")
+    first = load_rig(inputs.actors[0].rig, settings)
+    takes = load_takes(inputs, inputs.actors[0], first, settings)
+    for t, cv in zip(inputs.takes, takes):
+        L.append(f"- test take: {('`' + t.path + '`') if t.path else t.name}, {cv.n_frames} frames at {cv.fps:g} fps "
+                 "(conformed to each rig)")
+    L += [f"- solvers: {', '.join(solvers)}" + "".join(f"; {s} with {p}" for s, p in settings.solver_params.items()),
+          f"- marker jitter (Gaussian, per axis): {', '.join(f'{j:g}' for j in jitters)} mm; learned solvers (sogp, gp, "
+          "ridge) are trained on ROM markers with the same jitter, rig-aware ones (lsq, prior) use the rig's own "
+          "marker basis",
+          f"- K-means marker counts: {', '.join(map(str, counts))}; combined actors: {comb}; seed {settings.seed}",
+          f"- cells: {len(plan.cells)} (actor × layout × solver × jitter); this run computed "
+          f"{runs[-1]['computed'] if runs else 0} and reused {runs[-1]['reused'] if runs else 0} in "
+          f"{runs[-1]['seconds'] if runs else 0:.0f} s wall time ({settings.jobs} worker(s)); "
+          f"training + solving time summed over all cells: {cell_s:.0f} s",
+          "- error: per-vertex RMS over all vertices of the mesh and all frames of all test takes (the ROM is never a "
+          "test frame), in mm; the paper's eq. 5 (which grows with the number of vertices) is `mesh_rmse_mm` in "
+          "`results.csv`, with per-region errors, per-take errors, weight RMSE and timings.",
+          f"- \"significant\": a difference larger than {100 * SAME_RATIO:.0f} % whose 95 % paired block-bootstrap "
+          f"interval ({BLOCK_SECONDS:g} s blocks of test frames, {N_BOOTSTRAP} resamples) excludes 1; errors below "
+          f"{NEGLIGIBLE_MM:g} mm are negligible and all equal (tables print them as <{NEGLIGIBLE_MM:g}).", ""]
+    for note in plan.notes:
+        L += [f"> **Note.** {note}", ""]
+    if errors:
+        L += [f"> **{len(errors)} cell(s) failed** (shown as — ); e.g. {errors[0]}", ""]
+
+    L += ["## Paper findings vs ours", ""]
+    L += _findings_section(findings, solvers, jitters)
+
+    L += ["## Fig. 4 — STAR sets", ""]
+    L += [f"![Fig. 4, jitter {j:g} mm]({p})" for j, p in pngs["fig4"]] + [""]
+    for j in jitters:
+        L += [f"Vertex RMS (mm), jitter {j:g} mm: mean over actors (min–max)", ""]
+        L += _table(["STAR set", *solvers], [[name, *[_spread([c.rms(a, f"{name}@{a}", s, j) for a in actors])
+                                                      for s in solvers]] for name in STAR_SETS])
+    jmax, sbest = jitters[-1], _best_solver(c, actors, solvers, jitters[-1])
+    regions = _region_rows(c, actors, sbest, jmax)
+    if regions:
+        names = list(regions[0][1])
+        L += [f"Per-region vertex RMS (mm) of the STAR sets with {sbest} at {jmax:g} mm (mean over actors): errors "
+              "are distributed differently over the face (the paper's Fig. 5 remark)", ""]
+        L += _table(["STAR set", *names], [[n, *[_mm(v[k]) for k in names]] for n, v in regions])
+
+    L += ["## Fig. 6 — MAN sets", ""]
+    L += [f"![Fig. 6, jitter {j:g} mm]({p})" for j, p in pngs["fig6"]] + [""]
+    man = sorted(MAN_SETS, key=lambda n: empirical.definition(n).n_markers)
+    for j in jitters:
+        L += [f"Vertex RMS (mm), jitter {j:g} mm: mean over actors (min–max)", ""]
+        L += _table(["MAN set", *solvers], [[name, *[_spread([c.rms(a, f"{name}@{a}", s, j) for a in actors])
+                                                     for s in solvers]] for name in man])
+
+    L += ["## Fig. 7 — K-means trained on one actor vs on several combined", ""]
+    if plan.figure("fig7"):
+        L += [f"![Fig. 7, jitter {j:g} mm]({p})" for j, p in pngs["fig7"]] + [""]
+        f7 = list(dict.fromkeys(cp.actor for cp in plan.figure("fig7")))
+        for j in jitters:
+            for a in f7:
+                L += [f"Vertex RMS (mm) on actor {a}, jitter {j:g} mm: K-means_{a} / K-means_{comb}", ""]
+                L += _table(["markers", *solvers],
+                            [[k, *[f"{_mm(c.rms(a, _kmeans_id(k, (a,)), s, j))} / "
+                                   f"{_mm(c.rms(a, _kmeans_id(k, plan.combined), s, j))}" for s in solvers]]
+                             for k in counts])
+    else:
+        L += [n for n in plan.notes if n.startswith("Fig. 7")] + [""]
+
+    L += [f"## Fig. 8 — STAR vs MAN vs K-means (from {comb}) on every actor", ""]
+    L += [f"![Fig. 8, jitter {j:g} mm]({p})" for j, p in pngs["fig8"]] + [""]
+    sets = sorted([(empirical.definition(n).n_markers, n, f"{n}@{{a}}") for n in STAR_SETS + MAN_SETS]
+                  + [(k, f"K-means{k}_{comb}", _kmeans_id(k, plan.combined)) for k in counts])
+    for j in jitters:
+        L += [f"Vertex RMS (mm), jitter {j:g} mm: mean over actors (min–max)", ""]
+        L += _table(["layout", "markers", *solvers],
+                    [[label, k, *[_spread([c.rms(a, lid.format(a=a), s, j) for a in actors]) for s in solvers]]
+                     for k, label, lid in sets])
+    L += ["## Files", "",
+          "- `results.csv`: every cell of every figure (all metrics, regions, takes, timings); `findings.csv`: the "
+          "verdicts above; `cells/`: one JSON per cell (reused on a rerun); `layouts/`: every layout; `paper.json`: "
+          "settings and runs.", ""]
+    path = root / "report.md"
+    with atomic_path(path, inputs=tuple(p for p in [*(a.rig.path for a in inputs.actors),
+                                                    *(t.path for t in inputs.takes)] if p)) as tmp:
+        tmp.write_text("\n".join(L), encoding="utf-8")
+    return path
+
+
+def _best_solver(c: _Cells, actors: list[str], solvers: Sequence[str], j: float) -> str:
+    def mean(s: str) -> float:
+        v = [c.rms(a, f"{n}@{a}", s, j) for a in actors for n in STAR_SETS]
+        v = [x for x in v if np.isfinite(x)]
+        return float(np.mean(v)) if v else np.inf
+
+    return min(solvers, key=mean)
+
+
+def _region_rows(c: _Cells, actors: list[str], s: str, j: float) -> list[tuple[str, dict[str, float]]]:
+    rows = []
+    for name in STAR_SETS:
+        per = defaultdict(list)
+        for a in actors:
+            r = c.get(a, f"{name}@{a}", s, j)
+            for k, v in (r["metrics"].get("regions_mm", {}) if r else {}).items():
+                per[k].append(v)
+        if per:
+            rows.append((name, {k: float(np.nanmean(v)) for k, v in per.items()}))
+    return rows
+
+
+_VERDICT = {"agrees": "agrees", "partly": "partly", "differs": "**differs**", "n/a": "n/a"}
+
+
+def _findings_section(findings: list[Finding], solvers: Sequence[str], jitters: Sequence[float]) -> list[str]:
+    L = ["Verdicts per solver and jitter level (rules in Setup). \"partly\": part of the finding holds (see the "
+         "numbers).", ""]
+    by = {(f.key, f.solver, f.jitter_mm): f for f in findings}
+    for key, text in PAPER_FINDINGS.items():
+        fs = [by[(key, s, j)] for s in solvers for j in jitters if (key, s, j) in by]
+        counts = {v: sum(f.verdict == v for f in fs) for v in ("agrees", "partly", "differs", "n/a")}
+        L += [f"### {text}", ""]
+        applicable = len(fs) - counts["n/a"]
+        if not applicable:
+            L += [f"Not assessed: {fs[0].numbers if fs else 'no results'}.", ""]
+            continue
+        agree = [f"{f.solver} @ {f.jitter_mm:g} mm" for f in fs if f.verdict == "agrees"]
+        differ = [f"{f.solver} @ {f.jitter_mm:g} mm" for f in fs if f.verdict == "differs"]
+        summary = f"**Ours agree in {counts['agrees']} of {applicable} (solver, jitter) conditions"
+        summary += f", partly in {counts['partly']}" if counts["partly"] else ""
+        summary += f", and differ in {counts['differs']}**." if counts["differs"] else "**."
+        if differ:
+            summary += f" They differ for {', '.join(differ)}."
+        if agree and differ:
+            summary += f" They agree for {', '.join(agree)}."
+        L += [summary, ""]
+        L += _table(["solver", "jitter (mm)", "verdict", "numbers"],
+                    [[f.solver, f"{f.jitter_mm:g}", _VERDICT[f.verdict], f.numbers] for f in fs])
+        notable = [(f, d) for f in fs if f.verdict in ("differs", "partly") for d in f.details[:2]]
+        if notable:
+            L += ["Where ours differ:", ""]
+            L += [f"- {f.solver} @ {f.jitter_mm:g} mm: {d}" for f, d in notable[:12]] + [""]
+    return L

@@ -84,7 +84,7 @@ def _solve_and_evaluate(out, rig, rig_path, layouts, rom, take, truth, jitter_mm
     results["captured take, greedy layout"] = round(float(rms), 4)
     for name, lay in layouts.items():
         m = train_model(rig, lay, rom, solver="prior")
-        est = m.predict_tracks(_noisy(lay.tracks(rig, take.weights), jitter_mm, seed))
+        est = m.predict(_noisy(lay.tracks(rig, take.weights), jitter_mm, seed))
         results[f"virtual markers, {name} ({len(lay)})"] = round(float(vertex_rms_mm(rig, take.weights, est)), 4)
     echo("[8/8] evaluate  " + "; ".join(f"{k}: {v:.3f} mm" for k, v in results.items()))
     return results

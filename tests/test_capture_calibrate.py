@@ -191,3 +191,20 @@ def test_umeyama_refuses_degenerate_points():
         umeyama(np.outer(np.arange(5), [1.0, 0, 0]), np.outer(np.arange(5), [0, 1.0, 0]))
     with pytest.raises(LayoutError, match="at least 3"):
         umeyama(np.eye(3)[:2], np.eye(3)[:2])
+
+
+def test_calibration_frames_read_a_subsample_in_chunks(tmp_path, sample_rig, layout):
+    from mocaptools.capture.calibrate import calibration_frames
+    from mocaptools.io.c3d import read_markers, write_markers
+
+    take, _ = capture(sample_rig, layout)
+    path = write_markers(take, tmp_path / "t.c3d")
+    full = read_markers(path)
+    sub, idx = calibration_frames(path, max_frames=50, chunk_frames=37)
+    step = -(-take.n_frames // 50)
+    np.testing.assert_array_equal(idx, np.arange(0, take.n_frames, step))
+    np.testing.assert_array_equal(sub.positions, full.positions[idx])
+    one, at = calibration_frames(path, frame=101, chunk_frames=37)
+    assert at.tolist() == [101] and one.n_frames == 1 and one.labels == full.labels
+    with pytest.raises(LayoutError, match="outside the take's 240 frames"):
+        calibration_frames(path, frame=240)

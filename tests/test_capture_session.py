@@ -190,3 +190,32 @@ def test_nothing_to_solve(sample_rig, layout, model):
         convert(empty, model)
     with pytest.raises(ConfigError, match="flag_mm"):
         convert(empty, model, options=SessionOptions(flag_mm=0))
+
+
+def test_a_calibrated_head_band_session_solves(sample_rig):
+    """Foreign layout with a rigid head band: calibrate, train on it, solve; the band carries the head pose."""
+    from mocaptools.capture.calibrate import calibrate
+    from mocaptools.layout.geometry import vertex_normals
+    from mocaptools.solve.model import train_model
+
+    placed = place("facerobot35-like", sample_rig)
+    face = placed.subset([m.name for m in placed.markers if m.role == "expression"])  # 32 markers, no stabilisation
+    top = sample_rig.regions["face"][np.argsort(sample_rig.neutral[sample_rig.regions["face"], 1])[-300:]]
+    pick = top[[0, 100, 200, 299]]
+    band = sample_rig.neutral[pick] + vertex_normals(sample_rig)[pick] * 0.015
+    rest = np.zeros((40, sample_rig.n_shapes))
+    act = synth.performance(sample_rig.shape_names, seconds=5, fps=30, seed=2).weights
+    curves = Curves(np.vstack([rest, act]), sample_rig.shape_names, 30.0)
+    take, truth = simulate(sample_rig, face, curves, noise=[HeadMotion(8, 15), Jitter(0.03)], rate=60, seed=4)
+    P = np.concatenate([take.positions, truth.head.apply(band)], axis=1)
+    session = MarkerTake(P, take.labels + ["B1", "B2", "B3", "B4"], take.rate, {"source": "band.c3d"})
+    lay = calibrate(session, sample_rig, frame=20).layout  # a frame of the neutral start
+    assert [m.name for m in lay.markers if m.role == "stabilisation"] == ["B1", "B2", "B3", "B4"]
+    rom = synth.rom(sample_rig.shape_names, seconds=30, fps=30)
+    model = SessionModel.from_model(train_model(sample_rig, lay, rom, solver="lsq"), sample_rig)
+    assert model.skin.tolist() == [True] * 32 + [False] * 4
+    s = convert(session, model)
+    assert s.report["stabilisation"]["markers"] == 4 and s.report["stabilisation"]["residual_mm"]["median"] < 0.5
+    assert vertex_rms_mm(sample_rig, truth.curves.weights, s.curves.weights) < 0.1
+    E = np.einsum("nji,njk->nik", s.head.rotations, truth.head.rotations)
+    assert np.degrees(np.arccos(np.clip((np.trace(E, axis1=1, axis2=2) - 1) / 2, -1, 1))).max() < 0.3

@@ -237,6 +237,10 @@ def test_solve_refuses_before_working(run, files, session, tmp_path):
     res = run("solve", session["take"], "--model", session["model"], "-o", tmp_path / "c.json", "--filter-hz", 40)
     assert res.exit_code == 2 and "half the capture rate (30 Hz)" in res.output
     assert outputs(tmp_path) == set()
+    rig_bytes = files["rig"].read_bytes()
+    res = run("solve", session["take"], "--model", session["model"], "-o", files["rig"])
+    assert res.exit_code == 2 and "refusing to overwrite an input file" in res.output
+    assert files["rig"].read_bytes() == rig_bytes
 
 
 def test_interrupted_solve_leaves_no_output(run, session, tmp_path, monkeypatch):

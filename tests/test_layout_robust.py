@@ -124,6 +124,28 @@ def test_skin_gradients_are_exact_for_linear_deltas(a, b):
     assert np.allclose(np.abs(frames[:, 2]), 0.0)  # the plane's tangent frame lies in it
 
 
+def test_generic_layout_command(small, tmp_path):
+    from click.testing import CliRunner
+
+    from mocaptools import io
+    from mocaptools.cli.layout_fit import layout
+    from mocaptools.cli.main import MocapGroup
+    from mocaptools.layout import Layout
+
+    rig, rom = small
+    io.write_rig(rig, tmp_path / "rig.glb")
+    io.write_curves(rom, tmp_path / "rom.json")
+    root = MocapGroup(commands={"layout": layout})
+    args = ["layout", "robust", str(tmp_path / "rig.glb"), "--rom", str(tmp_path / "rom.json"), "-k", "9",
+            "-p", "misplacement_mm=1.0", "-p", "exclude=[]", "-o", str(tmp_path / "r.json")]
+    res = CliRunner().invoke(root, args)
+    assert res.exit_code == 0, res.output
+    lay = Layout.load(tmp_path / "r.json")
+    assert len(lay) == 9 and lay.provenance["params"]["misplacement_mm"] == 1.0 and lay.provenance["params"]["exclude"] == []
+    res = CliRunner().invoke(root, args[:2] + [str(tmp_path / "rig.glb"), "-k", "9", "-o", str(tmp_path / "s.json")])
+    assert res.exit_code == 2 and "needs ROM curves" in res.output and not (tmp_path / "s.json").exists()
+
+
 def test_from_noise_reads_the_simulation_models():
     est = RobustLayout.from_noise([{"name": "jitter", "sigma_mm": 0.3}, {"name": "misplacement", "sigma_mm": 2.5,
                                     "region_scale": {"cheeks": 2.0}}, {"name": "gaps"}], 9)

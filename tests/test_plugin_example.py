@@ -47,11 +47,16 @@ def test_usable_from_the_cli(rig_file, tmp_path):
     from mocaptools.cli.main import MocapGroup
     from mocaptools.layout import Layout
 
+    from mocaptools.cli.main import cli
+
     root = MocapGroup(commands={"layout": layout})
     runner = CliRunner()
     res = runner.invoke(root, ["layout", "fps", str(rig_file), "-k", "12", "-o", str(tmp_path / "a.json")])
     assert res.exit_code == 0, res.output
     assert "wrote" in res.output and len(Layout.load(tmp_path / "a.json")) == 12
+    if cli.get_command(None, "layout") is layout:  # the mocaptools.commands entry point mounts the generic group
+        res = runner.invoke(cli, ["layout", "fps", str(rig_file), "-k", "7", "-o", str(tmp_path / "m.json")])
+        assert res.exit_code == 0 and len(Layout.load(tmp_path / "m.json")) == 7
     res = runner.invoke(root, ["layout", "fit", "fps", str(rig_file), "-k", "9", "-p", "metric=euclidean",
                                "-p", "motion_power=0", "-o", str(tmp_path / "b.json")])
     assert res.exit_code == 0, res.output

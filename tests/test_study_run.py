@@ -128,6 +128,7 @@ def test_killed_study_resumes_with_no_cell_lost_or_recomputed(tmp_path):
         assert json.loads(data)["key"] == name[:-5]
     run = run_study(cfg, root, jobs=1, report=False)
     assert run.reused == len(survived) and run.computed == total - len(survived)
+    assert not list(root.rglob(".*.part"))  # interrupted writes cleaned up
     after = cell_files(root)
     assert {k: after[k] for k in survived} == survived  # finished cells untouched
     assert len(after) == total

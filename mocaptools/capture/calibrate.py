@@ -50,6 +50,8 @@ QUASI_RIGID_M = 3e-3
 MAX_FIT_RMS_MM = 5.0
 #: Actor-to-rig scales the automatic alignment considers.
 SCALE_RANGE = (0.67, 1.5)
+#: Fixed scales of the rigid ICP stage (faces vary some 10 % around a rig's size).
+START_SCALES = (0.92, 1.0, 1.08)
 #: Extra start rotations about each axis (degrees), around each principal-axis assignment.
 START_TILTS_DEG = (30.0,)
 
@@ -226,10 +228,15 @@ def _icp(points: np.ndarray, init: Similarity, closest, *, iterations: int, keep
         J = np.hstack([np.cross(Q, N), N, np.einsum("kx,kx->k", N, Q)[:, None]])  # (K, 7): omega, dt, sigma
         A = (J * w[:, None]).T @ J
         A += damping * np.trace(A) / 7 * np.eye(7)
-        step = np.linalg.solve(A, -(J * w[:, None]).T @ r)
+        b = -(J * w[:, None]).T @ r
+        step = np.linalg.solve(A, b)
+        scale = sim.scale * (1.0 + step[6])
+        if not scale_range[0] <= scale <= scale_range[1]:
+            # the scale at its bound: solve rotation and translation for that scale, not the free one
+            sigma = float(np.clip(scale, *scale_range)) / sim.scale - 1.0
+            step = np.append(np.linalg.solve(A[:6, :6], b[:6] - A[:6, 6] * sigma), sigma)
         Rw, f = _rotvec(step[:3]), 1.0 + step[6]
-        sim = _clamped(Similarity(sim.scale * f, Rw @ sim.rotation, f * Rw @ (sim.translation - zbar) + zbar + step[3:6]),
-                       scale_range)
+        sim = Similarity(sim.scale * f, Rw @ sim.rotation, f * Rw @ (sim.translation - zbar) + zbar + step[3:6])
     return sim, rms
 
 
@@ -284,21 +291,34 @@ def align(points: np.ndarray, rig, *, correspondences: Mapping[int, int] | None 
 
     if correspondences:
         rows = np.array(list(correspondences), dtype=np.int64)
-        starts = [umeyama(P[rows], rig.neutral[np.array([correspondences[r] for r in rows.tolist()])])]
-    else:
-        cp, ap = _axes(P)
-        cr, ar = _axes(samples)
-        tilts = [np.eye(3)] + [_axis_rotation(axis, sign * a) for a in START_TILTS_DEG for axis in range(3) for sign in (1, -1)]
-        starts = []
-        for M in _proper_axis_maps():
-            for T in tilts:
-                R = T @ ar.T @ M @ ap
-                starts.append(Similarity(1.0, R, cr - R @ cp))
-    fits = [_icp(P, s, coarse, iterations=12, keep=keep) for s in starts]
+        start = umeyama(P[rows], rig.neutral[np.array([correspondences[r] for r in rows.tolist()])])
+        best = _icp(P, start, coarse, iterations=100, keep=keep)[0]
+        return _icp(P, best, exact, iterations=30, keep=keep)
+    cp, ap = _axes(P)
+    cr, ar = _axes(samples)
+    tilts = [np.eye(3)] + [_axis_rotation(axis, sign * a) for a in START_TILTS_DEG for axis in range(3) for sign in (1, -1)]
+    starts = []
+    for M in _proper_axis_maps():
+        for T in tilts:
+            R = T @ ar.T @ M @ ap
+            starts.append(Similarity(1.0, R, cr - R @ cp))
+    # rigid first, at a few fixed scales (actor and rig are both in metres, within some 10 % of each other):
+    # with the scale free from the start, a fit a few degrees off shrinks or swells the markers onto a patch
+    # of skin instead of turning
+    fits = [_icp(P, s, coarse, iterations=12, keep=keep, scale_range=(1.0, 1.0)) for s in starts]
     order = np.argsort([f[1] for f in fits])[:8]
+    fits = [_icp(P, _rescaled(fits[i][0], P, k), coarse, iterations=60, keep=keep, scale_range=(k, k))
+            for i in order for k in START_SCALES]
+    order = np.argsort([f[1] for f in fits])[:3]
     fits = [_icp(P, fits[i][0], coarse, iterations=100, keep=keep) for i in order]
     best = min(fits, key=lambda f: f[1])[0]
     return _icp(P, best, exact, iterations=30, keep=keep)
+
+
+def _rescaled(sim: Similarity, points: np.ndarray, scale: float) -> Similarity:
+    """``sim`` with another scale, about the points' centroid (which stays where ``sim`` puts it)."""
+    c = points.mean(0)
+    return Similarity(scale, sim.rotation, sim.apply(c[None])[0] - scale * sim.rotation @ c)
 
 
 def _axis_rotation(axis: int, degrees: float) -> np.ndarray:
@@ -359,7 +379,9 @@ def calibrate(take: MarkerTake, rig, *, frame: int | None = None, correspondence
         Metres (any capture frame).
     rig : Rig
     frame : int, optional
-        The neutral frame (default: :func:`neutral_frame`).
+        The neutral frame (default: :func:`neutral_frame`, the most typical
+        face of the take; give the frame where the actor holds a neutral
+        face when there is one: markers are placed where that frame sees them).
     correspondences : dict, optional
         Marker label → rig vertex id (:func:`read_correspondences`), at least 3.
     off_skin_mm : float, default=8.0
@@ -372,13 +394,19 @@ def calibrate(take: MarkerTake, rig, *, frame: int | None = None, correspondence
         the rig's shapes (at most :data:`QUASI_RIGID_M`) are made stabilisation
         markers too, until there are this many.
     """
-    from ..layout.geometry import snap
-
     source = str(take.meta.get("source", "take"))
     if not np.isfinite(off_skin_mm) or off_skin_mm <= 0:
         raise LayoutError(f"calibrate: off_skin_mm must be a positive number, got {off_skin_mm}")
-    if frame is None:
-        frame = neutral_frame(take)
+    return _calibrate_at(take, rig, neutral_frame(take) if frame is None else frame, correspondences=correspondences,
+                         off_skin_mm=off_skin_mm, name=name, region=region, min_stabilisation=min_stabilisation)
+
+
+def _calibrate_at(take: MarkerTake, rig, frame: int, *, correspondences: Mapping[str, int] | None,
+                  off_skin_mm: float, name: str | None, region: str | None, min_stabilisation: int) -> Calibration:
+    """:func:`calibrate` at a given frame."""
+    from ..layout.geometry import snap
+
+    source = str(take.meta.get("source", "take"))
     if not 0 <= frame < take.n_frames:
         raise LayoutError(f"{source}: neutral frame {frame} is outside the take's {take.n_frames} frames")
     seen = ~take.missing[frame]

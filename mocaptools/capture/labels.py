@@ -79,8 +79,10 @@ class LabelMatch:
     def apply(self, positions: np.ndarray) -> np.ndarray:
         """Capture positions (n, n_capture, 3) → layout order (n, n_layout, 3), NaN for unmatched markers."""
         P = np.asarray(positions)
-        out = np.full((P.shape[0], self.columns.size, 3), np.nan, dtype=np.float64)
         ok = self.matched
+        if ok.all():
+            return np.take(P, self.columns, axis=1).astype(np.float64, copy=False)
+        out = np.full((P.shape[0], self.columns.size, 3), np.nan, dtype=np.float64)
         out[:, ok] = P[:, self.columns[ok]]
         return out
 

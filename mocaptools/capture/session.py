@@ -68,6 +68,8 @@ FLAG_NAMES = {NO_POSE: "no head pose (interpolated)", FILLED_FROM_RIG: "markers 
 SPLINE_CONTEXT = 10
 #: Tikhonov pull (relative to the mean diagonal) of the rig fit that predicts missing markers.
 RIG_FIT_ALPHA = 1e-4
+#: Frames that must share a pattern of seen markers for one shared normal matrix in the rig fill.
+SHARED_PATTERN_FRAMES = 8
 #: Ridge term of the expression space behind the pose refinement (relative to the mean diagonal of AᵀA).
 POSE_ALPHA = 1e-5
 #: Gauss-Newton steps of the pose refinement (one is usually enough: the problem is nearly linear).
@@ -375,8 +377,10 @@ def _windows(chunks: Iterable[np.ndarray], overlap: int) -> Iterator[tuple[np.nd
 def _rig_fill(inputs: np.ndarray, need: np.ndarray, seen: np.ndarray, model: SessionModel) -> tuple[np.ndarray, np.ndarray]:
     """Predict the ``need`` samples of ``inputs`` (n, K, 3) from a bounded fit of the input point rig to the ``seen`` ones.
 
-    Returns the completed inputs and a mask of frames where it could not be
-    done (no marker seen).
+    Frames that see the same markers share one normal matrix (a head band is
+    predicted in every frame, gaps are rare): one bounded solve per common
+    pattern, per-frame matrices for the rest. Returns the completed inputs
+    and a mask of frames where nothing was seen.
     """
     from ..solve.qp import box_qp
 
@@ -387,13 +391,23 @@ def _rig_fill(inputs: np.ndarray, need: np.ndarray, seen: np.ndarray, model: Ses
     D = model.input_deltas.reshape(model.input_deltas.shape[0], -1)  # (L, 3K)
     x0 = model.input_neutral.ravel()
     L = D.shape[0]
-    S = np.repeat(seen[frames], 3, axis=1).astype(np.float64)  # (f, 3K)
-    Y = np.nan_to_num(inputs[frames].reshape(frames.size, -1) - x0) * S
-    H = np.einsum("lj,fj,mj->flm", D, S, D)
     alpha = RIG_FIT_ALPHA * np.trace(D @ D.T) / L
-    H += alpha * np.eye(L)
-    R = Y @ D.T
-    W = box_qp(H, R, model.lo, model.hi)
+    Y = np.nan_to_num(inputs[frames].reshape(frames.size, -1) - x0) * np.repeat(seen[frames], 3, axis=1)
+    W = np.empty((frames.size, L))
+    patterns, which, counts = np.unique(seen[frames], axis=0, return_inverse=True, return_counts=True)
+    which = which.ravel()
+    rare = np.zeros(frames.size, dtype=bool)
+    for p, pattern in enumerate(patterns):
+        rows = np.flatnonzero(which == p)
+        if counts[p] < SHARED_PATTERN_FRAMES:
+            rare[rows] = True
+            continue
+        Dp = D * np.repeat(pattern, 3)
+        W[rows] = box_qp(Dp @ D.T + alpha * np.eye(L), Y[rows] @ D.T, model.lo, model.hi)
+    if rare.any():
+        S = np.repeat(seen[frames[rare]], 3, axis=1).astype(np.float64)
+        H = np.einsum("lj,fj,mj->flm", D, S, D) + alpha * np.eye(L)
+        W[rare] = box_qp(H, Y[rare] @ D.T, model.lo, model.hi)
     pred = (W @ D + x0).reshape(frames.size, -1, 3)
     sub = inputs[frames]
     nf = need[frames]

@@ -213,7 +213,8 @@ def calibrate(take_path, rig_path, output, neutral_frame, correspondences, off_s
 @click.option("--model", "model_path", required=True, type=click.Path(dir_okay=False), help="Trained model file.")
 @options.output
 @click.option("--rig", "rig_path", type=click.Path(), default=None,
-              help="Rig for glTF output (default: the rig file recorded in the model).")
+              help="The rig the model was trained on, for the marker fit and glTF output (default: the rig file "
+                   "recorded in the model).")
 @click.option("--bvh", "bvh_path", type=click.Path(dir_okay=False), default=None, help="Also write the head motion as a one-joint BVH.")
 @click.option("--mapping", "mapping_path", type=click.Path(dir_okay=False), default=None,
               help="JSON label mapping {capture label: layout label}.")
@@ -221,7 +222,7 @@ def calibrate(take_path, rig_path, output, neutral_frame, correspondences, off_s
 @click.option("--filter-hz", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Zero-phase Butterworth low-pass of the weights at this cut-off.")
 @click.option("--neutral-frames", type=click.IntRange(min=0), default=0, show_default=True,
-              help="Refine the stabilisation markers' reference from the first N frames (held neutral).")
+              help="Calibrate out marker misplacement from the first N frames (the actor holds a neutral face).")
 @click.option("--max-spline-frames", type=click.IntRange(min=0), default=10, show_default=True,
               help="Gaps up to this long are spline-filled; longer ones rigid-filled from neighbours.")
 @click.option("--flag-mm", type=click.FloatRange(min=0, min_open=True), default=2.0, show_default=True,
@@ -251,12 +252,14 @@ def solve(take_path, model_path, output, rig_path, bvh_path, mapping_path, repor
         raise ReadError(f"{take_file}: no such file")
     needs_rig = out.suffix.lower() in (".glb", ".gltf")
     model, rig = load_session_model(model_path, rig_path, need_rig=needs_rig)
+    inputs = tuple(p for p in (take_path, model_path, rig_path, mapping_path, model.rig_path) if p)
+    for target in targets:
+        io.check_not_input(target, *inputs)
     mapping = read_label_mapping(mapping_path) if mapping_path else None
     opts = SessionOptions(neutral_frames=neutral_frames, max_spline_frames=max_spline_frames, filter_hz=filter_hz,
                           flag_mm=flag_mm, units=units, chunk_frames=chunk_frames)
     with _Progress("solving") as progress:
         session = convert(take_file, model, options=opts, mapping=mapping, progress=progress)
-    inputs = tuple(p for p in (take_path, model_path, rig_path, mapping_path, model.rig_path) if p)
     session.report["model_file"] = str(model_path)
     session.report["outputs"] = {"curves": str(out), "bvh": bvh_path, "report": report_path}
     with staged(targets, inputs) as tmp:

@@ -80,7 +80,7 @@ class _StateMixin:
             setattr(est, k, np.asarray(arrays[k], dtype=np.float64))
         if "linear_alpha" in meta:
             est.linear_ = LinearMap(arrays["lin_x_mean"], arrays["lin_y_mean"], arrays["lin_coef"], float(meta["linear_alpha"]))
-        elif "linear_" in cls._json_state or hasattr(cls, "_has_linear"):
+        elif getattr(cls, "_has_linear", False):
             est.linear_ = None
         return est
 

@@ -5,18 +5,22 @@ The rig-aware solvers minimise, for every frame n,
 squares in normal-equation form), optionally coupled over time by a
 second-difference penalty ``½ Σ_l λ_l ‖D₂ w_{:,l}‖²``.
 
-Both are solved exactly by block principal pivoting (Júdice & Pires 1994;
-Kim & Park 2011 for many right-hand sides): guess which weights sit on a
-bound, solve the linear system of the others, swap every weight that breaks
-the optimality (KKT) conditions, repeat; after three swaps without progress
-only one weight is swapped (Murty's rule), which guarantees termination.
-
-- :func:`box_qp`: frames independent. All unfinished frames are solved
-  together by one batched LAPACK call per iteration (no per-frame Python
-  work); a shared ``H`` or one per frame (missing markers).
-- :func:`smooth_box_qp`: frames coupled. The free-variable system, ordered
-  frame by frame, is banded (a frame couples to ±2 frames); it is solved by
-  a banded Cholesky factorisation, O(N·L·(2L)²).
+- :func:`box_qp`: frames independent, solved exactly by block principal
+  pivoting (Júdice & Pires 1994; Kim & Park 2011 for many right-hand
+  sides): guess which weights sit on a bound, solve the linear system of the
+  others, swap every weight that breaks the optimality (KKT) conditions,
+  repeat; after three swaps without progress only one weight is swapped
+  (Murty's rule), which guarantees termination. All unfinished frames are
+  solved together by one batched LAPACK call per iteration (no per-frame
+  Python work), with a shared ``H`` or one per frame (missing markers).
+- :func:`smooth_box_qp`: frames coupled. ADMM with an exact W-step (the L
+  eigen-components of H decouple into pentadiagonal systems in time, all
+  solved by one banded factorisation) finds the bound set cheaply; then
+  pivoting steps with the exact banded solve of the free variables (ordered
+  frame by frame, a frame couples to ±2 frames: a banded Cholesky
+  factorisation, O(N·L·(2L)²)) make the answer exact when they settle.
+  Otherwise the answer is the best feasible point found, within the ADMM
+  tolerance (weights accurate to about 1e-5 on a face take).
 """
 
 from __future__ import annotations

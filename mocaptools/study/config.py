@@ -18,7 +18,7 @@ The file (see ``samples/study_sample.toml``)::
     n_markers = [12, 20, 28]
     [layouts.greedy]                         # estimator keywords of one method
     prior = "rom"
-    [layouts.robust_bayes]                   # a variant under its own name: methods = [..., "robust_bayes"]
+    [layouts.robust_bayes]                   # a variant under a name of its own, listed in methods
     method = "robust"
     estimator = "bayes"
 
@@ -401,7 +401,7 @@ class _Checker:
              index: int | None = None) -> ConfigError:
         return ConfigError(f"{self.path}:{self.where.line(section, key, value, index)}: {reason}")
 
-    def table(self, data: Any, section: str, index: int | None = None) -> dict[str, Any]:
+    def table(self, data: Any, section: str) -> dict[str, Any]:
         if not isinstance(data, dict):
             raise self.fail(f"[{section}] must be a table", section.rsplit(".", 1)[0] if "." in section else None,
                             section.rsplit(".", 1)[-1])

@@ -188,7 +188,9 @@ def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: Solv
     except MocapError as exc:
         write_json(paths.failure("models", key), {"error": f"solver {solver.name} on {layout_spec.label}: {exc}"})
         return key
-    _save_model(model, paths.model(key))
+    from ..solve.model import save_model
+
+    save_model(model, paths.model(key))
     return key
 
 
@@ -197,6 +199,7 @@ def run_cell(cfg: StudyConfig, cell: Cell, paths: Paths) -> dict[str, Any]:
     from ..capture.noise import from_settings
     from ..capture.simulate import simulate
     from ..layout.core import Layout
+    from ..solve.model import load_model
 
     key = cfg.cell_key(cell)
     lkey = cfg.layout_key(cell.actor, cell.layout)
@@ -211,7 +214,7 @@ def run_cell(cfg: StudyConfig, cell: Cell, paths: Paths) -> dict[str, Any]:
         try:
             rig = load_actor(cell.actor, cfg.sample_vertices)
             layout = Layout.load(paths.layout(lkey))
-            model = _load_model(paths.model(mkey))
+            model = load_model(paths.model(mkey))
             curves = load_take(cfg, cell.take, rig)
             noise = [from_settings(s) for s in cell.noise.settings]
             take, truth = simulate(rig, layout, curves, noise=noise, rate=cfg.rate, seed=cell.seed)
@@ -241,18 +244,6 @@ def _train_model(cfg: StudyConfig, rig, layout, rom, solver: SolverSpec) -> Any:
 
     return train_model(rig, layout, rom, solver=solver.name, params=solver.kwargs(),
                        jitter_mm=cfg.training_jitter_mm, seed=cfg.rom.seed)
-
-
-def _save_model(model: Any, path: Path) -> None:
-    from ..solve.model import save_model
-
-    save_model(model, path)
-
-
-def _load_model(path: Path) -> Any:
-    from ..solve.model import load_model
-
-    return load_model(path)
 
 
 def _metrics(rig, W_true: np.ndarray, W_est: np.ndarray, region: str | None) -> dict[str, float]:
@@ -297,7 +288,10 @@ def _manifest(cfg: StudyConfig, root: Path, n_cells: int) -> dict[str, Any]:
 
 
 def prepare(root: Path, *, fresh: bool) -> None:
-    """Make RESULTS_DIR; ``fresh`` removes the cells and caches of an earlier study there (nothing else)."""
+    """Make RESULTS_DIR; ``fresh`` removes the cells and caches of an earlier study there (nothing else).
+
+    Left-over temporary files of interrupted writes are removed too.
+    """
     if root.exists() and not root.is_dir():
         raise ConfigError(f"{root}: exists and is not a folder")
     has_manifest = (root / MANIFEST).is_file()
@@ -308,6 +302,10 @@ def prepare(root: Path, *, fresh: bool) -> None:
         for p in ours:
             if p.exists():
                 shutil.rmtree(p)
+    for p in ours:  # temporary files of writes a kill interrupted (never read: results have exact names)
+        if p.exists():
+            for part in p.rglob(".*.part"):
+                part.unlink(missing_ok=True)
     root.mkdir(parents=True, exist_ok=True)
 
 

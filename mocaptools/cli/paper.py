@@ -1,0 +1,136 @@
+"""``mocaptools paper``: reproduce Figs. 4, 6, 7 and 8 of Reverdy et al. 2015 on given actors."""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import click
+
+from . import options
+
+#: Options that take several values after one flag (``--rigs A.glb B.glb``); repeating the flag works too.
+VARIADIC = ("--rigs", "--takes", "--rom")
+
+
+class VariadicCommand(click.Command):
+    """A command whose :data:`VARIADIC` options read every following value up to the next option."""
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        out: list[str] = []
+        current: str | None = None
+        for arg in args:
+            if arg in VARIADIC:
+                current = arg
+                continue
+            if current is not None and not arg.startswith("-"):
+                out += [current, arg]
+                continue
+            if current is not None and out[-2:-1] != [current]:
+                out.append(current)  # a flag with no value: let click report it
+            current = None
+            out.append(arg)
+        if current is not None and out[-2:-1] != [current]:
+            out.append(current)
+        return super().parse_args(ctx, out)
+
+
+def _numbers(kind: type, what: str):
+    def convert(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[Any, ...] | None:
+        if value is None:
+            return None
+        try:
+            out = tuple(kind(v) for v in value.replace(" ", "").split(",") if v)
+        except ValueError:
+            raise click.BadParameter(f"expected comma-separated {what}, got {value!r}") from None
+        if not out or any(v < 0 for v in out) or (kind is int and any(v < 1 for v in out)):
+            raise click.BadParameter(f"expected comma-separated {what}, got {value!r}")
+        return out
+
+    return convert
+
+
+def _progress() -> tuple[Any, Any]:
+    state: dict[str, Any] = {}
+
+    def update(stage: str, done: int, total: int) -> None:
+        if stage == "layouts":
+            if done == 0 and total:
+                click.echo(f"layouts: {total} to place or fit (cached ones reused)...", err=True)
+            return
+        if "bar" not in state:
+            state["bar"] = click.progressbar(length=total, label="experiments", file=sys.stderr, show_pos=True,
+                                             show_eta=True)
+            state["bar"].__enter__()
+            state["done"] = 0
+        state["bar"].update(done - state["done"])
+        state["done"] = done
+
+    def close() -> None:
+        if "bar" in state:
+            state["bar"].__exit__(None, None, None)
+
+    return update, close
+
+
+@click.command(cls=VariadicCommand)
+@click.option("--rigs", "rigs", multiple=True, type=click.Path(dir_okay=False),
+              help="Actor rigs A B C D ... (same mesh topology), e.g. --rigs A.glb B.glb C.glb D.glb.")
+@click.option("--sample", is_flag=True, help="Use 4 sample actors (make_sample_rig seeds 0-3) instead of rig files.")
+@options.output_dir
+@click.option("--solver", "solvers", multiple=True,
+              help="Solver to run (repeat for several; default: every registered solver).")
+@click.option("--takes", "takes", multiple=True, type=click.Path(dir_okay=False),
+              help="Test take curve files (conformed to each rig); default: synthetic performances.")
+@click.option("--rom", "roms", multiple=True, type=click.Path(dir_okay=False),
+              help="ROM curve file(s): one for every actor or one per rig; default: a synthetic ROM per actor.")
+@click.option("--rom-seconds", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Length of the synthetic ROMs  [default: 100, 20 with --quick].")
+@click.option("--markers", callback=_numbers(int, "marker counts"), default=None,
+              help="K-means marker counts, e.g. 10,15,20,30,40,60  [default: 10,15,20,30,40,60; 10,20,30 with --quick].")
+@click.option("--jitter-mm", "jitters", callback=_numbers(float, "jitter levels in mm"), default="0,0.1,0.5",
+              show_default=True, help="Marker jitter levels (mm, Gaussian per axis).")
+@options.seed
+@click.option("-j", "--jobs", type=click.IntRange(min=1), default=2, show_default=True, help="Worker processes.")
+@click.option("--quick", is_flag=True,
+              help="CI-sized run: K-means sizes 10,20,30, 20 s ROMs, one 8 s synthetic take, GP subsample 100, SOGP capacity 50.")
+def paper(rigs, sample, output, solvers, takes, roms, rom_seconds, markers, jitters, seed, jobs, quick) -> None:
+    """Reproduce the paper's Figs. 4, 6, 7 and 8 and write REPORT_DIR/report.md.
+
+    STAR sets (Fig. 4), MAN sets (Fig. 6), K-means from one actor vs from the
+    other actors combined (Fig. 7, needs 3+ actors: skipped with a note
+    otherwise) and STAR vs MAN vs K-means (Fig. 8), for every solver and
+    jitter level. Each experiment is stored as it finishes: rerun the same
+    command to resume an interrupted run.
+    """
+    from ..paper import PaperSettings, make_inputs, run_paper
+
+    base = PaperSettings.quick() if quick else PaperSettings()
+    settings = PaperSettings(
+        solvers=tuple(solvers), marker_counts=markers or base.marker_counts, jitters_mm=jitters,
+        rom_seconds=rom_seconds or base.rom_seconds, rom_fps=base.rom_fps, take_seconds=base.take_seconds,
+        n_synthetic_takes=base.n_synthetic_takes, seed=seed,
+        solver_params={k: v for k, v in base.solver_params.items() if not solvers or k in solvers},
+        jobs=jobs,
+    ).checked()
+    inputs = make_inputs(rigs, roms=roms, takes=takes, sample=sample, settings=settings)
+    click.echo(f"paper: {len(inputs.actors)} actors, {len(inputs.takes)} test take(s), solvers "
+               f"{', '.join(settings.solvers)}, jitter {', '.join(f'{j:g}' for j in settings.jitters_mm)} mm", err=True)
+    update, close = _progress()
+    try:
+        run = run_paper(inputs, output, settings, progress=update)
+    finally:
+        close()
+    for note in run.notes:
+        click.echo(f"note: {note}", err=True)
+    verdicts: dict[str, dict[str, int]] = {}
+    for f in run.findings:
+        verdicts.setdefault(f.key, {}).setdefault(f.verdict, 0)
+        verdicts[f.key][f.verdict] += 1
+    for key, v in verdicts.items():
+        click.echo(f"  {key}: " + ", ".join(f"{n} {k}" for k, n in v.items()))
+    click.echo(f"{run.n_cells} experiments: {run.computed} computed, {run.reused} reused in {run.seconds:.1f} s; "
+               f"report: {run.report}")
+
+
+__all__ = ["paper"]
