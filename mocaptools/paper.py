@@ -146,8 +146,11 @@ class PaperSettings:
 
     @classmethod
     def quick(cls, **overrides: Any) -> "PaperSettings":
-        """The CI-sized settings (:data:`QUICK`), with ``overrides`` on top."""
-        return cls(**(QUICK | overrides))
+        """The CI-sized settings (:data:`QUICK`), with ``overrides`` on top (quick solver settings only for solvers run)."""
+        values = QUICK | overrides
+        if overrides.get("solvers") and "solver_params" not in overrides:
+            values["solver_params"] = {k: v for k, v in QUICK["solver_params"].items() if k in overrides["solvers"]}
+        return cls(**values)
 
     def checked(self) -> "PaperSettings":
         """These settings validated, with the solver list filled in; :class:`ConfigError` otherwise."""
@@ -260,6 +263,11 @@ def make_inputs(rigs: Sequence[str | Path] = (), *, roms: Sequence[str | Path] =
             s = derive_seed(settings.seed, "take", t)
             take_sources.append(Source(None, s, f"synth.performance:{settings.take_seconds}:{s}",
                                        f"synthetic performance {settings.take_seconds:g} s (seed {s})"))
+    roms_fp = {r.fingerprint: r for r in rom_sources}
+    for t in take_sources:
+        if t.fingerprint in roms_fp:
+            raise ConfigError(f"{t.path}: this test take is the ROM {roms_fp[t.fingerprint].path}: the ROM is for "
+                              "training only (§3.2), give other takes")
     actors = tuple(Actor(lab, r, m) for lab, r, m in zip(labels, rig_sources, rom_sources))
     return Inputs(actors, tuple(take_sources), bool(sample))
 
@@ -331,9 +339,12 @@ def load_takes(inputs: Inputs, actor: Actor, rig, settings: PaperSettings) -> li
 
 
 def check_actors(inputs: Inputs, settings: PaperSettings) -> list[Any]:
-    """Load every rig and check they share one topology, shape set and the 68 landmarks; returns the rigs."""
+    """Load every rig, ROM and take; check the rigs share one topology, shape set and the 68 landmarks; returns the rigs."""
     rigs = [load_rig(a.rig, settings) for a in inputs.actors]
     first, fa = rigs[0], inputs.actors[0]
+    for a, r in zip(inputs.actors, rigs):
+        load_rom(a, r, settings)
+        load_takes(inputs, a, r, settings)
     for a, r in zip(inputs.actors, rigs):
         lm = r.landmarks.get("multipie68")
         if lm is None or len(lm) != 68:
@@ -825,7 +836,8 @@ def _assess_star(c: _Cells, actors: list[str], s: str, j: float) -> Finding:
         if len(got) < 2:
             continue
         e = [float(r["metrics"]["vertex_rms_mm"]) for _, r in got]
-        ratios.append(max(e) / min(e) if min(e) > NEGLIGIBLE_MM else (1.0 if max(e) <= NEGLIGIBLE_MM else np.inf))
+        f = [max(x, NEGLIGIBLE_MM) for x in e]
+        ratios.append(max(f) / min(f))
         for i in range(len(got)):
             for k in range(i + 1, len(got)):
                 n_pairs += 1
@@ -1083,8 +1095,12 @@ def _scale(ax, values: Sequence[float]) -> None:
     v = v[np.isfinite(v)]
     exact = bool(v.size) and v.min() <= NEGLIGIBLE_MM
     if exact or (v.size and v.max() / v.min() > 20):
+        from matplotlib.ticker import FuncFormatter, LogLocator
+
         ax.set_yscale("log")
         ax.minorticks_off()
+        ax.yaxis.set_major_locator(LogLocator(numticks=6))
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda y, _: f"{y:g}"))  # plain labels: mathtext is slow
         if v.size and v.max() / v.min() < 10:
             ax.set_ylim(v.min() / 3, v.max() * 3)
     else:
@@ -1311,8 +1327,10 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
     comb = "+".join(plan.combined)
     errors = [r["error"] for r in done.values() if "error" in r]
     runs = manifest.get("runs", [])
-    cell_s = sum(float(r.get("seconds", {}).get("train", 0)) + float(r.get("seconds", {}).get("solve", 0))
-                 for r in done.values())
+    by_solver: dict[str, float] = defaultdict(float)
+    for r in done.values():
+        by_solver[r["solver"]] += float(r.get("seconds", {}).get("train", 0)) + float(r.get("seconds", {}).get("solve", 0))
+    cell_s = sum(by_solver.values())
     L = []
     L += ["# Reverdy et al. 2015, \"Optimal Marker Set for Motion Capture of Dynamical Facial Expressions\": "
           "Figs. 4, 6, 7, 8 reproduced", ""]
@@ -1333,8 +1351,10 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
           f"- K-means marker counts: {', '.join(map(str, counts))}; combined actors: {comb}; seed {settings.seed}",
           f"- cells: {len(plan.cells)} (actor × layout × solver × jitter); this run computed "
           f"{runs[-1]['computed'] if runs else 0} and reused {runs[-1]['reused'] if runs else 0} in "
-          f"{runs[-1]['seconds'] if runs else 0:.0f} s wall time ({settings.jobs} worker(s)); "
-          f"training + solving time summed over all cells: {cell_s:.0f} s",
+          f"{runs[-1]['seconds'] if runs else 0:.0f} s wall time ({settings.jobs} worker(s))"
+          + (f"; {len(runs)} runs in this folder took {sum(r['seconds'] for r in runs):.0f} s in all" if len(runs) > 1
+             else "") + f"; training + solving time summed over all cells: {cell_s:.0f} s ("
+          + ", ".join(f"{k} {v:.0f} s" for k, v in sorted(by_solver.items(), key=lambda kv: -kv[1])) + ")",
           "- error: per-vertex RMS over all vertices of the mesh and all frames of all test takes (the ROM is never a "
           "test frame), in mm; the paper's eq. 5 (which grows with the number of vertices) is `mesh_rmse_mm` in "
           "`results.csv`, with per-region errors, per-take errors, weight RMSE and timings.",
@@ -1347,7 +1367,7 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
         L += [f"> **{len(errors)} cell(s) failed** (shown as — ); e.g. {errors[0]}", ""]
 
     L += ["## Paper findings vs ours", ""]
-    L += _findings_section(findings, solvers, jitters)
+    L += _findings_section(findings, solvers, jitters, _noise_free_note(done))
 
     L += ["## Fig. 4 — STAR sets", ""]
     L += [f"![Fig. 4, jitter {j:g} mm]({p})" for j, p in pngs["fig4"]] + [""]
@@ -1430,9 +1450,27 @@ def _region_rows(c: _Cells, actors: list[str], s: str, j: float) -> list[tuple[s
 _VERDICT = {"agrees": "agrees", "partly": "partly", "differs": "**differs**", "n/a": "n/a"}
 
 
-def _findings_section(findings: list[Finding], solvers: Sequence[str], jitters: Sequence[float]) -> list[str]:
+def _noise_free_note(done: dict[tuple[str, str, str, float], dict[str, Any]]) -> str:
+    """How many noise-free cells are negligible (exact solves on a linear rig): the jitter-0 findings compare those."""
+    zero = [r for r in done.values() if float(r["jitter_mm"]) == 0 and "metrics" in r]
+    if not zero:
+        return ""
+    tiny = [r for r in zero if r["metrics"]["vertex_rms_mm"] < NEGLIGIBLE_MM]
+    worst = max(zero, key=lambda r: r["metrics"]["vertex_rms_mm"])
+    return (f"At 0 mm jitter, {len(tiny)} of {len(zero)} cells are below {NEGLIGIBLE_MM:g} mm: the rigs are exactly "
+            "linear in their weights, so any layout whose markers see every shape is solved exactly (up to float "
+            "rounding) and the noise-free findings mostly compare negligible errors (which count as the same); the "
+            f"largest noise-free error is {_mm(worst['metrics']['vertex_rms_mm'])} mm ({worst['layout_label']} on "
+            f"{worst['actor']}, {worst['solver']}). The paper's differences come from a capture pipeline and a GP "
+            "without a linear part; ours appear under marker jitter.")
+
+
+def _findings_section(findings: list[Finding], solvers: Sequence[str], jitters: Sequence[float],
+                      noise_free: str = "") -> list[str]:
     L = ["Verdicts per solver and jitter level (rules in Setup). \"partly\": part of the finding holds (see the "
          "numbers).", ""]
+    if noise_free:
+        L += [noise_free, ""]
     by = {(f.key, f.solver, f.jitter_mm): f for f in findings}
     for key, text in PAPER_FINDINGS.items():
         fs = [by[(key, s, j)] for s in solvers for j in jitters if (key, s, j) in by]

@@ -289,7 +289,6 @@ def test_round_trip_on_ict_actor_b(run, shared_data, tmp_path):
         rms[name] = vertex_rms(rig, io.read_curves(truth).weights, io.read_curves(out).weights) * 1e3
         report = json.loads(rep.read_text())
         assert report["gaps"]["spline"] + report["gaps"]["rigid"] > 0
-        print(name, report["flagged"]["by"], report["residual_mm"], report["stabilisation"]["residual_mm"])
         assert report["flagged"]["frames"] < 0.05 * report["frames"]
     print(f"\nactor_B per-vertex RMS: {rms['head']:.4f} mm with head motion, {rms['still']:.4f} mm without")
     assert rms["head"] < 1.0

@@ -181,3 +181,13 @@ def test_dask_cluster_gives_the_same_cells(tmp_path):
     run = run_study(cfg, tmp_path / "dask", jobs=2, report=False)
     assert run.computed == 8
     assert {r["key"]: r["metrics"] for r in run.results} == {r["key"]: r["metrics"] for r in local.results}
+
+
+def test_cells_reused_by_another_study_are_described_by_it(tmp_path):
+    first = run_study(config(tmp_path), tmp_path / "out", jobs=1, report=False)
+    fixed = TINY.replace("levels.sigma_mm = [0.05, 1.0]", "sigma_mm = 1.0")
+    again = run_study(config(tmp_path, fixed, "fixed.toml"), tmp_path / "out", jobs=1, report=False)
+    assert again.reused == 16 and again.computed == 0 and again.layouts_fitted == 0
+    assert {r["noise"] for r in again.results} == {"jitter"} and all(r["factors"] == {} for r in again.results)
+    old = {r["key"]: r["metrics"] for r in first.results}
+    assert all(old[r["key"]] == r["metrics"] for r in again.results)

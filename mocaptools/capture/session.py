@@ -42,6 +42,7 @@ chunk's own frames are kept. Weights accumulate as float32 (an hour at
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import warnings
@@ -51,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..curves import Curves
 from ..errors import ConfigError, ReadError, SolveError
@@ -249,6 +251,10 @@ class SessionOptions:
         Frames seeing fewer stabilisation markers are stabilised on all.
     refine_pose : bool, default=True
         Correct the head poses with every marker (:func:`refine_poses`).
+    blas_threads : int or None, default=1
+        BLAS threads while solving: the per-chunk algebra is small matrices,
+        where threads only contend (twice as fast on a busy two-core machine).
+        None: the library's default.
     """
 
     neutral_frames: int = 0
@@ -262,6 +268,7 @@ class SessionOptions:
     units: str | None = None
     min_stable: int = 3
     refine_pose: bool = True
+    blas_threads: int | None = 1
 
     def check(self, rate: float) -> None:
         if self.neutral_frames < 0:
@@ -331,8 +338,13 @@ class Session:
         st = r["stabilisation"]
         sq = st["residual_mm"]
         if sq:
-            lines.append(f"head: stabilised on {st['markers']} markers, residual median {sq['median']:.3f} mm, "
-                         f"95% {sq['p95']:.3f} mm; {st['unfitted']} frames without a pose")
+            refined = f", refined on all {r['labels']['matched']}" if st.get("refined") else ""
+            lines.append(f"head: stabilised on {st['markers']} markers{refined}; stabilisation residual median "
+                         f"{sq['median']:.3f} mm, 95% {sq['p95']:.3f} mm; {st['unfitted']} frames without a pose")
+        off = r.get("neutral", {}).get("offset_mm")
+        if off:
+            lines.append(f"neutral: marker offsets from the first {r['neutral']['frames']} frames removed "
+                         f"(median {off['median']:.2f} mm, max {off['max']:.2f} mm)")
         g = r["gaps"]
         lines.append(f"gaps: {g['spline']} samples spline-filled, {g['rigid']} rigid-filled, "
                      f"{g['from_rig']} predicted from the rig")
@@ -808,8 +820,21 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
                 X *= factor
             yield X
 
+    threads = threadpool_limits(limits=opts.blas_threads, user_api="blas") if opts.blas_threads else contextlib.nullcontext()
+    with threads:
+        n = _run(layout_chunks(), overlap, state, opts, model, name, first, stable_mask, match, rate, acc, n_total,
+                 progress)
+    if acc.counts["observed"] == 0:
+        raise ReadError(f"{name}: every sample of the {match.n_matched} matched markers is missing")
+    return _finish(acc, n, rate, model, match, opts, name, stable, first_take, state["offsets"])
+
+
+def _run(chunks: Iterator[np.ndarray], overlap: int, state: dict[str, Any], opts: SessionOptions, model: SessionModel,
+         name: str, first: MarkerTake, stable_mask: np.ndarray | None, match: LabelMatch, rate: float,
+         acc: "_Accumulator", n_total: int, progress: Progress | None) -> int:
+    """Solve every window into ``acc``; returns the number of frames done."""
     done = 0
-    for X, lo, hi in _windows(layout_chunks(), overlap):
+    for X, lo, hi in _windows(chunks, overlap):
         if state["offsets"] is None:
             _check_spacing(X, model, name, str(first.meta.get("units", "mm")) if opts.units is None else opts.units)
             state["offsets"] = (neutral_offsets(X[: opts.neutral_frames], model, stable_mask, opts, rate)
@@ -827,10 +852,7 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
         done = e
         if progress is not None:
             progress(done, max(n_total, done))
-    n = done
-    if acc.counts["observed"] == 0:
-        raise ReadError(f"{name}: every sample of the {match.n_matched} matched markers is missing")
-    return _finish(acc, n, rate, model, match, opts, name, stable, first_take, state["offsets"])
+    return done
 
 
 def _prepend(first: MarkerTake, rest: Iterator[MarkerTake]) -> Iterator[MarkerTake]:
@@ -866,6 +888,7 @@ def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: 
                    "on": "stabilisation markers" if stable.sum() >= 3 else "all markers (fewer than 3 stabilisation markers matched)",
                    "labels": [l for l, s in zip(model.layout.labels, stable) if s],
                    "frames": n, "unfitted": int((~valid).sum()), "fallback": int(acc.fallback),
+                   "refined": bool(opts.refine_pose),
                    "residual_mm": _quantiles(stab)}
     off_mm = np.linalg.norm(offsets, axis=1) * 1e3 if offsets is not None else np.zeros(0)
     neutral = {"frames": opts.neutral_frames, "offset_mm": _quantiles(off_mm) if opts.neutral_frames else {}}

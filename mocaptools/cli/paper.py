@@ -105,14 +105,12 @@ def paper(rigs, sample, output, solvers, takes, roms, rom_seconds, markers, jitt
     """
     from ..paper import PaperSettings, make_inputs, run_paper
 
-    base = PaperSettings.quick() if quick else PaperSettings()
-    settings = PaperSettings(
-        solvers=tuple(solvers), marker_counts=markers or base.marker_counts, jitters_mm=jitters,
-        rom_seconds=rom_seconds or base.rom_seconds, rom_fps=base.rom_fps, take_seconds=base.take_seconds,
-        n_synthetic_takes=base.n_synthetic_takes, seed=seed,
-        solver_params={k: v for k, v in base.solver_params.items() if not solvers or k in solvers},
-        jobs=jobs,
-    ).checked()
+    given: dict[str, Any] = {"solvers": tuple(solvers), "jitters_mm": jitters, "seed": seed, "jobs": jobs}
+    if markers:
+        given["marker_counts"] = markers
+    if rom_seconds:
+        given["rom_seconds"] = rom_seconds
+    settings = (PaperSettings.quick(**given) if quick else PaperSettings(**given)).checked()
     inputs = make_inputs(rigs, roms=roms, takes=takes, sample=sample, settings=settings)
     click.echo(f"paper: {len(inputs.actors)} actors, {len(inputs.takes)} test take(s), solvers "
                f"{', '.join(settings.solvers)}, jitter {', '.join(f'{j:g}' for j in settings.jitters_mm)} mm", err=True)

@@ -3,8 +3,8 @@
 The error-driven layouts of :mod:`~mocaptools.layout.greedy` maximise the
 information about the weights and assume perfect markers. Real markers
 jitter, drift and are glued a few millimetres off their place. Here the
-markers are chosen to minimise the *expected vertex error* of the best
-linear estimator of the weights under that noise.
+markers are chosen to minimise the *expected vertex error* of a linear
+MAP estimate of the weights under that noise.
 
 The model (all lengths in mm). A marker at skin point ``p`` reads
 ``x = x0(p) + D(p) w + n``. Its noise ``n`` has covariance
@@ -18,17 +18,27 @@ neutral moves by ``T_p δ`` and its motion by ``J_p(w) δ = Σ_l w_l ∂D_l/∂t
 — a Jacobian-weighted term that is large where the deltas change quickly
 along the skin (lip and eyelid edges) and small on smooth regions. The
 expectation over w uses the ROM's first and second moments. With the prior
-``w ~ N(μ, Σ_w)`` (ROM covariance) the posterior covariance after markers
-``S`` is ``Σ = (Σ_w⁻¹ + Σ_{p∈S} D_pᵀ N_p⁻¹ D_p)⁻¹``, and the expected mean
-squared vertex error over the evaluation region is ``tr(G Σ)`` with
-``G = mean_v D_vᵀ D_v`` over its vertices.
+``w ~ N(μ, Σ_w)`` (ROM covariance) and the markers ``S``:
+
+- ``estimator="isotropic"`` (default): the estimate assumes one noise
+  variance ``s²`` on every coordinate, as the rig-aware solvers (``lsq``,
+  ``prior``) do. With ``P = (Σ_w⁻¹ + Σ D_pᵀD_p / s²)⁻¹`` its error
+  covariance is ``P Q P``, ``Q = Σ_w⁻¹ + Σ D_pᵀ N_p D_p / s⁴``;
+- ``estimator="bayes"``: the estimate knows every ``N_p`` (the best linear
+  estimator); its error covariance is ``(Σ_w⁻¹ + Σ D_pᵀ N_p⁻¹ D_p)⁻¹``.
+
+The expected mean squared vertex error over the evaluation region is the
+trace of ``G`` times that covariance, ``G = mean_v D_vᵀ D_v`` over its vertices.
 
 :class:`RobustLayout` adds markers greedily, each time the candidate (or
-mirror pair) whose rank-3 (rank-6) update lowers ``tr(G Σ)`` most per
-marker, under the constraints of the other methods (spacing, exclusion
-zones, symmetry, stabilisation markers). :func:`expected_error` evaluates
-the same criterion for any layout, so layouts from other methods can be
-compared on it before any simulation.
+mirror pair) whose rank-3 (rank-6) update lowers the error most per marker,
+under the constraints of the other methods (spacing, exclusion zones,
+symmetry, stabilisation markers). :func:`expected_error` evaluates the same
+criterion for any layout, so layouts from other methods can be compared on
+it before any simulation. :func:`~mocaptools.capture.noise.Misplacement` and
+this model agree within a few per cent on the noise of a marker set
+(``tests/test_layout_robust.py``); how much the criterion's ranking of
+layouts carries over to a full capture simulation is what a study measures.
 """
 
 from __future__ import annotations
@@ -242,6 +252,14 @@ class RobustLayout(_Base):
         :class:`~mocaptools.capture.noise.Misplacement` defaults (eyes 0.5 ... jaw 1.5).
     prior : {"rom", "identity"}, default="rom"
         Weight prior and moments: the ROM's, or unit variance per shape around 0.
+    estimator : {"isotropic", "bayes"}, default="isotropic"
+        Whose error is minimised: a MAP estimate assuming one noise level on
+        every coordinate (what the rig-aware solvers do), or the best linear
+        estimator that knows each marker's noise covariance.
+    assumed_noise_mm : float or None, default=None
+        The isotropic estimate's noise σ per axis; None: the noise model's
+        white part plus a tangent offset of ``misplacement_mm`` (2/3 of its
+        variance per axis).
     evaluate_region : str or None, default="face"
         Vertices whose error is minimised (None: all).
     prior_floor : float, default=1e-3
@@ -262,8 +280,8 @@ class RobustLayout(_Base):
     prior_rms_mm_ : float
         Expected vertex RMS with no marker (the prior alone).
     expected_rms_mm_ : float
-        Expected vertex RMS (mm) of the best linear estimator with the
-        chosen markers under the noise model (root of the mean over rigs).
+        Expected vertex RMS (mm) of the estimate with the chosen markers
+        under the noise model (root of the mean over rigs).
     expected_rms_path_ : float array
         The same after each pick.
     """
@@ -414,7 +432,7 @@ def expected_error(rig, layout: Layout, rom: Any = None, *, jitter_mm: float = 0
                    drift_mm: float = 0.0, region_scale: Mapping[str, float] | None = None, prior: str = "rom",
                    estimator: str = "isotropic", assumed_noise_mm: float | None = None,
                    evaluate_region: str | None = "face", prior_floor: float = 1e-3) -> float:
-    """Expected vertex RMS (mm) of the best linear estimator for ``layout`` on ``rig`` under the noise model.
+    """Expected vertex RMS (mm) of the ``estimator`` for ``layout`` on ``rig`` under the noise model.
 
     The criterion :class:`RobustLayout` minimises, for any layout (markers
     anywhere on the surface): compare methods on it before simulating.

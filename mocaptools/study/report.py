@@ -223,6 +223,8 @@ def write_report(cfg: Any, root: Path, results: Sequence[dict[str, Any]], run: A
     region = cfg.evaluate_region or "all vertices"
     compute = sum(float(r.get("seconds", 0.0)) for r in results)
     n_a, n_t = len(cfg.actors), len(cfg.takes)
+    how = ("through the session conversion (stabilise, fill gaps, solve)" if cfg.solve_with == "session"
+           else "directly by the model")
     lines = [
         f"# Study: {cfg.name}", "",
         f"{run.n_cells} cells = {len(methods)} layout methods × {len(cfg.marker_counts)} marker counts × "
@@ -231,7 +233,7 @@ def write_report(cfg: Any, root: Path, results: Sequence[dict[str, Any]], run: A
         f"{run.layouts_fitted} layouts fitted, {run.models_trained} models trained, {run.seconds:.1f} s wall time; "
         f"{compute:.1f} s of cell compute in total.", "",
         f"Config `{cfg.path.name}`. Actors: {', '.join(a.label for a in cfg.actors)}. Takes: "
-        f"{', '.join(t.label for t in cfg.takes)}. Capture solved {'through the session conversion (stabilise, fill gaps, solve)' if cfg.solve_with == 'session' else 'directly by the model'}.",
+        f"{', '.join(t.label for t in cfg.takes)}. Capture solved {how}.",
         f"Noise: {'; '.join(cfg.noise_text) or 'none (clean virtual markers)'}.",
         f"Metric: vertex RMS error over region `{region}`, in mm; mean ± std over {len(cfg.seeds)} seeds "
         "(each seed's value averages the actors and takes).", "",

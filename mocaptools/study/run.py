@@ -355,7 +355,8 @@ def run_study(cfg: StudyConfig, root: str | Path, *, jobs: int = 2, fresh: bool 
                      total=len(cells))
     for r in new:
         done[r["key"]] = r
-    results = [done[k] for k in keys if k in done]
+    # a reused cell may come from another study with other names for the same work: describe it as this one does
+    results = [{**done[k], **c.describe()} for c, k in zip(cells, keys) if k in done]
     run = StudyRun(root, len(cells), len(cells) - len(todo), len(new), len(layout_jobs), len(model_jobs),
                    time.perf_counter() - t0, results)
     _log_run(root, run)
