@@ -6,8 +6,9 @@ markers, the rig-aware ``prior`` solver, 0.5 mm jitter with misplacement
 0 / 1 / 2 mm, 3 seeds: 108 cells, 12 layouts, 12 models.
 
 1. Cells only: layouts and models are cached first, then ``cells/`` is
-   emptied and the cells recomputed with ``jobs=1`` and with ``jobs=2``
-   (loky; the worker start-up is included).
+   emptied and the cells recomputed with ``jobs=1`` (BLAS threads as
+   they come, then limited to one: one core), and with ``jobs=2`` (loky,
+   one BLAS thread per worker; the worker start-up is included).
 2. End to end (layouts, models and cells from an empty folder), same two settings.
 
 Prints seconds, cells per second and the speed-up (2 cores: ideal 2×).
@@ -20,6 +21,8 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
+
+from threadpoolctl import threadpool_limits
 
 from mocaptools.study import load_config, run_study
 
@@ -64,12 +67,14 @@ def main() -> None:
         root = tmp / "cached"
         run_study(cfg, root, jobs=1, report=False)
         rates = {}
-        for jobs in (1, 2):
+        for label, jobs, blas in (("serial", 1, None), ("serial, 1 BLAS thread", 1, 1), ("2 jobs", 2, None)):
             shutil.rmtree(root / "cells")
-            seconds, done = timed(cfg, root, jobs)
-            rates[jobs] = done / seconds
-            print(f"   jobs={jobs}: {done} cells in {seconds:6.2f} s = {rates[jobs]:6.2f} cells/s")
-        print(f"   speed-up 2 jobs / serial: {rates[2] / rates[1]:.2f}x")
+            with threadpool_limits(blas):
+                seconds, done = timed(cfg, root, jobs)
+            rates[label] = done / seconds
+            print(f"   {label:22s}: {done} cells in {seconds:6.2f} s = {rates[label]:6.2f} cells/s")
+        print(f"   speed-up 2 jobs / serial: {rates['2 jobs'] / rates['serial']:.2f}x; "
+              f"/ serial on one BLAS thread (one core): {rates['2 jobs'] / rates['serial, 1 BLAS thread']:.2f}x")
 
         print("\n2. end to end (empty folder: layouts, models, cells)")
         ends = {}
