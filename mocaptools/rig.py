@@ -17,7 +17,7 @@ import numpy as np
 from .errors import MocapError
 
 #: Frames evaluated per matrix product: bounds the temporary memory of long takes.
-DEFAULT_CHUNK = 2048
+DEFAULT_CHUNK = 256
 
 
 @dataclass(eq=False)
@@ -100,6 +100,17 @@ class Rig:
             raise MocapError(f"rig {self.name!r}: weights must be (n_frames, {self.n_shapes}), got {W.shape}")
         return W
 
+    def _product(self, weights: np.ndarray, dtype: type, chunk: int, offset: np.ndarray | None) -> np.ndarray:
+        W = self._check_weights(weights)
+        out = np.empty((W.shape[0], self._flat.shape[1]), dtype=dtype)
+        D = self._flat if dtype == np.float32 else self._flat.astype(dtype)
+        for s in range(0, W.shape[0], chunk):
+            block = out[s : s + chunk]
+            np.matmul(W[s : s + chunk].astype(dtype), D, out=block)
+            if offset is not None:
+                block += offset  # while the chunk is still in cache
+        return out.reshape(W.shape[0], self.n_vertices, 3)
+
     def displacements(
         self, weights: np.ndarray, *, dtype: type = np.float32, chunk: int = DEFAULT_CHUNK
     ) -> np.ndarray:
@@ -109,12 +120,7 @@ class Rig:
         differencing two :meth:`evaluate` results: it avoids cancelling the
         neutral's large coordinates.
         """
-        W = self._check_weights(weights)
-        out = np.empty((W.shape[0], self._flat.shape[1]), dtype=dtype)
-        D = self._flat if dtype == np.float32 else self._flat.astype(dtype)
-        for s in range(0, W.shape[0], chunk):
-            np.matmul(W[s : s + chunk].astype(dtype), D, out=out[s : s + chunk])
-        return out.reshape(W.shape[0], self.n_vertices, 3)
+        return self._product(weights, dtype, chunk, None)
 
     def evaluate(
         self, weights: np.ndarray, *, dtype: type = np.float32, chunk: int = DEFAULT_CHUNK
@@ -124,9 +130,7 @@ class Rig:
         float32 by default (3,000 ICT frames take 0.4 GB instead of 0.8 GB);
         pass ``dtype=np.float64`` for a double-precision result.
         """
-        out = self.displacements(weights, dtype=dtype, chunk=chunk)
-        out += self.neutral.astype(dtype)
-        return out
+        return self._product(weights, dtype, chunk, self.neutral.reshape(-1).astype(dtype))
 
     def at_points(self, triangles: np.ndarray, barycentric: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Neutral (K, 3) and deltas (L, K, 3) of K surface points.

@@ -551,6 +551,8 @@ def _json_safe(value: Any) -> Any:
     if isinstance(value, (float, np.floating)):
         return float(value) if math.isfinite(value) else None
     if isinstance(value, np.ndarray):
+        if value.dtype.kind == "f":  # one vectorised pass: NaN/inf become None
+            return np.where(np.isfinite(value), value, None).tolist() if not np.isfinite(value).all() else value.tolist()
         return _json_safe(value.tolist())
     if isinstance(value, (list, tuple)):
         return [_json_safe(v) for v in value]
