@@ -8,8 +8,9 @@ markers, the rig-aware ``prior`` solver, 0.5 mm jitter with misplacement
 1. Cells only: layouts and models are cached first, then ``cells/`` is
    emptied and the cells recomputed with ``jobs=1`` (BLAS threads as
    they come, then limited to one: one core), and with ``jobs=2`` (loky,
-   one BLAS thread per worker; the worker start-up is included).
-2. End to end (layouts, models and cells from an empty folder), same two settings.
+   one BLAS thread per worker, workers started beforehand: their start-up
+   is printed on its own).
+2. End to end (layouts, models and cells from an empty folder), serial and 2 jobs.
 
 Prints seconds, cells per second and the speed-up (2 cores: ideal 2×).
 Run: ``/work/venv/bin/python benchmarks/bench_study.py``.
@@ -17,6 +18,7 @@ Run: ``/work/venv/bin/python benchmarks/bench_study.py``.
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 import time
@@ -49,6 +51,24 @@ levels.sigma_mm = [0.0, 1.0, 2.0]
 """
 
 
+def _imports() -> int:
+    import mocaptools.capture.simulate  # noqa: F401 - what a cell needs, imported once per worker
+    import mocaptools.evaluate  # noqa: F401
+    import mocaptools.solve.model  # noqa: F401
+    import mocaptools.study.run  # noqa: F401
+
+    return os.getpid()
+
+
+def start_workers(jobs: int) -> float:
+    """Seconds to start ``jobs`` loky workers and import what a cell needs in each."""
+    from joblib import Parallel, delayed
+
+    t = time.perf_counter()
+    Parallel(n_jobs=jobs, backend="loky")(delayed(_imports)() for _ in range(4 * jobs))
+    return time.perf_counter() - t
+
+
 def timed(cfg, root: Path, jobs: int) -> tuple[float, int]:
     t = time.perf_counter()
     run = run_study(cfg, root, jobs=jobs, report=False)
@@ -67,6 +87,7 @@ def main() -> None:
         root = tmp / "cached"
         run_study(cfg, root, jobs=1, report=False)
         rates = {}
+        print(f"   starting 2 loky workers (imports included): {start_workers(2):.2f} s, not counted below")
         for label, jobs, blas in (("serial", 1, None), ("serial, 1 BLAS thread", 1, 1), ("2 jobs", 2, None)):
             shutil.rmtree(root / "cells")
             with threadpool_limits(blas):

@@ -9,7 +9,6 @@ into one matrix ``M`` so that ``W_target = W_source @ M``.
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -17,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ReadError, ShapeNameError
+from .io import read_json
 
 #: The 52 ARKit blendshapes, spelt and ordered as Live Link Face CSV columns.
 ARKIT_52: tuple[str, ...] = (
@@ -79,12 +79,7 @@ def read_mapping(path: str | Path) -> dict[str, list[str]]:
     means the source drives every listed shape.
     """
     path = Path(path)
-    try:
-        raw = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ReadError(f"{path}: no such mapping file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ReadError(f"{path}: not a JSON mapping file ({exc})") from None
+    raw = read_json(path, "mapping file")
     if not isinstance(raw, dict):
         raise ReadError(f"{path}: a mapping file must hold one JSON object")
     out: dict[str, list[str]] = {}

@@ -186,5 +186,5 @@ def test_read_mapping_bad_files(tmp_path, text, message):
 
 
 def test_read_mapping_missing_file(tmp_path):
-    with pytest.raises(ReadError, match="no such mapping file"):
+    with pytest.raises(ReadError, match="no such file"):
         read_mapping(tmp_path / "absent.json")

@@ -26,7 +26,6 @@ is at rest most of the time, so the median shape is the neutral one.
 
 from __future__ import annotations
 
-import json
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -37,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import LayoutError, ReadError
+from ..io import read_json
 from ..layout.core import EXPRESSION, STABILISATION, Layout, Marker
 from ..markers import MarkerTake
 
@@ -128,12 +128,7 @@ def read_correspondences(path: str | Path, rig) -> dict[str, int]:
     (``"vertex:1234"`` or ``{"vertex": 1234}``).
     """
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ReadError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ReadError(f"{path}: not a JSON correspondence file ({type(exc).__name__}: {exc})") from None
+    data = read_json(path, "correspondence file")
     if not isinstance(data, dict) or not data:
         raise ReadError(f"{path}: correspondences must be a JSON object {{marker label: landmark index or vertex}}")
     return {str(k): _vertex_of(v, rig, f"{path}: marker {k!r}") for k, v in data.items()}
@@ -394,7 +389,6 @@ def calibrate(take: MarkerTake, rig, *, frame: int | None = None, correspondence
         the rig's shapes (at most :data:`QUASI_RIGID_M`) are made stabilisation
         markers too, until there are this many.
     """
-    source = str(take.meta.get("source", "take"))
     if not np.isfinite(off_skin_mm) or off_skin_mm <= 0:
         raise LayoutError(f"calibrate: off_skin_mm must be a positive number, got {off_skin_mm}")
     return _calibrate_at(take, rig, neutral_frame(take) if frame is None else frame, correspondences=correspondences,

@@ -12,7 +12,6 @@ layout marker, and layout markers the capture does not have.
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -22,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import LayoutError, ReadError
+from ..io import read_json
 
 #: Fewer matched markers than this cannot be stabilised or solved.
 MIN_MATCHED = 3
@@ -121,12 +121,7 @@ def _short(labels: Sequence[str], n: int = 8) -> str:
 def read_label_mapping(path: str | Path) -> dict[str, str]:
     """A JSON object ``{capture label: layout label}`` (both strings)."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ReadError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ReadError(f"{path}: not a JSON label mapping ({type(exc).__name__}: {exc})") from None
+    data = read_json(path, "label mapping")
     if not isinstance(data, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
         raise ReadError(f"{path}: a label mapping must be a JSON object of capture label → layout label strings")
     return dict(data)

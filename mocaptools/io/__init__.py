@@ -96,6 +96,19 @@ def write_curves(curves, path: str | Path, **options: Any) -> Path:
     return find("curves", path, write=True)(curves, path, **options)
 
 
+def read_json(path: str | Path, what: str) -> Any:
+    """Parse a JSON file, or raise one :class:`ReadError` line naming the file and ``what`` it should be."""
+    import json
+
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ReadError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ReadError(f"{path}: not a JSON {what} ({type(exc).__name__}: {exc})") from None
+
+
 def _exists(path: Path) -> None:
     if not path.exists():
         raise ReadError(f"{path}: no such file")

@@ -12,14 +12,15 @@ symmetry while a method chooses markers one by one.
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .. import params as _params
 from ..errors import LayoutError
 from .core import STABILISATION, Marker
 from .geometry import (
@@ -48,28 +49,8 @@ class LayoutParameterError(LayoutError, ValueError):
     """A layout hyperparameter is out of range: a :class:`LayoutError` and a ``ValueError``."""
 
 
-def check_number(owner: object, name: str, value: Any, *, low: float = float("-inf"), high: float = float("inf"),
-                 integer: bool = False, low_open: bool = False, allow_none: bool = False) -> None:
-    """Raise :class:`LayoutParameterError` unless ``value`` is a number in range (scikit-learn's wording)."""
-    if value is None and allow_none:
-        return
-    kind = "an int" if integer else "a float"
-    ok = isinstance(value, numbers.Integral if integer else numbers.Real) and not isinstance(value, bool) and value == value
-    if ok:
-        ok = (value > low if low_open else value >= low) and value <= high
-    if not ok:
-        left = "(" if low_open else "["
-        raise LayoutParameterError(
-            f"The {name!r} parameter of {type(owner).__name__} must be {kind} in the range "
-            f"{left}{low:g}, {high:g}]{' or None' if allow_none else ''}. Got {value!r} instead."
-        )
-
-
-def check_choice(owner: object, name: str, value: Any, choices: Sequence[str]) -> None:
-    if value not in choices:
-        raise LayoutParameterError(
-            f"The {name!r} parameter of {type(owner).__name__} must be one of {list(choices)}. Got {value!r} instead."
-        )
+check_number = partial(_params.check_number, error=LayoutParameterError)
+check_choice = partial(_params.check_choice, error=LayoutParameterError)
 
 
 # -- exclusion zones -------------------------------------------------------------

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import LayoutError, ReadError
-from ..io import atomic_path
+from ..io import atomic_path, read_json
 
 EXPRESSION = "expression"
 STABILISATION = "stabilisation"
@@ -158,13 +158,7 @@ class Layout:
     @classmethod
     def load(cls, path: str | Path) -> "Layout":
         path = Path(path)
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ReadError(f"{path}: no such file") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ReadError(f"{path}: not a JSON layout file ({exc})") from None
-        return cls.from_dict(data, source=str(path))
+        return cls.from_dict(read_json(path, "layout file"), source=str(path))
 
 
 def _jsonable(obj: Any) -> Any:

@@ -251,7 +251,7 @@ def _gain(A: np.ndarray, Minv: np.ndarray, idx: np.ndarray, partner: np.ndarray)
     out = np.linalg.slogdet(np.eye(3) + S)[1]
     pair = partner != idx
     if pair.any():
-        i, j = idx[pair], partner[pair]
+        j = partner[pair]
         Tj = A[j] @ Minv
         Sij = T[pair] @ A[j].transpose(0, 2, 1)
         Sjj = Tj @ A[j].transpose(0, 2, 1)
