@@ -20,7 +20,10 @@ Experiments
 - **Fig. 8**: STAR vs MAN vs K-means from the combined actors (every actor
   but the first; the first actor alone when it is the only one) on all actors.
 
-Every cell is one (actor, layout, solver, jitter). A cell shared by two
+Every cell is one (actor, layout, solver, jitter). A cell whose solver fails
+(a :class:`~mocaptools.errors.MocapError`, or a numerical error such as a
+LAPACK non-convergence) is stored with its error, shown in the report, and
+computed again on the next run; the other cells go on. A cell shared by two
 figures (a STAR set in Figs. 4 and 8, K-means from B+C+D in Figs. 7 and 8) is
 computed once. The K-means layout from combined actors is placed on every
 actor (markers are triangles + barycentric coordinates, so they transfer
@@ -622,8 +625,9 @@ def _run_cell(task: _Task, jitter: float, signature: str, shared_model: Any) -> 
         result["blocks"] = {"frames": block_frames, "sq_sums_mm2": blocks}
         result["seconds"] = {"train": round(t1 - t0, 4), "solve": round(time.perf_counter() - t1, 4)}
         shared_model = model if rig_aware else None
-    except MocapError as exc:
-        result["error"] = f"{lp.label} on {task.actor.label}, {task.solver}, {jitter:g} mm: {exc}"
+    except (MocapError, np.linalg.LinAlgError, ArithmeticError, ValueError) as exc:
+        kind = "" if isinstance(exc, MocapError) else f"{type(exc).__name__}: "
+        result["error"] = f"{lp.label} on {task.actor.label}, {task.solver}, {jitter:g} mm: {kind}{exc}"
         result["seconds"] = {"train": round(time.perf_counter() - t0, 4), "solve": 0.0}
     return result, shared_model
 
@@ -644,6 +648,11 @@ class PaperRun:
     findings: list["Finding"]
     notes: list[str]
     cells: dict[tuple[str, str, str, float], dict[str, Any]] = field(repr=False, default_factory=dict)
+
+    @property
+    def failed(self) -> list[str]:
+        """The errors of the cells that failed (computed again on the next run)."""
+        return [r["error"] for r in self.cells.values() if "error" in r]
 
 
 def prepare(root: Path) -> None:
@@ -688,7 +697,7 @@ def run_paper(inputs: Inputs, root: str | Path, settings: PaperSettings = PaperS
         layout = layouts[c.layout.id]
         sig = cell_signature(c, layout, inputs, settings)
         old = read_json(c.path(root))
-        if old is not None and old.get("signature") == sig:
+        if old is not None and old.get("signature") == sig and "error" not in old:
             done[key] = old
         else:
             groups[(c.actor, c.layout.id, c.solver)].append((c.jitter_mm, str(c.path(root)), sig))

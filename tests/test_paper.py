@@ -220,6 +220,32 @@ def test_interrupted_run_keeps_finished_cells_and_resumes(tmp_path):
     assert "Fig. 7 skipped" in text and "fig7_" not in text
 
 
+def test_a_failing_solve_is_recorded_and_retried_on_the_next_run(tmp_path, monkeypatch):
+    import mocaptools.solve.model as model_module
+
+    s = PaperSettings.quick(solvers=("lsq",), jitters_mm=(0.1,), marker_counts=(10, 30), jobs=1)
+    inputs = make_inputs(sample=True, settings=s)
+    inputs = replace(inputs, actors=inputs.actors[:2])
+    real = model_module.train_model
+
+    def flaky(rig, layout, *args, **kw):
+        if layout.name == "signcom41-like" and rig is load_rig(inputs.actors[1].rig, s):
+            raise np.linalg.LinAlgError("SVD did not converge")
+        return real(rig, layout, *args, **kw)
+
+    monkeypatch.setattr(model_module, "train_model", flaky)
+    first = run_paper(inputs, tmp_path, s)
+    assert first.failed == ["signcom41-like on B, lsq, 0.1 mm: LinAlgError: SVD did not converge"]
+    text = first.report.read_text(encoding="utf-8")
+    assert "**1 cell(s) failed**" in text
+    row = next(r for r in csv.DictReader(open(tmp_path / "results.csv", encoding="utf-8"))
+               if r["layout"] == "signcom41-like" and r["actor"] == "B" and r["figure"] == "fig4")
+    assert row["vertex_rms_mm"] == "" and "LinAlgError" in row["error"]
+    monkeypatch.setattr(model_module, "train_model", real)
+    second = run_paper(inputs, tmp_path, s)
+    assert (second.computed, second.reused, second.failed) == (1, 19, [])
+
+
 # -- bad input ------------------------------------------------------------------------------------------
 
 

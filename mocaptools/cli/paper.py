@@ -127,6 +127,9 @@ def paper(rigs, sample, output, solvers, takes, roms, rom_seconds, markers, jitt
         verdicts[f.key][f.verdict] += 1
     for key, v in verdicts.items():
         click.echo(f"  {key}: " + ", ".join(f"{n} {k}" for k, n in v.items()))
+    failed = run.failed
+    if failed:
+        click.echo(f"{len(failed)} experiment(s) failed (rerun to retry them), e.g. {failed[0]}", err=True)
     click.echo(f"{run.n_cells} experiments: {run.computed} computed, {run.reused} reused in {run.seconds:.1f} s; "
                f"report: {run.report}")
 
