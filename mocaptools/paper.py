@@ -872,19 +872,18 @@ def _n_markers(name: str) -> int:
 
 
 def _assess_man(c: _Cells, actors: list[str], s: str, j: float) -> Finding:
-    names = sorted(MAN_SETS, key=_n_markers)
+    """MAN sets: the error falls with the count (no significant rise, largest set below smallest), and the
+    last step (46 → 62, beyond 35–40 markers) gains nothing significant. Sets that failed on some actor are left out."""
+    names = [n for n in sorted(MAN_SETS, key=_n_markers) if all(c.get(a, f"{n}@{a}", s, j) for a in actors)]
+    left_out = [n for n in MAN_SETS if n not in names]
+    if len(names) < 3:
+        return Finding("man", s, j, "n/a", f"fewer than 3 MAN sets solved on every actor (failed: {', '.join(left_out)})")
     k = [_n_markers(n) for n in names]
-    decrease_ok, plateau_ok, n_act, details = 0, 0, 0, []
-    means = {n: [] for n in names}
-    gains, gains_30 = [], []
+    decrease_ok = plateau_ok = 0
+    details: list[str] = []
     for a in actors:
         got = [c.get(a, f"{n}@{a}", s, j) for n in names]
-        if any(r is None for r in got):
-            continue
-        n_act += 1
         e = [float(r["metrics"]["vertex_rms_mm"]) for r in got]
-        for n, v in zip(names, e):
-            means[n].append(v)
         ups = [(names[i], names[i + 1]) for i in range(len(got) - 1) if c.compare(got[i + 1], got[i]).verdict == "higher"]
         overall = c.compare(got[-1], got[0]).verdict == "lower"
         if not ups and overall:
@@ -898,19 +897,15 @@ def _assess_man(c: _Cells, actors: list[str], s: str, j: float) -> Finding:
         else:
             details.append(f"on {a}: {names[-2]}→{names[-1]} still gains {100 * (1 - last.ratio):.0f} % "
                            f"(95 % CI {100 * (1 - last.high):.0f}–{100 * (1 - last.low):.0f} %)")
-        if e[-2] > 0:
-            gains.append(1 - e[-1] / e[-2])
-        if e[-3] > 0:
-            gains_30.append(1 - e[-2] / e[-3])
-    if not n_act:
-        return Finding("man", s, j, "n/a", "no MAN results")
+    n_act = len(actors)
     verdict = ("agrees" if decrease_ok == n_act and plateau_ok == n_act else
                "partly" if decrease_ok == n_act or plateau_ok == n_act else "differs")
-    mean_txt = " / ".join(_mm(float(np.mean(means[n]))) for n in names)
-    numbers = (f"mean over actors, {'/'.join(map(str, k))} markers: {mean_txt} mm; "
-               f"gain {k[-3]}→{k[-2]} {100 * np.mean(gains_30):.0f} %, {k[-2]}→{k[-1]} {100 * np.mean(gains):.0f} % "
-               f"(mean); decreasing on {decrease_ok}/{n_act} actors, no significant gain beyond {k[-2]} on "
+    mean = [float(np.mean([c.rms(a, f"{n}@{a}", s, j) for a in actors])) for n in names]
+    numbers = (f"mean over actors, {'/'.join(map(str, k))} markers: {' / '.join(_mm(v) for v in mean)} mm; "
+               f"decreasing on {decrease_ok}/{n_act} actors, no significant gain from {k[-2]} to {k[-1]} on "
                f"{plateau_ok}/{n_act}")
+    if left_out:
+        numbers += f" ({', '.join(left_out)} failed with this solver)"
     return Finding("man", s, j, verdict, numbers, details[:4])
 
 
@@ -946,47 +941,48 @@ def _assess_training(c: _Cells, plan: Plan, counts: Sequence[int], s: str, j: fl
 
 
 def _assess_minimum(c: _Cells, plan: Plan, actors: list[str], counts: Sequence[int], s: str, j: float) -> Finding:
+    """K-means curves (Fig. 7's, else Fig. 8's): the error at ~30 markers is significantly below the smallest count,
+    and no larger count is significantly below it. Counts that failed on a curve are left out."""
     if plan.figure("fig7"):
         curves = []
         for a in dict.fromkeys(cp.actor for cp in plan.figure("fig7")):
             curves += [(a, (a,)), (a, plan.combined)]
     else:
         curves = [(a, plan.combined) for a in actors]
-    counts = sorted(counts)
-    if len(counts) < 2:
-        return Finding("kmeans_minimum", s, j, "n/a", "one marker count only")
-    ref = min(counts, key=lambda k: (abs(k - 30), k))
-    if ref == counts[-1] or ref == counts[0]:
-        return Finding("kmeans_minimum", s, j, "n/a", f"needs marker counts below and above 30 (got {counts})")
-    rapid_ok = flat_ok = n = 0
-    argmins, changes, details = [], [], []
+    usable = [k for k in sorted(counts) if all(c.get(a, _kmeans_id(k, tr), s, j) for a, tr in curves)]
+    if not usable:
+        return Finding("kmeans_minimum", s, j, "n/a", "no K-means results")
+    ref = min(usable, key=lambda k: (abs(k - 30), k))
+    if ref == usable[-1] or ref == usable[0]:
+        return Finding("kmeans_minimum", s, j, "n/a",
+                       f"needs solved marker counts below and above 30 (solved: {', '.join(map(str, usable))})")
+    rapid_ok = flat_ok = 0
+    argmins, details = [], []
     for a, tr in curves:
-        got = {k: c.get(a, _kmeans_id(k, tr), s, j) for k in counts}
-        if any(r is None for r in got.values()):
-            continue
-        n += 1
+        got = {k: c.get(a, _kmeans_id(k, tr), s, j) for k in usable}
         e = {k: float(r["metrics"]["vertex_rms_mm"]) for k, r in got.items()}
-        argmins.append(min(e, key=e.get))
+        argmins.append(min(e, key=lambda k: max(e[k], NEGLIGIBLE_MM)))  # the first count where it is negligible
         label = f"K-means_{'+'.join(tr)} on {a}"
-        if c.compare(got[ref], got[counts[0]]).verdict == "lower":
+        if c.compare(got[ref], got[usable[0]]).verdict == "lower":
             rapid_ok += 1
         else:
-            details.append(f"{label}: {ref} markers not below {counts[0]} ({_mm(e[ref])} vs {_mm(e[counts[0]])} mm)")
-        better = [k for k in counts if k > ref and c.compare(got[k], got[ref]).verdict == "lower"]
+            details.append(f"{label}: {ref} markers not below {usable[0]} ({_mm(e[ref])} vs {_mm(e[usable[0]])} mm)")
+        better = [k for k in usable if k > ref and c.compare(got[k], got[ref]).verdict == "lower"]
         if not better:
             flat_ok += 1
         else:
             details.append(f"{label}: {better[-1]} markers still {100 * (1 - e[better[-1]] / e[ref]):.0f} % below "
                            f"{ref} ({_mm(e[better[-1]])} vs {_mm(e[ref])} mm)")
-        if e[ref] > 0:
-            changes.append(e[counts[-1]] / e[ref] - 1)
-    if not n:
-        return Finding("kmeans_minimum", s, j, "n/a", "no K-means results")
-    verdict = ("agrees" if rapid_ok == n and flat_ok == n else
-               "partly" if flat_ok == n or rapid_ok == n else "differs")
-    numbers = (f"minimum at {', '.join(str(k) for k in argmins)} markers ({n} curves); from {ref} to {counts[-1]} "
-               f"markers the error changes by {100 * np.mean(changes):+.0f} % (mean); no significant gain beyond "
-               f"{ref} on {flat_ok}/{n} curves")
+    n = len(curves)
+    verdict = "agrees" if rapid_ok == n and flat_ok == n else "partly" if flat_ok == n else "differs"
+    mean = {k: float(np.mean([c.rms(a, _kmeans_id(k, tr), s, j) for a, tr in curves])) for k in usable}
+    numbers = (f"mean over {n} curves at {'/'.join(map(str, usable))} markers: "
+               f"{' / '.join(_mm(mean[k]) for k in usable)} mm; minimum at {', '.join(map(str, argmins))}; "
+               f"{ref} significantly below {usable[0]} on {rapid_ok}/{n} curves, no significant gain beyond {ref} "
+               f"on {flat_ok}/{n}")
+    failed = [k for k in counts if k not in usable]
+    if failed:
+        numbers += f" ({', '.join(map(str, failed))} markers failed with this solver)"
     return Finding("kmeans_minimum", s, j, verdict, numbers, details[:4])
 
 
@@ -1283,8 +1279,8 @@ def _spread(values: Sequence[float]) -> str:
     v = [x for x in values if np.isfinite(x)]
     if not v:
         return "—"
-    if len(v) == 1:
-        return _mm(v[0])
+    if len(v) == 1 or max(v) < NEGLIGIBLE_MM:
+        return _mm(max(v))
     return f"{_mm(float(np.mean(v)))} ({_mm(min(v))}–{_mm(max(v))})"
 
 
@@ -1373,7 +1369,9 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
     for note in plan.notes:
         L += [f"> **Note.** {note}", ""]
     if errors:
-        L += [f"> **{len(errors)} cell(s) failed** (shown as — ); e.g. {errors[0]}", ""]
+        L += [f"> **{len(errors)} cell(s) failed** (shown as —; computed again on the next run):", ">"]
+        L += [f"> - {n} × {why} (e.g. {first})" for why, (n, first) in _failure_kinds(done).items()]
+        L.append("")
 
     L += ["## Paper findings vs ours", ""]
     L += _findings_section(findings, solvers, jitters, _noise_free_note(done))
@@ -1432,6 +1430,19 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
                                                     *(t.path for t in inputs.takes)] if p)) as tmp:
         tmp.write_text("\n".join(L), encoding="utf-8")
     return path
+
+
+def _failure_kinds(done: dict[tuple[str, str, str, float], dict[str, Any]]) -> dict[str, tuple[int, str]]:
+    """Failed cells grouped by solver and reason: {reason: (count, first cell)}."""
+    out: dict[str, tuple[int, str]] = {}
+    for r in done.values():
+        if "error" not in r:
+            continue
+        where, _, why = r["error"].partition(": ")
+        key = f"{r['solver']}: {why}"
+        n, first = out.get(key, (0, where))
+        out[key] = (n + 1, first)
+    return out
 
 
 def _best_solver(c: _Cells, actors: list[str], solvers: Sequence[str], j: float) -> str:
