@@ -378,8 +378,7 @@ def test_curves_errors(tmp_path):
 
 
 def test_live_link_csv_through_gltf_keeps_everything(shared_data, ict_rig, tmp_path):
-    if "csv" not in io.formats():
-        pytest.skip("the csv format is not installed")
+    assert "csv" in io.formats(), "the built-in csv format must be registered"
     take = io.read_curves(shared_data / "curves" / "livelinkface_short_take.csv")
     back = gltf.read_curves(gltf.write_curves(take, tmp_path / "take.glb", rig=ict_rig))
     expected = take.conform(ict_rig.shape_names)

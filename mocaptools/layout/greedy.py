@@ -38,16 +38,13 @@ from .constraints import (
     DEFAULT_SPACING_MM,
     LayoutParameterError,
     Picker,
-    candidate_vertices,
     check_choice,
     check_number,
-    describe_candidates,
     marker_names,
-    stabilisation_markers,
 )
 from .core import Layout
 from .geometry import mirror_frame
-from .kmeans import _provenance, _source, _too_many, _vertex_layout, as_rig_list, gram_root, rom_weights
+from .kmeans import _provenance, _source, _vertex_layout, as_rig_list, gram_root, rom_weights, start_candidates
 
 Progress = Callable[[str, int, int], None]
 
@@ -108,19 +105,7 @@ class _Base(BaseEstimator):
         weights: list[np.ndarray | None] = rom_weights(rigs, roms) if roms is not None else [None] * len(rigs)
         if self.prior == "identity":
             weights = [None] * len(rigs)
-        self.stabilisation_markers_ = stabilisation_markers(rigs[0], list(self.stabilisation))
-        self._n_free = self.n_markers - len(self.stabilisation_markers_)
-        if self._n_free < 1:
-            raise LayoutError(
-                f"{self.n_markers} markers cannot hold {len(self.stabilisation_markers_)} stabilisation markers "
-                "and at least one expression marker"
-            )
-        self._context = describe_candidates(self.region, self.exclude, self.move_threshold_mm)
-        self.candidates_ = candidate_vertices(rigs, region=self.region, exclude=list(self.exclude),
-                                              move_threshold_mm=self.move_threshold_mm)
-        if self.candidates_.size < self._n_free:
-            raise LayoutError(_too_many(self.n_markers, len(self.stabilisation_markers_), rigs[0],
-                                        self.candidates_.size, self._context))
+        self._n_free = start_candidates(self, rigs)
         return rigs, weights
 
     def _picker(self, rig) -> Picker:

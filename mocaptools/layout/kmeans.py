@@ -291,19 +291,7 @@ class KMeansLayout(BaseEstimator):
 
     # -- steps ----------------------------------------------------------------
     def _start(self, rigs: list[Any]) -> None:
-        self.stabilisation_markers_ = stabilisation_markers(rigs[0], list(self.stabilisation))
-        self.n_clusters_ = self.n_markers - len(self.stabilisation_markers_)
-        if self.n_clusters_ < 1:
-            raise LayoutError(
-                f"{self.n_markers} markers cannot hold {len(self.stabilisation_markers_)} stabilisation markers "
-                "and at least one expression marker"
-            )
-        self._context = describe_candidates(self.region, self.exclude, self.move_threshold_mm)
-        self.candidates_ = candidate_vertices(rigs, region=self.region, exclude=list(self.exclude),
-                                              move_threshold_mm=self.move_threshold_mm)
-        if self.candidates_.size < self.n_clusters_:
-            raise LayoutError(_too_many(self.n_markers, len(self.stabilisation_markers_), rigs[0],
-                                        self.candidates_.size, self._context))
+        self.n_clusters_ = start_candidates(self, rigs)
 
     def _cluster(self, F: np.ndarray, raw_dim: int, progress: Progress | None) -> None:
         rng = np.random.default_rng(self.seed)
@@ -372,6 +360,28 @@ class KMeansLayout(BaseEstimator):
         self.layout_ = _vertex_layout(rig, self.marker_vertices_, names, self.stabilisation_markers_,
                                       name=f"kmeans{self.n_markers}",
                                       provenance=_provenance(self, "kmeans", rigs) | provenance)
+
+
+def start_candidates(est: BaseEstimator, rigs: list[Any]) -> int:
+    """Set ``stabilisation_markers_`` and ``candidates_`` of a vertex-picking layout; return the free marker count.
+
+    Shared by every estimator with ``n_markers``, ``stabilisation``, ``region``,
+    ``exclude`` and ``move_threshold_mm``: one place for the checks and their wording.
+    """
+    est.stabilisation_markers_ = stabilisation_markers(rigs[0], list(est.stabilisation))
+    n_free = est.n_markers - len(est.stabilisation_markers_)
+    if n_free < 1:
+        raise LayoutError(
+            f"{est.n_markers} markers cannot hold {len(est.stabilisation_markers_)} stabilisation markers "
+            "and at least one expression marker"
+        )
+    est._context = describe_candidates(est.region, est.exclude, est.move_threshold_mm)
+    est.candidates_ = candidate_vertices(rigs, region=est.region, exclude=list(est.exclude),
+                                         move_threshold_mm=est.move_threshold_mm)
+    if est.candidates_.size < n_free:
+        raise LayoutError(_too_many(est.n_markers, len(est.stabilisation_markers_), rigs[0],
+                                    est.candidates_.size, est._context))
+    return n_free
 
 
 def _too_many(k: int, n_stab: int, rig, n_candidates: int, context: str) -> str:
