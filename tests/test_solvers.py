@@ -15,6 +15,7 @@ from threadpoolctl import threadpool_limits
 
 from mocaptools import registry
 from mocaptools.errors import SolveError
+from mocaptools.solve import qp
 from mocaptools.solve import (BoundedLSQSolver, ExactGPSolver, PriorLSQSolver, RidgeSolver, SOGPRegressor, box_qp,
                               estimate_noise, smooth_box_qp, training_pairs)
 from mocaptools.solve.qp import second_difference_gram
@@ -44,6 +45,25 @@ def test_box_qp_matches_scipy_per_frame(seed, n, L, ridge):
     want = np.array([bvls(Aa, np.r_[b, np.zeros(L)]) for b in B])
     np.testing.assert_allclose(W, want, atol=1e-7)
     assert W.min() >= 0.0 and W.max() <= 1.0
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000), st.integers(4, 12))
+def test_box_qp_with_fewer_markers_than_shapes_reaches_the_optimum(seed, m):
+    """Rank-deficient normal matrix (the paper's 10-marker layouts on 53 shapes): pivoting alone
+    cycles here; the active-set finish must reach the optimum without scipy's per-frame fallback."""
+    rng = np.random.default_rng(seed)
+    L, n = 24, 30
+    A = rng.normal(size=(m, L)) * np.logspace(0, -3, L)
+    B = np.clip(rng.normal(0.3, 0.4, size=(n, L)), 0, 1) @ A.T + rng.normal(scale=0.05, size=(n, m))
+    H = A.T @ A + 1e-12 * np.eye(L)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(qp, "_fallback", lambda *a: pytest.fail("fell back to scipy"))
+        W = box_qp(H, B @ A)
+    assert W.min() >= 0.0 and W.max() <= 1.0
+    want = np.array([bvls(A, b) for b in B])
+    cost = lambda W: ((W @ A.T - B) ** 2).sum(1)
+    assert np.all(cost(W) <= cost(want) + 1e-9)
 
 
 def test_box_qp_with_a_normal_matrix_per_frame_and_other_bounds():

@@ -10,9 +10,14 @@ second-difference penalty ``½ Σ_l λ_l ‖D₂ w_{:,l}‖²``.
   sides): guess which weights sit on a bound, solve the linear system of the
   others, swap every weight that breaks the optimality (KKT) conditions,
   repeat; after three swaps without progress only one weight is swapped
-  (Murty's rule), which guarantees termination. All unfinished frames are
-  solved together by one batched LAPACK call per iteration (no per-frame
-  Python work), with a shared ``H`` or one per frame (missing markers).
+  (Murty's rule). Frames that have not settled after a few dozen swaps
+  (ill-conditioned ``H``: fewer markers than shapes, where pivoting cycles)
+  finish with a primal active-set method started from their best guess:
+  every step lowers the objective and changes one bound, so it settles in
+  about as many steps as the guess has wrong bounds. All unfinished frames
+  are solved together by one batched LAPACK call per iteration (no
+  per-frame Python work), with a shared ``H`` or one per frame (missing
+  markers).
 - :func:`smooth_box_qp`: frames coupled. ADMM with an exact W-step (the L
   eigen-components of H decouple into pentadiagonal systems in time, all
   solved by one banded factorisation) finds the bound set cheaply; then
@@ -36,6 +41,8 @@ from ..errors import SolveError
 FREE, LOW, UP = 0, 1, 2
 #: Swaps of all infeasible variables allowed without progress before Murty's single swaps.
 BACKUPS = 3
+#: Block-pivoting iterations before unsettled frames switch to the primal active-set method.
+PIVOT_ITER = 10
 #: Frames per batched solve (bounds the (frames, L, L) temporary).
 CHUNK = 512
 #: ADMM over-relaxation (Eckstein & Bertsekas; 1.5–1.8 is the usual range).
@@ -143,6 +150,10 @@ def box_qp(
     R : array of shape (N, L)
     lo, hi : float or array of shape (L,)
         Bounds (None or ±inf for none).
+    max_iter : int, optional
+        Active-set steps allowed per frame after pivoting (default 10·L + 10);
+        frames still unsettled then (degenerate ties) are solved one by one
+        with scipy's bounded least squares.
 
     Returns
     -------
@@ -164,10 +175,11 @@ def box_qp(
         return W
     tol_w, tol_g = _tolerances(H, R, lo, hi)
     state = _initial_state(W, lo, hi)
+    best_state = state.copy()
     todo = np.arange(N)
     best = np.full(N, L + 1)
     backup = np.full(N, BACKUPS)
-    for _ in range(max_iter or 10 * L + 10):
+    for _ in range(PIVOT_ITER):
         Hs = H if H.ndim == 2 else H[todo]
         Rs = R[todo]
         S = state[todo]
@@ -176,23 +188,81 @@ def box_qp(
         n_bad = bad.sum(1)
         done = n_bad == 0
         out[todo[done]] = Wn[done]
+        b, p = best[todo], backup[todo]
+        better = n_bad < b
+        best_state[todo[better]] = S[better]
         keep = ~done
         todo, S, Wn, bad, n_bad = todo[keep], S[keep], Wn[keep], bad[keep], n_bad[keep]
         if not todo.size:
             return out
-        b, p = best[todo], backup[todo]
-        better = n_bad < b
+        b, p, better = b[keep], p[keep], better[keep]
         use_all = better | (p > 0)
         best[todo] = np.where(better, n_bad, b)
         backup[todo] = np.where(better, BACKUPS, np.where(use_all, p - 1, p))
         mask = np.where(use_all[:, None], bad, _last_true(bad))
         state[todo] = _swap(S, Wn, lo, hi, mask)
-    out[todo] = _fallback(H, R, todo, lo, hi)
+    Hs = H if H.ndim == 2 else H[todo]
+    W, settled = _active_set(Hs, R[todo], best_state[todo], lo, hi, tol_g, max_iter or 10 * L + 10)
+    out[todo[settled]] = W[settled]
+    rest = todo[~settled]
+    if rest.size:
+        out[rest] = _fallback(H, R, rest, lo, hi)
     return out
 
 
+def _active_set(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol_g: float,
+                max_iter: int, W0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Primal active-set method for the frames ``R``, started from the bound guess ``state``.
+
+    From a feasible point, each step moves towards the minimiser over the
+    free weights and stops at the first bound it meets (that weight becomes
+    bound), or, once there, frees the bound weight whose gradient most
+    breaks the optimality conditions. Returns the weights (the last feasible
+    point for frames that did not settle) and which frames settled within
+    ``max_iter`` steps.
+    """
+    n, L = R.shape
+    W = np.clip(_solve_free_dense(H, R, state, lo, hi) if W0 is None else W0, lo, hi)
+    state = _initial_state(W, lo, hi)
+    out = W.copy()
+    settled = np.zeros(n, dtype=bool)
+    todo = np.arange(n)
+    for _ in range(max_iter):
+        Hs = H if H.ndim == 2 else H[todo]
+        Rs, S, Wc = R[todo], state[todo], W[todo]
+        P = _solve_free_dense(Hs, Rs, S, lo, hi) - Wc
+        free = S == FREE
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(free & (P < 0), (lo - Wc) / P, np.where(free & (P > 0), (hi - Wc) / P, np.inf))
+        j = np.argmin(t, axis=1)
+        rows = np.arange(todo.size)
+        tj = t[rows, j]
+        blocked = tj < 1.0
+        Wc = Wc + np.clip(np.where(blocked, tj, 1.0), 0.0, 1.0)[:, None] * P
+        b = np.flatnonzero(blocked)
+        to_low = P[b, j[b]] < 0
+        S[b, j[b]] = np.where(to_low, LOW, UP)
+        Wc[b, j[b]] = np.where(to_low, lo[j[b]], hi[j[b]])
+        u = np.flatnonzero(~blocked)
+        G = _grad_dense(Hs if H.ndim == 2 else Hs[u], Wc[u], Rs[u])
+        viol = np.where(S[u] == LOW, -G, np.where(S[u] == UP, G, -np.inf))
+        k = np.argmax(viol, axis=1)
+        worst = viol[np.arange(u.size), k]
+        fin = worst <= tol_g
+        S[u[~fin], k[~fin]] = FREE
+        W[todo], state[todo] = Wc, S
+        done = u[fin]
+        out[todo[done]] = Wc[done]
+        settled[todo[done]] = True
+        todo = np.delete(todo, done)
+        if not todo.size:
+            break
+    out[todo] = W[todo]
+    return out, settled
+
+
 def _fallback(H: np.ndarray, R: np.ndarray, rows: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Frames where pivoting did not settle (degenerate ties): scipy's bounded least squares, one by one."""
+    """Frames where no method settled (degenerate ties): scipy's bounded least squares, one by one."""
     from scipy.optimize import lsq_linear
 
     out = np.empty((rows.size, R.shape[1]))
