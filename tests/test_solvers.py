@@ -17,7 +17,8 @@ from mocaptools import registry
 from mocaptools.errors import SolveError
 from mocaptools.solve import qp
 from mocaptools.solve import (BoundedLSQSolver, ExactGPSolver, PriorLSQSolver, RidgeSolver, SOGPRegressor, box_qp,
-                              estimate_noise, smooth_box_qp, training_pairs)
+                              estimate_noise, estimate_noise_marginal, smooth_box_qp,
+                              training_pairs)
 from mocaptools.solve.qp import second_difference_gram
 from solve_helpers import jittered, per_shape_layout, rom, take
 
@@ -200,14 +201,22 @@ def test_prior_solver_beats_plain_bounded_lsq_under_noise(pairs):
     np.testing.assert_allclose(fixed.prior_mean, Y.mean(0))
 
 
-def test_prior_solver_needs_redundant_markers_to_estimate_noise():
+@pytest.mark.parametrize("mm", [0.05, 0.5])
+def test_prior_solver_estimates_noise_with_fewer_coordinates_than_shapes(mm):
+    """No residual is left over (6 coordinates, 8 shapes): σ comes from the marginal likelihood under the prior."""
     rng = np.random.default_rng(0)
-    x0, deltas = np.zeros((2, 3)), rng.normal(scale=0.01, size=(8, 2, 3))  # 6 coordinates, 8 shapes
-    W = rng.uniform(size=(30, 8))
-    X = W @ deltas.reshape(8, -1)
-    with pytest.raises(SolveError, match="noise"):
-        PriorLSQSolver.from_basis(x0, deltas, weights=W).predict(X)
-    assert np.isfinite(PriorLSQSolver.from_basis(x0, deltas, weights=W, noise=1e-4).predict(X)).all()
+    x0, deltas = np.zeros((2, 3)), rng.normal(scale=0.01, size=(8, 2, 3))
+    W = np.clip(rng.multivariate_normal(np.full(8, 0.4), 0.02 * np.eye(8), size=4000), 0, 1)
+    X = W @ deltas.reshape(8, -1) + rng.normal(scale=mm / 1000, size=(len(W), 6))
+    A = deltas.reshape(8, -1).T
+    assert np.isnan(estimate_noise(A, X))
+    assert estimate_noise_marginal(A, X, W.mean(0), np.cov(W.T)) == pytest.approx(mm / 1000, rel=0.15)
+    res = PriorLSQSolver.from_basis(x0, deltas, weights=W).solve(X)
+    assert res.noise == pytest.approx(mm / 1000, rel=0.25)
+    assert np.sqrt(np.mean((res.weights - W) ** 2)) < 0.8 * np.sqrt(np.mean((W - W.mean(0)) ** 2))
+    with pytest.raises(SolveError, match="noise"):  # no complete frame: nothing to estimate from
+        PriorLSQSolver.from_basis(x0, deltas, weights=W).predict(np.where(np.eye(6, dtype=bool)[np.arange(30) % 6], np.nan, X[:30]))
+    assert np.isfinite(PriorLSQSolver.from_basis(x0, deltas, weights=W, noise=1e-4).predict(X[:30])).all()
 
 
 def test_ridge_and_exact_gp_match_scikit_learn(pairs):

@@ -6,7 +6,8 @@ entry-point group: ``sogp`` (:class:`SOGPRegressor`, the paper's), ``gp``,
 :class:`Model` ties one to a layout, the ROM normalisation and provenance.
 """
 
-from .baselines import BoundedLSQSolver, ExactGPSolver, PriorLSQSolver, RidgeSolver, RigSolveResult, estimate_noise
+from .baselines import (BoundedLSQSolver, ExactGPSolver, PriorLSQSolver, RidgeSolver, RigSolveResult, estimate_noise,
+                        estimate_noise_marginal)
 from .model import Model, load_model, save_model, train_model
 from .pairs import Normaliser, flatten_markers, training_pairs, unflatten_markers
 from .params import SolverParameterError
@@ -15,6 +16,6 @@ from .sogp import SOGPRegressor
 
 __all__ = [
     "BoundedLSQSolver", "ExactGPSolver", "Model", "Normaliser", "PriorLSQSolver", "RidgeSolver", "RigSolveResult",
-    "SOGPRegressor", "SolverParameterError", "box_qp", "estimate_noise", "flatten_markers", "load_model",
+    "SOGPRegressor", "SolverParameterError", "box_qp", "estimate_noise", "estimate_noise_marginal", "flatten_markers", "load_model",
     "save_model", "smooth_box_qp", "train_model", "training_pairs", "unflatten_markers",
 ]

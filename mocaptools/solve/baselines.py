@@ -298,6 +298,35 @@ def estimate_noise(A: np.ndarray, B: np.ndarray) -> float:
     return float(np.sqrt(np.median(ratio)))
 
 
+def estimate_noise_marginal(A: np.ndarray, B: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> float:
+    """Marker noise σ by maximum marginal likelihood under a weight prior ``N(mean, cov)``.
+
+    The fallback of :func:`estimate_noise` when the rig fit leaves nothing
+    over (fewer marker coordinates than shapes): the frames are modelled as
+    ``b ~ N(A μ, A Σ Aᵀ + σ² I)`` and σ is the most likely value (a 1-D
+    search on log σ). Complete frames only; NaN when there are none. The
+    estimate also absorbs any mismatch between the prior and the take.
+    """
+    from scipy.optimize import minimize_scalar
+
+    B = np.asarray(B, dtype=np.float64)
+    B = B[~np.isnan(B).any(1)]
+    if not B.shape[0]:
+        return float("nan")
+    lam, Q = np.linalg.eigh(A @ cov @ A.T)
+    lam = np.maximum(lam, 0.0)
+    y2 = ((B - A @ mean) @ Q) ** 2
+    s2 = y2.mean(0)
+
+    def nll(log_var: float) -> float:
+        v = lam + np.exp(log_var)
+        return float(np.sum(np.log(v) + s2 / v))
+
+    top = np.log(max(float(s2.max()), NOISE_FLOOR**2) * 10.0)
+    res = minimize_scalar(nll, bounds=(2 * np.log(NOISE_FLOOR) - 2.0, top), method="bounded", options={"xatol": 1e-4})
+    return float(np.exp(res.x / 2.0))
+
+
 @dataclass
 class RigSolveResult:
     """What a rig-aware solve found, besides the weights (for reports and diagnostics)."""
@@ -478,7 +507,9 @@ class PriorLSQSolver(_RigAwareSolver):
     Every scale comes from the data:
 
     - σ from the take: the residual of the rig fit (:func:`estimate_noise`),
-      floored at 0.1 µm; or ``noise`` (metres) if given.
+      floored at 0.1 µm; or ``noise`` (metres) if given. With fewer marker
+      coordinates than shapes nothing is left over, and σ is the marginal
+      likelihood estimate under the ROM prior (:func:`estimate_noise_marginal`).
     - μ, Σ from the ROM (:meth:`fit`), then adapted to the take by EM
       (empirical Bayes): the ROM acts as an inverse-Wishart hyperprior
       worth ``prior_strength`` frames, so a short take keeps the ROM's prior
@@ -565,9 +596,11 @@ class PriorLSQSolver(_RigAwareSolver):
         else:
             est = estimate_noise(self.A_, B)
             if not np.isfinite(est):
+                est = estimate_noise_marginal(self.A_, B, self.prior_mean_, self.prior_cov_)
+            if not np.isfinite(est):
                 raise SolveError(
                     f"cannot estimate the marker noise: no frame has more than {L} observed coordinates "
-                    "(too few markers for the rig's shapes); pass noise= in metres"
+                    "and none is complete; pass noise= in metres"
                 )
             sigma = max(est, NOISE_FLOOR)
         inv_s2 = 1.0 / sigma**2
