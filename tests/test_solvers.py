@@ -267,3 +267,23 @@ ORDER_DEPENDENT = {
 )
 def test_sklearn_estimator_contract(estimator, check):
     check(estimator)
+
+
+def test_ridge_survives_an_svd_that_lapack_gesdd_cannot_converge(shared_data):
+    """Noise-free mpeg4-53 markers on ICT actor_D: 159 rank-deficient inputs on which numpy's SVD fails."""
+    from threadpoolctl import threadpool_limits
+
+    from mocaptools.io import read_rig
+    from mocaptools.layout import empirical
+    from mocaptools.paper import derive_seed
+    from mocaptools.solve import Normaliser
+    from mocaptools.solve.linear import fit_ridge
+    from mocaptools.synth import rom
+
+    rig = read_rig(shared_data / "ict-facekit" / "actor_D.glb")
+    W = rom(rig.shape_names, seed=derive_seed(0, "rom", 3)).weights
+    X = empirical.place("mpeg4-53", rig, check_spacing=False).tracks(rig, W).reshape(len(W), -1)
+    Xn = Normaliser.fit(X).transform(X)
+    with threadpool_limits(1):
+        fit = fit_ridge(Xn, W)
+    assert np.sqrt(np.mean((fit.predict(Xn) - W) ** 2)) < 1e-3
