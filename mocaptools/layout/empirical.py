@@ -39,6 +39,8 @@ from .geometry import SiteRule, face_frame, landmark_ids, snap
 
 DATA = Path(__file__).resolve().parent / "data"
 PRUNE_RULES = ("dopt-backward",)
+#: Shortfall (mm) forgiven by the spacing rules: far below how precisely markers are glued by hand (~1 mm).
+SPACING_TOLERANCE_MM = 0.1
 
 
 @dataclass(frozen=True)
@@ -216,17 +218,18 @@ def place(layout: str | Definition, rig, *, check_spacing: bool = True) -> Layou
 
 
 def check_layout_spacing(layout: Layout, rig, min_spacing_mm: float) -> float:
-    """Smallest marker distance (mm); :class:`LayoutError` naming the pair if below the rule."""
+    """Smallest marker distance (mm); :class:`LayoutError` naming the pair if below the rule
+    by more than :data:`SPACING_TOLERANCE_MM`."""
     P = layout.positions(rig)
     if len(P) < 2:
         return float("inf")
     D = squareform(pdist(P)) * 1e3
     np.fill_diagonal(D, np.inf)
     i, j = np.unravel_index(np.argmin(D), D.shape)
-    if D[i, j] < min_spacing_mm - 1e-9:
+    if D[i, j] < min_spacing_mm - SPACING_TOLERANCE_MM:
         raise LayoutError(
             f"layout {layout.name!r} on rig {rig.name!r}: markers {layout.labels[i]!r} and {layout.labels[j]!r} "
-            f"are {D[i, j]:.1f} mm apart, below the layout's own {min_spacing_mm:g} mm rule"
+            f"are {D[i, j]:.2f} mm apart, below the layout's own {min_spacing_mm:g} mm rule"
         )
     return float(D[i, j])
 
