@@ -234,6 +234,23 @@ def test_ridge_and_exact_gp_match_scikit_learn(pairs):
     np.testing.assert_allclose(std / gp.y_scale_, want_std, atol=1e-8)
 
 
+def test_exact_gp_fits_hyperparameters_on_part_of_its_subsample(pairs):
+    """Hyperparameters from n_hyper frames predict about as well as from the whole subsample, which the model keeps."""
+    layout, X, Y, Wt, tracks, x0, deltas = pairs
+    Xn = (X - X.mean(0)) / X.std(0).mean()
+    Xn = Xn + np.random.default_rng(0).normal(scale=0.05, size=Xn.shape)
+    full = ExactGPSolver(n_subsample=300, n_hyper=None, linear=False).fit(Xn, Y)
+    part = ExactGPSolver(n_subsample=300, n_hyper=120, linear=False).fit(Xn, Y)
+    assert part.X_train_.shape == full.X_train_.shape == (300, X.shape[1])
+    np.testing.assert_array_equal(part.X_train_, full.X_train_)
+    assert full.length_scale_ != part.length_scale_
+    Xt = (tracks.reshape(len(Wt), -1) - X.mean(0)) / X.std(0).mean()
+    err = lambda gp: np.sqrt(np.mean((gp.predict(Xt) - Wt) ** 2))  # noqa: E731
+    assert err(part) < 1.2 * err(full)
+    with pytest.raises(ValueError, match="n_hyper"):
+        ExactGPSolver(n_hyper=1).fit(Xn, Y)
+
+
 @pytest.mark.parametrize("name, cls", [("sogp", SOGPRegressor), ("gp", ExactGPSolver), ("ridge", RidgeSolver),
                                        ("lsq", BoundedLSQSolver), ("prior", PriorLSQSolver)])
 def test_solvers_are_registered(name, cls):

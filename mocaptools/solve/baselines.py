@@ -146,6 +146,11 @@ class ExactGPSolver(_StateMixin, RegressorMixin, BaseEstimator):
     ----------
     n_subsample : int, default=500
         Training frames kept (the cost grows as its cube).
+    n_hyper : int or None, default=200
+        Frames of that subsample (its first, seeded) on which the marginal
+        likelihood is maximised; scikit-learn's gradient costs
+        n²·outputs per step, so 200 frames fit about 6× faster than 500 and
+        land on nearly the same hyperparameters. None = the whole subsample.
     kernel : {"rbf", "matern52"}, default="rbf"
     length_scale : float or None, default=None
         Start (or, with ``optimize=False``, value) of the length scale; None = median heuristic.
@@ -164,10 +169,12 @@ class ExactGPSolver(_StateMixin, RegressorMixin, BaseEstimator):
     _has_linear = True
 
     def __init__(
-        self, *, n_subsample: int = 500, kernel: str = "rbf", length_scale: float | None = None,
-        noise: float | None = None, optimize: bool = True, linear: bool = True, seed: int = 0,
+        self, *, n_subsample: int = 500, n_hyper: int | None = 200, kernel: str = "rbf",
+        length_scale: float | None = None, noise: float | None = None, optimize: bool = True, linear: bool = True,
+        seed: int = 0,
     ) -> None:
         self.n_subsample = n_subsample
+        self.n_hyper = n_hyper
         self.kernel = kernel
         self.length_scale = length_scale
         self.noise = noise
@@ -184,6 +191,7 @@ class ExactGPSolver(_StateMixin, RegressorMixin, BaseEstimator):
         from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
 
         check_number(self, "n_subsample", self.n_subsample, low=1, integer=True)
+        check_number(self, "n_hyper", self.n_hyper, low=2, integer=True, allow_none=True)
         check_choice(self, "kernel", self.kernel, KERNELS)
         check_number(self, "length_scale", self.length_scale, low=0, low_open=True, allow_none=True)
         check_number(self, "noise", self.noise, low=0, low_open=True, allow_none=True)
@@ -198,8 +206,10 @@ class ExactGPSolver(_StateMixin, RegressorMixin, BaseEstimator):
         self.y_scale_ = rms if rms > 0 else 1.0
         T = R / self.y_scale_
         rng = np.random.default_rng(self.seed)
-        idx = np.sort(rng.choice(X.shape[0], min(self.n_subsample, X.shape[0]), replace=False))
+        order = rng.choice(X.shape[0], min(self.n_subsample, X.shape[0]), replace=False)
+        idx = np.sort(order)
         Xs, Ts = X[idx], T[idx]
+        hyper = np.sort(order[: self.n_hyper]) if self.optimize and self.n_hyper is not None else idx
         ls0 = float(self.length_scale) if self.length_scale is not None else median_length_scale(Xs, seed=self.seed)
         s0 = float(self.noise) if self.noise is not None else NOISE_FRACTION
         fixed = not self.optimize
@@ -207,7 +217,7 @@ class ExactGPSolver(_StateMixin, RegressorMixin, BaseEstimator):
         shape = RBF(ls0, ls_b) if self.kernel == "rbf" else Matern(ls0, ls_b, nu=2.5)
         kern = ConstantKernel(1.0, "fixed" if fixed else (1e-3, 1e3)) * shape + WhiteKernel(s0, "fixed" if fixed else (1e-8, 1e1))
         gp = GaussianProcessRegressor(kern, optimizer=lbfgs_capped if self.optimize else None, random_state=self.seed)
-        gp.fit(Xs, Ts)
+        gp.fit(X[hyper], T[hyper])
         p = gp.kernel_.get_params()
         self.length_scale_ = float(p["k1__k2__length_scale"])
         self.signal_variance_ = float(p["k1__k1__constant_value"])
