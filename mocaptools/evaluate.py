@@ -250,47 +250,77 @@ def heatmap(
     Lambert-shaded and painted back to front; ``markers`` (K, 3) are drawn as
     dots.
     """
+    return heatmap_grid(rig, [(title, per_vertex_mm, markers)], path, ncols=1, vertices=vertices, vmax=vmax,
+                        cmap=cmap, dpi=dpi)
+
+
+def heatmap_grid(
+    rig,
+    panels: Sequence[tuple[str, np.ndarray, np.ndarray | None]],
+    path: str | Path,
+    *,
+    ncols: int = 3,
+    vertices: np.ndarray | None = None,
+    vmax: float | None = None,
+    title: str = "",
+    cmap: str = "jet",
+    dpi: int = 150,
+) -> Path:
+    """Several heat maps of one rig side by side on one colour scale (the paper's Fig. 5 compares layouts so).
+
+    ``panels`` are ``(title, per_vertex_mm, markers or None)``; ``vmax``
+    defaults to the 99.5th percentile of all shown values.
+    """
     from matplotlib import cm, colors
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.collections import PolyCollection
     from matplotlib.figure import Figure
 
-    err = np.asarray(per_vertex_mm, dtype=np.float64)
-    if err.shape != (rig.n_vertices,):
-        raise SolveError(f"heat map needs one value per vertex ({rig.n_vertices}), got {err.shape}")
+    if not panels:
+        raise SolveError("heat map grid needs at least one panel")
+    errs = [np.asarray(e, dtype=np.float64) for _, e, _ in panels]
+    for e in errs:
+        if e.shape != (rig.n_vertices,):
+            raise SolveError(f"heat map needs one value per vertex ({rig.n_vertices}), got {e.shape}")
     show = np.zeros(rig.n_vertices, dtype=bool)
     show[rig.regions.get("face", np.arange(rig.n_vertices)) if vertices is None else vertices] = True
     tri = rig.triangles[show[rig.triangles].all(1)]
-    V = rig.neutral
-    p = V[tri]
+    p = rig.neutral[tri]
     n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
     light = np.array([0.3, 0.4, 1.0]) / np.linalg.norm([0.3, 0.4, 1.0])
     shade = 0.35 + 0.65 * np.clip(np.abs(n @ light), 0.0, 1.0)
     order = np.argsort(p[:, :, 2].mean(1))
     tri, p, shade = tri[order], p[order], shade[order]
-    top = float(vmax) if vmax is not None else float(np.percentile(err[show], 99.5)) if show.any() else 1.0
-    top = top if top > 0 else 1.0
-    norm = colors.Normalize(0.0, top)
-    mapper = cm.ScalarMappable(norm=norm, cmap=cmap)
-    rgba = mapper.to_rgba(err[tri].mean(1))
-    rgba[:, :3] *= shade[:, None]
-    fig = Figure(figsize=(5.2, 6.0), dpi=dpi)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    ax.add_collection(PolyCollection(p[:, :, :2], facecolors=rgba, edgecolors=rgba, linewidths=0.2))
-    if markers is not None:
-        m = np.asarray(markers, dtype=np.float64).reshape(-1, 3)
-        ax.scatter(m[:, 0], m[:, 1], s=12, c="white", edgecolors="black", linewidths=0.6, zorder=3)
+    shown = np.concatenate([e[show] for e in errs]) if show.any() else np.zeros(0)
+    top = float(vmax) if vmax is not None else float(np.percentile(shown, 99.5)) if shown.size else 1.0
+    top = top if top > 0 and np.isfinite(top) else 1.0
+    mapper = cm.ScalarMappable(norm=colors.Normalize(0.0, top), cmap=cmap)
     lo, hi = p[:, :, :2].reshape(-1, 2).min(0), p[:, :, :2].reshape(-1, 2).max(0)
     pad = 0.03 * float((hi - lo).max())
-    ax.set_xlim(lo[0] - pad, hi[0] + pad)
-    ax.set_ylim(lo[1] - pad, hi[1] + pad)
-    ax.set_aspect("equal")
-    ax.set_axis_off()
+    ncols = max(1, min(ncols, len(panels)))
+    nrows = -(-len(panels) // ncols)
+    fig = Figure(figsize=(4.2 * ncols + 1.0, 6.0 * nrows + (0.4 if title else 0.0)), dpi=dpi)
+    FigureCanvasAgg(fig)
+    axes = []
+    for i, ((name, _, markers), err) in enumerate(zip(panels, errs)):
+        ax = fig.add_subplot(nrows, ncols, i + 1)
+        rgba = mapper.to_rgba(err[tri].mean(1))
+        rgba[:, :3] *= shade[:, None]
+        ax.add_collection(PolyCollection(p[:, :, :2], facecolors=rgba, edgecolors=rgba, linewidths=0.2))
+        if markers is not None:
+            m = np.asarray(markers, dtype=np.float64).reshape(-1, 3)
+            ax.scatter(m[:, 0], m[:, 1], s=12, c="white", edgecolors="black", linewidths=0.6, zorder=3)
+        ax.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax.set_ylim(lo[1] - pad, hi[1] + pad)
+        ax.set_aspect("equal")
+        ax.set_axis_off()
+        if name:
+            ax.set_title(name, fontsize=10)
+        axes.append(ax)
     if title:
-        ax.set_title(title, fontsize=10)
-    bar = fig.colorbar(mapper, ax=ax, fraction=0.046, pad=0.02)
+        fig.suptitle(title, fontsize=11)
+    bar = fig.colorbar(mapper, ax=axes, fraction=0.046 / max(ncols, 1) ** 0.5, pad=0.02)
     bar.set_label("per-vertex RMS error (mm)")
     path = Path(path)
     with atomic_path(path) as tmp:

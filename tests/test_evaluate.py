@@ -125,6 +125,21 @@ def test_heatmap_png(sample_rig, tmp_path):
         E.heatmap(sample_rig, err[:10], tmp_path / "bad.png")
 
 
+def test_heatmap_grid_shares_one_colour_scale(sample_rig, tmp_path):
+    """Left panel 2 mm on the mouth, right panel 1 mm: on one scale the right mouth is mid-scale, not red."""
+    a = np.zeros(sample_rig.n_vertices)
+    a[sample_rig.regions["mouth"]] = 2.0
+    path = E.heatmap_grid(sample_rig, [("2 mm", a, None), ("1 mm", a / 2, None)], tmp_path / "g.png", ncols=2,
+                          title="two layouts")
+    img = imread(path)[..., :3]
+    assert img.shape[1] > 1.3 * img.shape[0]  # side by side
+    red = (img[..., 0] > 0.45) & (img[..., 2] < 0.3) & (img[..., 1] < 0.3)
+    half = img.shape[1] // 2
+    assert red[:, :half].sum() > 200 and red[:, half : int(img.shape[1] * 0.85)].sum() < 0.05 * red[:, :half].sum()
+    with pytest.raises(SolveError, match="at least one panel"):
+        E.heatmap_grid(sample_rig, [], tmp_path / "none.png")
+
+
 def test_marker_sweep_curves(sample_rig, tmp_path):
     moving = sample_rig.moving_vertices(1e-3)
     order = np.random.default_rng(0).permutation(moving)
