@@ -56,7 +56,9 @@ reused on a rerun), ``cells/ACTOR/LAYOUT/SOLVER_jJITTER.json`` (one per cell,
 written atomically as it finishes, so an interrupted run resumes: a cell is
 reused when its ``signature`` — a hash of everything that determines it —
 matches), ``results.csv`` (every number, one row per figure and cell),
-``findings.csv``, ``fig4_star_jJ.png``, ``fig6_man_jJ.png``,
+``findings.csv``, ``fig4_star_jJ.png``, ``fig5_heatmaps_jJ.png`` (per-vertex
+errors of the first actor's cells, kept as ``cells/…/SOLVER_jJITTER.npy``),
+``fig6_man_jJ.png``,
 ``fig7_kmeans_training_jJ.png``, ``fig8_comparison_jJ.png`` and ``report.md``.
 """
 
@@ -556,6 +558,7 @@ class _Task:
     cells: tuple[tuple[float, str, str], ...]  # (jitter, cell path, signature)
     inputs: Inputs
     settings: PaperSettings
+    per_vertex: bool = False  # also keep the per-vertex errors (the heat-map actor, Fig. 5)
 
 
 def _run_task(task: _Task) -> list[dict[str, Any]]:
@@ -570,6 +573,9 @@ def _run_task(task: _Task) -> list[dict[str, Any]]:
         shared_model = None
         for jitter, path, sig in task.cells:
             result, shared_model = _run_cell(task, jitter, sig, shared_model)
+            per_vertex = result.pop("_per_vertex_mm", None)
+            if per_vertex is not None:
+                _write_per_vertex(Path(path), per_vertex)
             write_json(Path(path), result)
             results.append(result)
     return results
@@ -624,12 +630,35 @@ def _run_cell(task: _Task, jitter: float, signature: str, shared_model: Any) -> 
         result["takes"] = per_take
         result["blocks"] = {"frames": block_frames, "sq_sums_mm2": blocks}
         result["seconds"] = {"train": round(t1 - t0, 4), "solve": round(time.perf_counter() - t1, 4)}
+        if task.per_vertex:
+            result["_per_vertex_mm"] = ev.per_vertex_mm.astype(np.float32)
         shared_model = model if rig_aware else None
     except (MocapError, np.linalg.LinAlgError, ArithmeticError, ValueError) as exc:
         kind = "" if isinstance(exc, MocapError) else f"{type(exc).__name__}: "
         result["error"] = f"{lp.label} on {task.actor.label}, {task.solver}, {jitter:g} mm: {kind}{exc}"
         result["seconds"] = {"train": round(time.perf_counter() - t0, 4), "solve": 0.0}
     return result, shared_model
+
+
+def per_vertex_path(cell_path: Path) -> Path:
+    """Where a cell's per-vertex RMS errors (mm, float32 ``.npy``) are kept: next to its JSON."""
+    return Path(cell_path).with_suffix(".npy")
+
+
+def _write_per_vertex(cell_path: Path, values: np.ndarray) -> None:
+    from .io import atomic_path
+
+    with atomic_path(per_vertex_path(cell_path)) as tmp:
+        with open(tmp, "wb") as fh:
+            np.save(fh, np.asarray(values, dtype=np.float32), allow_pickle=False)
+
+
+def _read_per_vertex(cell_path: Path, n_vertices: int) -> np.ndarray | None:
+    try:
+        v = np.load(per_vertex_path(cell_path), allow_pickle=False)
+    except (OSError, ValueError):
+        return None
+    return v.astype(np.float64) if v.shape == (n_vertices,) else None
 
 
 # -- running ----------------------------------------------------------------------------------------
@@ -691,18 +720,20 @@ def run_paper(inputs: Inputs, root: str | Path, settings: PaperSettings = PaperS
     layouts = build_layouts(plan, inputs, settings, root, progress)
 
     by_actor = {a.label: a for a in inputs.actors}
+    heat = inputs.actors[0].label
     done: dict[tuple[str, str, str, float], dict[str, Any]] = {}
     groups: dict[tuple[str, str, str], list[tuple[float, str, str]]] = defaultdict(list)
     for key, c in plan.cells.items():
         layout = layouts[c.layout.id]
         sig = cell_signature(c, layout, inputs, settings)
         old = read_json(c.path(root))
-        if old is not None and old.get("signature") == sig and "error" not in old:
+        kept = c.actor != heat or per_vertex_path(c.path(root)).is_file()
+        if old is not None and old.get("signature") == sig and "error" not in old and kept:
             done[key] = old
         else:
             groups[(c.actor, c.layout.id, c.solver)].append((c.jitter_mm, str(c.path(root)), sig))
     reused = len(done)
-    tasks = [_Task(by_actor[a], layouts[lid], plan.layouts[lid], s, tuple(sorted(cells)), inputs, settings)
+    tasks = [_Task(by_actor[a], layouts[lid], plan.layouts[lid], s, tuple(sorted(cells)), inputs, settings, a == heat)
              for (a, lid, s), cells in groups.items()]
     tasks.sort(key=lambda t: (-_COST.get(t.solver, 2), t.layout_plan.id, t.actor.label))
     total = len(plan.cells)
@@ -719,7 +750,7 @@ def run_paper(inputs: Inputs, root: str | Path, settings: PaperSettings = PaperS
                              "seconds": round(seconds, 2)})
     write_json(root / MANIFEST, manifest)
     findings = assess(plan, done, settings)
-    report = write_paper_report(root, inputs, settings, plan, done, findings, manifest)
+    report = write_paper_report(root, inputs, settings, plan, done, findings, manifest, layouts)
     seconds = time.perf_counter() - t0
     return PaperRun(root, total, computed, reused, seconds, report, findings, plan.notes, done)
 
@@ -1265,6 +1296,39 @@ def plot_fig8(c: _Cells, plan: Plan, actors: list[str], counts: Sequence[int], s
 # -- report ---------------------------------------------------------------------------------------------
 
 
+def fig5_layouts(plan: Plan, actor: str, counts: Sequence[int]) -> list[str]:
+    """Layout ids of the heat maps: every STAR and MAN set on ``actor`` and the K-means set nearest 30
+    markers (trained on ``actor`` itself when Fig. 7 has it, else on the combined actors)."""
+    from .layout import empirical
+
+    ids = [f"{n}@{actor}" for n in sorted(STAR_SETS + MAN_SETS, key=lambda n: (n in MAN_SETS, empirical.definition(n).n_markers))]
+    k = min(counts, key=lambda k: (abs(k - 30), k))
+    own, comb = _kmeans_id(k, (actor,)), _kmeans_id(k, plan.combined)
+    ids.append(own if own in plan.layouts else comb)
+    return [i for i in ids if i in plan.layouts]
+
+
+def plot_fig5(root: Path, c: _Cells, plan: Plan, rig, layouts: dict[str, Any], actor: str, counts: Sequence[int],
+              solver: str, j: float, path: Path) -> Path | None:
+    """Per-vertex error heat maps of the layouts on one actor, one solver and jitter, one colour scale (Fig. 5);
+    None when no cell kept its per-vertex errors."""
+    from .evaluate import heatmap_grid
+
+    panels = []
+    for lid in fig5_layouts(plan, actor, counts):
+        r = c.get(actor, lid, solver, j)
+        pv = _read_per_vertex(root / "cells" / actor / lid / f"{solver}_j{j:g}.json", rig.n_vertices) if r else None
+        if pv is None:
+            continue
+        lp = plan.layouts[lid]
+        markers = layouts[lid].positions(rig) if lid in layouts else None
+        panels.append((f"{lp.label} ({lp.n_markers}): {_mm(r['metrics']['vertex_rms_mm'])} mm", pv, markers))
+    if not panels:
+        return None
+    return heatmap_grid(rig, panels, path, ncols=3,
+                        title=f"Per-vertex RMS error on actor {actor}, {solver}, jitter {j:g} mm (one colour scale)")
+
+
 def _jtag(j: float) -> str:
     return f"j{j:g}"
 
@@ -1307,8 +1371,10 @@ def result_rows(plan: Plan, done: dict[tuple[str, str, str, float], dict[str, An
 
 def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan: Plan,
                        done: dict[tuple[str, str, str, float], dict[str, Any]], findings: list[Finding],
-                       manifest: dict[str, Any]) -> Path:
-    """``results.csv``, ``findings.csv``, the figures and ``report.md``; returns the report's path."""
+                       manifest: dict[str, Any], layouts: dict[str, Any] | None = None) -> Path:
+    """``results.csv``, ``findings.csv``, the figures and ``report.md``; returns the report's path.
+
+    ``layouts`` (by id) draws the markers on the heat maps."""
     from .evaluate import write_curve_csv
     from .io import atomic_path
     from .layout import empirical
@@ -1320,6 +1386,7 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
     write_curve_csv([{"finding": f.key, "solver": f.solver, "jitter_mm": f.jitter_mm, "verdict": f.verdict,
                       "numbers": f.numbers, "details": " | ".join(f.details)} for f in findings], root / "findings.csv")
     pngs: dict[str, list[tuple[float, str]]] = defaultdict(list)
+    heat_maps: list[tuple[float, str, str]] = []
     for j in jitters:
         pngs["fig4"].append((j, plot_fig4(c, actors, solvers, j, root / f"fig4_star_{_jtag(j)}.png").name))
         pngs["fig6"].append((j, plot_fig6(c, actors, solvers, j, root / f"fig6_man_{_jtag(j)}.png").name))
@@ -1328,6 +1395,11 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
                                               root / f"fig7_kmeans_training_{_jtag(j)}.png").name))
         pngs["fig8"].append((j, plot_fig8(c, plan, actors, counts, solvers, j,
                                           root / f"fig8_comparison_{_jtag(j)}.png").name))
+        heat_solver = _best_solver(c, actors, solvers, j)
+        fig5 = plot_fig5(root, c, plan, load_rig(inputs.actors[0].rig, settings), layouts or {}, actors[0], counts,
+                         heat_solver, j, root / f"fig5_heatmaps_{_jtag(j)}.png")
+        if fig5 is not None:
+            heat_maps.append((j, heat_solver, fig5.name))
 
     comb = "+".join(plan.combined)
     errors = [r["error"] for r in done.values() if "error" in r]
@@ -1389,6 +1461,16 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
         L += [f"Per-region vertex RMS (mm) of the STAR sets with {sbest} at {jmax:g} mm (mean over actors): errors "
               "are distributed differently over the face (the paper's Fig. 5 remark)", ""]
         L += _table(["STAR set", *names], [[n, *[_mm(v[k]) for k in names]] for n, v in regions])
+
+    L += ["## Fig. 5 — where the error is", ""]
+    if heat_maps:
+        L += [f"Per-vertex RMS error on actor {actors[0]} for the STAR and MAN sets and K-means, with the best solver "
+              "of each jitter level (lowest mean error over the STAR sets), all panels of a figure on one colour "
+              "scale; white dots are the markers.", ""]
+        L += [f"![Fig. 5, {s}, jitter {j:g} mm]({p})" for j, s, p in heat_maps] + [""]
+    else:
+        L += ["No cell of the first actor kept its per-vertex errors (they are kept from this version on); "
+              "rerun to draw the heat maps.", ""]
 
     L += ["## Fig. 6 — MAN sets", ""]
     L += [f"![Fig. 6, jitter {j:g} mm]({p})" for j, p in pngs["fig6"]] + [""]

@@ -120,16 +120,32 @@ def test_report_has_plots_tables_and_every_finding(report):
     assert "## Paper findings vs ours" in text
     for finding in PAPER_FINDINGS.values():
         assert f"### {finding}" in text
-    for fig in ("Fig. 4", "Fig. 6", "Fig. 7", "Fig. 8"):
+    for fig in ("Fig. 4", "Fig. 5", "Fig. 6", "Fig. 7", "Fig. 8"):
         assert f"## {fig}" in text
-    pngs = [line.split("(")[1].rstrip(")") for line in text.splitlines() if line.startswith("![")]
-    assert len(pngs) == 4 * 2  # four figures × two jitter levels
+    pngs = [line.split("](")[1].rstrip(")") for line in text.splitlines() if line.startswith("![")]
+    assert len(pngs) == 5 * 2  # five figures × two jitter levels
     for name in pngs:
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
     assert "experiments: " in output and "computed, 0 reused" in output
     manifest = json.loads((out / "paper.json").read_text())
     assert manifest["runs"][-1]["computed"] == manifest["cells"]
+
+
+def test_heat_maps_come_from_the_first_actors_per_vertex_errors(report):
+    """Fig. 5: the first actor's cells keep per-vertex errors (whose RMS is the cell's), the others do not."""
+    out, _ = report
+    kept = sorted((out / "cells").rglob("*.npy"))
+    assert kept and {p.relative_to(out / "cells").parts[0] for p in kept} == {"A"}
+    assert len(kept) == len(list((out / "cells" / "A").rglob("*.json")))
+    cell = out / "cells" / "A" / "mpeg4-53@A" / "lsq_j0.5.json"
+    pv = np.load(cell.with_suffix(".npy"))
+    assert pv.shape == (3002,) and pv.dtype == np.float32
+    rms = json.loads(cell.read_text())["metrics"]["vertex_rms_mm"]
+    assert float(np.sqrt(np.mean(pv.astype(np.float64) ** 2))) == pytest.approx(rms, rel=1e-5)
+    text = (out / "report.md").read_text(encoding="utf-8")
+    assert "![Fig. 5, lsq, jitter 0.5 mm](fig5_heatmaps_j0.5.png)" in text or "![Fig. 5, ridge, jitter 0.5 mm]" in text
+    assert (out / "fig5_heatmaps_j0.5.png").stat().st_size > 50_000
 
 
 def test_results_csv_holds_every_cell_of_every_figure(report):
