@@ -1,4 +1,4 @@
-"""The paper as one run: Reverdy, Gibet & Larboulette (MIG 2015), Figs. 4, 6, 7 and 8.
+"""The paper as one run: Reverdy, Gibet & Larboulette (MIG 2015), Figs. 4 to 8.
 
 Per actor (a rig; actors share one topology, like the paper's A, B, C, D):
 a range-of-motion (ROM) take trains every solver on virtual markers of
@@ -11,6 +11,9 @@ Experiments
 -----------
 - **Fig. 4**: the STAR sets (``mpeg4-53``, ``facerobot35-like``,
   ``signcom41-like``, ``sign3d60-like``) on every actor.
+- **Fig. 5**: per-vertex error heat maps on the first actor (STAR, MAN and
+  the K-means set nearest 30 markers), best solver per jitter level; drawn
+  from the Fig. 4/6/7/8 cells, no experiment of its own.
 - **Fig. 6**: the MAN sets 62/46/30/15 on every actor (RMSE vs number of markers).
 - **Fig. 7**: K-means trained on one actor (A on A, B on B) vs on the other
   actors combined (B+C+D: their ROMs concatenated, §6.2), evaluated on A and
@@ -1410,7 +1413,7 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
     cell_s = sum(by_solver.values())
     L = []
     L += ["# Reverdy et al. 2015, \"Optimal Marker Set for Motion Capture of Dynamical Facial Expressions\": "
-          "Figs. 4, 6, 7, 8 reproduced", ""]
+          "Figs. 4 to 8 reproduced", ""]
     L += ["## Setup", ""]
     for a in inputs.actors:
         rig = load_rig(a.rig, settings)

@@ -1,4 +1,4 @@
-"""``mocaptools paper``: reproduce Figs. 4, 6, 7 and 8 of Reverdy et al. 2015 on given actors."""
+"""``mocaptools paper``: reproduce Figs. 4 to 8 of Reverdy et al. 2015 on given actors."""
 
 from __future__ import annotations
 
@@ -7,7 +7,11 @@ from typing import Any
 
 import click
 
+from ..paper import DEFAULT_COUNTS, QUICK, PaperSettings
 from . import options
+
+_COUNTS = ",".join(map(str, DEFAULT_COUNTS))
+_QUICK_COUNTS = ",".join(map(str, QUICK["marker_counts"]))
 
 #: Options that take several values after one flag (``--rigs A.glb B.glb``); repeating the flag works too.
 VARIADIC = ("--rigs", "--takes", "--rom")
@@ -85,25 +89,28 @@ def _progress() -> tuple[Any, Any]:
 @click.option("--rom", "roms", multiple=True, type=click.Path(dir_okay=False),
               help="ROM curve file(s): one for every actor or one per rig; default: a synthetic ROM per actor.")
 @click.option("--rom-seconds", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Length of the synthetic ROMs  [default: 100, 20 with --quick].")
+              help=f"Length of the synthetic ROMs  [default: {PaperSettings.rom_seconds:g}, {QUICK['rom_seconds']:g} with --quick].")
 @click.option("--markers", callback=_numbers(int, "marker counts"), default=None,
-              help="K-means marker counts, e.g. 10,15,20,30,40,60  [default: 10,15,20,30,40,60; 10,20,30 with --quick].")
+              help=f"K-means marker counts  [default: {_COUNTS}; {_QUICK_COUNTS} with --quick].")
 @click.option("--jitter-mm", "jitters", callback=_numbers(float, "jitter levels in mm"), default="0,0.1,0.5",
               show_default=True, help="Marker jitter levels (mm, Gaussian per axis).")
 @options.seed
 @click.option("-j", "--jobs", type=click.IntRange(min=1), default=2, show_default=True, help="Worker processes.")
 @click.option("--quick", is_flag=True,
-              help="CI-sized run: K-means sizes 10,20,30, 20 s ROMs, one 8 s synthetic take, GP subsample 100, SOGP capacity 50.")
+              help=f"CI-sized run: K-means sizes {_QUICK_COUNTS}, {QUICK['rom_seconds']:g} s ROMs, one "
+                   f"{QUICK['take_seconds']:g} s synthetic take, GP subsample {QUICK['solver_params']['gp']['n_subsample']}, "
+                   f"SOGP capacity {QUICK['solver_params']['sogp']['capacity']}.")
 def paper(rigs, sample, output, solvers, takes, roms, rom_seconds, markers, jitters, seed, jobs, quick) -> None:
-    """Reproduce the paper's Figs. 4, 6, 7 and 8 and write REPORT_DIR/report.md.
+    """Reproduce the paper's Figs. 4 to 8 and write REPORT_DIR/report.md.
 
-    STAR sets (Fig. 4), MAN sets (Fig. 6), K-means from one actor vs from the
+    STAR sets (Fig. 4), per-vertex error heat maps on the first actor
+    (Fig. 5), MAN sets (Fig. 6), K-means from one actor vs from the
     other actors combined (Fig. 7, needs 3+ actors: skipped with a note
     otherwise) and STAR vs MAN vs K-means (Fig. 8), for every solver and
     jitter level. Each experiment is stored as it finishes: rerun the same
     command to resume an interrupted run.
     """
-    from ..paper import PaperSettings, make_inputs, run_paper
+    from ..paper import make_inputs, run_paper
 
     given: dict[str, Any] = {"solvers": tuple(solvers), "jitters_mm": jitters, "seed": seed, "jobs": jobs}
     if markers:
