@@ -40,32 +40,12 @@ EMPIRICAL = ("mpeg4-53", "facerobot35-like", "signcom41-like", "sign3d60-like",
 
 
 def solver_for(x0: np.ndarray, deltas: np.ndarray):
-    """Bounded LSQ + Tikhonov from the marker basis: the project's solver when it exists."""
-    try:
-        from mocaptools.solve.baselines import BoundedLSQSolver
-    except ImportError:
-        return _LsqLinear(x0, deltas, ALPHA_M2), "scipy.optimize.lsq_linear (bounded LSQ + Tikhonov, per frame)"
-    return (BoundedLSQSolver.from_basis(x0, deltas, alpha=ALPHA_M2, bounds=(0.0, 1.0)),
-            "mocaptools.solve.baselines.BoundedLSQSolver")
+    """Bounded LSQ + a Tikhonov term of :data:`ALPHA_M2` (absolute; the solver's alpha is relative)."""
+    from mocaptools.solve.baselines import BoundedLSQSolver
 
-
-class _LsqLinear:
-    """min ||x - x0 - D w||² + alpha ||w||², 0 <= w <= 1, one frame at a time (fallback)."""
-
-    def __init__(self, x0: np.ndarray, deltas: np.ndarray, alpha: float) -> None:
-        L = deltas.shape[0]
-        self.x0 = x0.reshape(-1)
-        self.A = np.vstack([deltas.reshape(L, -1).T, np.sqrt(alpha) * np.eye(L)])
-
-    def predict(self, X: np.ndarray) -> np.ndarray:
-        from scipy.optimize import lsq_linear
-
-        L = self.A.shape[1]
-        out = np.empty((X.shape[0], L))
-        pad = np.zeros(L)
-        for n, x in enumerate(X):
-            out[n] = lsq_linear(self.A, np.concatenate([x - self.x0, pad]), bounds=(0.0, 1.0), method="bvls").x
-        return out
+    A = deltas.reshape(deltas.shape[0], -1).T
+    scale = float(np.mean((A * A).sum(0))) or 1.0
+    return BoundedLSQSolver.from_basis(x0, deltas, alpha=ALPHA_M2 / scale, bounds=(0.0, 1.0))
 
 
 def vertex_rms_mm(rig, face: np.ndarray, W_true: np.ndarray, W_est: np.ndarray, chunk: int = 256) -> float:
@@ -79,7 +59,7 @@ def vertex_rms_mm(rig, face: np.ndarray, W_true: np.ndarray, W_est: np.ndarray, 
 
 def evaluate(layout, rig, face, W, sigma_mm: float, seed: int) -> float:
     x0, D = layout.point_rig(rig)
-    solver, _ = solver_for(x0, D)
+    solver = solver_for(x0, D)
     X = layout.tracks(rig, W).reshape(W.shape[0], -1)
     X = X + np.random.default_rng(seed).standard_normal(X.shape) * sigma_mm * 1e-3
     return vertex_rms_mm(rig, face, W, solver.predict(X))
@@ -138,8 +118,7 @@ def main() -> None:
     face = rig.regions["face"]
     kmeans_timing(rig, rom)
 
-    _, solver_name = solver_for(np.zeros((1, 3)), np.zeros((rig.n_shapes, 1, 3)))
-    print(f"\naccuracy on {perf_path.name} ({W.shape[0]} frames), solver: {solver_name}, "
+    print(f"\naccuracy on {perf_path.name} ({W.shape[0]} frames), solver: BoundedLSQSolver, "
           f"alpha = {ALPHA_M2:g} m^2, vertex RMS over {face.size:,} face vertices, mm")
     header = f"{'K':>3} {'method':<18} {'min gap mm':>10} " + " ".join(
         f"{f'{s:g} mm jitter':>13} {'vs kmeans':>9}" for s in JITTER_MM)
