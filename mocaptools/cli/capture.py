@@ -6,7 +6,6 @@ import contextlib
 import json
 import os
 import shutil
-import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -49,31 +48,6 @@ def staged(paths: list[Path], inputs: tuple[str | Path, ...] = ()) -> Iterator[d
     finally:
         for d in dirs.values():
             shutil.rmtree(d, ignore_errors=True)
-
-
-class _Progress:
-    """A click progress bar on stderr when it is a terminal (nothing otherwise), fed (done, total)."""
-
-    def __init__(self, label: str) -> None:
-        self.label = label
-        self.bar = None
-        self.done = 0
-
-    def __enter__(self) -> "_Progress":
-        return self
-
-    def __call__(self, done: int, total: int) -> None:
-        if not sys.stderr.isatty():
-            return
-        if self.bar is None:
-            self.bar = click.progressbar(length=max(total, 1), label=self.label, file=sys.stderr)
-            self.bar.__enter__()
-        self.bar.update(done - self.done)
-        self.done = done
-
-    def __exit__(self, *exc: Any) -> None:
-        if self.bar is not None:
-            self.bar.__exit__(*exc)
 
 
 def _layout_arg(value: str, rig) -> Any:
@@ -258,8 +232,9 @@ def solve(take_path, model_path, output, rig_path, bvh_path, mapping_path, repor
     mapping = read_label_mapping(mapping_path) if mapping_path else None
     opts = SessionOptions(neutral_frames=neutral_frames, max_spline_frames=max_spline_frames, filter_hz=filter_hz,
                           flag_mm=flag_mm, units=units, chunk_frames=chunk_frames)
-    with _Progress("solving") as progress:
-        session = convert(take_file, model, options=opts, mapping=mapping, progress=progress)
+    with options.Progress("solving") as progress:
+        session = convert(take_file, model, options=opts, mapping=mapping,
+                          progress=lambda done, total: progress("frames", done, total))
     session.report["model_file"] = str(model_path)
     session.report["outputs"] = {"curves": str(out), "bvh": bvh_path, "report": report_path}
     with staged(targets, inputs) as tmp:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -30,25 +29,6 @@ def _read_roms(paths: tuple[str, ...], rigs: list[Any], mapping: str | None) -> 
         curves = curves * len(rigs)
         paths = paths * len(rigs)
     return [c.conform(r.shape_names, table, source=str(p)) for c, r, p in zip(curves, rigs, paths)]
-
-
-def _progress(label: str) -> tuple[Callable[[str, int, int], None], Callable[[], None]]:
-    """A click progress bar on stderr driven by (stage, done, total) callbacks."""
-    state: dict[str, Any] = {}
-
-    def update(stage: str, done: int, total: int) -> None:
-        if "bar" not in state:
-            state["bar"] = click.progressbar(length=total, label=label, file=sys.stderr)
-            state["bar"].__enter__()
-            state["done"] = 0
-        state["bar"].update(done - state["done"])
-        state["done"] = done
-
-    def close() -> None:
-        if "bar" in state:
-            state["bar"].__exit__(None, None, None)
-
-    return update, close
 
 
 def _exclude(values: tuple[str, ...]) -> tuple[str, ...] | None:
@@ -115,11 +95,8 @@ def kmeans(rig_paths, rom_paths, n_markers, seed, output, n_init, min_spacing_mm
     est = cls(n_markers, seed=seed, move_threshold_mm=move_threshold_mm, region=region,
               min_spacing_mm=min_spacing_mm, symmetric=symmetric, exclude=zones or (),
               stabilisation=tuple(stabilisation), n_init=n_init)
-    update, close = _progress("K-means")
-    try:
-        est.fit(rigs if len(rigs) > 1 else rigs[0], roms if len(roms) > 1 else roms[0], progress=update)
-    finally:
-        close()
+    with options.Progress("K-means") as progress:
+        est.fit(rigs if len(rigs) > 1 else rigs[0], roms if len(roms) > 1 else roms[0], progress=progress)
     est.layout_.save(output, inputs=tuple(rig_paths) + tuple(rom_paths))
     _report(est.layout_, rigs[0], output)
 
@@ -149,12 +126,9 @@ def _optimiser(method: str) -> click.Command:
         if zones is not None:
             params["exclude"] = zones
         est = cls(n_markers, **params)
-        update, close = _progress(f"{method} choice")
-        try:
+        with options.Progress(f"{method} choice") as progress:
             est.fit(rigs if len(rigs) > 1 else rigs[0], None if roms is None else (roms if len(roms) > 1 else roms[0]),
-                    progress=update)
-        finally:
-            close()
+                    progress=progress)
         est.layout_.save(output, inputs=tuple(rig_paths) + tuple(rom_paths))
         _report(est.layout_, rigs[0], output)
 

@@ -60,16 +60,14 @@ def fit_method(method: str, rig_paths: tuple[str, ...], rom_paths: tuple[str, ..
         raise ConfigError(f"layout method {method!r}: {exc}") from None
     rigs = base._read_rigs(rig_paths, mesh)
     roms = base._read_roms(rom_paths, rigs, mapping) if rom_paths else None
-    update, close = base._progress(f"{method} layout")
     fit_sig = inspect.signature(est.fit).parameters
-    kwargs = {"progress": update} if "progress" in fit_sig else {}
-    try:
-        est.fit(rigs if len(rigs) > 1 else rigs[0], None if roms is None else (roms if len(roms) > 1 else roms[0]),
-                **kwargs)
-    except (TypeError, ValueError) as exc:
-        raise LayoutError(f"layout method {method!r} failed on {', '.join(rig_paths)}: {exc}") from None
-    finally:
-        close()
+    with options.Progress(f"{method} layout") as progress:
+        kwargs = {"progress": progress} if "progress" in fit_sig else {}
+        try:
+            est.fit(rigs if len(rigs) > 1 else rigs[0], None if roms is None else (roms if len(roms) > 1 else roms[0]),
+                    **kwargs)
+        except (TypeError, ValueError) as exc:
+            raise LayoutError(f"layout method {method!r} failed on {', '.join(rig_paths)}: {exc}") from None
     lay = getattr(est, "layout_", None)
     if lay is None:
         raise LayoutError(f"layout method {method!r} set no layout_ after fit (not a mocaptools layout estimator)")

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from typing import Any
+
 import click
 
 seed = click.option("--seed", type=int, default=0, show_default=True, help="Random seed (same seed, same bytes).")
@@ -9,3 +12,45 @@ output = click.option("-o", "--output", "output", type=click.Path(), required=Tr
 output_dir = click.option("-o", "--output", "output", type=click.Path(file_okay=False), required=True, help="Output folder.")
 mesh = click.option("--mesh", default=None, help="Name of the face mesh in a multi-mesh glTF (default: the one with the most morph targets).")
 mapping = click.option("--mapping", type=click.Path(dir_okay=False), default=None, help="JSON shape-name mapping file for other rigs.")
+
+
+class Progress:
+    """Progress of long work on stderr, fed ``(stage, done, total)`` callbacks.
+
+    A click progress bar follows the ``bar`` stage (every stage when None),
+    on a terminal only (a log or a pipe keeps just the results and errors);
+    any other stage gets one line when it starts and one when it is done.
+    Use as a context manager so the bar is closed on errors and Ctrl-C.
+    """
+
+    def __init__(self, label: str, *, bar: str | None = None, counts: bool = False) -> None:
+        self.label = label
+        self.stage = bar
+        self.counts = counts
+        self._bar: Any = None
+        self._done = 0
+        self._seen: dict[str, int] = {}
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if self.stage is not None and stage != self.stage:
+            if done == 0 and total and stage not in self._seen:
+                click.echo(f"{stage}: computing {total}...", err=True)
+            elif done == total and total and self._seen.get(stage) != total:
+                click.echo(f"{stage}: {total} ready", err=True)
+            self._seen[stage] = done
+            return
+        if not sys.stderr.isatty():
+            return
+        if self._bar is None:
+            self._bar = click.progressbar(length=max(total, 1), label=self.label, file=sys.stderr,
+                                          show_pos=self.counts, show_eta=self.counts)
+            self._bar.__enter__()
+        self._bar.update(done - self._done)
+        self._done = done
+
+    def __enter__(self) -> "Progress":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._bar is not None:
+            self._bar.__exit__(*exc)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from typing import Any
 
 import click
@@ -54,29 +53,6 @@ def _numbers(kind: type, what: str):
     return convert
 
 
-def _progress() -> tuple[Any, Any]:
-    state: dict[str, Any] = {}
-
-    def update(stage: str, done: int, total: int) -> None:
-        if stage == "layouts":
-            if done == 0 and total:
-                click.echo(f"layouts: {total} to place or fit (cached ones reused)...", err=True)
-            return
-        if "bar" not in state:
-            state["bar"] = click.progressbar(length=total, label="experiments", file=sys.stderr, show_pos=True,
-                                             show_eta=True)
-            state["bar"].__enter__()
-            state["done"] = 0
-        state["bar"].update(done - state["done"])
-        state["done"] = done
-
-    def close() -> None:
-        if "bar" in state:
-            state["bar"].__exit__(None, None, None)
-
-    return update, close
-
-
 @click.command(cls=VariadicCommand)
 @click.option("--rigs", "rigs", multiple=True, type=click.Path(dir_okay=False),
               help="Actor rigs A B C D ... (same mesh topology), e.g. --rigs A.glb B.glb C.glb D.glb.")
@@ -121,11 +97,8 @@ def paper(rigs, sample, output, solvers, takes, roms, rom_seconds, markers, jitt
     inputs = make_inputs(rigs, roms=roms, takes=takes, sample=sample, settings=settings)
     click.echo(f"paper: {len(inputs.actors)} actors, {len(inputs.takes)} test take(s), solvers "
                f"{', '.join(settings.solvers)}, jitter {', '.join(f'{j:g}' for j in settings.jitters_mm)} mm", err=True)
-    update, close = _progress()
-    try:
-        run = run_paper(inputs, output, settings, progress=update)
-    finally:
-        close()
+    with options.Progress("experiments", bar="cells", counts=True) as progress:
+        run = run_paper(inputs, output, settings, progress=progress)
     for note in run.notes:
         click.echo(f"note: {note}", err=True)
     verdicts: dict[str, dict[str, int]] = {}

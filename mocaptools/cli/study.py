@@ -2,41 +2,9 @@
 
 from __future__ import annotations
 
-import sys
-from typing import Any
-
 import click
 
 from . import options
-
-
-def _progress() -> tuple[Any, Any]:
-    """(stage, done, total) callbacks: a line per shared-work stage, a progress bar over the cells."""
-    state: dict[str, Any] = {}
-
-    def update(stage: str, done: int, total: int) -> None:
-        if stage != "cells":
-            if done == total and total and state.get(stage) != total:
-                click.echo(f"{stage}: {total} ready", err=True)
-            elif done == 0 and total:
-                click.echo(f"{stage}: computing {total}...", err=True)
-            state[stage] = done
-            return
-        if "bar" not in state:
-            state["bar"] = click.progressbar(length=total, label="cells", file=sys.stderr, show_pos=True,
-                                             show_eta=True)
-            state["bar"].__enter__()
-            state["bar"].update(done)
-            state["done"] = done
-            return
-        state["bar"].update(done - state["done"])
-        state["done"] = done
-
-    def close() -> None:
-        if "bar" in state:
-            state["bar"].__exit__(None, None, None)
-
-    return update, close
 
 
 @click.command()
@@ -64,11 +32,8 @@ def study(config: str, output: str, jobs: int, resume: bool, check: bool) -> Non
     if check:
         click.echo("config OK")
         return
-    update, close = _progress()
-    try:
-        run = run_study(cfg, output, jobs=jobs, fresh=not resume, progress=update)
-    finally:
-        close()
+    with options.Progress("cells", bar="cells", counts=True) as progress:
+        run = run_study(cfg, output, jobs=jobs, fresh=not resume, progress=progress)
     failed = len(run.failed)
     click.echo(f"{run.n_cells} cells: {run.computed} computed, {run.reused} reused"
                + (f", {failed} failed" if failed else "") + f" in {run.seconds:.1f} s; "
