@@ -114,6 +114,31 @@ def bench_speed(setup) -> None:
     print(f"bounded LSQ, batched pivoting:    {fps_lsq:10.0f} frames/s; scipy lsq_linear per frame {fps_ref:8.0f} frames/s "
           f"({fps_lsq / fps_ref:5.1f}× faster; max |Δw| {np.abs(W[:n_ref] - ref).max():.1e})")
     print(f"SOGP predict vs bounded LSQ:      {fps_sogp / fps_lsq:5.1f}× the frame rate")
+    if setup is not None:
+        bench_few_markers(setup)
+
+
+def bench_few_markers(setup, k: int = 10, n_ref: int = 100) -> None:
+    """Bounded LSQ with fewer marker coordinates than shapes (3K < L: pivoting alone cycles here), vs scipy."""
+    from scipy.optimize import lsq_linear
+
+    from mocaptools.layout.kmeans import KMeansLayout
+    from mocaptools.solve import BoundedLSQSolver
+
+    rig, _, rom, test = setup
+    layout = KMeansLayout(n_markers=k, seed=0).fit(rig, rom).layout_
+    lsq = BoundedLSQSolver.from_basis(*layout.point_rig(rig))
+    P = layout.tracks(rig, test.weights).reshape(test.n_frames, -1)
+    P = P + np.random.default_rng(0).normal(scale=1e-4, size=P.shape)
+    t_lsq, W = timed(lsq.predict, P)
+    A, b = lsq.A_, P - lsq.x0_
+    t_ref, ref = timed(lambda: np.array([lsq_linear(A, b[i], bounds=(0, 1), method="bvls", tol=1e-12).x
+                                         for i in range(n_ref)]))
+    cost = lambda W: ((W @ A.T - b[: len(W)]) ** 2).sum(1)  # noqa: E731
+    worse = float((cost(W[:n_ref]) - cost(ref)).max())
+    print(f"bounded LSQ, {k} markers ({3 * k} coordinates < {A.shape[1]} shapes), {test.n_frames} frames, 0.1 mm jitter: "
+          f"{test.n_frames / t_lsq:8.0f} frames/s; scipy lsq_linear per frame {n_ref / t_ref:6.0f} frames/s "
+          f"({t_ref / n_ref * test.n_frames / t_lsq:4.1f}× faster; residual vs scipy's at most {worse:+.1e} m²)")
 
 
 def bench_accuracy(setup) -> None:

@@ -132,9 +132,16 @@ def plot_markers(rows: Sequence[dict[str, Any]], methods: Sequence[str], conditi
         ax.set_xlabel("markers in the layout (K)")
         ax.grid(True, alpha=0.3)
         ax.set_xticks(all_k)
+    return _finish(fig, axes, len(conditions), nc, title, path)
+
+
+def _finish(fig, axes, n_panels: int, nc: int, title: str, path: Path) -> Path:
+    """Shared end of the study figures: y labels, unused panels hidden, one legend, title, saved and closed."""
+    import matplotlib.pyplot as plt
+
     for ax in axes[:, 0]:
         ax.set_ylabel("vertex RMS error (mm)")
-    for ax in list(axes.flat)[len(conditions):]:
+    for ax in list(axes.flat)[n_panels:]:
         ax.set_visible(False)
     handles, labels = axes.flat[0].get_legend_handles_labels()
     fig.legend(handles, labels, title="layout method", loc="upper right", fontsize=9, title_fontsize=9)
@@ -170,17 +177,7 @@ def plot_factor(rows: Sequence[dict[str, Any]], methods: Sequence[str], factor: 
         ax.set_title(f"K = {k} markers", fontsize=10)
         ax.set_xlabel(factor_axis(factor))
         ax.grid(True, alpha=0.3)
-    for ax in axes[:, 0]:
-        ax.set_ylabel("vertex RMS error (mm)")
-    for ax in list(axes.flat)[len(counts):]:
-        ax.set_visible(False)
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, title="layout method", loc="upper right", fontsize=9, title_fontsize=9)
-    fig.suptitle(title, fontsize=11)
-    fig.tight_layout(rect=(0, 0, 0.86 if nc > 1 else 0.76, 0.93 if "\n" in title else 0.95))
-    out = _save(fig, path)
-    plt.close(fig)
-    return out
+    return _finish(fig, axes, len(counts), nc, title, path)
 
 
 # -- tables ------------------------------------------------------------------------------------------------
