@@ -63,8 +63,17 @@ def test_box_qp_with_fewer_markers_than_shapes_reaches_the_optimum(seed, m):
         W = box_qp(H, B @ A)
     assert W.min() >= 0.0 and W.max() <= 1.0
     want = np.array([bvls(A, b) for b in B])
-    cost = lambda W: ((W @ A.T - B) ** 2).sum(1)
+    cost = lambda W: ((W @ A.T - B) ** 2).sum(1)  # noqa: E731
     assert np.all(cost(W) <= cost(want) + 1e-9)
+    masks = rng.random(B.shape) > 0.3  # one normal matrix per frame (missing markers)
+    Hn = np.einsum("mi,nm,mj->nij", A, masks.astype(float), A) + 1e-12 * np.eye(L)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(qp, "_fallback", lambda *a: pytest.fail("fell back to scipy"))
+        Wn = box_qp(Hn, (B * masks) @ A)
+    for n in range(len(B)):
+        o = masks[n]
+        ref = bvls(A[o], B[n, o])
+        assert ((A[o] @ Wn[n] - B[n, o]) ** 2).sum() <= ((A[o] @ ref - B[n, o]) ** 2).sum() + 1e-9
 
 
 def test_box_qp_with_a_normal_matrix_per_frame_and_other_bounds():
