@@ -149,7 +149,7 @@ class ExactGPSolver(_StateMixin, RegressorMixin, BaseEstimator):
     n_hyper : int or None, default=200
         Frames of that subsample (its first, seeded) on which the marginal
         likelihood is maximised; scikit-learn's gradient costs
-        n²·outputs per step, so 200 frames fit about 6× faster than 500 and
+        n²·outputs per step, so 200 frames fit about 7× faster than 500 and
         land on nearly the same hyperparameters. None = the whole subsample.
     kernel : {"rbf", "matern52"}, default="rbf"
     length_scale : float or None, default=None

@@ -10,7 +10,7 @@ second-difference penalty ``½ Σ_l λ_l ‖D₂ w_{:,l}‖²``.
   sides): guess which weights sit on a bound, solve the linear system of the
   others, swap every weight that breaks the optimality (KKT) conditions,
   repeat; after three swaps without progress only one weight is swapped
-  (Murty's rule). Frames that have not settled after a few dozen swaps
+  (Murty's rule). Frames that have not settled after ten swaps
   (ill-conditioned ``H``: fewer markers than shapes, where pivoting cycles)
   finish with a primal active-set method started from their best guess:
   every step lowers the objective and changes one bound, so it settles in
@@ -211,7 +211,7 @@ def box_qp(
 
 
 def _active_set(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol_g: float,
-                max_iter: int, W0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                max_iter: int) -> tuple[np.ndarray, np.ndarray]:
     """Primal active-set method for the frames ``R``, started from the bound guess ``state``.
 
     From a feasible point, each step moves towards the minimiser over the
@@ -222,7 +222,7 @@ def _active_set(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.ndarray,
     ``max_iter`` steps.
     """
     n, L = R.shape
-    W = np.clip(_solve_free_dense(H, R, state, lo, hi) if W0 is None else W0, lo, hi)
+    W = np.clip(_solve_free_dense(H, R, state, lo, hi), lo, hi)
     state = _initial_state(W, lo, hi)
     out = W.copy()
     settled = np.zeros(n, dtype=bool)
