@@ -40,6 +40,7 @@ def test_training_pairs_and_normaliser(sample_rig, setup):
         norm.transform(X[:, :5])
 
 
+@pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")  # tiny ROM: a length scale at its bound
 @pytest.mark.parametrize("solver", list(SOLVERS))
 def test_model_file_round_trip(sample_rig, setup, tmp_path, solver):
     layout, rom_c, test = setup
