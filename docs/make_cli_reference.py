@@ -1,18 +1,32 @@
 """Write docs/cli.md from the click commands themselves, so the reference cannot drift.
 
-Run: ``python docs/make_cli_reference.py`` (a test checks the file is current).
+The reference documents what ships with mocaptools: commands and layout
+methods that installed plugins add are left out, so the file is the same in
+every environment. Run: ``python docs/make_cli_reference.py`` (a test checks
+the file is current).
 """
 
 from __future__ import annotations
 
 import sys
+from importlib.metadata import EntryPoint, entry_points
 from pathlib import Path
 
 import click
 
+from mocaptools import registry
 from mocaptools.cli.main import cli
 
 OUT = Path(__file__).with_name("cli.md")
+
+
+def _shipped(ep: EntryPoint) -> bool:
+    return ep.dist is None or ep.dist.name == "mocaptools"
+
+
+_registered = registry._points
+registry._points = lambda group: {n: ep for n, ep in _registered(group).items() if _shipped(ep)}
+PLUGIN_COMMANDS = {ep.name for ep in entry_points(group="mocaptools.commands") if not _shipped(ep)}
 
 
 def _walk(cmd: click.Command, path: list[str], ctx: click.Context | None):
@@ -20,6 +34,8 @@ def _walk(cmd: click.Command, path: list[str], ctx: click.Context | None):
     yield path, cmd, sub
     if isinstance(cmd, click.Group):
         for name in cmd.list_commands(sub):
+            if len(path) == 1 and name in PLUGIN_COMMANDS:
+                continue
             yield from _walk(cmd.get_command(sub, name), path + [name], sub)
 
 
