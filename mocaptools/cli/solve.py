@@ -1,20 +1,16 @@
 """``mocaptools train``, ``predict`` and ``evaluate``: models from ROMs, weights from markers, errors.
 
-Markers come from a C3D file (through :mod:`mocaptools.io`) or from an
-``.npz`` of plain arrays: ``positions`` (n_frames, n_markers, 3) in metres
-(NaN = missing), ``labels`` (n_markers strings) and ``rate`` (frames per
-second; ``fps`` is accepted too).
+Markers come from any format :mod:`mocaptools.io` reads markers from: C3D,
+or an ``.npz`` of plain arrays (:mod:`mocaptools.io.npzfmt`).
 """
 
 from __future__ import annotations
 
 import json
-import zipfile
 from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
 
 from .. import io
 from ..errors import ReadError, SolveError, WriteError
@@ -50,38 +46,11 @@ def _refuse_overwrite(out: Path, inputs) -> None:
             raise WriteError(f"{out}: refusing to overwrite an input file")
 
 
-def read_marker_npz(path: str | Path) -> MarkerTake:
-    """Markers from an ``.npz`` of arrays (read without pickle)."""
-    path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise ReadError(f"{path}: not an .npz of marker arrays ({exc})") from None
-    if "positions" not in data:
-        raise ReadError(f"{path}: no 'positions' array (have: {sorted(data)})")
-    P = np.asarray(data["positions"], dtype=np.float64)
-    if P.ndim != 3 or P.shape[2] != 3:
-        raise ReadError(f"{path}: 'positions' must be (n_frames, n_markers, 3), got {P.shape}")
-    labels = [str(s) for s in data["labels"]] if "labels" in data else [f"M{i + 1:02d}" for i in range(P.shape[1])]
-    if len(labels) != P.shape[1]:
-        raise ReadError(f"{path}: {len(labels)} labels for {P.shape[1]} markers")
-    rate_key = "rate" if "rate" in data else "fps" if "fps" in data else None
-    if rate_key is None:
-        raise ReadError(f"{path}: no 'rate' (frames per second)")
-    rate = float(np.asarray(data[rate_key]).ravel()[0])
-    if not np.isfinite(rate) or rate <= 0:
-        raise ReadError(f"{path}: rate must be a positive number, got {rate}")
-    return MarkerTake(P, labels, rate, {"source": str(path)})
-
-
 def read_markers(path: str | Path) -> MarkerTake:
-    """A marker take from ``.npz`` arrays or any format :mod:`mocaptools.io` reads markers from."""
+    """A marker take from any format :mod:`mocaptools.io` reads markers from (C3D, ``.npz`` arrays)."""
     path = Path(path)
     if not path.exists():
         raise ReadError(f"{path}: no such file")
-    if path.suffix.lower() == ".npz":
-        return read_marker_npz(path)
     return io.find("markers", path)(path)
 
 
@@ -192,4 +161,4 @@ def evaluate(rig_path, truth_path, estimate_path, output, layout_path, title, me
     click.echo(f"wrote {paths['markdown']}, {paths['json'].name}, {paths['heatmap'].name}")
 
 
-__all__ = ["evaluate", "predict", "read_marker_npz", "read_markers", "train"]
+__all__ = ["evaluate", "predict", "read_markers", "train"]

@@ -1,0 +1,60 @@
+"""Marker takes as ``.npz`` arrays: round trip, missing samples, and one-line errors for bad files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from mocaptools import io
+from mocaptools.errors import ReadError
+from mocaptools.io.npzfmt import read_markers, write_markers
+from mocaptools.markers import MarkerTake
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    arrays(np.float64, st.tuples(st.integers(1, 12), st.integers(1, 6), st.just(3)),
+           elements=st.floats(-2.0, 2.0, allow_nan=False)),
+    st.floats(1.0, 1000.0),
+    st.data(),
+)
+def test_round_trip_keeps_positions_labels_rate_and_gaps(tmp_path_factory, P, rate, data):
+    missing = data.draw(arrays(bool, P.shape[:2]))
+    P = np.where(missing[..., None], np.nan, P)
+    labels = [f"m{i}" for i in range(P.shape[1])]
+    path = tmp_path_factory.mktemp("npz") / "take.npz"
+    write_markers(MarkerTake(P, labels, rate), path)
+    back = io.find("markers", path)(path)
+    np.testing.assert_array_equal(back.positions, P)
+    assert back.labels == labels and back.rate == rate
+    np.testing.assert_array_equal(back.missing, missing)
+
+
+def test_defaults_and_fps_spelling(tmp_path):
+    np.savez(tmp_path / "a.npz", positions=np.zeros((4, 2, 3)), fps=60)
+    take = read_markers(tmp_path / "a.npz")
+    assert take.labels == ["M01", "M02"] and take.rate == 60.0
+
+
+@pytest.mark.parametrize("arrays_, message", [
+    ({"labels": np.array(["a"]), "rate": 30.0}, "no 'positions' array"),
+    ({"positions": np.zeros((4, 2)), "rate": 30.0}, r"'positions' must be \(n_frames, n_markers, 3\)"),
+    ({"positions": np.zeros((4, 2, 3)), "labels": np.array(["a"]), "rate": 30.0}, "1 labels for 2 markers"),
+    ({"positions": np.zeros((4, 2, 3))}, "no 'rate'"),
+    ({"positions": np.zeros((4, 2, 3)), "rate": -1.0}, "rate must be a positive number"),
+    ({"positions": np.zeros((4, 2, 3), dtype=object), "rate": 30.0}, "not an .npz of marker arrays"),
+])
+def test_bad_files_name_the_file_and_the_problem(tmp_path, arrays_, message):
+    path = tmp_path / "bad.npz"
+    np.savez(path, **arrays_)
+    with pytest.raises(ReadError, match=f"bad.npz: {message}"):
+        read_markers(path)
+
+
+def test_not_a_zip(tmp_path):
+    (tmp_path / "junk.npz").write_bytes(b"junk")
+    with pytest.raises(ReadError, match="junk.npz: not an .npz of marker arrays"):
+        read_markers(tmp_path / "junk.npz")
