@@ -1320,7 +1320,8 @@ def plot_fig5(root: Path, c: _Cells, plan: Plan, rig, layouts: dict[str, Any], a
     panels = []
     for lid in fig5_layouts(plan, actor, counts):
         r = c.get(actor, lid, solver, j)
-        pv = _read_per_vertex(root / "cells" / actor / lid / f"{solver}_j{j:g}.json", rig.n_vertices) if r else None
+        cell = plan.cells.get((actor, lid, solver, j))
+        pv = _read_per_vertex(cell.path(root), rig.n_vertices) if r and cell else None
         if pv is None:
             continue
         lp = plan.layouts[lid]

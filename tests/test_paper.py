@@ -206,9 +206,12 @@ def test_rerun_reuses_cells_and_recomputes_missing_or_stale_ones(report):
     data = json.loads(stale.read_text())
     data["signature"] = "0" * 20
     stale.write_text(json.dumps(data))
+    no_heat = next(p for p in files[11:] if p.relative_to(out / "cells").parts[0] == "A")
+    no_heat.with_suffix(".npy").unlink()  # a heat-map cell without its per-vertex errors is computed again
     inputs = make_inputs(sample=True, settings=QUICK)
     run_ = run_paper(inputs, out, QUICK)
-    assert (run_.computed, run_.reused) == (4, len(files) - 4)
+    assert (run_.computed, run_.reused) == (5, len(files) - 5)
+    assert no_heat.with_suffix(".npy").is_file()
     for p in [*gone, stale]:
         assert json.loads(p.read_text())["metrics"] == before[p]
 
