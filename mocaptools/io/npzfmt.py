@@ -19,14 +19,19 @@ from ..markers import MarkerTake
 from . import Format, atomic_path
 
 
+def load_arrays(path: str | Path, what: str) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` file, without pickle; :class:`ReadError` "PATH: not WHAT (reason)" otherwise."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise ReadError(f"{path}: not {what} ({exc})") from None
+
+
 def read_markers(path: str | Path) -> MarkerTake:
     """A marker take from an ``.npz`` of arrays."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise ReadError(f"{path}: not an .npz of marker arrays ({exc})") from None
+    data = load_arrays(path, "an .npz of marker arrays")
     if "positions" not in data:
         raise ReadError(f"{path}: no 'positions' array (have: {sorted(data)})")
     P = np.asarray(data["positions"], dtype=np.float64)

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import inspect
 import json
-import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,7 @@ from .. import __version__, registry
 from ..curves import Curves
 from ..errors import ConfigError, ReadError, SolveError, WriteError
 from ..io import atomic_path
+from ..io.npzfmt import load_arrays
 from ..layout import Layout
 from ..markers import MarkerTake
 from .pairs import Normaliser, flatten_markers
@@ -283,11 +283,7 @@ def load_model(path: str | Path) -> Model:
     path = Path(path)
     if not path.exists():
         raise ReadError(f"{path}: no such file")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            files = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise ReadError(f"{path}: not a mocaptools model file ({exc})") from None
+    files = load_arrays(path, "a mocaptools model file")
     if "header" not in files:
         raise ReadError(f"{path}: not a mocaptools model file (no header)")
     try:
