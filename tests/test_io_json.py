@@ -158,3 +158,16 @@ def test_never_overwrites_an_input(tmp_path):
     with pytest.raises(WriteError, match="refusing to overwrite an input"):
         write_curves(read_curves(src), src, inputs=(src,))
     assert src.read_bytes() == before
+
+
+def test_json_default_writes_the_projects_values_and_refuses_others():
+    import json
+    from pathlib import Path
+
+    from mocaptools.io import json_default
+
+    data = {"a": np.arange(3), "b": np.float32(0.5), "c": Path("x/y.glb"), "d": (1, 2), "e": {"b", "a"}}
+    assert json.loads(json.dumps(data, default=json_default)) == {"a": [0, 1, 2], "b": 0.5, "c": "x/y.glb",
+                                                                   "d": [1, 2], "e": ["a", "b"]}
+    with pytest.raises(TypeError, match="object is not JSON serialisable"):
+        json.dumps({"f": object()}, default=json_default)

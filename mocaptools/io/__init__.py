@@ -109,6 +109,24 @@ def read_json(path: str | Path, what: str) -> Any:
         raise ReadError(f"{path}: not a JSON {what} ({type(exc).__name__}: {exc})") from None
 
 
+def json_default(obj: Any) -> Any:
+    """``json.dumps(default=...)`` for the values the project writes: numpy arrays and
+    scalars, paths, tuples and sets (sorted, so the same data gives the same bytes)."""
+    import numpy as np
+
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, tuple):
+        return list(obj)
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
 def _exists(path: Path) -> None:
     if not path.exists():
         raise ReadError(f"{path}: no such file")

@@ -659,9 +659,9 @@ def _one_line(exc: BaseException) -> str:
 # -- writing -------------------------------------------------------------------
 def _json_chunks(obj: Any) -> list[str]:
     """JSON without spaces (C3D readers strip trailing spaces) in 255-character strings."""
-    from ..layout.core import _jsonable
+    from . import json_default
 
-    text = json.dumps(obj, separators=(",", ":"), ensure_ascii=True, default=_jsonable)
+    text = json.dumps(obj, separators=(",", ":"), ensure_ascii=True, default=json_default)
     text = text.replace(" ", "\\u0020")
     return [text[i : i + MAX_STRING] for i in range(0, len(text), MAX_STRING)] or [""]
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..curves import Curves
 from ..errors import MocapError, ReadError, WriteError
-from . import Format, atomic_path
+from . import Format, atomic_path, json_default
 
 FORMAT_NAME = "mocaptools.curves"
 VERSION = 1
@@ -124,19 +124,6 @@ def _matrix(path: Path, rows: Any, width: int) -> np.ndarray:
     return out
 
 
-def _jsonable(value: Any) -> Any:
-    """``json.dumps`` default: numpy values and paths; anything else is a WriteError."""
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, (set, tuple)):
-        return list(value)
-    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
-
-
 def write_curves(
     curves: Curves,
     path: str | Path,
@@ -164,7 +151,7 @@ def write_curves(
         "meta": dict(curves.meta),
     }
     try:
-        text = json.dumps(doc, default=_jsonable, allow_nan=False)
+        text = json.dumps(doc, default=json_default, allow_nan=False)
     except (TypeError, ValueError) as exc:
         raise WriteError(f"{path}: curves metadata cannot be written as JSON ({exc})") from None
     with atomic_path(path, inputs=inputs) as tmp:

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import LayoutError, ReadError
-from ..io import atomic_path, read_json
+from ..io import atomic_path, json_default, read_json
 
 EXPRESSION = "expression"
 STABILISATION = "stabilisation"
@@ -128,7 +128,7 @@ class Layout:
         path = Path(path)
         data = self.to_dict() | (extra or {})
         with atomic_path(path, inputs=inputs) as tmp:
-            tmp.write_text(json.dumps(data, indent=1, default=_jsonable) + "\n", encoding="utf-8")
+            tmp.write_text(json.dumps(data, indent=1, default=json_default) + "\n", encoding="utf-8")
         return path
 
     @classmethod
@@ -161,14 +161,6 @@ class Layout:
         return cls.from_dict(read_json(path, "layout file"), source=str(path))
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"cannot write {type(obj).__name__} to JSON")
 
 
 def vertex_markers(rig, vertices: np.ndarray, *, prefix: str = "M", **provenance: Any) -> Layout:

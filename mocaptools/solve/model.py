@@ -31,7 +31,7 @@ import numpy as np
 from .. import __version__, registry
 from ..curves import Curves
 from ..errors import ConfigError, ReadError, SolveError, WriteError
-from ..io import atomic_path
+from ..io import atomic_path, json_default
 from ..io.npzfmt import load_arrays
 from ..layout import Layout
 from ..markers import MarkerTake
@@ -262,7 +262,7 @@ def save_model(model: Model, path: str | Path, *, inputs: Sequence[str | Path] =
         "provenance": model.provenance,
     }
     try:
-        blob = json.dumps(header, default=_jsonable).encode("utf-8")
+        blob = json.dumps(header, default=json_default).encode("utf-8")
     except TypeError as exc:
         raise WriteError(f"{path}: model settings are not JSON-serialisable ({exc})") from None
     data = {"header": np.frombuffer(blob, dtype=np.uint8), "neutral": model.neutral}
@@ -311,11 +311,3 @@ def load_model(path: str | Path) -> Model:
     return model
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, (Path, tuple)):
-        return str(obj) if isinstance(obj, Path) else list(obj)
-    raise TypeError(f"cannot write {type(obj).__name__} to JSON")

@@ -53,6 +53,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError, MocapError
+from ..io import json_default
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -349,18 +350,10 @@ class StudyConfig:
 
 def stable_hash(obj: Any) -> str:
     """16 hex digits of the SHA-256 of ``obj`` as canonical JSON: the same parameters, the same name."""
-    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default)
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=json_default)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, (tuple, set)):
-        return list(obj)
-    if isinstance(obj, Path):
-        return str(obj)
-    if hasattr(obj, "item"):
-        return obj.item()
-    raise TypeError(f"cannot hash {type(obj).__name__}")
 
 
 def _freeze(v: Any) -> Any:
@@ -776,7 +769,7 @@ def _noise(ck: _Checker, data: dict[str, Any]) -> tuple[list[NoiseCondition], li
                 value = name if key == "name" else None
                 raise ck.fail(f"noise {name!r}: {exc}", "noise", key, value, i) from None
             canon = json.dumps(model.settings() if hasattr(model, "settings") else settings, sort_keys=True,
-                               default=_json_default)
+                               default=json_default)
             combos.append((canon, tuple((f"{name}.{k}", float(v)) for k, v in zip(keys, values))))
         per_entry.append(combos)
         parts = [factor_text(f"{name}.{k}", v) if isinstance(v, (int, float)) and not isinstance(v, bool)

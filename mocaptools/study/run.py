@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, MocapError
-from ..io import atomic_path
+from ..io import atomic_path, json_default
 from .config import Cell, LayoutSpec, SolverSpec, Source, StudyConfig
 
 Progress = Callable[[str, int, int], None]
@@ -101,22 +101,12 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     """Write JSON atomically and durably: temporary file, fsync, rename."""
     with atomic_path(path) as tmp:
         with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=1, sort_keys=True, default=_plain)
+            json.dump(data, fh, indent=1, sort_keys=True, default=json_default)
             fh.write("\n")
             fh.flush()
             os.fsync(fh.fileno())
 
 
-def _plain(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, tuple):
-        return list(obj)
-    raise TypeError(f"cannot write {type(obj).__name__} to JSON")
 
 
 def read_json(path: Path) -> dict[str, Any] | None:
