@@ -412,10 +412,12 @@ class _RigAwareSolver(_StateMixin, RegressorMixin, BaseEstimator):
         d = float(np.mean(np.einsum("ij,ij->j", self.A_, self.A_)))
         return d if d > 0 else 1.0
 
-    def _displacements(self, X: np.ndarray) -> np.ndarray:
+    def _inputs(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any, Any]:
+        """Of a solve: the marker displacements from the neutral, which are observed, and the bounds."""
+        self._validate()
         check_is_fitted(self, "A_")
-        X = _check_features(self, X, allow_nan=True)
-        return X - self.x0_
+        B = _check_features(self, X, allow_nan=True) - self.x0_
+        return B, ~np.isnan(B), *self._check_bounds()
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         """Weights (N, L) for marker inputs (N, 3K); NaN coordinates are missing."""
@@ -486,10 +488,7 @@ class BoundedLSQSolver(_RigAwareSolver):
     @single_blas
     def solve(self, X: np.ndarray) -> RigSolveResult:
         """Weights of every frame (and the smoothing used)."""
-        self._validate()
-        B = self._displacements(X)
-        lo, hi = self._check_bounds()
-        obs = ~np.isnan(B)
+        B, obs, lo, hi = self._inputs(X)
         L = self.A_.shape[1]
         scale = self._scale()
         reg = (self.alpha + 1e-12) * scale * np.eye(L)
@@ -596,10 +595,7 @@ class PriorLSQSolver(_RigAwareSolver):
     @single_blas
     def solve(self, X: np.ndarray) -> RigSolveResult:
         """Weights and the noise, prior and smoothness the solve used."""
-        self._validate()
-        B = self._displacements(X)
-        lo, hi = self._check_bounds()
-        obs = ~np.isnan(B)
+        B, obs, lo, hi = self._inputs(X)
         N, L = B.shape[0], self.A_.shape[1]
         if self.noise is not None:
             sigma = float(self.noise)
