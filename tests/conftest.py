@@ -27,6 +27,14 @@ def ict_rig(shared_data):
 
 
 @pytest.fixture(scope="session")
+def run():
+    """``run(*args)``: the CLI in-process (see cli_helpers.py)."""
+    from cli_helpers import run
+
+    return run
+
+
+@pytest.fixture(scope="session")
 def sample_rig():
     """The project's own small face rig (made in memory, deterministic)."""
     from mocaptools.sample import make_sample_rig

@@ -18,16 +18,6 @@ from mocaptools.layout.empirical import place
 from mocaptools.markers import MarkerTake
 
 
-@pytest.fixture()
-def run():
-    runner = CliRunner()
-
-    def invoke(*args):
-        return runner.invoke(cli, [str(a) for a in args], catch_exceptions=False)
-
-    return invoke
-
-
 @pytest.fixture(scope="module")
 def files(tmp_path_factory, sample_rig):
     d = tmp_path_factory.mktemp("capture")

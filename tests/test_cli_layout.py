@@ -11,6 +11,7 @@ from click.testing import CliRunner
 from mocaptools.cli.main import cli
 from mocaptools.curves import Curves
 from mocaptools.layout import Layout
+from cli_helpers import run
 
 
 @pytest.fixture(scope="module")
@@ -30,8 +31,6 @@ def files(sample_rig, tmp_path_factory):
     return d
 
 
-def run(*args: str):
-    return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
 
 
 def test_list_shows_methods_and_empirical_sets():

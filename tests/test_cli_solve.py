@@ -6,11 +6,10 @@ import json
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
 from mocaptools import io
-from mocaptools.cli.main import cli
 from mocaptools.markers import MarkerTake
+from cli_helpers import run
 from solve_helpers import jittered, per_shape_layout, rom, take
 
 
@@ -28,8 +27,6 @@ def files(sample_rig, tmp_path_factory):
     return d, layout, truth, P
 
 
-def run(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
 
 
 @pytest.mark.parametrize("solver", ["prior", "sogp"])

@@ -9,10 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
 from mocaptools import io
-from mocaptools.cli.main import cli
 from mocaptools.errors import LayoutError
 from mocaptools.evaluate import vertex_rms_mm
 from mocaptools.paper import (
@@ -32,6 +30,7 @@ from mocaptools.paper import (
 )
 from mocaptools.sample import make_sample_rig
 from mocaptools.solve.model import train_model
+from cli_helpers import run
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The reduced sweep of the CLI run below: 50 layouts per (solver, jitter) on 4 sample actors.
@@ -39,8 +38,6 @@ CLI_ARGS = ("--sample", "--quick", "--solver", "ridge", "--solver", "lsq", "--ji
 QUICK = PaperSettings.quick(solvers=("ridge", "lsq"), jitters_mm=(0.0, 0.5), jobs=1)
 
 
-def run(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
 
 
 def cell_files(root: Path) -> list[Path]:
