@@ -295,6 +295,22 @@ def test_sklearn_estimator_contract(estimator, check):
     check(estimator)
 
 
+def test_thin_svd_falls_back_to_gesvd(monkeypatch):
+    from mocaptools.linalg import thin_svd
+
+    X = np.random.default_rng(0).normal(size=(40, 6)) @ np.random.default_rng(1).normal(size=(6, 9))  # rank 6
+    want = np.linalg.svd(X, compute_uv=False)
+
+    def fails(*a, **k):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(np.linalg, "svd", fails)
+    U, s, Vt = thin_svd(X)
+    assert U.shape == (40, 9) and Vt.shape == (9, 9)
+    np.testing.assert_allclose(s, want, atol=1e-10)
+    np.testing.assert_allclose((U * s) @ Vt, X, atol=1e-10)
+
+
 def test_ridge_survives_an_svd_that_lapack_gesdd_cannot_converge(shared_data):
     """Noise-free mpeg4-53 markers on ICT actor_D: 159 rank-deficient inputs on which numpy's SVD fails."""
     from threadpoolctl import threadpool_limits

@@ -38,6 +38,7 @@ import numpy as np
 from ..errors import LayoutError, ReadError
 from ..io import read_json
 from ..layout.core import EXPRESSION, STABILISATION, Layout, Marker
+from ..linalg import thin_svd
 from ..markers import MarkerTake
 
 #: Key of the rigid offsets (metres, rig frame) of off-skin markers in a layout's provenance.
@@ -249,7 +250,7 @@ def _proper_axis_maps() -> list[np.ndarray]:
 
 def _axes(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     c = P.mean(0)
-    _, _, Vt = np.linalg.svd(P - c, full_matrices=False)
+    _, _, Vt = thin_svd(P - c)
     if np.linalg.det(Vt) < 0:
         Vt[2] *= -1
     return c, Vt

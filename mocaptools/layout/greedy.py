@@ -33,6 +33,7 @@ import numpy as np
 from sklearn.base import BaseEstimator
 
 from ..errors import LayoutError
+from ..linalg import thin_svd
 from .constraints import (
     DEFAULT_EXCLUDE,
     DEFAULT_SPACING_MM,
@@ -347,7 +348,7 @@ def _extend(basis: np.ndarray, columns: np.ndarray) -> np.ndarray:
         columns = columns - basis @ (basis.T @ columns)
     if not columns.size:
         return basis
-    q, s, _ = np.linalg.svd(columns, full_matrices=False)
+    q, s, _ = thin_svd(columns)
     ref = max(s[0] if s.size else 0.0, 1e-300)
     keep = s > 1e-9 * ref
     out = np.hstack([basis, q[:, keep]])

@@ -30,6 +30,7 @@ from sklearn.cluster import KMeans, kmeans_plusplus
 from threadpoolctl import threadpool_limits
 
 from ..errors import LayoutError
+from ..linalg import thin_svd
 from .constraints import (
     LayoutParameterError,
     Picker,
@@ -149,7 +150,7 @@ def track_features(tracks: np.ndarray, *, rank: int | None = None) -> np.ndarray
         X = T[:, :, c] - T[:, :, c].mean(0)
         std = X.std(0)
         X = np.where(std < STILL_STD, 0.0, X / np.where(std < STILL_STD, 1.0, std))
-        _, s, Vt = np.linalg.svd(X, full_matrices=False)
+        _, s, Vt = thin_svd(X)
         keep = s > s[0] * 1e-12 if s.size and s[0] > 0 else np.zeros(s.size, dtype=bool)
         if rank is not None:
             keep[rank:] = False

@@ -35,6 +35,7 @@ from sklearn.utils.validation import check_array, check_is_fitted, check_X_y
 from threadpoolctl import threadpool_limits
 
 from ..errors import SolveError
+from ..linalg import thin_svd
 from .linear import LinearMap, fit_ridge
 from .params import check_choice, check_number
 from .qp import box_qp, single_blas, smooth_box_qp
@@ -280,7 +281,7 @@ def estimate_noise(A: np.ndarray, B: np.ndarray) -> float:
     ss, dof = [], []
     full = obs.all(1)
     if full.any():
-        U, s, _ = np.linalg.svd(A, full_matrices=False)
+        U, s, _ = thin_svd(A)
         U = U[:, s > s.max() * 1e-10]
         Bf = B[full]
         r = Bf - (Bf @ U) @ U.T
@@ -291,7 +292,7 @@ def estimate_noise(A: np.ndarray, B: np.ndarray) -> float:
         Ao = A[o]
         if not o.any():
             continue
-        U, s, _ = np.linalg.svd(Ao, full_matrices=False)
+        U, s, _ = thin_svd(Ao)
         U = U[:, s > (s.max() if s.size else 0) * 1e-10] if s.size and s.max() > 0 else U[:, :0]
         k = int(o.sum()) - U.shape[1]
         if k > 0:

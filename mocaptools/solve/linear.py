@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from ..linalg import thin_svd
+
 #: Penalty grid, relative to the mean squared singular value of the centred inputs.
 RELATIVE_ALPHAS = np.logspace(-10, 1, 23)
 
@@ -29,19 +31,6 @@ class LinearMap:
         return (X - self.x_mean) @ self.coef + self.y_mean
 
 
-def _svd(Xc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Thin SVD; LAPACK's divide-and-conquer driver can fail to converge on
-    rank-deficient inputs (e.g. 53 markers on 53 shapes, noise-free), the QR
-    driver ``gesvd`` is slower but does not."""
-    from scipy import linalg
-
-    with threadpool_limits(limits=1, user_api="blas"):  # a tall-thin SVD: threads only contend
-        try:
-            return np.linalg.svd(Xc, full_matrices=False)
-        except np.linalg.LinAlgError:
-            return linalg.svd(Xc, full_matrices=False, lapack_driver="gesvd")
-
-
 def fit_ridge(X: np.ndarray, Y: np.ndarray, alpha: float | None = None) -> LinearMap:
     """Ridge regression of ``Y`` (N, D) on ``X`` (N, d) with an intercept.
 
@@ -55,7 +44,8 @@ def fit_ridge(X: np.ndarray, Y: np.ndarray, alpha: float | None = None) -> Linea
     y_mean = Y.mean(0)
     Xc = X - x_mean
     Yc = Y - y_mean
-    U, s, Vt = _svd(Xc)
+    with threadpool_limits(limits=1, user_api="blas"):  # a tall-thin SVD: threads only contend
+        U, s, Vt = thin_svd(Xc)
     UtY = U.T @ Yc
     s2 = s * s
     if alpha is None:
