@@ -14,7 +14,9 @@ SHARED = ROOT.parent / "shared" / "data"
 def shared_data() -> Path:
     """../shared/data, or skip: a user's fresh clone does not have the real data."""
     if not (SHARED / "README.md").exists():
-        pytest.skip(f"real data not present at {SHARED} (CI has it; see tests/README.md)")
+        from optional import missing
+
+        missing("shared", f"real data not present at {SHARED} (CI has it; see tests/README.md)")
     return SHARED
 
 

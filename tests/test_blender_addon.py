@@ -14,7 +14,7 @@ import re
 import subprocess
 from pathlib import Path
 
-import pytest
+from optional import missing
 
 ROOT = Path(__file__).resolve().parents[1]
 ADDON_TESTS = ROOT / "plugins" / "blender" / "tests"
@@ -36,7 +36,7 @@ def _make_fixtures(out: Path) -> Path:
 def test_blender_addon_tests_pass_under_bpy(tmp_path):
     python = _bpy_python()
     if python is None:
-        pytest.skip("bpy virtual environment not found (run plugins/blender/ci.sh)")
+        missing("bpy", "bpy virtual environment not found (run plugins/blender/ci.sh)")
     _make_fixtures(tmp_path)
     env = dict(os.environ, MOCAPTOOLS_BLENDER_FIXTURES=str(tmp_path))
     env.pop("PYTHONPATH", None)

@@ -20,6 +20,7 @@ from mocaptools.curves import Curves
 from mocaptools.errors import ReadError, WriteError
 from mocaptools.io import gltf
 from mocaptools.rig import Rig
+from optional import missing
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -436,12 +437,12 @@ def test_validate_reports_unreadable_files(tmp_path):
 def _khronos_validator() -> tuple[str, Path]:
     node = shutil.which("node")
     if node is None:
-        pytest.skip("node is not installed (optional Khronos glTF-Validator check)")
+        missing("gltf-validator", "node is not installed (optional Khronos glTF-Validator check)")
     for base in filter(None, (os.environ.get("GLTF_VALIDATOR_DIR"), str(ROOT.parent / "node-tools"))):
         if (Path(base) / "node_modules" / "gltf-validator").is_dir():
             return node, Path(base) / "node_modules"
-    pytest.skip("npm package gltf-validator not found (npm install --prefix ../node-tools gltf-validator, "
-                "or set GLTF_VALIDATOR_DIR)")
+    missing("gltf-validator", "npm package gltf-validator not found (npm install --prefix ../node-tools "
+            "gltf-validator, or set GLTF_VALIDATOR_DIR)")
 
 
 KHRONOS_SCRIPT = """

@@ -9,11 +9,10 @@ import pytest
 from click.testing import CliRunner
 
 from mocaptools import registry
+from optional import missing
 
-pytestmark = pytest.mark.skipif(
-    "fps" not in registry.names("mocaptools.layouts"),
-    reason="example plugin not installed: pip install -e plugins/mocaptools-fps",
-)
+if "fps" not in registry.names("mocaptools.layouts"):
+    missing("fps-plugin", "example plugin not installed: pip install -e plugins/mocaptools-fps")
 
 
 @pytest.fixture(scope="module")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import signal
@@ -15,6 +16,7 @@ import pytest
 
 from mocaptools.errors import ConfigError
 from mocaptools.study import load_config, run_study
+from optional import missing
 
 TINY = """\
 [study]
@@ -172,7 +174,8 @@ def test_results_folder_of_something_else_is_refused(tmp_path):
 
 
 def test_dask_cluster_gives_the_same_cells(tmp_path):
-    pytest.importorskip("distributed", reason="dask[distributed] not installed (pip install 'mocaptools[study]')")
+    if importlib.util.find_spec("distributed") is None:
+        missing("dask", "dask[distributed] not installed (pip install 'mocaptools[study]')")
     text = TINY.replace('actors = ["sample:0", "sample:2"]', 'actors = ["sample:0"]').replace(
         'methods = ["kmeans", "greedy"]', 'methods = ["greedy"]')
     local = run_study(config(tmp_path, text), tmp_path / "loky", jobs=1, report=False)
