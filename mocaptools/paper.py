@@ -1325,7 +1325,7 @@ def plot_fig5(root: Path, c: _Cells, plan: Plan, rig, layouts: dict[str, Any], a
         if pv is None:
             continue
         lp = plan.layouts[lid]
-        markers = layouts[lid].positions(rig) if lid in layouts else None
+        markers = layouts[lid].positions(rig)
         panels.append((f"{lp.label} ({lp.n_markers}): {_mm(r['metrics']['vertex_rms_mm'])} mm", pv, markers))
     if not panels:
         return None
@@ -1375,7 +1375,7 @@ def result_rows(plan: Plan, done: dict[tuple[str, str, str, float], dict[str, An
 
 def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan: Plan,
                        done: dict[tuple[str, str, str, float], dict[str, Any]], findings: list[Finding],
-                       manifest: dict[str, Any], layouts: dict[str, Any] | None = None) -> Path:
+                       manifest: dict[str, Any], layouts: dict[str, Any]) -> Path:
     """``results.csv``, ``findings.csv``, the figures and ``report.md``; returns the report's path.
 
     ``layouts`` (by id) draws the markers on the heat maps."""
@@ -1400,7 +1400,7 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
         pngs["fig8"].append((j, plot_fig8(c, plan, actors, counts, solvers, j,
                                           root / f"fig8_comparison_{_jtag(j)}.png").name))
         heat_solver = _best_solver(c, actors, solvers, j)
-        fig5 = plot_fig5(root, c, plan, load_rig(inputs.actors[0].rig, settings), layouts or {}, actors[0], counts,
+        fig5 = plot_fig5(root, c, plan, load_rig(inputs.actors[0].rig, settings), layouts, actors[0], counts,
                          heat_solver, j, root / f"fig5_heatmaps_{_jtag(j)}.png")
         if fig5 is not None:
             heat_maps.append((j, heat_solver, fig5.name))
