@@ -18,7 +18,7 @@
    >= 45 % below K-means at 0.1 mm and >= 30 % at 0.5 mm, markers >= 10 mm apart.
 
 Needs ../shared/data (skips with a message otherwise). Run:
-``/work/venv/bin/python benchmarks/bench_layouts.py``.
+``python benchmarks/bench_layouts.py`` from the repository root.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ markers, the rig-aware ``prior`` solver, 0.5 mm jitter with misplacement
 2. End to end (layouts, models and cells from an empty folder), serial and 2 jobs.
 
 Prints seconds, cells per second and the speed-up (2 cores: ideal 2×).
-Run: ``/work/venv/bin/python benchmarks/bench_study.py``.
+Run: ``python benchmarks/bench_study.py`` from the repository root.
 """
 
 from __future__ import annotations

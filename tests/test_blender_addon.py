@@ -2,8 +2,8 @@
 
 This test writes their input files with mocaptools (sample rig, curves glTFs,
 layout and template JSON) and runs ``plugins/blender/tests`` through the bpy
-python found at ``$MOCAPTOOLS_BPY_PYTHON``, ``.ci-bpy-venv/bin/python`` or
-``/work/bpy-venv/bin/python``; it skips when there is none.
+python found at ``$MOCAPTOOLS_BPY_PYTHON`` or ``.ci-bpy-venv/bin/python`` (what
+``plugins/blender/ci.sh`` makes); it skips when there is none.
 """
 
 from __future__ import annotations
@@ -21,8 +21,7 @@ ADDON_TESTS = ROOT / "plugins" / "blender" / "tests"
 
 
 def _bpy_python() -> Path | None:
-    candidates = [os.environ.get("MOCAPTOOLS_BPY_PYTHON"), ROOT / ".ci-bpy-venv" / "bin" / "python",
-                  "/work/bpy-venv/bin/python"]
+    candidates = [os.environ.get("MOCAPTOOLS_BPY_PYTHON"), ROOT / ".ci-bpy-venv" / "bin" / "python"]
     return next((Path(c) for c in candidates if c and Path(c).exists()), None)
 
 
