@@ -50,6 +50,33 @@ def test_train_predict_evaluate(files, solver, sample_rig):
     assert (d / f"rep_{solver}" / "heatmap.png").exists() and (d / f"rep_{solver}" / "report.md").exists()
 
 
+def test_default_train_on_a_live_link_csv_rom(files, sample_rig):
+    """A Live Link Face CSV has one column for both halves of browInnerUp and cheekPuff: the default solver
+    (prior) used to crash on it ("a covariance matrix of the solve is not positive definite")."""
+    d, layout, truth, P = files
+    r = run("curves", "rom", d / "rig.glb", "-o", d / "rom.csv", "--seconds", 20)
+    assert r.exit_code == 0, r.output
+    r = run("train", d / "rig.glb", d / "layout.json", "--rom", d / "rom.csv", "-o", d / "csv.npz")
+    assert r.exit_code == 0, r.output
+    assert "prior model" in r.output
+    warning = [line for line in r.output.splitlines() if line.startswith("warning:")]
+    assert len(warning) == 1 and "browInnerUp_L=browInnerUp_R" in warning[0] and "cheekPuff_L=cheekPuff_R" in warning[0]
+    r = run("predict", d / "csv.npz", d / "take.npz", "-o", d / "csv_est.json")
+    assert r.exit_code == 0, r.output
+    from mocaptools.evaluate import vertex_rms_mm
+
+    assert vertex_rms_mm(sample_rig, truth.weights, io.read_curves(d / "csv_est.json").weights) < 0.1
+
+
+def test_train_offers_every_registered_solver():
+    from mocaptools import registry
+
+    r = run("train", "--help")
+    listed = r.output.split("--solver [", 1)[1].split("]", 1)[0].split("|")
+    assert sorted(listed) == registry.names("mocaptools.solvers")
+    assert "[default: prior]" in " ".join(r.output.split())
+
+
 def test_predict_from_c3d_and_to_gltf(files, tmp_path):
     d, layout, truth, P = files
     run("train", d / "rig.glb", d / "layout.json", "--rom", d / "rom.json", "-o", tmp_path / "m.npz", "--solver", "lsq")

@@ -66,8 +66,28 @@ def test_models_are_accurate_on_noise_free_markers(sample_rig, setup):
     layout, rom_c, test = setup
     markers = layout.tracks(sample_rig, test.weights)
     for solver in ("ridge", "lsq", "prior"):
-        W = train_model(sample_rig, layout, rom_c, solver=solver).predict(markers)
+        W = train_model(sample_rig, layout, rom_c, solver=solver, jitter_mm=0.0).predict(markers)
         assert np.sqrt(np.mean((W - test.weights) ** 2)) < 1e-3, solver
+
+
+def test_default_training_expects_capture_noise(sample_rig, setup):
+    """The noise trap: learned solvers trained on noise-free markers amplify 0.1 mm of jitter far past a plain
+    rig fit; by default they are trained with typical capture noise, and the default solver beats lsq."""
+    from mocaptools.evaluate import vertex_rms_mm
+    from mocaptools.solve.model import DEFAULT_SOLVER
+    from mocaptools.solve.params import TYPICAL_NOISE_MM
+
+    layout, rom_c, test = setup
+    markers = layout.tracks(sample_rig, test.weights)
+    noisy = markers + np.random.default_rng(5).normal(scale=1e-4, size=markers.shape)
+    err = lambda m: vertex_rms_mm(sample_rig, test.weights, m.predict(noisy))  # noqa: E731
+    lsq = err(train_model(sample_rig, layout, rom_c, solver="lsq"))
+    for solver in ("ridge", "sogp"):
+        trained = train_model(sample_rig, layout, rom_c, solver=solver)
+        assert trained.provenance["jitter_mm"] == TYPICAL_NOISE_MM
+        assert err(trained) < 0.7 * err(train_model(sample_rig, layout, rom_c, solver=solver, jitter_mm=0.0)), solver
+    assert train_model(sample_rig, layout, rom_c, solver="prior").provenance["jitter_mm"] == 0.0
+    assert err(train_model(sample_rig, layout, rom_c, solver=DEFAULT_SOLVER)) < lsq
 
 
 def test_bad_model_files(tmp_path, sample_rig, setup):

@@ -220,8 +220,13 @@ def test_prior_solver_estimates_noise_with_fewer_coordinates_than_shapes(mm):
     A = deltas.reshape(8, -1).T
     assert np.isnan(estimate_noise(A, X))
     assert estimate_noise_marginal(A, X, W.mean(0), np.cov(W.T)) == pytest.approx(mm / 1000, rel=0.15)
-    res = PriorLSQSolver.from_basis(x0, deltas, weights=W).solve(X)
-    assert res.noise == pytest.approx(mm / 1000, rel=0.25)
+    # The solver's prior comes from another ROM of the same actor (shrunk, so never the take's own statistics):
+    # at 0.05 mm the prior's sampling error outweighs the noise, which the estimate then absorbs.
+    rom = np.clip(rng.multivariate_normal(np.full(8, 0.4), 0.02 * np.eye(8), size=4000), 0, 1)
+    res = PriorLSQSolver.from_basis(x0, deltas, weights=rom).solve(X)
+    if mm >= 0.5:
+        assert res.noise == pytest.approx(mm / 1000, rel=0.25)
+    assert mm / 1000 * 0.75 < res.noise < 0.5e-3 * 1.25
     assert np.sqrt(np.mean((res.weights - W) ** 2)) < 0.8 * np.sqrt(np.mean((W - W.mean(0)) ** 2))
     with pytest.raises(SolveError, match="noise"):  # no complete frame: nothing to estimate from
         PriorLSQSolver.from_basis(x0, deltas, weights=W).predict(np.where(np.eye(6, dtype=bool)[np.arange(30) % 6], np.nan, X[:30]))

@@ -11,6 +11,13 @@ seed = click.option("--seed", type=int, default=0, show_default=True, help="Rand
 output = click.option("-o", "--output", "output", type=click.Path(), required=True, help="Output file.")
 output_dir = click.option("-o", "--output", "output", type=click.Path(file_okay=False), required=True, help="Output folder.")
 mesh = click.option("--mesh", default=None, help="Name of the face mesh in a multi-mesh glTF (default: the one with the most morph targets).")
+def RegistryChoice(group: str) -> click.Choice:
+    """The names registered in an entry-point group (plugins included), as a click choice."""
+    from .. import registry
+
+    return click.Choice(registry.names(group))
+
+
 mapping = click.option("--mapping", type=click.Path(dir_okay=False), default=None, help="JSON shape-name mapping file for other rigs.")
 
 

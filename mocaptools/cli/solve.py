@@ -11,14 +11,17 @@ from pathlib import Path
 from typing import Any
 
 import click
+import numpy as np
 
 from .. import io
 from ..errors import ReadError, SolveError, WriteError
 from ..markers import MarkerTake
 from ..names import read_mapping
+from ..solve.model import DEFAULT_SOLVER
+from ..solve.params import TYPICAL_NOISE_MM
+from ..solve.prior import diagnose_rom
 from . import options
 
-SOLVERS = ("sogp", "gp", "ridge", "lsq", "prior")
 GLTF = (".glb", ".gltf")
 
 
@@ -60,12 +63,15 @@ def read_markers(path: str | Path) -> MarkerTake:
 @click.option("--rom", "rom_paths", multiple=True, required=True, type=click.Path(dir_okay=False),
               help="ROM weight curves (repeat to concatenate takes).")
 @options.output
-@click.option("--solver", type=click.Choice(SOLVERS), default="sogp", show_default=True,
-              help="sogp (the paper's), gp (exact, subsample), ridge, lsq (bounded least squares), prior (MAP).")
+@click.option("--solver", type=options.RegistryChoice("mocaptools.solvers"), default=DEFAULT_SOLVER, show_default=True,
+              help="prior (MAP: rig fit, ROM prior, smoothness; the most accurate), lsq (bounded least squares), "
+                   "sogp (the paper's), gp (exact, subsample), ridge, or a plugin's.")
 @click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE",
-              help="Solver setting, e.g. -p capacity=500 -p novelty=1e-3 (repeat).")
-@click.option("--jitter-mm", type=click.FloatRange(min=0), default=0.0, show_default=True,
-              help="Gaussian noise (mm per axis) added to the training markers: makes learned solvers robust to capture noise.")
+              help="Solver setting, e.g. -p prior_strength=10, -p capacity=500 for sogp (repeat).")
+@click.option("--jitter-mm", type=click.FloatRange(min=0), default=None,
+              help=f"Gaussian noise (mm per axis) added to the training markers of learned solvers (sogp, gp, ridge), "
+                   f"which otherwise amplify capture noise; default {TYPICAL_NOISE_MM:g} mm, typical of optical "
+                   "facial capture. Rig-aware solvers (lsq, prior) estimate the noise from each take instead.")
 @options.seed
 @options.mesh
 @options.mapping
@@ -85,6 +91,9 @@ def train(rig_path, layout_path, rom_paths, output, solver, params, jitter_mm, s
         c = io.read_curves(p)
         c.meta.setdefault("source", str(p))
         roms.append(c.conform(rig.shape_names, table, source=str(p)))
+    warning = diagnose_rom(np.vstack([c.weights for c in roms]), rig.shape_names).message(", ".join(map(str, rom_paths)))
+    if warning:
+        click.echo(f"warning: {warning}", err=True)
     model = train_model(rig, layout, roms, solver=solver, params=_parse_params(params), jitter_mm=jitter_mm,
                         seed=seed, rom_files=rom_paths, rig_path=str(rig_path))
     save_model(model, out, inputs=(rig_path, layout_path, *rom_paths))

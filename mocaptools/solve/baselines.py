@@ -37,7 +37,8 @@ from threadpoolctl import threadpool_limits
 from ..errors import SolveError
 from ..linalg import thin_svd
 from .linear import LinearMap, fit_ridge
-from .params import check_choice, check_number
+from .prior import rom_prior
+from .params import TYPICAL_NOISE_MM, check_choice, check_number
 from .qp import box_qp, single_blas, smooth_box_qp
 from .sogp import KERNELS, NOISE_FRACTION, kernel_matrix, lbfgs_capped, median_length_scale
 
@@ -47,6 +48,12 @@ NOISE_FLOOR = 1e-7
 SMOOTH_FLOOR = 0.1
 #: Iterations re-filling missing coordinates when smoothing couples frames.
 MISSING_ITERATIONS = 4
+#: Prior strengths (frames) the ``prior`` solver chooses from on the ROM.
+STRENGTH_GRID = (1.0, 3.0, 10.0, 30.0, 100.0, 1000.0, float("inf"))
+#: Prior strength without a ROM to choose it on (or a ROM too short to hold out blocks).
+FALLBACK_STRENGTH = 10.0
+#: Held-out ROM parts, frames per held-out block, and the shortest block worth scoring.
+CV_FOLDS, CV_BLOCK, CV_MIN_BLOCK = 4, 300, 10
 
 
 def _tags(est, tags, *, allow_nan: bool = False):
@@ -76,7 +83,8 @@ class _StateMixin:
     def from_state(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]):
         est = cls(**meta["params"])
         for k in cls._json_state:
-            setattr(est, k, meta[k])
+            if k in meta:  # a state added in a later version is absent from older files
+                setattr(est, k, meta[k])
         for k in cls._array_state:
             setattr(est, k, np.asarray(arrays[k], dtype=np.float64))
         if "linear_alpha" in meta:
@@ -520,10 +528,16 @@ class PriorLSQSolver(_RigAwareSolver):
       floored at 0.1 µm; or ``noise`` (metres) if given. With fewer marker
       coordinates than shapes nothing is left over, and σ is the marginal
       likelihood estimate under the ROM prior (:func:`estimate_noise_marginal`).
-    - μ, Σ from the ROM (:meth:`fit`), then adapted to the take by EM
-      (empirical Bayes): the ROM acts as an inverse-Wishart hyperprior
-      worth ``prior_strength`` frames, so a short take keeps the ROM's prior
-      and a long one its own statistics.
+    - μ, Σ from the ROM (:meth:`fit`; Ledoit–Wolf shrinkage makes Σ
+      positive definite for any ROM, :func:`~mocaptools.solve.prior.rom_prior`),
+      then adapted to the take by EM (empirical Bayes): the ROM acts as an
+      inverse-Wishart hyperprior worth ν frames, so a short take keeps the
+      ROM's prior and a long one its own statistics. ν is chosen on the ROM
+      alone (``prior_strength="auto"``): held-out ROM blocks, carrying
+      :data:`~mocaptools.solve.params.TYPICAL_NOISE_MM` of simulated marker
+      noise, are solved with the prior of the other blocks for each ν of
+      :data:`STRENGTH_GRID`, and the ν with the smallest marker-space error
+      ‖A(ŵ − w)‖ is kept (``prior_strength_``).
     - τ_l² from the take: the mean squared second difference of the
       per-frame posterior means minus the part the noise explains
       (``6·diag(P AᵀA P)/σ²``), floored at 10 % of the raw value; or
@@ -533,18 +547,20 @@ class PriorLSQSolver(_RigAwareSolver):
     ----------
     noise : float or None, default=None
         Marker noise σ in metres; None = estimated per take.
-    prior_strength : float, default=10.0
+    prior_strength : "auto" or float, default="auto"
         Weight of the ROM prior, in frames, against the take's own statistics;
-        ``inf`` keeps the ROM prior unchanged.
+        ``inf`` keeps the ROM prior unchanged; "auto" = cross-validated on the
+        ROM (without a ROM, :data:`FALLBACK_STRENGTH`).
     smooth : "auto", float or 0, default="auto"
     bounds : (low, high) or None, default=(0.0, 1.0)
     em_iter : int, default=30
     """
 
+    _json_state = ("n_features_in_", "n_outputs_", "y_1d_", "prior_strength_")
     _array_state = ("x0_", "A_", "prior_mean_", "prior_cov_")
 
     def __init__(
-        self, *, noise: float | None = None, prior_strength: float = 10.0, smooth: float | str = "auto",
+        self, *, noise: float | None = None, prior_strength: float | str = "auto", smooth: float | str = "auto",
         bounds: tuple[float, float] | None = (0.0, 1.0), em_iter: int = 30,
     ) -> None:
         self.noise = noise
@@ -555,7 +571,7 @@ class PriorLSQSolver(_RigAwareSolver):
 
     def _validate(self) -> None:
         check_number(self, "noise", self.noise, low=0, low_open=True, allow_none=True)
-        check_number(self, "prior_strength", self.prior_strength, low=0)
+        check_number(self, "prior_strength", self.prior_strength, low=0, choices=("auto",))
         check_number(self, "smooth", self.smooth, low=0, choices=("auto",))
         check_number(self, "em_iter", self.em_iter, low=0, integer=True)
         self._check_bounds()
@@ -578,6 +594,7 @@ class PriorLSQSolver(_RigAwareSolver):
             hi = np.ones(L) if hi is None else np.broadcast_to(hi, (L,))
             est.prior_mean_ = (lo + hi) / 2.0
             est.prior_cov_ = np.diag(((hi - lo) ** 2) / 12.0)
+            est.prior_strength_ = FALLBACK_STRENGTH if est.prior_strength == "auto" else float(est.prior_strength)
         else:
             W = np.asarray(weights, dtype=np.float64)
             if W.ndim != 2 or W.shape[1] != L:
@@ -586,12 +603,50 @@ class PriorLSQSolver(_RigAwareSolver):
         return est
 
     def _set_prior(self, Y: np.ndarray) -> None:
-        self.prior_mean_ = Y.mean(0)
-        C = np.atleast_2d(np.cov(Y.T, bias=True)) if Y.shape[0] > 1 else np.zeros((Y.shape[1], Y.shape[1]))
-        var = np.diag(C)
-        floor = max(1e-4 * float(var.max(initial=0.0)), 1e-8)
-        C[np.diag_indices_from(C)] = np.maximum(var, floor)
-        self.prior_cov_ = C
+        """The ROM prior (well-posed for any ROM) and, with "auto", its strength chosen on the ROM."""
+        lo, hi = self._check_bounds()
+        self.prior_mean_, self.prior_cov_ = rom_prior(Y, lo, hi)
+        if self.prior_strength == "auto":
+            self.prior_strength_, self.strength_scores_ = self._select_strength(Y, lo, hi)
+        else:
+            self.prior_strength_ = float(self.prior_strength)
+
+    @single_blas
+    def _select_strength(self, Y: np.ndarray, lo, hi) -> tuple[float, dict[float, float]]:
+        """ν of :data:`STRENGTH_GRID` with the smallest held-out ROM error (RMS, metres, per marker coordinate).
+
+        ``CV_FOLDS`` contiguous parts of the ROM; from the middle of each, a
+        block of up to ``CV_BLOCK`` frames becomes a noisy take (seeded) and
+        is solved with the prior of the other parts, scored on the EM's
+        per-frame posterior means clipped to the bounds.
+        """
+        N, L = Y.shape
+        block = min(CV_BLOCK, N // CV_FOLDS)
+        if block < CV_MIN_BLOCK:
+            return FALLBACK_STRENGTH, {}
+        sigma = TYPICAL_NOISE_MM / 1000.0
+        rng = np.random.default_rng(0)
+        inv_s2 = 1.0 / sigma**2
+        AtA = self._gram() * inv_s2
+        sq = np.zeros(len(STRENGTH_GRID))
+        for f in range(CV_FOLDS):
+            a, b = f * N // CV_FOLDS, (f + 1) * N // CV_FOLDS
+            start = a + (b - a - block) // 2
+            Wt = Y[start : start + block]
+            B = Wt @ self.A_.T + rng.normal(scale=sigma, size=(block, self.A_.shape[0]))
+            trial = PriorLSQSolver(em_iter=self.em_iter)
+            trial.A_ = self.A_
+            trial.prior_mean_, trial.prior_cov_ = rom_prior(np.vstack([Y[:a], Y[b:]]), lo, hi)
+            obs = np.ones(B.shape, dtype=bool)
+            for i, nu in enumerate(STRENGTH_GRID):
+                trial.prior_strength_ = nu
+                M = trial._adapt_prior(B, obs, AtA, inv_s2)[2]
+                if lo is not None:
+                    M = np.clip(M, lo, hi)
+                d = (M - Wt) @ self.A_.T
+                sq[i] += float((d * d).mean())
+        rms = np.sqrt(sq / CV_FOLDS)
+        return float(STRENGTH_GRID[int(np.argmin(rms))]), {float(nu): float(r) for nu, r in zip(STRENGTH_GRID, rms)}
 
     @single_blas
     def solve(self, X: np.ndarray) -> RigSolveResult:
@@ -627,7 +682,7 @@ class PriorLSQSolver(_RigAwareSolver):
         mu0, cov0 = self.prior_mean_, self.prior_cov_
         mu, cov = mu0.copy(), cov0.copy()
         N, L = B.shape[0], self.A_.shape[1]
-        nu = float(self.prior_strength)
+        nu = self._strength()
         full = obs.all(1)
         Bz = np.where(obs, B, 0.0)
         AtB = (Bz @ self.A_) * inv_s2
@@ -655,6 +710,13 @@ class PriorLSQSolver(_RigAwareSolver):
             cov = (nu * (cov0 + np.outer(d0, d0)) + dM.T @ dM + P_sum) / (nu + N)
             cov = (cov + cov.T) / 2.0
         return mu, cov, M, Pc
+
+    def _strength(self) -> float:
+        """ν in use: the fitted one, else the number given (a model saved before "auto" existed)."""
+        nu = getattr(self, "prior_strength_", None)
+        if nu is None:
+            nu = FALLBACK_STRENGTH if self.prior_strength == "auto" else self.prior_strength
+        return float(nu)
 
     def _smoothness(self, M: np.ndarray, Pc: np.ndarray, AtA: np.ndarray) -> np.ndarray:
         L = self.A_.shape[1]

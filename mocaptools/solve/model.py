@@ -36,10 +36,14 @@ from ..io.npzfmt import load_arrays
 from ..layout import Layout
 from ..markers import MarkerTake
 from .pairs import Normaliser, flatten_markers
+from .params import TYPICAL_NOISE_MM
 
 FORMAT_TAG = "mocaptools.model"
 FORMAT_VERSION = 1
 GROUP = "mocaptools.solvers"
+#: The solver ``train`` uses unless told otherwise: the most accurate on noisy captures
+#: (docs/measurements.md); the paper's SOGP is ``--solver sogp``.
+DEFAULT_SOLVER = "prior"
 #: Markers further than this (metres, median) from the model's neutral are not in the rig's frame.
 MAX_MEDIAN_OFFSET = 0.5
 
@@ -193,9 +197,9 @@ def train_model(
     layout: Layout,
     roms: Curves | Sequence[Curves],
     *,
-    solver: str = "sogp",
+    solver: str = DEFAULT_SOLVER,
     params: dict[str, Any] | None = None,
-    jitter_mm: float = 0.0,
+    jitter_mm: float | None = None,
     seed: int = 0,
     rom_files: Sequence[str] = (),
     rig_path: str | None = None,
@@ -203,8 +207,11 @@ def train_model(
     """Train a model on virtual markers of ``layout`` on ``rig`` driven by ROM curves.
 
     ``jitter_mm`` adds seeded Gaussian noise (per axis, millimetres) to the
-    training markers: learned solvers trained on noisy markers are more robust
-    to noisy captures. Rig-aware solvers take the marker basis from the rig
+    training markers of learned solvers, which otherwise learn a map that
+    amplifies any capture noise (trained noise-free, SOGP and ridge are ~10×
+    worse than a plain rig fit at 0.1 mm of jitter). None =
+    :data:`~mocaptools.solve.params.TYPICAL_NOISE_MM` for learned solvers;
+    rig-aware ones estimate the noise from each take instead. Rig-aware solvers take the marker basis from the rig
     itself (``from_basis``) and, when they have one, their prior from the ROM.
     ``rom_files`` and ``rig_path`` are recorded in the provenance.
     """
@@ -212,15 +219,18 @@ def train_model(
     W = _rom_weights(rig, roms)
     x0, deltas = layout.point_rig(rig)
     X = flatten_markers(layout.tracks(rig, W))
+    cls = solver_class(solver)
+    metric = getattr(cls, "input_space", "normalised") == "metric"
+    if jitter_mm is None:
+        jitter_mm = 0.0 if metric else TYPICAL_NOISE_MM
     if jitter_mm < 0 or not np.isfinite(jitter_mm):
         raise SolveError(f"jitter must be a number of millimetres >= 0, got {jitter_mm}")
     if jitter_mm > 0:
         X = X + np.random.default_rng(seed).normal(scale=jitter_mm / 1000.0, size=X.shape)
     norm = Normaliser.fit(X)
-    cls = solver_class(solver)
     params = dict(params or {})
     try:
-        if getattr(cls, "input_space", "normalised") == "metric" and hasattr(cls, "from_basis"):
+        if metric and hasattr(cls, "from_basis"):
             extra = {"weights": W} if "weights" in inspect.signature(cls.from_basis).parameters else {}
             est = cls.from_basis(x0, deltas, **extra, **params)
         else:

@@ -14,3 +14,8 @@ class SolverParameterError(SolveError, ValueError):
 
 check_number = partial(_params.check_number, error=SolverParameterError)
 check_choice = partial(_params.check_choice, error=SolverParameterError)
+
+#: Marker noise (mm, σ per axis) assumed when nothing better is known: the middle of the
+#: 0.1–0.5 mm that optical systems leave on facial markers. Learned solvers are trained with it
+#: by default, and the ``prior`` solver chooses its prior strength on ROM frames carrying it.
+TYPICAL_NOISE_MM = 0.2

@@ -299,7 +299,7 @@ class StudyConfig:
     scheduler: str | None = None
     text: str = ""
     noise_text: list[str] = field(default_factory=list)
-    training_jitter_mm: float = 0.0
+    training_jitter_mm: float = 0.2
     noise_fixed: list[str] = field(default_factory=list)
 
     @property
@@ -661,7 +661,9 @@ def _solvers(ck: _Checker, data: dict[str, Any]) -> tuple[list[SolverSpec], floa
                 key = _quoted_key(str(exc), params)
                 raise ck.fail(f"solver {n!r}: {exc}", f"solvers.{n}", key) from None
         out.append(SolverSpec(n, _freeze_params(est, params)))
-    jitter = float(ck.number(sv, "solvers", "training_jitter_mm", 0.0, open_low=False))
+    from ..solve.params import TYPICAL_NOISE_MM
+
+    jitter = float(ck.number(sv, "solvers", "training_jitter_mm", TYPICAL_NOISE_MM, open_low=False))
     return out, jitter
 
 

@@ -1,0 +1,94 @@
+"""The ROM prior of the ``prior`` solver: well-posed for any ROM, its strength chosen on the ROM."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mocaptools.solve import PriorLSQSolver
+from mocaptools.solve.baselines import STRENGTH_GRID
+from mocaptools.solve.prior import diagnose_rom, rom_prior
+
+
+def degenerate_rom(rng, n: int, L: int, *, tie: int, still: int, dup_frames: bool) -> np.ndarray:
+    """ROM weights with the defects real files have: tied columns, never-moved shapes, repeated frames."""
+    W = np.clip(rng.normal(0.3, 0.25, size=(n, L)), 0, 1)
+    for i in range(min(tie, L // 2)):
+        W[:, 2 * i + 1] = W[:, 2 * i]  # one Live Link column drives both halves
+    if still:
+        W[:, -min(still, L):] = 0.0
+    if dup_frames:
+        W = np.vstack([W, W])
+    return W
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 80), L=st.integers(1, 20), tie=st.integers(0, 4), still=st.integers(0, 3),
+       dup=st.booleans(), seed=st.integers(0, 2**16))
+def test_rom_prior_is_positive_definite_for_any_rom(n, L, tie, still, dup, seed):
+    W = degenerate_rom(np.random.default_rng(seed), n, L, tie=tie, still=still, dup_frames=dup)
+    mean, cov = rom_prior(W)
+    np.testing.assert_allclose(mean, W.mean(0))
+    np.testing.assert_allclose(cov, cov.T)
+    assert np.linalg.eigvalsh(cov).min() > 0
+    np.linalg.cholesky(cov)
+    moving = W.std(0) > 1e-6
+    np.testing.assert_allclose(np.diag(cov)[moving], W.var(0)[moving], rtol=1e-5)  # variances are the ROM's own
+    np.testing.assert_allclose(np.diag(cov)[~moving], 1 / 12)  # still shapes: flat on [0, 1]
+
+
+def test_rom_prior_keeps_the_correlations_of_a_healthy_rom():
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(5000, 1))
+    W = np.hstack([z, 0.8 * z + 0.6 * rng.normal(size=(5000, 1)), rng.normal(size=(5000, 3))])
+    _, cov = rom_prior(W)
+    corr = cov[0, 1] / np.sqrt(cov[0, 0] * cov[1, 1])
+    assert corr == pytest.approx(np.corrcoef(W.T)[0, 1], abs=0.02)
+
+
+def test_diagnosis_names_tied_and_still_shapes():
+    rng = np.random.default_rng(1)
+    W = degenerate_rom(rng, 200, 6, tie=1, still=1, dup_frames=False)
+    names = ["browInnerUp_L", "browInnerUp_R", "jawOpen", "mouthClose", "eyeBlink_L", "tongueOut"]
+    d = diagnose_rom(W, names)
+    assert d.tied == [("browInnerUp_L", "browInnerUp_R")] and d.still == ["tongueOut"]
+    msg = d.message("rom.csv")
+    assert msg.startswith("rom.csv: ") and "browInnerUp_L=browInnerUp_R" in msg and "tongueOut" in msg
+    assert diagnose_rom(np.clip(rng.normal(0.5, 0.2, (200, 3)), 0, 1), names[:3]).message() is None
+
+
+@pytest.mark.parametrize("n", [3, 20, 400])
+def test_prior_solver_trains_and_solves_on_a_degenerate_rom(n):
+    """Tied, still and duplicated channels, and ROMs shorter than the shape count, used to raise
+    'a covariance matrix of the solve is not positive definite'."""
+    rng = np.random.default_rng(n)
+    L, K = 12, 8
+    x0, deltas = rng.normal(size=(K, 3)) * 0.05, rng.normal(scale=0.004, size=(L, K, 3))
+    W = degenerate_rom(rng, n, L, tie=2, still=2, dup_frames=True)
+    est = PriorLSQSolver.from_basis(x0, deltas, weights=W)
+    assert est.prior_strength_ in STRENGTH_GRID
+    take = np.clip(rng.normal(0.3, 0.2, size=(50, L)), 0, 1)
+    X = x0.ravel() + take @ deltas.reshape(L, -1) + rng.normal(scale=1e-4, size=(50, 3 * K))
+    Wh = est.predict(X)
+    assert np.isfinite(Wh).all() and (Wh >= 0).all() and (Wh <= 1).all()
+
+
+def test_prior_strength_is_chosen_on_the_rom_and_saved(tmp_path):
+    """"auto" picks ν by held-out ROM blocks (no test take involved); a number is taken as given."""
+    rng = np.random.default_rng(2)
+    L, K = 10, 12
+    x0, deltas = rng.normal(size=(K, 3)) * 0.05, rng.normal(scale=0.004, size=(L, K, 3))
+    W = np.clip(rng.normal(0.3, 0.2, size=(1200, L)), 0, 1)
+    auto = PriorLSQSolver.from_basis(x0, deltas, weights=W)
+    scores = auto.strength_scores_
+    assert set(scores) == set(STRENGTH_GRID) and scores[auto.prior_strength_] == min(scores.values())
+    again = PriorLSQSolver.from_basis(x0, deltas, weights=W)
+    assert again.prior_strength_ == auto.prior_strength_  # seeded
+    fixed = PriorLSQSolver.from_basis(x0, deltas, weights=W, prior_strength=30.0)
+    assert fixed.prior_strength_ == 30.0 and not hasattr(fixed, "strength_scores_")
+    meta, arrays = auto.to_state()
+    assert PriorLSQSolver.from_state(meta, arrays).prior_strength_ == auto.prior_strength_
+    del meta["prior_strength_"]  # a model written before the strength was chosen
+    assert PriorLSQSolver.from_state(meta, arrays)._strength() == 10.0
