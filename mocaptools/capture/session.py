@@ -43,6 +43,7 @@ chunk's own frames are kept. Weights accumulate as float32 (an hour at
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import math
 import warnings
@@ -126,6 +127,7 @@ class SessionModel:
     name: str = "model"
     rig_path: str | None = None
     meta: dict[str, Any] = field(default_factory=dict)
+    relocate: Callable[[np.ndarray], "SessionModel"] | None = None
 
     @property
     def stable(self) -> np.ndarray:
@@ -181,7 +183,55 @@ class SessionModel:
             return np.clip(W.reshape(X.shape[0], -1), 0.0, 1.0)
 
         name = f"{model.solver_name} ({model.layout.name or 'layout'}, {model.rig_name or 'rig'})"
-        return cls.from_rig(rig, model.layout, predict, name=name, rig_path=rig_path, solver=model.solver_name)
+        session_model = cls.from_rig(rig, model.layout, predict, name=name, rig_path=rig_path, solver=model.solver_name)
+        if metric and hasattr(model.solver, "A_"):
+            session_model.relocate = functools.partial(_relocated, session_model, model.solver, rig)
+        return session_model
+
+    def relocated(self, offsets: np.ndarray) -> "SessionModel":
+        """This model solving with each skin marker where the neutral stretch found it (rig-aware solvers only)."""
+        return self if self.relocate is None else self.relocate(offsets)
+
+
+#: Offsets (m) below which a marker is left where the layout put it.
+RELOCATE_MIN_M = 1e-5
+
+
+def _relocated(base: SessionModel, solver: Any, rig, offsets: np.ndarray) -> SessionModel:
+    """``base`` with its skin markers moved onto the skin where the neutral stretch sees them.
+
+    A marker glued 1 mm off its layout point moves as the skin there moves:
+    removing its neutral offset alone leaves the wrong deltas, which multiplies
+    the error of a 0.1 mm-jitter take by three. Each marker with an offset is
+    snapped to the closest point of the rig's skin, and
+    the rig-aware solver solves with the rig's deltas there (its neutral,
+    prior and settings unchanged: the inputs have the offsets removed).
+    """
+    import copy
+
+    from ..layout.geometry import snap
+    from ..solve.pairs import flatten_markers
+
+    move = base.skin & (np.linalg.norm(offsets, axis=1) > RELOCATE_MIN_M)
+    if not move.any():
+        return base
+    markers = list(base.layout.markers)
+    tri, bary, _ = snap(rig, base.input_neutral[move] + offsets[move])
+    for k, t, b in zip(np.flatnonzero(move), tri, bary):
+        markers[k] = dataclasses.replace(markers[k], triangle=int(t), bary=tuple(b))
+    moved = dataclasses.replace(base.layout, markers=markers)
+    _, Di = moved.point_rig(rig)
+    solver = copy.copy(solver)
+    solver.A_ = Di.reshape(Di.shape[0], -1).T.copy()
+
+    def predict(P: np.ndarray) -> np.ndarray:
+        X = flatten_markers(P)
+        return np.clip(np.asarray(solver.predict(X), dtype=np.float64).reshape(X.shape[0], -1), 0.0, 1.0)
+
+    deltas = base.deltas.copy()
+    deltas[:, move] = Di[:, move]
+    return dataclasses.replace(base, predict=predict, deltas=deltas, input_deltas=Di, relocate=None,
+                               meta=base.meta | {"relocated": int(move.sum())})
 
 
 #: Largest distance (m) between the model's neutral markers and the layout on the given rig.
@@ -839,6 +889,8 @@ def _run(chunks: Iterator[np.ndarray], overlap: int, state: dict[str, Any], opts
             _check_spacing(X, model, name, str(first.meta.get("units", "mm")) if opts.units is None else opts.units)
             state["offsets"] = (neutral_offsets(X[: opts.neutral_frames], model, stable_mask, opts, rate)
                                 if opts.neutral_frames else np.zeros_like(model.neutral))
+            if opts.neutral_frames:
+                model = model.relocated(state["offsets"])
         out = _process(X, lo, hi, model, state["offsets"], stable_mask, match.matched, opts, rate)
         s, e = done, done + (hi - lo)
         acc.grow(e)

@@ -1,0 +1,57 @@
+"""A neutral stretch relocates misplaced markers on the skin for rig-aware solvers (``solve --neutral-frames``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocaptools.capture import HeadMotion, Jitter, Misplacement, simulate
+from mocaptools.capture.session import SessionModel, SessionOptions, convert
+from mocaptools.curves import Curves
+from mocaptools.evaluate import vertex_rms_mm
+from mocaptools.layout.empirical import place
+from mocaptools.solve.model import train_model
+from solve_helpers import rom, take
+
+
+@pytest.fixture(scope="module")
+def setup(sample_rig):
+    layout = place("facerobot35-like", sample_rig)
+    rest = np.zeros((60, sample_rig.n_shapes))
+    act = take(sample_rig, 6.0, seed=9).weights
+    curves = Curves(np.vstack([rest, act]), sample_rig.shape_names, 30.0)
+    captured, truth = simulate(sample_rig, layout, curves, noise=[Misplacement(2.0), Jitter(0.05), HeadMotion(3, 5)],
+                               seed=7)
+    return layout, captured, truth
+
+
+def test_relocation_solves_with_the_deltas_where_the_markers_are(sample_rig, setup):
+    layout, captured, truth = setup
+    model = train_model(sample_rig, layout, rom(sample_rig, 20.0), solver="prior")
+    session_model = SessionModel.from_model(model, sample_rig)
+    offsets_only = convert(captured, SessionModel.from_rig(sample_rig, layout, session_model.predict),
+                           options=SessionOptions(neutral_frames=60))
+    relocated = convert(captured, session_model, options=SessionOptions(neutral_frames=60))
+    W = truth.curves.weights
+    placed = train_model(sample_rig, truth.events["placed_layout"], rom(sample_rig, 20.0), solver="prior")
+    oracle = convert(captured, SessionModel.from_model(placed, sample_rig))
+    e_off, e_rel, e_oracle = (vertex_rms_mm(sample_rig, W, s.curves.weights) for s in (offsets_only, relocated, oracle))
+    assert e_rel < 0.7 * e_off
+    assert e_rel < 1.6 * e_oracle
+    assert relocated.report["residual_mm"]["median"] < offsets_only.report["residual_mm"]["median"]
+
+
+def test_relocation_moves_skin_markers_onto_their_true_skin_point(sample_rig, setup):
+    layout, _, truth = setup
+    model = train_model(sample_rig, layout, rom(sample_rig, 20.0), solver="lsq")
+    base = SessionModel.from_model(model, sample_rig)
+    true_pos = truth.events["placed_layout"].positions(sample_rig)
+    moved = base.relocated(true_pos - base.input_neutral)
+    _, D_true = truth.events["placed_layout"].point_rig(sample_rig)
+    skin = base.skin
+    err = np.abs(moved.input_deltas[:, skin] - D_true[:, skin]).max()
+    assert err < 0.05 * np.abs(D_true[:, skin] - base.input_deltas[:, skin]).max()
+    assert base.relocated(np.zeros_like(base.neutral)) is base
+    learned = train_model(sample_rig, layout, rom(sample_rig, 20.0), solver="ridge")
+    plain = SessionModel.from_model(learned, sample_rig)
+    assert plain.relocated(true_pos - plain.input_neutral) is plain  # a learned map cannot be re-based
