@@ -77,6 +77,12 @@ SHARED_PATTERN_FRAMES = 8
 POSE_ALPHA = 1e-5
 #: Gauss-Newton steps of the pose refinement (one is usually enough: the problem is nearly linear).
 POSE_STEPS = 1
+#: Share of the skin markers (and the least number) that stand in for missing stabilisation markers.
+QUIET_FRACTION, QUIET_MIN = 1 / 3, 4
+#: Marker motion (m, RMS over the shapes) at which a marker counts half in the pose refit.
+RIGID_SCALE_M = 1e-3
+#: Pose/expression alternations after the first solve (:func:`_pose_from_fit`).
+POSE_REFITS = 2
 #: Largest pose correction (degrees, millimetres) the refinement may make to the stabilisation fit.
 POSE_MAX_DEG, POSE_MAX_MM = 5.0, 10.0
 #: Marker spacings this many times the layout's (or less than its inverse) mean wrong units.
@@ -132,6 +138,21 @@ class SessionModel:
     @property
     def stable(self) -> np.ndarray:
         return np.asarray(self.layout.stabilisation, dtype=bool)
+
+    @functools.cached_property
+    def quiet(self) -> np.ndarray:
+        """Stand-ins for stabilisation markers (K,): the third of the skin markers the shapes move least (at least 4).
+
+        A layout made for expressions alone (K-means, greedy) has no marker on
+        the rigid part of the head; a robust fit on all of them locks onto
+        whatever moves together (the jaw's markers when the mouth opens).
+        """
+        motion = np.sqrt((self.deltas * self.deltas).sum(-1).max(0))
+        cand = np.flatnonzero(self.skin)
+        n = min(cand.size, max(QUIET_MIN, int(np.ceil(cand.size * QUIET_FRACTION))))
+        mask = np.zeros(len(motion), dtype=bool)
+        mask[cand[np.argsort(motion[cand], kind="stable")[:n]]] = True
+        return mask
 
     @functools.cached_property
     def pose_basis(self) -> "PoseBasis":
@@ -748,6 +769,18 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     W = np.zeros((X.shape[0], len(model.shape_names)))
     if ok.any():
         W[ok] = np.asarray(model.predict(inputs[ok]), dtype=np.float64)
+        if opts.refine_pose and model.stable.sum() < 3:  # no head markers: alternate pose and expression
+            for _ in range(POSE_REFITS):
+                use = ok & valid
+                if not use.any():
+                    break
+                rows = np.flatnonzero(use)
+                E, d = _pose_from_fit(inputs[rows], W[rows], model)
+                S[rows] = np.matmul(S[rows] - d[:, None], E)
+                inputs[rows] = np.matmul(inputs[rows] - d[:, None], E)
+                t[rows] = t[rows] + np.einsum("nij,nj->ni", R[rows], d)
+                R[rows] = R[rows] @ E
+                W[rows] = np.asarray(model.predict(inputs[rows]), dtype=np.float64)
     if not np.isfinite(W).all():
         raise SolveError("the model predicted non-finite weights")
     W = np.clip(W, model.lo, model.hi)
@@ -779,6 +812,27 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
         "rigid": int((m == RIGID).sum()), "unfilled": int((m == UNFILLED).sum()),
         "from_rig": int(rig_filled.sum()), "fallback": int(fallback[c].sum()),
     }
+
+
+def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tuple[np.ndarray, np.ndarray]:
+    """Head-pose correction ``(E, d)`` (row-vector form, ``x ← (x − d) E``) that moves the skin markers onto the solved face.
+
+    The stabilisation fit (and its expression-projected refinement) sees the
+    expression through unbounded, unregularised weights; the solved face
+    (bounded, with the solver's prior) explains it better, so the rigid fit of
+    the markers to it is a better pose: one step of alternating pose and
+    expression, as in ICP.
+    """
+    skin = model.skin
+    D = model.deltas[:, skin]
+    fit = (W @ D.reshape(D.shape[0], -1)).reshape(len(W), -1, 3) + model.neutral[skin]
+    motion2 = (D * D).sum(-1).mean(0)  # mean square motion of each marker over the shapes
+    weights = 1.0 / (RIGID_SCALE_M**2 + motion2)
+    Rk, tk, ok = weighted_kabsch(inputs[:, skin], fit, np.broadcast_to(weights, fit.shape[:2]))
+    E = np.swapaxes(Rk, 1, 2)
+    d = -np.einsum("ni,nij->nj", tk, Rk)
+    E[~ok], d[~ok] = np.eye(3), 0.0
+    return E, d
 
 
 def _interpolate_poses(R: np.ndarray, t: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -858,6 +912,8 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
                          original_labels=first.meta.get("labels_original"), source=name)
     factor = _units_factor(first, opts.units)
     stable = model.stable & match.matched
+    if stable.sum() < 3:  # no stabilisation markers: the markers the rig's shapes move least stand in for them
+        stable = model.quiet & match.matched
     stable_mask = stable if stable.sum() >= 3 else None
     overlap = opts.overlap(rate)
     acc = _Accumulator(n_total, len(model.shape_names), len(model.layout))

@@ -1,4 +1,5 @@
-"""A neutral stretch relocates misplaced markers on the skin for rig-aware solvers (``solve --neutral-frames``)."""
+"""Sessions with rig-aware models: misplaced markers relocated from a neutral stretch (``solve --neutral-frames``),
+and layouts without head markers stabilised on the markers the rig moves least."""
 
 from __future__ import annotations
 
@@ -55,3 +56,27 @@ def test_relocation_moves_skin_markers_onto_their_true_skin_point(sample_rig, se
     learned = train_model(sample_rig, layout, rom(sample_rig, 20.0), solver="ridge")
     plain = SessionModel.from_model(learned, sample_rig)
     assert plain.relocated(true_pos - plain.input_neutral) is plain  # a learned map cannot be re-based
+
+
+def test_a_layout_without_head_markers_solves_as_well_as_predict(sample_rig):
+    """K-means/greedy layouts have no stabilisation marker: a robust fit on every marker locked onto the jaw
+    (greedy 30 on ICT: 0.59 mm through solve against 0.035 mm through predict)."""
+    from mocaptools.layout import vertex_markers
+
+    rig = sample_rig
+    D = np.linalg.norm(rig.deltas.astype(np.float64), axis=-1).max(0)
+    rng = np.random.default_rng(3)
+    layout = vertex_markers(rig, rng.choice(np.flatnonzero(D > 2e-3), 24, replace=False), name="moving")
+    assert not layout.stabilisation.any()
+    model = train_model(rig, layout, rom(rig, 20.0), solver="prior")
+    curves = take(rig, 8.0, seed=5)
+    still, truth = simulate(rig, layout, curves, noise=[Jitter(0.05)], seed=2)
+    moving, truth_m = simulate(rig, layout, curves, noise=[Jitter(0.05), HeadMotion(5, 10)], seed=2)
+    W = truth.curves.weights
+    direct = vertex_rms_mm(rig, W, model.predict(still))
+    sm = SessionModel.from_model(model, rig)
+    assert sm.quiet.sum() == 8 and not (sm.quiet & ~sm.skin).any()
+    for captured in (still, moving):
+        solved = convert(captured, sm)
+        assert solved.report["stabilisation"]["markers"] == 8
+        assert vertex_rms_mm(rig, W, solved.curves.weights) < 1.3 * direct
