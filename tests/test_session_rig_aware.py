@@ -80,3 +80,18 @@ def test_a_layout_without_head_markers_solves_as_well_as_predict(sample_rig):
         solved = convert(captured, sm)
         assert solved.report["stabilisation"]["markers"] == 8
         assert vertex_rms_mm(rig, W, solved.curves.weights) < 1.3 * direct
+
+
+def test_neutral_offsets_are_each_markers_own(sample_rig, setup):
+    """The neutral frames' head pose comes from misplaced markers too: the offsets must not carry its tilt."""
+    from mocaptools.capture.pose import weighted_kabsch
+    from mocaptools.capture.session import neutral_offsets
+
+    layout, captured, truth = setup
+    sm = SessionModel.from_model(train_model(sample_rig, layout, rom(sample_rig, 20.0), solver="lsq"), sample_rig)
+    off = neutral_offsets(captured.positions[:60], sm, sm.stable, SessionOptions(), captured.rate)
+    true = truth.events["placed_layout"].positions(sample_rig) - sm.neutral
+    R, t, _ = weighted_kabsch(sm.neutral, (sm.neutral + true)[None], np.ones((1, len(true))))
+    own = np.matmul(sm.neutral + true - t[0], R[0]) - sm.neutral
+    err = np.linalg.norm(off - own, axis=1)
+    assert np.median(err) < 0.05 * np.median(np.linalg.norm(own, axis=1))  # 0.11 of it with the tilt left in

@@ -518,7 +518,28 @@ def neutral_offsets(X: np.ndarray, model: SessionModel, stable: np.ndarray | Non
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # markers never seen: NaN, then 0
         off = np.nanmedian(S - model.neutral, axis=0)
-    return np.where(np.isfinite(off), off, 0.0)
+    off = np.where(np.isfinite(off), off, 0.0)
+    return _without_rigid_part(off, model)
+
+
+def _without_rigid_part(off: np.ndarray, model: SessionModel) -> np.ndarray:
+    """Offsets less their best rigid fit over the skin markers.
+
+    The head pose of the neutral frames comes from a few markers, so their
+    misplacement tilts it and every offset carries that tilt. A rigid part is
+    a change of head frame, which the later poses absorb (their reference is
+    neutral + offsets); what is left is each marker's own offset, which is
+    what :meth:`SessionModel.relocated` needs.
+    """
+    use = model.skin & (np.abs(off).sum(1) > 0)
+    if use.sum() < 3:
+        return off
+    ref = model.neutral[use]
+    R, t, ok = weighted_kabsch(ref, (ref + off[use])[None], np.ones((1, int(use.sum()))))
+    if not ok[0]:
+        return off
+    placed = np.matmul(model.neutral + off - t[0], R[0])  # x ← Rᵀ(x − t), row-vector form
+    return placed - model.neutral
 
 
 def _lowpass(W: np.ndarray, rate: float, hz: float, order: int) -> np.ndarray:
