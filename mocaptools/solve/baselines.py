@@ -532,7 +532,9 @@ class PriorLSQSolver(_RigAwareSolver):
       positive definite for any ROM, :func:`~mocaptools.solve.prior.rom_prior`),
       then adapted to the take by EM (empirical Bayes): the ROM acts as an
       inverse-Wishart hyperprior worth ν frames, so a short take keeps the
-      ROM's prior and a long one its own statistics. ν is chosen on the ROM
+      ROM's prior and a long one its own statistics (EM starts from the ROM's
+      covariance plus a flat one, so that a shape the ROM barely moves can
+      still grow when the take uses it). ν is chosen on the ROM
       alone (``prior_strength="auto"``): held-out ROM blocks, carrying
       :data:`~mocaptools.solve.params.TYPICAL_NOISE_MM` of simulated marker
       noise, are solved with the prior of the other blocks for each ν of
@@ -681,6 +683,12 @@ class PriorLSQSolver(_RigAwareSolver):
         """EM for the take's Gaussian weight prior, with the ROM prior as an inverse-Wishart hyperprior."""
         mu0, cov0 = self.prior_mean_, self.prior_cov_
         mu, cov = mu0.copy(), cov0.copy()
+        if np.isfinite(self._strength()):
+            # start broad: from the ROM's covariance EM cannot grow a shape the ROM barely moved (its
+            # posterior stays shrunk to the ROM's mean), however much the take uses it
+            lo, hi = self._check_bounds()
+            span = np.ones(len(mu)) if lo is None else np.broadcast_to(hi - lo, mu.shape)
+            cov = cov + np.diag(np.where(np.isfinite(span), span, 1.0) ** 2 / 12.0)
         N, L = B.shape[0], self.A_.shape[1]
         nu = self._strength()
         full = obs.all(1)
