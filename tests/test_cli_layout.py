@@ -88,8 +88,6 @@ def test_empirical_and_template_commands(files):
 @pytest.mark.parametrize("args, message", [
     (("layout", "kmeans", "{d}/sample.glb", "--rom", "{d}/rom.csv", "-k", "90000", "-o", "{d}/x.json"),
      "Error: 90000 markers requested but rig 'sample' has only"),
-    (("layout", "empirical", "mpeg4-53", "{d}/bare.glb", "-o", "{d}/x.json"),
-     "Error: rig 'bare' has no 68 landmarks"),
     (("layout", "kmeans", "{d}/sample.glb", "--rom", "{d}/foreign.csv", "-k", "10", "-o", "{d}/x.json"),
      "shape names do not match the rig"),
     (("layout", "greedy", "{d}/sample.glb", "-k", "40", "--min-spacing-mm", "40", "-o", "{d}/x.json"),

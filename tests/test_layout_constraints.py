@@ -83,11 +83,24 @@ def test_landmark_zones_on_ict_are_where_they_should_be(ict_rig):
 def test_unknown_zone_and_missing_landmarks_are_clear_errors(sample_rig):
     with pytest.raises(LayoutError, match="unknown exclusion zone 'scalp'.*landmark zones: eyelid_margin"):
         zone_vertices(sample_rig, "scalp")
+    flat = Rig(sample_rig.neutral, np.empty((0, 3), dtype=np.int64), sample_rig.deltas, sample_rig.shape_names,
+               {}, {}, "flat")
+    with pytest.raises(LayoutError, match="rig 'flat' has no 68 landmarks and they cannot be carried over: .*no triangles"):
+        zone_vertices(flat, "hairline")
+    with pytest.raises(LayoutError, match="rig 'flat' has no 68 landmarks and they cannot be carried over"):
+        candidate_vertices([flat])
+
+
+def test_a_rig_without_landmarks_gets_its_zones_and_face_from_carried_over_ones(sample_rig):
     bare = Rig(sample_rig.neutral, sample_rig.triangles, sample_rig.deltas, sample_rig.shape_names, {}, {}, "bare")
-    with pytest.raises(LayoutError, match="no region 'hairline' and no 68 landmarks"):
-        zone_vertices(bare, "hairline")
-    with pytest.raises(LayoutError, match="has no region 'face'"):
-        candidate_vertices([bare])
+    marked = Rig(sample_rig.neutral, sample_rig.triangles, sample_rig.deltas, sample_rig.shape_names,
+                 dict(sample_rig.landmarks), {}, "marked")
+    for zone in ("hairline", "eyelid_margin", "inner_lips", "nostrils"):
+        got, want = set(zone_vertices(bare, zone).tolist()), set(zone_vertices(marked, zone).tolist())
+        assert len(got & want) >= 0.9 * len(got | want), zone
+    got, want = set(candidate_vertices([bare]).tolist()), set(candidate_vertices([sample_rig]).tolist())
+    assert len(got & want) >= 0.9 * len(got | want)
+    assert bare.meta["landmarks_transferred"]["template"] == "sample rig"
 
 
 def test_candidates_exclude_zones_and_still_vertices(sample_rig):
@@ -120,11 +133,21 @@ def test_stabilisation_without_landmarks_uses_the_rigs_region(sample_rig):
     ms = stabilisation_markers(rig, ["forehead", "temple_R", "temple_L"])
     assert {m.vertex for m in ms} <= set(region) and len({m.vertex for m in ms}) == 3
     assert ms[1].mirror == "STAB_temple_L"
-    bare = Rig(sample_rig.neutral, sample_rig.triangles, sample_rig.deltas, sample_rig.shape_names, {}, {}, "bare")
-    with pytest.raises(LayoutError, match="need the 68 landmarks or a 'stabilisation' region"):
-        stabilisation_markers(bare, ["forehead"])
     with pytest.raises(LayoutError, match="unknown stabilisation sites"):
         stabilisation_markers(sample_rig, ["chin"])
+
+
+def test_stabilisation_on_a_landmark_free_rig_goes_on_skin_no_shape_moves(sample_rig):
+    sites = ["forehead", "temple_R", "temple_L", "nose_bridge"]
+    bare = Rig(sample_rig.neutral, sample_rig.triangles, sample_rig.deltas, sample_rig.shape_names, {}, {}, "bare")
+    ms = stabilisation_markers(bare, sites)
+    assert len({m.vertex for m in ms}) == 4 and {m.vertex for m in ms} <= set(bare.regions["stabilisation"].tolist())
+    _, D = Layout(ms).point_rig(bare)
+    _, D_landmarks = Layout(stabilisation_markers(sample_rig, sites)).point_rig(sample_rig)
+    moved = np.linalg.norm(D, axis=-1).max(0)
+    assert moved.max() <= 0.5e-3 < np.linalg.norm(D_landmarks, axis=-1).max()
+    gap = np.linalg.norm(Layout(ms).positions(bare) - Layout(stabilisation_markers(sample_rig, sites)).positions(sample_rig), axis=1)
+    assert gap.max() < 0.03  # still at the site: forehead, temples, nose bridge
 
 
 def test_picker_keeps_spacing_pairs_partners_and_explains_failure(sample_rig):

@@ -104,9 +104,10 @@ def test_man_sets_are_nested_symmetric_and_pruned_by_the_documented_rule(sample_
 
 
 def test_rig_without_landmarks_is_one_clear_error(sample_rig):
-    bare = Rig(sample_rig.neutral, sample_rig.triangles, sample_rig.deltas, sample_rig.shape_names, {}, {}, "bare")
-    with pytest.raises(LayoutError, match=r"rig 'bare' has no 68 landmarks \('multipie68'"):
-        place("facerobot35-like", bare)
+    flat = Rig(sample_rig.neutral, np.empty((0, 3), dtype=np.int64), sample_rig.deltas, sample_rig.shape_names,
+               {}, {}, "flat")
+    with pytest.raises(LayoutError, match=r"rig 'flat' has no 68 landmarks and they cannot be carried over"):
+        place("facerobot35-like", flat)
     with pytest.raises(LayoutError, match="unknown empirical layout 'facerobot32'.*facerobot35-like"):
         place("facerobot32", sample_rig)
 

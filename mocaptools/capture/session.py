@@ -197,8 +197,11 @@ def model_rig_path(model) -> str | None:
 
 
 def load_session_model(model_path: str | Path, rig_path: str | Path | None = None, *,
-                       need_rig: bool = True) -> tuple[SessionModel, Any]:
+                       need_rig: bool = True, mesh: str | None = None) -> tuple[SessionModel, Any]:
     """Read a model file and its rig (``rig_path``, else the rig file the model records).
+
+    ``mesh`` names the face mesh of a multi-mesh rig file; by default the one
+    the model records when its own rig file is read.
 
     Returns the session model and the rig. The rig is always needed (its
     deltas at the markers predict what the capture misses and measure the
@@ -217,7 +220,9 @@ def load_session_model(model_path: str | Path, rig_path: str | Path | None = Non
         if Path(path).is_absolute() or not beside.exists():
             raise ReadError(f"{model_path}: the model's rig file {path} does not exist: pass --rig RIG")
         path = str(beside)
-    rig = read_rig(path)
+    if mesh is None and rig_path is None:
+        mesh = (getattr(model, "provenance", None) or {}).get("rig_mesh")
+    rig = read_rig(path, **({"mesh": mesh} if mesh else {}))
     return SessionModel.from_model(model, rig, rig_path=path), rig
 
 

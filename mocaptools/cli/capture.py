@@ -205,8 +205,9 @@ def calibrate(take_path, rig_path, output, neutral_frame, correspondences, off_s
               help="Override the units the C3D file declares.")
 @click.option("--chunk-frames", type=click.IntRange(min=16), default=8192, show_default=True,
               help="Frames read and solved at a time (memory bound for long sessions).")
+@options.mesh
 def solve(take_path, model_path, output, rig_path, bvh_path, mapping_path, report_path, filter_hz, neutral_frames,
-          max_spline_frames, flag_mm, units, chunk_frames) -> None:
+          max_spline_frames, flag_mm, units, chunk_frames, mesh) -> None:
     """Convert a C3D session into weight curves (.glb, .csv Live Link Face, .json) with a trained model."""
     from ..capture.labels import read_label_mapping
     from ..capture.session import SessionOptions, convert, load_session_model
@@ -225,7 +226,7 @@ def solve(take_path, model_path, output, rig_path, bvh_path, mapping_path, repor
     if not take_file.exists():
         raise ReadError(f"{take_file}: no such file")
     needs_rig = out.suffix.lower() in (".glb", ".gltf")
-    model, rig = load_session_model(model_path, rig_path, need_rig=needs_rig)
+    model, rig = load_session_model(model_path, rig_path, need_rig=needs_rig, mesh=mesh)
     inputs = tuple(p for p in (take_path, model_path, rig_path, mapping_path, model.rig_path) if p)
     for target in targets:
         io.check_not_input(target, *inputs)

@@ -87,6 +87,7 @@ def train(rig_path, layout_path, rom_paths, output, solver, params, jitter_mm, s
         roms.append(c.conform(rig.shape_names, table, source=str(p)))
     model = train_model(rig, layout, roms, solver=solver, params=_parse_params(params), jitter_mm=jitter_mm,
                         seed=seed, rom_files=rom_paths, rig_path=str(rig_path))
+    model.provenance["rig_mesh"] = rig.meta.get("mesh")
     save_model(model, out, inputs=(rig_path, layout_path, *rom_paths))
     frames = model.provenance["rom_frames"]
     click.echo(f"wrote {out}: {solver} model, {model.n_markers} markers → {len(model.shape_names)} shapes, "
@@ -115,7 +116,7 @@ def predict(model_path, markers_path, output, missing, rig_path, mesh) -> None:
         src = rig_path or model.rig_path
         if not src:
             raise WriteError(f"{out}: glTF output needs the rig: pass --rig")
-        rig = _read_rig(src, mesh)
+        rig = _read_rig(src, mesh or (None if rig_path else model.provenance.get("rig_mesh")))
         model.check_rig(rig)
         kwargs["rig"] = rig
     _refuse_overwrite(out, (model_path, markers_path, rig_path, model.rig_path))

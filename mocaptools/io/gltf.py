@@ -9,7 +9,7 @@ Reading parses the container directly (GLB chunks, data URIs, external
 ``.bin``) and decodes accessors with :func:`numpy.frombuffer`-style views, so
 a 7.5 MB ICT rig loads in tens of milliseconds and every malformed file gives
 one line naming the problem. It handles what real exports contain: several
-meshes (the face is the one with the most targets, or ``mesh=``), several
+meshes (the face is the one whose targets move the most surface, or ``mesh=``), several
 primitives, node transforms, interleaved/strided views, sparse accessors,
 normalized integers and ``KHR_mesh_quantization``. Writing builds the
 document with :mod:`pygltflib`'s schema classes.
@@ -386,8 +386,12 @@ def _mesh_label(mesh: dict[str, Any], index: int) -> str:
     return repr(mesh["name"]) if mesh.get("name") else f"#{index}"
 
 
+#: Mesh names that are never the face when their motion ties with another mesh's.
+_ACCESSORY = ("eye", "teeth", "tooth", "tongue", "lash", "brow", "hair", "beard")
+
+
 def _choose_mesh(src: _Source, name: str | None) -> int:
-    """The face mesh: the one named ``name``, else the one with the most morph targets."""
+    """The face mesh: the one named ``name`` (or ``#index``), else the one whose targets move the most surface."""
     meshes = src.items("meshes")
     if not meshes:
         raise src.error("has no mesh: not a blendshape rig")
@@ -397,16 +401,44 @@ def _choose_mesh(src: _Source, name: str | None) -> int:
         hits = [i for i, m in enumerate(meshes) if isinstance(m, dict) and m.get("name") == name]
         if not hits and isinstance(node_meshes.get(name), int):
             hits = [node_meshes[name]]
+        if not hits and name.startswith("#") and name[1:].isdigit() and int(name[1:]) < len(meshes):
+            hits = [int(name[1:])]
         if not hits:
             listing = ", ".join(f"{_mesh_label(m, i)} ({counts[i]} morph targets)" for i, m in enumerate(meshes))
             raise src.error(f"no mesh named {name!r} (meshes: {listing})")
         if counts[hits[0]] == 0:
             raise src.error(f"mesh {name!r} has no morph targets: not a blendshape rig")
         return hits[0]
-    best = int(np.argmax(counts))
-    if counts[best] == 0:
+    candidates = [i for i, c in enumerate(counts) if c]
+    if not candidates:
         raise src.error("has no morph targets: not a blendshape rig")
-    return best
+    if len(candidates) == 1:
+        return candidates[0]
+    scores = {i: _moving_surface(src, i) for i in candidates}
+    top = max(scores.values())
+    tied = [i for i in candidates if scores[i] >= 0.99 * top]
+
+    def rank(i: int) -> tuple:
+        label = str(meshes[i].get("name") or "").lower()
+        return (not any(a in label for a in _ACCESSORY), scores[i], -i)
+
+    return max(tied, key=rank)
+
+
+def _moving_surface(src: _Source, mesh_index: int) -> float:
+    """How much surface a mesh's targets move: the sum over targets and vertices of the displacement (world units).
+
+    Vertex count × motion: the face beats the eyes (few vertices, few
+    targets move them) and the teeth (one or two targets move them); a mesh
+    that cannot be read scores 0.
+    """
+    try:
+        _, _, deltas = _geometry(src, mesh_index)
+    except ReadError:
+        return 0.0
+    _, world = _mesh_instance(src, mesh_index)
+    moved = deltas.reshape(-1, 3).astype(np.float64) @ world[:3, :3].T
+    return float(np.sqrt(np.einsum("pc,pc->p", moved, moved)).sum())
 
 
 def _geometry(src: _Source, mesh_index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -572,8 +604,10 @@ def read_rig(path: str | Path, *, mesh: str | None = None, landmarks: str | Path
     ----------
     path : path of the glTF file.
     mesh : str, optional
-        Name of the face mesh (or of its node). Default: the mesh with the
-        most morph targets (a real avatar also has teeth, eyes, hair...).
+        Name of the face mesh (or of its node, or ``#index``). Default: the
+        mesh whose targets move the most surface (vertex count × motion; a
+        real avatar also has teeth, eyes, a tongue sharing the targets), a
+        tie never going to an eye, teeth or tongue mesh.
     landmarks : path, optional
         Sidecar JSON ``{"multipie68": [vertex ids]}``. Default:
         ``<stem>.landmarks.json`` next to the file when it exists. Its sets
@@ -594,6 +628,8 @@ def _read_rig(src: _Source, mesh: str | None, landmarks: str | Path | None) -> R
     names = _target_names(src, mi)
     positions, triangles, deltas = _geometry(src, mi)
     node, world = _mesh_instance(src, mi)
+    if node is not None and src.item("nodes", node).get("skin") is not None:
+        world = np.eye(4)  # a skinned mesh ignores its node's transform; its bind pose is as stored
     if not np.array_equal(world, np.eye(4)):
         A, t = world[:3, :3], world[:3, 3]
         positions = positions @ A.T + t
@@ -717,16 +753,21 @@ def _rig_extras(rig: Rig) -> dict[str, Any]:
 def _save(gltf: pygltflib.GLTF2, blob: _Blob, extras: dict[str, Any], path: Path,
           animation_extras: dict[str, Any] | None = None, inputs: tuple = ()) -> Path:
     """Write a document and its buffer as ``.glb`` (binary) or ``.gltf`` (JSON, data-URI buffer)."""
-    binary = path.suffix.lower() != ".gltf"
-    data = blob.data()
-    buffer = pygltflib.Buffer(byteLength=len(data))
-    if not binary:
-        buffer.uri = "data:application/octet-stream;base64," + base64.b64encode(data).decode("ascii")
-    gltf.buffers = [buffer]
+    gltf.buffers = [pygltflib.Buffer(byteLength=blob.size)]
     doc = json.loads(gltf.to_json())
     doc["extras"] = extras
     if animation_extras is not None:
         doc["animations"][0]["extras"] = animation_extras
+    return _write_document(doc, blob, path, inputs)
+
+
+def _write_document(doc: dict[str, Any], blob: _Blob, path: Path, inputs: tuple = ()) -> Path:
+    """Write a JSON document whose one buffer is ``blob``: ``.glb`` (binary), or ``.gltf`` with a data URI."""
+    binary = path.suffix.lower() != ".gltf"
+    buffer: dict[str, Any] = {"byteLength": blob.size}
+    if not binary:
+        buffer["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob.data()).decode("ascii")
+    doc["buffers"] = [buffer]
     try:
         text = json.dumps(doc, separators=(",", ":"), allow_nan=False, ensure_ascii=False).encode("utf-8")
     except ValueError as exc:
@@ -735,12 +776,12 @@ def _save(gltf: pygltflib.GLTF2, blob: _Blob, extras: dict[str, Any], path: Path
         with open(tmp, "wb") as f:
             if binary:
                 text += b" " * (-len(text) % 4)
-                total = 12 + 8 + len(text) + (8 + len(data) if data else 0)
+                total = 12 + 8 + len(text) + (8 + blob.size if blob.size else 0)
                 f.write(struct.pack("<4sII", _GLB_MAGIC, 2, total))
                 f.write(struct.pack("<II", len(text), _CHUNK_JSON))
                 f.write(text)
-                if data:
-                    f.write(struct.pack("<II", len(data), _CHUNK_BIN))
+                if blob.size:
+                    f.write(struct.pack("<II", blob.size, _CHUNK_BIN))
                     for part in blob.parts:
                         f.write(part)
             else:

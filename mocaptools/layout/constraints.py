@@ -27,6 +27,7 @@ from .geometry import (
     LANDMARKS,
     FaceFrame,
     SiteRule,
+    ensure_landmarks,
     face_frame,
     inside_polygon,
     landmark_ids,
@@ -118,6 +119,7 @@ def zone_vertices(rig, name: str) -> np.ndarray:
     if name in rig.regions:
         return np.asarray(rig.regions[name], dtype=np.int64)
     if name in LANDMARK_ZONES:
+        ensure_landmarks(rig)
         if LANDMARKS not in rig.landmarks:
             raise LayoutError(
                 f"rig {rig.name!r} has no region {name!r} and no 68 landmarks to derive it from"
@@ -138,6 +140,8 @@ def candidate_vertices(rigs: Sequence[Any], *, region: str | None = "face", excl
     """
     rig = rigs[0]
     keep = np.zeros(rig.n_vertices, dtype=bool)
+    if region is not None and region not in rig.regions:
+        ensure_landmarks(rig)  # a landmark-free rig gets its regions with the carried-over landmarks
     if region is None:
         keep[:] = True
     elif region in rig.regions:
@@ -177,8 +181,10 @@ def stabilisation_markers(rig, sites: Sequence[str], *, prefix: str = "STAB_") -
     """Head-stabilisation markers at named sites.
 
     Placed from the 68 landmarks; a rig region ``"stabilisation"`` (quasi-rigid
-    skin) restricts the snapping to it. A rig without landmarks needs that
-    region: the sites are then spread over it by farthest-point sampling.
+    skin) restricts the snapping to it. A rig without landmarks gets both
+    carried over (:mod:`mocaptools.landmarks`: the region is then the face
+    skin no shape moves), unless it has its own region: the sites are then
+    spread over it by farthest-point sampling.
     """
     sites = list(sites)
     unknown = [s for s in sites if s not in STABILISATION_SITES]
@@ -189,6 +195,8 @@ def stabilisation_markers(rig, sites: Sequence[str], *, prefix: str = "STAB_") -
     from .core import vertex_triangles
     from .geometry import region_triangles
 
+    if "stabilisation" not in rig.regions:
+        ensure_landmarks(rig)
     if LANDMARKS not in rig.landmarks:
         if "stabilisation" not in rig.regions:
             raise LayoutError(

@@ -64,8 +64,27 @@ def landmark_label(i: int) -> str:
     return f"{LANDMARK_NAMES68[i]} ({i})"
 
 
+def ensure_landmarks(rig) -> None:
+    """Give a rig without the 68 landmarks carried-over ones (and the regions it lacks), in place.
+
+    See :mod:`mocaptools.landmarks`: the sample rig registered onto the rig's
+    neutral. A rig with its own landmarks is left as it is.
+    """
+    ids = rig.landmarks.get(LANDMARKS)
+    if ids is not None and len(ids) == 68:
+        return
+    from ..errors import MocapError
+    from ..landmarks import with_landmarks
+
+    try:
+        with_landmarks(rig)
+    except MocapError as exc:
+        raise LayoutError(f"rig {rig.name!r} has no 68 landmarks and they cannot be carried over: {exc}") from None
+
+
 def landmark_ids(rig) -> np.ndarray:
-    """The rig's 68 landmark vertex ids, or :class:`LayoutError` saying they are missing."""
+    """The rig's 68 landmark vertex ids (carried over from the sample rig when it has none)."""
+    ensure_landmarks(rig)
     ids = rig.landmarks.get(LANDMARKS)
     if ids is None or len(ids) != 68:
         have = sorted(rig.landmarks) or "none"
@@ -140,7 +159,9 @@ def face_frame(rig) -> FaceFrame:
 
 
 def mirror_frame(rig) -> FaceFrame:
-    """:func:`face_frame`, or for a rig without landmarks the plane x = centre of its bounds."""
+    """:func:`face_frame`, or for a rig without triangles or landmarks the plane x = centre of its bounds."""
+    if rig.n_triangles:
+        ensure_landmarks(rig)
     if LANDMARKS in rig.landmarks and len(rig.landmarks[LANDMARKS]) == 68:
         return face_frame(rig)
     lo, hi = rig.bounds()
