@@ -525,3 +525,210 @@ def make_sample_rig(*, n_vertices_hint: int = 3000, seed: int = 0) -> Rig:
 def load_sample_rig() -> Rig:
     """The sample rig as bundled (``samples/sample_rig.glb`` holds the same data)."""
     return make_sample_rig()
+
+
+# ---------------------------------------------------------------------------
+# the sample avatar: the sample head as a game/web avatar would ship it
+
+#: Bump when the avatar's file changes (recorded in its asset extras).
+AVATAR_VERSION = 1
+#: The teeth's extra target, driven by no curve of the sample's own shapes: it stays at 0 when solved.
+AVATAR_VISEME = "viseme_aa"
+#: Joint hierarchy (name, world position in metres); the meshes are skinned to the last one.
+AVATAR_JOINTS = (("Hips", (0.0, -0.30, -0.02)), ("Neck", (0.0, -0.10, -0.02)), ("Head", (0.0, -0.02, -0.01)))
+
+
+def avatar_shape_name(name: str) -> str:
+    """ARKit camelCase, as avatars spell it: ``eyeBlink_L`` → ``eyeBlinkLeft``."""
+    return name[:-2] + ("Left" if name.endswith("_L") else "Right") if name.endswith(("_L", "_R")) else name
+
+
+def _png(rgb: np.ndarray) -> bytes:
+    """A PNG file of an (h, w, 3) uint8 image (deterministic: fixed zlib level, no metadata)."""
+    import struct
+    import zlib
+
+    h, w, _ = rgb.shape
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    rows = b"".join(b"\0" + rgb[i].astype(np.uint8).tobytes() for i in range(h))
+    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(rows, 9)) + chunk(b"IEND", b"")
+
+
+def _skin_texture(size: int = 32) -> bytes:
+    """A small skin-coloured texture with a faint grid (it shows the UVs)."""
+    i, j = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
+    shade = 1.0 - 0.08 * (((i // 4) + (j // 4)) % 2)
+    base = np.array([224.0, 172.0, 140.0])
+    return _png(np.clip(base[None, None] * shade[..., None], 0, 255).astype(np.uint8))
+
+
+def _jaw_rotation(points: np.ndarray) -> np.ndarray:
+    """Offsets of points turned like the sample's ``jawOpen`` (0.2 rad about the axis near the ears)."""
+    pivot = np.array([0.0, 0.025, -0.02])
+    rel = points - pivot
+    ca, sa = np.cos(0.20), np.sin(0.20)
+    rot = np.stack([rel[:, 0], ca * rel[:, 1] - sa * rel[:, 2], sa * rel[:, 1] + ca * rel[:, 2]], -1)
+    return rot - rel
+
+
+def _avatar_parts(rig: Rig) -> list[dict]:
+    """The head, eyes and teeth meshes: positions, triangles, deltas per target name, material."""
+    import trimesh
+
+    names = [avatar_shape_name(n) for n in rig.shape_names]
+    L = rig.neutral[rig.landmarks["multipie68"]]
+    head = {"name": "Head", "positions": rig.neutral, "triangles": rig.triangles, "material": 0,
+            "targets": dict(zip(names, rig.deltas)), "uv": True}
+    ball = trimesh.creation.icosphere(subdivisions=1, radius=0.012)
+    eye_pos, eye_tri, eye_moves = [], [], {n: [] for n in names}
+    for k, (lo, side) in enumerate(((36, "Right"), (42, "Left"))):
+        centre = L[lo : lo + 6].mean(0) - [0.0, 0.0, 0.011]
+        eye_tri.append(np.asarray(ball.faces) + k * len(ball.vertices))
+        eye_pos.append(np.asarray(ball.vertices) + centre)
+        for n in names:  # eyeWide pushes the eyeball 1 mm forward (the only motion of the eyes)
+            d = np.zeros((len(ball.vertices), 3))
+            if n == f"eyeWide{side}":
+                d[:, 2] = 0.001
+            eye_moves[n].append(d)
+    eyes = {"name": "Eyes", "positions": np.concatenate(eye_pos), "triangles": np.concatenate(eye_tri),
+            "material": 1, "targets": {n: np.concatenate(v) for n, v in eye_moves.items()}, "uv": False}
+    mouth_y = 0.5 * (L[62, 1] + L[66, 1])
+    box = trimesh.creation.box(extents=(0.036, 0.008, 0.008))
+    upper = np.asarray(box.vertices) + [0.0, mouth_y + 0.005, L[62, 2] - 0.012]
+    lower = np.asarray(box.vertices) + [0.0, mouth_y - 0.005, L[66, 2] - 0.013]
+    tri = np.asarray(box.faces)
+    teeth_pos = np.concatenate([upper, lower])
+    jaw = np.concatenate([np.zeros_like(upper), _jaw_rotation(lower)])
+    teeth_targets = {n: (jaw if n == "jawOpen" else np.zeros_like(teeth_pos)) for n in names}
+    teeth_targets[AVATAR_VISEME] = 0.6 * jaw
+    teeth = {"name": "Teeth", "positions": teeth_pos, "triangles": np.concatenate([tri, tri + len(upper)]),
+             "material": 2, "targets": teeth_targets, "uv": False}
+    return [head, eyes, teeth]
+
+
+def write_sample_avatar(path) -> "Path":
+    """Write the sample avatar: the sample head, eyes and teeth sharing ARKit-named targets, skinned, textured.
+
+    What a game or web avatar looks like to mocaptools: three meshes (the
+    2-eyeball mesh has as many targets as the head, the teeth one more,
+    ``viseme_aa``), camelCase ARKit names (``eyeBlinkLeft``), skinned to a
+    ``Hips`` → ``Neck`` → ``Head`` skeleton, a PNG skin texture, and no
+    landmarks or regions. Deterministic: same bytes on every call.
+    """
+    from pathlib import Path
+
+    from .io.gltf import _Blob, _write_document  # the glTF container writer
+
+    path = Path(path)
+    rig = make_sample_rig()
+    blob = _Blob()
+    doc: dict = {"asset": {"version": "2.0", "generator": "mocaptools.sample.write_sample_avatar",
+                           "extras": {"avatar_version": AVATAR_VERSION}},
+                 "scene": 0, "bufferViews": blob.views, "accessors": blob.accessors}
+    nodes: list[dict] = []
+    world = []
+    for k, (name, pos) in enumerate(AVATAR_JOINTS):
+        parent = np.asarray(AVATAR_JOINTS[k - 1][1]) if k else np.zeros(3)
+        nodes.append({"name": name, "translation": (np.asarray(pos) - parent).tolist()})
+        if k + 1 < len(AVATAR_JOINTS):
+            nodes[-1]["children"] = [k + 1]
+        world.append(np.asarray(pos, dtype=np.float64))
+    ibm = np.stack([np.eye(4) for _ in world])
+    for m, p in zip(ibm, world):
+        m[:3, 3] = -p
+    ibm_acc = blob.add(ibm.transpose(0, 2, 1).reshape(len(world), 16).astype(np.float32), "MAT4", bounds=False)
+    doc["skins"] = [{"name": "Armature", "joints": list(range(len(AVATAR_JOINTS))), "skeleton": 0,
+                     "inverseBindMatrices": ibm_acc}]
+    meshes = []
+    for part in _avatar_parts(rig):
+        P = part["positions"].astype(np.float32)
+        n = len(P)
+        attributes = {"POSITION": blob.add(P, "VEC3", target=34962)}
+        if part["uv"]:
+            uv = np.stack([0.5 + np.arctan2(P[:, 0], P[:, 2]) / (2 * np.pi), 0.5 - P[:, 1] / 0.25], 1)
+            attributes["TEXCOORD_0"] = blob.add(uv.astype(np.float32), "VEC2", target=34962, bounds=False)
+        joints = np.zeros((n, 4), dtype=np.uint8)
+        joints[:, 0] = len(AVATAR_JOINTS) - 1
+        weights = np.zeros((n, 4), dtype=np.float32)
+        weights[:, 0] = 1.0
+        attributes["JOINTS_0"] = _joints_accessor(blob, joints)
+        attributes["WEIGHTS_0"] = blob.add(weights, "VEC4", target=34962, bounds=False)
+        names = list(part["targets"])
+        targets = [{"POSITION": _sparse_accessor(blob, part["targets"][t].astype(np.float32))} for t in names]
+        indices = blob.add(part["triangles"].astype(np.uint32).ravel(), "SCALAR", target=34963, bounds=False)
+        meshes.append({"name": part["name"], "primitives": [{"attributes": attributes, "indices": indices, "mode": 4,
+                                                             "material": part["material"], "targets": targets}],
+                       "weights": [0.0] * len(names), "extras": {"targetNames": names}})
+        nodes.append({"name": part["name"], "mesh": len(meshes) - 1, "skin": 0})
+    png = _skin_texture()
+    view = len(blob.views)
+    blob.raw(png)
+    import pygltflib
+
+    blob.views.append(pygltflib.BufferView(buffer=0, byteOffset=blob.size - len(png) - (-len(png) % 4),
+                                           byteLength=len(png)))
+    doc.update({
+        "nodes": nodes, "meshes": meshes,
+        "scenes": [{"name": "Avatar", "nodes": [0] + list(range(len(AVATAR_JOINTS), len(nodes)))}],
+        "images": [{"name": "skin", "bufferView": view, "mimeType": "image/png"}],
+        "samplers": [{"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497}],
+        "textures": [{"sampler": 0, "source": 0}],
+        "materials": [
+            {"name": "Skin", "pbrMetallicRoughness": {"baseColorTexture": {"index": 0}, "metallicFactor": 0.0,
+                                                      "roughnessFactor": 0.6}},
+            {"name": "Eye", "pbrMetallicRoughness": {"baseColorFactor": [0.95, 0.95, 0.95, 1.0],
+                                                     "metallicFactor": 0.0, "roughnessFactor": 0.1}},
+            {"name": "Teeth", "pbrMetallicRoughness": {"baseColorFactor": [0.93, 0.9, 0.82, 1.0],
+                                                       "metallicFactor": 0.0, "roughnessFactor": 0.4}},
+        ],
+    })
+    doc["bufferViews"] = [_plain(v) for v in blob.views]
+    doc["accessors"] = [_plain(a) for a in blob.accessors]
+    return _write_document(doc, blob, path)
+
+
+def _sparse_accessor(blob, deltas: np.ndarray) -> int:
+    """A morph target as a sparse accessor over zeros: only the vertices it moves are stored."""
+    import pygltflib
+
+    moved = np.flatnonzero(np.any(deltas != 0, axis=1)).astype(np.uint32)
+    acc = pygltflib.Accessor(componentType=pygltflib.FLOAT, count=len(deltas), type="VEC3",
+                             min=[float(v) for v in deltas.min(0)], max=[float(v) for v in deltas.max(0)])
+    acc.bufferView = acc.byteOffset = None
+    if moved.size:
+        index_view = len(blob.views)
+        blob.raw(moved.tobytes())
+        blob.views.append(pygltflib.BufferView(buffer=0, byteOffset=blob.size - moved.nbytes, byteLength=moved.nbytes))
+        values = np.ascontiguousarray(deltas[moved])
+        blob.raw(values.tobytes())
+        blob.views.append(pygltflib.BufferView(buffer=0, byteOffset=blob.size - values.nbytes, byteLength=values.nbytes))
+        acc.sparse = pygltflib.Sparse(count=int(moved.size),
+                                      indices=pygltflib.AccessorSparseIndices(bufferView=index_view,
+                                                                      componentType=pygltflib.UNSIGNED_INT),
+                                      values=pygltflib.AccessorSparseValues(bufferView=index_view + 1))
+    blob.accessors.append(acc)
+    return len(blob.accessors) - 1
+
+
+def _joints_accessor(blob, joints: np.ndarray) -> int:
+    """JOINTS_0 as unsigned bytes (the blob writes float32 and uint32 only)."""
+    import pygltflib
+
+    blob.raw(joints.tobytes())
+    size = joints.nbytes + (-joints.nbytes % 4)
+    blob.views.append(pygltflib.BufferView(buffer=0, byteOffset=blob.size - size, byteLength=joints.nbytes,
+                                           byteStride=4, target=34962))
+    blob.accessors.append(pygltflib.Accessor(bufferView=len(blob.views) - 1, byteOffset=0,
+                                             componentType=pygltflib.UNSIGNED_BYTE, count=len(joints), type="VEC4"))
+    return len(blob.accessors) - 1
+
+
+def _plain(obj) -> dict:
+    """A pygltflib object as the JSON dict it stands for (no None, no empty extras)."""
+    import json
+
+    return {k: v for k, v in json.loads(obj.to_json()).items() if v is not None and v != {} and v != []}

@@ -1,4 +1,4 @@
-"""Write the bundled sample data: the sample rig, a ROM and a test take.
+"""Write the bundled sample data: the sample rig, the sample avatar, a ROM and a test take.
 
 Usage::
 
@@ -21,7 +21,7 @@ from mocaptools import synth
 from mocaptools.curves import Curves
 from mocaptools.errors import MocapError
 from mocaptools.io import write_curves, write_rig
-from mocaptools.sample import make_sample_rig
+from mocaptools.sample import make_sample_rig, write_sample_avatar
 
 ROM_SECONDS, ROM_SEED = 60.0, 0
 TAKE_SECONDS, TAKE_SEED = 20.0, 1
@@ -38,7 +38,7 @@ def _compact(curves: Curves) -> Curves:
 
 
 def write_samples(out: Path) -> list[Path]:
-    """Write ``sample_rig.glb``, ``sample_rom.json`` and ``sample_take.json`` into ``out``."""
+    """Write ``sample_rig.glb``, ``sample_rom.json``, ``sample_take.json`` and ``sample_avatar.glb`` into ``out``."""
     rig = make_sample_rig()
     rig.meta["extras"] = {k: rig.meta[k] for k in ("generator", "version", "seed", "grid")}
     rom = synth.rom(rig.shape_names, seconds=ROM_SECONDS, fps=FPS, seed=ROM_SEED)
@@ -47,6 +47,7 @@ def write_samples(out: Path) -> list[Path]:
         write_rig(rig, out / "sample_rig.glb"),
         write_curves(_compact(rom), out / "sample_rom.json"),
         write_curves(_compact(take), out / "sample_take.json"),
+        write_sample_avatar(out / "sample_avatar.glb"),
     ]
 
 

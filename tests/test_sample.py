@@ -242,7 +242,7 @@ def test_make_sample_script_writes_readable_deterministic_files(tmp_path, sample
     script = _load_script()
     first = script.write_samples(tmp_path / "a")
     second = script.write_samples(tmp_path / "b")
-    assert [p.name for p in first] == ["sample_rig.glb", "sample_rom.json", "sample_take.json"]
+    assert [p.name for p in first] == ["sample_rig.glb", "sample_rom.json", "sample_take.json", "sample_avatar.glb"]
     for a, b in zip(first, second):
         assert a.read_bytes() == b.read_bytes()
     assert first[0].stat().st_size < 1.5e6

@@ -103,16 +103,19 @@ class MOCAPTOOLS_OT_import_curves(bpy.types.Operator, ImportHelper):
             return {"CANCELLED"}
         animated = [(o, *shape_key_action(o)) for o in bpy.data.objects if o not in before and o.type == "MESH"]
         animated = [(o, a, fcs) for o, a, fcs in animated if a is not None and fcs]
-        if len(animated) != 1:
-            self.report({"ERROR"}, f"{info.path}: expected one shape-key animation after import, found "
-                                   f"{len(animated)}")
+        if not animated:
+            self.report({"ERROR"}, f"{info.path}: expected a shape-key animation after import, found none")
             return {"CANCELLED"}
-        obj, action, curves = animated[0]
+        # A whole avatar animates its face, eyes and teeth: the face is the node the file names first.
+        faces = [t for t in animated if t[0].name == info.node] or sorted(animated, key=lambda t: -len(t[2]))
+        obj, action, curves = faces[0]
         first, last = key_range(curves)
         # Blender's glTF importer multiplies times by fps * fps_base, which is off for fractional
         # rates (29.97 = 30 / 1.001): the file's keys lie on the 1/fps grid, so snap them back to it.
         if info.frames > 1 and last > first and abs((last - first) - (info.frames - 1)) > 1e-3:
-            _scale_keys(curves, (info.frames - 1) / (last - first))
+            factor = (info.frames - 1) / (last - first)
+            for _, _, fcs in animated:
+                _scale_keys(fcs, factor)
             first, last = key_range(curves)
         frames = int(round(last - first)) + 1
         if frames != info.frames:
@@ -127,8 +130,9 @@ class MOCAPTOOLS_OT_import_curves(bpy.types.Operator, ImportHelper):
         if self.set_frame_range:
             scene.frame_start, scene.frame_end = int(round(first)), int(round(last))
         rate = scene.render.fps / scene.render.fps_base
+        others = f" (and {len(animated) - 1} more animated meshes)" if len(animated) > 1 else ""
         self.report({"INFO"}, f"{obj.name}: {len(curves)} animated shape keys, action {action.name!r}, "
-                              f"frames {first:g}-{last:g} ({frames} frames at {rate:g} fps)")
+                              f"frames {first:g}-{last:g} ({frames} frames at {rate:g} fps){others}")
         return {"FINISHED"}
 
 
