@@ -141,46 +141,46 @@ def transfer_landmarks(rig: Rig, template: Rig | None = None) -> Transfer:
     if rig.n_triangles == 0:
         raise MocapError(f"rig {rig.name!r} has no triangles: landmarks are carried over onto a surface")
     T0, method = _similarity(template, rig)
+    # register in the template's frame and units: every threshold below is in template metres
+    local = trimesh.transform_points(rig.neutral, np.linalg.inv(T0))
+    target = trimesh.Trimesh(local, rig.triangles, process=False)
     face_ids = template.regions["face"]
     face = template.subset_vertices(face_ids)
-    start = trimesh.transform_points(face.neutral, T0)
-    target = rig.trimesh()
-    T1, moved, _ = icp(start, target, initial=np.eye(4), threshold=1e-7, max_iterations=50, scale=True)
-    T = np.asarray(T1) @ T0
-    scale = float(abs(np.linalg.det(T[:3, :3])) ** (1 / 3))
+    T1, moved, _ = icp(face.neutral, target, initial=np.eye(4), threshold=1e-9, max_iterations=50, scale=True)
+    scale = float(abs(np.linalg.det(T0[:3, :3]) * np.linalg.det(np.asarray(T1)[:3, :3])) ** (1 / 3))
     source = trimesh.Trimesh(moved, face.triangles, process=False)
-    registered = np.asarray(nricp_amberg(source, target, distance_threshold=6 * REACH_M * scale))
+    registered = np.asarray(nricp_amberg(source, target, distance_threshold=6 * REACH_M))
     _, dist, _ = trimesh.proximity.closest_point(target, registered)
     where = -np.ones(template.n_vertices, dtype=np.int64)
     where[face_ids] = np.arange(face_ids.size)
     lm = where[template.landmarks[LANDMARKS]]
     if (lm < 0).any():
         raise MocapError(f"template rig {template.name!r}: some landmarks are outside its 'face' region")
-    landmarks = _nearest_vertices(rig, target, registered[lm])
-    tree = cKDTree(registered)
-    gap, nearest = tree.query(rig.neutral)
-    reach = gap <= REACH_M * scale
+    landmarks = _nearest_vertices(local, rig.triangles, target, registered[lm])
+    gap, nearest = cKDTree(registered).query(local)
+    reach = gap <= REACH_M * float(np.linalg.det(np.asarray(T1)[:3, :3])) ** (1 / 3)
     regions: dict[str, np.ndarray] = {}
     for name, ids in template.regions.items():
         if name in DERIVED_ZONES:
             continue
         member = np.zeros(face_ids.size, dtype=bool)
-        local = where[ids]
-        member[local[local >= 0]] = True
+        ids_local = where[ids]
+        member[ids_local[ids_local >= 0]] = True
         regions[name] = np.flatnonzero(reach & member[nearest])
-    moves = rig.motion_range() if rig.n_shapes else np.zeros(rig.n_vertices)
-    limit = max(RIGID_M * scale, float(np.quantile(moves[reach], RIGID_QUANTILE))) if reach.any() else 0.0
+    moves = (rig.motion_range() if rig.n_shapes else np.zeros(rig.n_vertices)) / scale
+    limit = max(RIGID_M, float(np.quantile(moves[reach], RIGID_QUANTILE))) if reach.any() else 0.0
     regions["stabilisation"] = np.flatnonzero(reach & (moves <= limit))
-    return Transfer(landmarks, regions, scale, float(dist.mean() * 1e3 / scale), method, registered)
+    registered = trimesh.transform_points(registered, T0)
+    return Transfer(landmarks, regions, scale, float(dist.mean() * 1e3), method, registered)
 
 
-def _nearest_vertices(rig: Rig, mesh, points: np.ndarray) -> np.ndarray:
-    """Rig vertex ids closest to points on (or near) its surface: the nearest corner of the closest triangle."""
+def _nearest_vertices(vertices: np.ndarray, triangles: np.ndarray, mesh, points: np.ndarray) -> np.ndarray:
+    """Vertex ids closest to points on (or near) a surface: the nearest corner of the closest triangle."""
     import trimesh
 
     closest, _, tri = trimesh.proximity.closest_point(mesh, points)
-    corners = rig.triangles[np.asarray(tri, dtype=np.int64)]
-    d = np.linalg.norm(rig.neutral[corners] - closest[:, None], axis=2)
+    corners = triangles[np.asarray(tri, dtype=np.int64)]
+    d = np.linalg.norm(vertices[corners] - closest[:, None], axis=2)
     return corners[np.arange(len(points)), d.argmin(1)].astype(np.int64)
 
 

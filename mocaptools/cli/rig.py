@@ -61,6 +61,38 @@ def info(rig_path: str, mesh: str | None, threshold_mm: float, as_json: bool) ->
     click.echo("shape names " + ", ".join(r.shape_names))
 
 
+@rig.command("landmarks")
+@click.argument("rig_path", metavar="RIG", type=click.Path())
+@options.output
+@options.mesh
+@click.option("--force", is_flag=True, help="Carry landmarks over even when the rig has its own (they are replaced).")
+def landmarks(rig_path: str, output: str, mesh: str | None, force: bool) -> None:
+    """Carry the sample rig's 68 landmarks and regions over onto RIG (registration), written as a glTF rig.
+
+    The output is the input file with the landmarks and regions in the face
+    mesh's extras (every other mesh, the skin and the textures kept).
+    Commands that need landmarks do this by themselves; the file saves the
+    seconds it takes and lets you check the result.
+    """
+    from ..io.gltf import write_annotated_rig
+    from ..landmarks import LANDMARKS, transfer_landmarks, with_landmarks
+
+    io.check_not_input(output, rig_path)
+    r = io.read_rig(rig_path, **({"mesh": mesh} if mesh else {}))
+    had = LANDMARKS in r.landmarks
+    if had and not force:
+        click.echo(f"{rig_path}: the rig has its own {LANDMARKS} landmarks; kept (--force replaces them)")
+    else:
+        r.landmarks.pop(LANDMARKS, None)
+        t = transfer_landmarks(r)
+        with_landmarks(r, t)
+        click.echo(f"carried {LANDMARKS} over from the sample rig: {t.method}, scale {t.scale:.3f}, "
+                   f"registered face {t.fit_mm:.2f} mm from the skin on average")
+        click.echo("regions    " + ", ".join(f"{k}: {v.size:,}" for k, v in r.regions.items()))
+    write_annotated_rig(r, output)
+    click.echo(f"wrote {output}")
+
+
 def _vertex_range(ctx, param, value: str | None):
     if value is None:
         return None

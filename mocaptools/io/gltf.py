@@ -1022,6 +1022,27 @@ def _write_onto(src: _Source, rig: Rig, conformed: Curves, path: Path, anim_extr
     return _write_document(doc, blob, path, inputs)
 
 
+def write_annotated_rig(rig: Rig, path: str | Path) -> Path:
+    """Write ``rig`` with its landmarks and regions; onto a copy of its own glTF file when it has one.
+
+    The sets go into the face mesh's ``extras`` (they index its vertices, so
+    the other meshes of an avatar cannot misread them); everything else in
+    the file is kept. A rig not read from glTF is written by :func:`write_rig`.
+    """
+    path = Path(path)
+    src = _rig_source(rig)
+    if src is None:
+        return write_rig(rig, path)
+    doc, blob, _ = _copy_document(src)
+    mesh = doc["meshes"][int(rig.meta["mesh_index"])]
+    extras = mesh.setdefault("extras", {})
+    extras["landmarks"] = {k: v.tolist() for k, v in rig.landmarks.items()}
+    extras["regions"] = {k: v.tolist() for k, v in rig.regions.items()}
+    if rig.meta.get("landmarks_transferred"):
+        extras["landmarks_transferred"] = _json_safe(rig.meta["landmarks_transferred"])
+    return _write_document(doc, blob, path, (src.path,))
+
+
 def _weights_channel(src: _Source, animation: str | None) -> tuple[int, dict, dict]:
     """(animation index, channel, sampler) of the morph-weight channel to read."""
     anims = src.items("animations")

@@ -1,0 +1,110 @@
+"""Landmarks carried over from the sample rig onto rigs without them (mocaptools.landmarks)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from optional import missing
+from scipy.spatial.transform import Rotation
+
+from mocaptools.cli.main import cli
+from mocaptools.io import read_rig
+from mocaptools.landmarks import LANDMARKS, transfer_landmarks, with_landmarks
+from mocaptools.layout import empirical
+from mocaptools.rig import Rig
+from mocaptools.sample import make_sample_rig
+
+ICT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ict-facekit"
+
+
+def _bare(rig: Rig, name: str = "bare") -> Rig:
+    return Rig(rig.neutral, rig.triangles, rig.deltas, rig.shape_names, {}, {}, name)
+
+
+def _errors_mm(rig: Rig, ids: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(rig.neutral[ids] - rig.neutral[truth], axis=1) * 1e3
+
+
+def test_the_sample_rig_onto_itself_gets_its_own_landmarks_and_regions(sample_rig):
+    t = transfer_landmarks(_bare(sample_rig))
+    np.testing.assert_array_equal(t.landmarks, sample_rig.landmarks[LANDMARKS])
+    assert t.scale == pytest.approx(1.0, abs=1e-6) and t.fit_mm < 0.01
+    for name in ("face", "mouth", "nose", "jaw"):
+        got, want = set(t.regions[name].tolist()), set(sample_rig.regions[name].tolist())
+        assert len(got & want) >= 0.99 * len(got | want), name
+    assert "eyelid_margin" not in t.regions  # derived from the landmarks by the layout constraints
+
+
+def test_another_topology_in_centimetres_turned_and_standing_gets_the_same_landmarks():
+    # another actor on another mesh, as an avatar exports it: cm, turned 25°, head 1.6 m up
+    actor = make_sample_rig(n_vertices_hint=1600, seed=4)
+    R = Rotation.from_euler("y", 25, degrees=True).as_matrix()
+    moved = Rig(100 * (actor.neutral @ R.T) + [3.0, 160.0, -20.0], actor.triangles,
+                (100 * actor.deltas.astype(np.float64)) @ R.T, actor.shape_names, {}, {}, "avatar")
+    plain, turned = transfer_landmarks(_bare(actor)), transfer_landmarks(moved)
+    assert turned.scale == pytest.approx(100 * plain.scale, rel=0.01)
+    err = _errors_mm(actor, plain.landmarks, actor.landmarks[LANDMARKS])
+    assert err.mean() < 2.0 and err.max() < 12.0, err.round(1)  # a coarse mesh: vertices 4-6 mm apart
+    same = _errors_mm(actor, turned.landmarks, plain.landmarks)
+    assert np.median(same) == 0.0 and same.max() < 3.0
+
+
+def test_with_landmarks_keeps_a_rigs_own_sets_and_fills_the_gaps(sample_rig):
+    own = Rig(sample_rig.neutral, sample_rig.triangles, sample_rig.deltas, sample_rig.shape_names, {},
+              {"face": np.arange(10)}, "own")
+    with_landmarks(own)
+    assert own.landmarks[LANDMARKS].shape == (68,) and own.regions["face"].tolist() == list(range(10))
+    assert "mouth" in own.regions and own.meta["landmarks_transferred"]["template"] == "sample rig"
+    before = dict(sample_rig.landmarks)
+    assert with_landmarks(sample_rig) is sample_rig and sample_rig.landmarks.keys() == before.keys()
+
+
+def _ict(name: str) -> Path:
+    path = ICT / f"{name}.glb"
+    if not path.exists():
+        missing("shared", f"{path} not found (ICT-FaceKit rigs in ../shared/data)")
+    return path
+
+
+@pytest.mark.parametrize("name", ["generic", "actor_A", "actor_B", "actor_C", "actor_D"])
+def test_ict_rigs_get_landmarks_near_their_own(name):
+    rig = read_rig(_ict(name))
+    truth = rig.landmarks.pop(LANDMARKS)
+    t = transfer_landmarks(rig)
+    err = _errors_mm(rig, t.landmarks, truth)
+    # measured: all 68 5.8-7.4 mm mean, 26-30 mm max (the jaw contour: the sample's jaw is narrower
+    # and its contour points sit on the side of the jaw, ICT's on its front); 17-67: 3.2-4.7 / 7.3-11.7 mm
+    assert err[17:].mean() < 5.0 and err[17:].max() < 13.0, err.round(1)
+    assert err.mean() < 8.0, err.round(1)
+    assert t.fit_mm < 1.0
+
+
+def test_star_and_man_layouts_on_a_landmark_free_actor_sit_near_those_from_its_landmarks():
+    rig = read_rig(_ict("actor_A"))
+    bare = read_rig(_ict("actor_A"))
+    bare.landmarks.clear()
+    bare.regions.clear()
+    gaps = {}
+    for name in ("mpeg4-53", "facerobot35-like", "signcom41-like", "sign3d60-like", "man15-like", "man62-like"):
+        a, b = empirical.place(name, rig).positions(rig), empirical.place(name, bare).positions(bare)
+        gaps[name] = float(np.linalg.norm(a - b, axis=1).mean() * 1e3)
+    # measured 3.97-5.16 mm per marker on average
+    assert max(gaps.values()) < 6.0, gaps
+    assert "face" in bare.regions and bare.meta["landmarks_transferred"]["fit_mm"] < 1.0
+
+
+def test_rig_landmarks_command_writes_the_whole_avatar_with_them(tmp_path):
+    avatar = Path(__file__).resolve().parents[1] / "samples" / "sample_avatar.glb"
+    out = tmp_path / "with_landmarks.glb"
+    res = CliRunner().invoke(cli, ["rig", "landmarks", str(avatar), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "carried multipie68 over from the sample rig" in res.output
+    rig = read_rig(out)
+    np.testing.assert_array_equal(rig.landmarks[LANDMARKS], make_sample_rig().landmarks[LANDMARKS])
+    assert {"face", "stabilisation"} <= set(rig.regions)
+    assert read_rig(out, mesh="Teeth").landmarks == {}  # the sets sit in the head mesh's extras
+    res = CliRunner().invoke(cli, ["rig", "landmarks", str(out), "-o", str(out)])
+    assert res.exit_code == 2 and "refusing to overwrite an input file" in res.output
