@@ -146,7 +146,7 @@ def transfer_landmarks(rig: Rig, template: Rig | None = None) -> Transfer:
     target = trimesh.Trimesh(local, rig.triangles, process=False)
     face_ids = template.regions["face"]
     face = template.subset_vertices(face_ids)
-    T1, moved, _ = icp(face.neutral, target, initial=np.eye(4), threshold=1e-9, max_iterations=50, scale=True)
+    T1, moved, _ = icp(face.neutral, target, initial=np.eye(4), threshold=1e-7, max_iterations=50, scale=True)
     scale = float(abs(np.linalg.det(T0[:3, :3]) * np.linalg.det(np.asarray(T1)[:3, :3])) ** (1 / 3))
     source = trimesh.Trimesh(moved, face.triangles, process=False)
     registered = np.asarray(nricp_amberg(source, target, distance_threshold=6 * REACH_M))

@@ -29,6 +29,7 @@ def info(rig_path: str, mesh: str | None, threshold_mm: float, as_json: bool) ->
     facts = {
         "file": rig_path,
         "name": r.name,
+        "mesh": r.meta.get("mesh"),
         "vertices": r.n_vertices,
         "triangles": r.n_triangles,
         "shapes": r.n_shapes,
@@ -47,11 +48,14 @@ def info(rig_path: str, mesh: str | None, threshold_mm: float, as_json: bool) ->
         return
     n_lm = sum(facts["landmarks"].values())
     click.echo(f"rig        {r.name or '-'} ({rig_path})")
+    if facts["mesh"] is not None:
+        click.echo(f"mesh       {facts['mesh']}")
     click.echo(f"vertices   {r.n_vertices:,}")
     click.echo(f"triangles  {r.n_triangles:,}")
     click.echo(f"shapes     {r.n_shapes}")
     lm_sets = ", ".join(f"{k}: {v}" for k, v in facts["landmarks"].items())
-    click.echo(f"landmarks  {n_lm}" + (f" ({lm_sets})" if lm_sets else ""))
+    click.echo(f"landmarks  {n_lm}" + (f" ({lm_sets})" if lm_sets else
+                                        " (commands that need them carry them over: see 'rig landmarks')"))
     if facts["regions"]:
         click.echo("regions    " + ", ".join(f"{k}: {v:,}" for k, v in facts["regions"].items()))
     click.echo(f"moving     {moving.size:,} vertices move > {threshold_mm:g} mm (largest motion {facts['max_motion_mm']:.1f} mm)")

@@ -3,7 +3,8 @@
 The add-on tests run under bpy, whose numpy 1.x cannot import mocaptools, so
 the files they import and the values they expect are made here, with the
 real writers: a sample rig glTF, curves glTFs at 30 and 29.97 fps, a layout
-JSON and a placement template JSON (layout + neutral positions in mm).
+JSON, a placement template JSON (layout + neutral positions in mm) and a
+take on the sample avatar (three meshes, skinned, textured).
 ``expected.json`` holds what the files should turn into inside Blender.
 
 Usage: ``python plugins/blender/tests/make_fixtures.py OUT_DIR``.
@@ -18,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from mocaptools.curves import Curves
-from mocaptools.io import write_curves, write_rig
+from mocaptools.io import read_rig, write_curves, write_rig
 from mocaptools.layout import Layout, Marker, vertex_markers, vertex_triangles
-from mocaptools.sample import make_sample_rig
+from mocaptools.sample import make_sample_rig, write_sample_avatar
 
 SEED = 7
 SECONDS = 2.0
@@ -87,6 +88,15 @@ def make(out: str | Path) -> Path:
         "moved_m": dict(zip(layout.labels, moved.tolist())),
         "on_vertex": [m.name for m in layout.markers if max(m.bary) == 1.0],
     }
+    # a whole avatar (head, eyes, teeth sharing targets; skinned; textured) animated by a take
+    avatar = read_rig(write_sample_avatar(out / "avatar.glb"))
+    take = _curves(avatar, 30.0, rng)
+    write_curves(take, out / "avatar_curves.glb", rig=avatar)
+    jaw = take.shape_names.index(FOLLOW_SHAPE)
+    expected["avatar"] = {"file": "avatar_curves.glb", "face": "Head", "animated": ["Head", "Eyes", "Teeth"],
+                          "frames": take.n_frames, "jaw_shape": FOLLOW_SHAPE,
+                          "jaw": take.weights[:, jaw].astype(np.float32).tolist()}
+
     path = out / "expected.json"
     path.write_text(json.dumps(expected) + "\n", encoding="utf-8")
     return path

@@ -53,3 +53,22 @@ def test_import_curves_rejects_a_rig_without_animation(addon, fixtures):
 def test_import_curves_rejects_a_missing_file(addon, tmp_path):
     with pytest.raises(RuntimeError, match="cannot read"):
         bpy.ops.mocaptools.import_curves(filepath=str(tmp_path / "none.glb"))
+
+
+def test_import_curves_of_a_whole_avatar_animates_every_mesh_with_targets(addon, fixtures, expected):
+    case = expected["avatar"]
+    assert bpy.ops.mocaptools.import_curves(filepath=str(fixtures / case["file"])) == {"FINISHED"}
+    assert any(o.type == "ARMATURE" for o in bpy.data.objects)  # the skeleton came back
+    for name in case["animated"]:
+        action, curves = shape_key_action(bpy.data.objects[name])
+        assert action is not None and curves, name
+    head = bpy.data.objects[case["face"]]
+    assert any(n.type == "TEX_IMAGE" and n.image is not None
+               for slot in head.material_slots for n in slot.material.node_tree.nodes)  # the texture too
+    scene = bpy.context.scene
+    assert (scene.frame_start, scene.frame_end) == (0, case["frames"] - 1)
+    for frame in (0, 7, case["frames"] - 1):
+        scene.frame_set(frame)
+        for name in ("Head", "Teeth"):
+            keys = bpy.data.objects[name].data.shape_keys.key_blocks
+            assert keys[case["jaw_shape"]].value == pytest.approx(case["jaw"][frame], abs=1e-4), (name, frame)

@@ -1,0 +1,64 @@
+"""Landmarks carried over from the sample rig onto the ICT rigs, against their own 68 landmarks.
+
+For ICT generic and actor_A … actor_D (landmarks removed before the
+transfer): mean and largest landmark error in mm, all 68 and without the
+jaw contour (0-16), the registration's fit and time. Then, on a
+landmark-free actor_A, how far each empirical layout lands from the same
+layout placed with actor_A's own landmarks (mm per marker). The baseline
+in the same run is the similarity alignment alone (no ICP, no non-rigid
+step): what the registration adds.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from _common import ict_rig
+from mocaptools.landmarks import LANDMARKS, transfer_landmarks, with_landmarks
+from mocaptools.layout import empirical
+
+RIGS = ("generic", "actor_A", "actor_B", "actor_C", "actor_D")
+
+
+def _similarity_only(rig) -> np.ndarray:
+    """Landmark ids from the first step alone: the template's landmarks after the similarity, snapped."""
+    import trimesh
+
+    from mocaptools.landmarks import _nearest_vertices, _similarity
+    from mocaptools.sample import make_sample_rig
+
+    template = make_sample_rig()
+    T0, _ = _similarity(template, rig)
+    points = trimesh.transform_points(template.landmark_positions(), T0)
+    return _nearest_vertices(rig.neutral, rig.triangles, rig.trimesh(), points)
+
+
+def main() -> None:
+    for name in RIGS:
+        rig = ict_rig(name)
+        if rig is None:
+            print("ICT rigs not found in ../shared/data: nothing to measure")
+            return
+        truth = rig.landmarks.pop(LANDMARKS)
+        t0 = time.perf_counter()
+        t = transfer_landmarks(rig)
+        seconds = time.perf_counter() - t0
+        err = np.linalg.norm(rig.neutral[t.landmarks] - rig.neutral[truth], axis=1) * 1e3
+        base = np.linalg.norm(rig.neutral[_similarity_only(rig)] - rig.neutral[truth], axis=1) * 1e3
+        print(f"{name:8s} all 68: mean {err.mean():5.2f} max {err.max():5.2f} mm | 17-67: mean {err[17:].mean():5.2f} "
+              f"max {err[17:].max():5.2f} mm | jaw 0-16 mean {err[:17].mean():5.2f} | similarity only: mean "
+              f"{base.mean():5.2f} ({base.mean() / err.mean():.2f}x) | fit {t.fit_mm:.2f} mm, {seconds:.1f} s")
+    rig, bare = ict_rig("actor_A"), ict_rig("actor_A")
+    bare.landmarks.clear()
+    bare.regions.clear()
+    with_landmarks(bare)
+    print("actor_A without landmarks, empirical layouts vs those from its own landmarks (mm per marker):")
+    for name in empirical.names():
+        d = np.linalg.norm(empirical.place(name, rig).positions(rig) - empirical.place(name, bare).positions(bare), axis=1)
+        print(f"  {name:18s} {len(d):3d} markers: mean {d.mean() * 1e3:5.2f} max {d.max() * 1e3:5.2f}")
+
+
+if __name__ == "__main__":
+    main()
