@@ -106,9 +106,12 @@ class MOCAPTOOLS_OT_import_curves(bpy.types.Operator, ImportHelper):
         if not animated:
             self.report({"ERROR"}, f"{info.path}: expected a shape-key animation after import, found none")
             return {"CANCELLED"}
-        # A whole avatar animates its face, eyes and teeth: the face is the node the file names first.
-        faces = [t for t in animated if t[0].name == info.node] or sorted(animated, key=lambda t: -len(t[2]))
-        obj, action, curves = faces[0]
+        # A whole avatar animates its face, eyes and teeth: the face is the node the file names first
+        # (Blender puts a skinned mesh under an empty of the node's name), else the mesh with its shape names.
+        named = [t for t in animated if info.node in (t[0].name, getattr(t[0].parent, "name", None))]
+        exact = [t for t in animated if len(t[2]) == len(info.shape_names)
+                 and set(info.shape_names) <= set(t[0].data.shape_keys.key_blocks.keys())]
+        obj, action, curves = (named or exact or sorted(animated, key=lambda t: -len(t[2])))[0]
         first, last = key_range(curves)
         # Blender's glTF importer multiplies times by fps * fps_base, which is off for fractional
         # rates (29.97 = 30 / 1.001): the file's keys lie on the 1/fps grid, so snap them back to it.

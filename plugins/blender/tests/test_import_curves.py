@@ -59,10 +59,11 @@ def test_import_curves_of_a_whole_avatar_animates_every_mesh_with_targets(addon,
     case = expected["avatar"]
     assert bpy.ops.mocaptools.import_curves(filepath=str(fixtures / case["file"])) == {"FINISHED"}
     assert any(o.type == "ARMATURE" for o in bpy.data.objects)  # the skeleton came back
+    meshes = {o.data.name: o for o in bpy.data.objects if o.type == "MESH"}  # objects may be "Head.001"
     for name in case["animated"]:
-        action, curves = shape_key_action(bpy.data.objects[name])
+        action, curves = shape_key_action(meshes[name])
         assert action is not None and curves, name
-    head = bpy.data.objects[case["face"]]
+    head = meshes[case["face"]]
     assert any(n.type == "TEX_IMAGE" and n.image is not None
                for slot in head.material_slots for n in slot.material.node_tree.nodes)  # the texture too
     scene = bpy.context.scene
@@ -70,5 +71,5 @@ def test_import_curves_of_a_whole_avatar_animates_every_mesh_with_targets(addon,
     for frame in (0, 7, case["frames"] - 1):
         scene.frame_set(frame)
         for name in ("Head", "Teeth"):
-            keys = bpy.data.objects[name].data.shape_keys.key_blocks
+            keys = meshes[name].data.shape_keys.key_blocks
             assert keys[case["jaw_shape"]].value == pytest.approx(case["jaw"][frame], abs=1e-4), (name, frame)
