@@ -4,7 +4,8 @@ For ICT generic and actor_A … actor_D (landmarks removed before the
 transfer): mean and largest landmark error in mm, all 68 and without the
 jaw contour (0-16), the registration's fit and time. Then, on a
 landmark-free actor_A, how far each empirical layout lands from the same
-layout placed with actor_A's own landmarks (mm per marker). The baseline
+layout placed with actor_A's own landmarks (mm per marker, over the
+markers of the same name: a MAN set is pruned on each rig, a few differ). The baseline
 in the same run is the similarity alignment alone (no ICP, no non-rigid
 step): what the registration adds.
 """
@@ -56,8 +57,10 @@ def main() -> None:
     with_landmarks(bare)
     print("actor_A without landmarks, empirical layouts vs those from its own landmarks (mm per marker):")
     for name in empirical.names():
-        d = np.linalg.norm(empirical.place(name, rig).positions(rig) - empirical.place(name, bare).positions(bare), axis=1)
-        print(f"  {name:18s} {len(d):3d} markers: mean {d.mean() * 1e3:5.2f} max {d.max() * 1e3:5.2f}")
+        a, b = empirical.place(name, rig), empirical.place(name, bare)
+        pa, pb = dict(zip(a.labels, a.positions(rig))), dict(zip(b.labels, b.positions(bare)))
+        d = np.array([np.linalg.norm(pa[k] - pb[k]) for k in sorted(set(pa) & set(pb))]) * 1e3
+        print(f"  {name:18s} {len(d):3d} of {len(pa):2d} markers in both: mean {d.mean():5.2f} max {d.max():5.2f}")
 
 
 if __name__ == "__main__":

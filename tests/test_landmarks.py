@@ -82,17 +82,26 @@ def test_ict_rigs_get_landmarks_near_their_own(name):
     assert t.fit_mm < 1.0
 
 
+def _layout_gaps_mm(name: str, rig: Rig, bare: Rig) -> tuple[np.ndarray, int]:
+    """Distances (mm) between the markers of the same name placed on both rigs, and the marker count."""
+    a, b = empirical.place(name, rig), empirical.place(name, bare)
+    pa, pb = dict(zip(a.labels, a.positions(rig))), dict(zip(b.labels, b.positions(bare)))
+    common = sorted(set(pa) & set(pb))
+    return np.array([np.linalg.norm(pa[k] - pb[k]) * 1e3 for k in common]), len(pa)
+
+
 def test_star_and_man_layouts_on_a_landmark_free_actor_sit_near_those_from_its_landmarks():
     rig = read_rig(_ict("actor_A"))
     bare = read_rig(_ict("actor_A"))
     bare.landmarks.clear()
     bare.regions.clear()
     gaps = {}
-    for name in ("mpeg4-53", "facerobot35-like", "signcom41-like", "sign3d60-like", "man15-like", "man62-like"):
-        a, b = empirical.place(name, rig).positions(rig), empirical.place(name, bare).positions(bare)
-        gaps[name] = float(np.linalg.norm(a - b, axis=1).mean() * 1e3)
-    # measured 3.97-5.16 mm per marker on average
-    assert max(gaps.values()) < 6.0, gaps
+    for name in empirical.names():
+        d, n = _layout_gaps_mm(name, rig, bare)
+        assert len(d) >= 0.85 * n, name  # MAN sets are pruned on each rig: a few markers may differ
+        gaps[name] = float(d.mean())
+    # measured: STAR sets 3.98-5.18 mm per marker on average, MAN sets 3.99-5.53 mm on the markers both keep
+    assert max(gaps.values()) < 6.5, gaps
     assert "face" in bare.regions and bare.meta["landmarks_transferred"]["fit_mm"] < 1.0
 
 

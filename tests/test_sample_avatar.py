@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from gltf_helpers import read_glb
+from gltf_helpers import patch_glb, read_glb
+from scipy.spatial.transform import Rotation
 
 from mocaptools.cli.main import cli
 from mocaptools.io import gltf, read_curves, read_rig
@@ -54,6 +55,16 @@ def test_the_face_is_the_head_although_the_eyes_have_as_many_targets():
     eyes, teeth = read_rig(AVATAR, mesh="Eyes"), read_rig(AVATAR, mesh="#2")
     assert eyes.n_shapes == rig.n_shapes and teeth.shape_names[-1] == AVATAR_VISEME
     np.testing.assert_allclose(rig.neutral, make_sample_rig().neutral, atol=1e-7)  # skinned: the bind pose
+
+
+def test_a_tie_in_moving_surface_never_goes_to_an_eye(tmp_path):
+    def tie(doc: dict) -> None:  # mesh 0 is now called Eyes, mesh 1 "Face" has the very same geometry
+        doc["meshes"][1]["primitives"] = json.loads(json.dumps(doc["meshes"][0]["primitives"]))
+        doc["meshes"][1]["extras"] = doc["meshes"][0]["extras"]
+        doc["meshes"][0]["name"], doc["meshes"][1]["name"] = "Eyes", "Face"
+
+    path = patch_glb(AVATAR, tie, tmp_path / "tie.glb")
+    assert read_rig(path).meta["mesh"] == "Face"
 
 
 def test_the_bundled_avatar_is_the_one_the_code_writes(tmp_path):
@@ -124,6 +135,28 @@ def test_the_teeth_follow_the_jaw_and_their_viseme_stays_at_zero(session):
     face = read_curves(session["solved"])
     assert np.all(W[:, names.index(AVATAR_VISEME)] == 0)
     np.testing.assert_allclose(W[:, names.index("jawOpen")], face.weights[:, face.shape_names.index("jawOpen")], atol=1e-6)
+
+
+def test_the_head_joint_turns_with_the_solved_head(session):
+    doc, blob = read_glb(session["solved"])
+    anim = doc["animations"][0]
+    channel = next(c for c in anim["channels"] if c["target"]["path"] == "rotation")
+    assert doc["nodes"][channel["target"]["node"]]["name"] == "Head"
+    acc = doc["accessors"][anim["samplers"][channel["sampler"]]["output"]]
+    q = np.frombuffer(blob, "<f4", 4 * acc["count"], doc["bufferViews"][acc["bufferView"]]["byteOffset"]).reshape(-1, 4)
+    angles = anim["extras"]["channels"]
+    want = Rotation.from_euler("YXZ", np.stack([angles[k] for k in ("HeadYaw", "HeadPitch", "HeadRoll")], 1))
+    got = Rotation.from_quat(q.astype(np.float64))
+    assert np.degrees((got.inv() * want).magnitude()).max() < 0.01
+    turn = np.degrees(got.magnitude())
+    assert 1.0 < turn.max() < 15.0  # the simulated head turned up to 5 degrees per axis
+
+
+def test_kmeans_and_empirical_layouts_work_on_the_avatar_as_it_is(session, tmp_path):
+    out = run("layout", "kmeans", AVATAR, "--rom", session["rom"], "-k", 20, "-o", tmp_path / "km.json")
+    assert "20 markers" in out
+    out = run("layout", "empirical", "facerobot35-like", AVATAR, "-o", tmp_path / "fr.json")
+    assert "35 markers (3 stabilisation)" in out
 
 
 def test_a_model_trained_on_another_mesh_is_solved_on_it(session, tmp_path):
