@@ -47,7 +47,8 @@ def test_another_topology_in_centimetres_turned_and_standing_gets_the_same_landm
     plain, turned = transfer_landmarks(_bare(actor)), transfer_landmarks(moved)
     assert turned.scale == pytest.approx(100 * plain.scale, rel=0.01)
     err = _errors_mm(actor, plain.landmarks, actor.landmarks[LANDMARKS])
-    assert err.mean() < 2.0 and err.max() < 12.0, err.round(1)  # a coarse mesh: vertices 4-6 mm apart
+    # mostly the very vertex; a coarse mesh's neighbour vertex (up to 15 mm apart on the jaw's side) elsewhere
+    assert err.mean() < 2.0 and np.median(err) == 0.0 and err.max() < 15.0, err.round(1)
     same = _errors_mm(actor, turned.landmarks, plain.landmarks)
     assert np.median(same) == 0.0 and same.max() < 3.0
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from gltf_helpers import patch_glb, read_glb
+from optional import missing, required
 from scipy.spatial.transform import Rotation
 
 from mocaptools.cli.main import cli
@@ -40,6 +41,8 @@ def _khronos(path: Path, tmp: Path) -> dict | None:
     bases = [os.environ.get("GLTF_VALIDATOR_DIR"), str(ROOT.parent / "node-tools")]
     modules = next((Path(b) / "node_modules" for b in bases if b and (Path(b) / "node_modules" / "gltf-validator").is_dir()), None)
     if node is None or modules is None:
+        if required("gltf-validator"):
+            missing("gltf-validator", "node or the npm package gltf-validator not found (set GLTF_VALIDATOR_DIR)")
         return None
     script = tmp / "validate.js"
     script.write_text(KHRONOS)

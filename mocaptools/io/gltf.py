@@ -693,11 +693,7 @@ class _Blob:
         data = np.ascontiguousarray(array)
         raw = data.tobytes()
         self.views.append(pygltflib.BufferView(buffer=0, byteOffset=self.size, byteLength=len(raw), target=target))
-        self.parts.append(raw)
-        pad = -len(raw) % 4
-        if pad:
-            self.parts.append(b"\0" * pad)
-        self.size += len(raw) + pad
+        self.raw(raw)
         ctype = pygltflib.FLOAT if data.dtype == np.float32 else pygltflib.UNSIGNED_INT
         count = data.shape[0] if kind != "SCALAR" else data.size
         acc = pygltflib.Accessor(bufferView=len(self.views) - 1, byteOffset=0, componentType=ctype,
@@ -889,12 +885,11 @@ def _image_bytes(src: _Source, index: int, uri: str) -> tuple[bytes, str]:
     return raw, _IMAGE_TYPES.get(file.suffix.lower(), "image/png")
 
 
-def _copy_document(src: _Source) -> tuple[dict[str, Any], _Blob, list[dict[str, Any]]]:
+def _copy_document(src: _Source) -> tuple[dict[str, Any], _Blob]:
     """A deep copy of the document with every buffer and image folded into one blob (its buffer 0).
 
-    Returns the document, the blob and a list to which new accessors are
-    appended (the document's own). Nodes, meshes, skins, materials,
-    textures, extensions and extras are kept as they are.
+    Nodes, meshes, skins, materials, textures, extensions and extras are
+    kept as they are; :func:`_append_accessor` adds data.
     """
     doc = json.loads(json.dumps(src.doc))
     blob = _Blob()
@@ -913,7 +908,8 @@ def _copy_document(src: _Source) -> tuple[dict[str, Any], _Blob, list[dict[str, 
             blob.raw(raw)
             image["bufferView"] = len(views) - 1
             image.setdefault("mimeType", mime)
-    return doc, blob, doc.setdefault("accessors", [])
+    doc.setdefault("accessors", [])
+    return doc, blob
 
 
 def _append_accessor(doc: dict[str, Any], blob: _Blob, array: np.ndarray, kind: str, *, bounds: bool = False) -> int:
@@ -983,7 +979,7 @@ def _write_onto(src: _Source, rig: Rig, conformed: Curves, path: Path, anim_extr
     from ..names import shape_matrix
 
     face = int(rig.meta["mesh_index"])
-    doc, blob, _ = _copy_document(src)
+    doc, blob = _copy_document(src)
     times = np.arange(conformed.n_frames, dtype=np.float64) / conformed.fps
     t_in = _append_accessor(doc, blob, times, "SCALAR", bounds=True)
     order = [face] + [i for i in range(len(src.items("meshes"))) if i != face]
@@ -1002,7 +998,7 @@ def _write_onto(src: _Source, rig: Rig, conformed: Curves, path: Path, anim_extr
             if not M.any():
                 continue
             W = conformed.weights @ M
-        out = _append_accessor(doc, blob, np.clip(W, -1e9, 1e9).ravel(), "SCALAR")
+        out = _append_accessor(doc, blob, W.ravel(), "SCALAR")
         samplers.append({"input": t_in, "output": out, "interpolation": "LINEAR"})
         channels += [{"sampler": len(samplers) - 1, "target": {"node": j, "path": "weights"}} for j in shown]
     face_node, _ = _mesh_instance(src, face)
@@ -1033,7 +1029,7 @@ def write_annotated_rig(rig: Rig, path: str | Path) -> Path:
     src = _rig_source(rig)
     if src is None:
         return write_rig(rig, path)
-    doc, blob, _ = _copy_document(src)
+    doc, blob = _copy_document(src)
     mesh = doc["meshes"][int(rig.meta["mesh_index"])]
     extras = mesh.setdefault("extras", {})
     extras["landmarks"] = {k: v.tolist() for k, v in rig.landmarks.items()}
