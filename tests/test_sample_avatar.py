@@ -70,6 +70,15 @@ def test_a_tie_in_moving_surface_never_goes_to_an_eye(tmp_path):
     assert read_rig(path).meta["mesh"] == "Face"
 
 
+def test_a_skinned_mesh_ignores_its_nodes_transform_as_players_do(tmp_path):
+    def move(doc: dict) -> None:
+        head = next(n for n in doc["nodes"] if n.get("mesh") == 0)
+        head["translation"] = [0.0, 1.0, 0.0]
+
+    path = patch_glb(AVATAR, move, tmp_path / "moved.glb")
+    np.testing.assert_array_equal(read_rig(path).neutral, read_rig(AVATAR).neutral)
+
+
 def test_the_bundled_avatar_is_the_one_the_code_writes(tmp_path):
     assert write_sample_avatar(tmp_path / "a.glb").read_bytes() == AVATAR.read_bytes()
 
