@@ -37,6 +37,8 @@ from .rig import Rig
 
 #: The landmark set carried over.
 LANDMARKS = "multipie68"
+#: Fewer distinct landmark vertices than this: the template did not fit (not a face, or far too coarse a mesh).
+MIN_DISTINCT = 48
 #: Template regions not carried over: derived from the landmarks on the rig itself, at its resolution.
 DERIVED_ZONES = ("eyelid_margin", "inner_lips", "nostrils", "hairline")
 #: A rig vertex farther than this from the registered template face gets none of its regions (metres, template scale).
@@ -157,6 +159,10 @@ def transfer_landmarks(rig: Rig, template: Rig | None = None) -> Transfer:
     if (lm < 0).any():
         raise MocapError(f"template rig {template.name!r}: some landmarks are outside its 'face' region")
     landmarks = _nearest_vertices(local, rig.triangles, target, registered[lm])
+    distinct = np.unique(landmarks).size
+    if distinct < MIN_DISTINCT or landmarks[36] == landmarks[45]:
+        raise MocapError(f"rig {rig.name!r}: the sample head does not fit this mesh (the 68 landmarks land on "
+                         f"{distinct} vertices): not a face, or too coarse")
     gap, nearest = cKDTree(registered).query(local)
     reach = gap <= REACH_M * float(np.linalg.det(np.asarray(T1)[:3, :3])) ** (1 / 3)
     regions: dict[str, np.ndarray] = {}

@@ -63,6 +63,22 @@ def test_with_landmarks_keeps_a_rigs_own_sets_and_fills_the_gaps(sample_rig):
     assert with_landmarks(sample_rig) is sample_rig and sample_rig.landmarks.keys() == before.keys()
 
 
+def test_a_mesh_that_is_no_face_is_one_clear_error_and_keeps_the_bounds_mirror():
+    from gltf_helpers import grid_rig
+
+    from mocaptools.errors import LayoutError, MocapError
+    from mocaptools.layout.geometry import mirror_frame
+
+    tiny = grid_rig()
+    with pytest.raises(MocapError, match="rig 'tiny': the sample head does not fit this mesh"):
+        transfer_landmarks(tiny)
+    with pytest.raises(LayoutError, match="rig 'tiny' has no 68 landmarks and they cannot be carried over"):
+        empirical.place("mpeg4-53", tiny)
+    lo, hi = tiny.bounds()
+    np.testing.assert_allclose(mirror_frame(tiny).plane_point, 0.5 * (lo + hi))
+    assert LANDMARKS not in tiny.landmarks
+
+
 def _ict(name: str) -> Path:
     path = ICT / f"{name}.glb"
     if not path.exists():

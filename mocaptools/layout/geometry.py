@@ -11,6 +11,7 @@ transfers to every rig and actor.
 
 from __future__ import annotations
 
+import contextlib
 import weakref
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -159,9 +160,10 @@ def face_frame(rig) -> FaceFrame:
 
 
 def mirror_frame(rig) -> FaceFrame:
-    """:func:`face_frame`, or for a rig without triangles or landmarks the plane x = centre of its bounds."""
+    """:func:`face_frame` (landmarks carried over when the rig has none), else the plane x = centre of its bounds."""
     if rig.n_triangles:
-        ensure_landmarks(rig)
+        with contextlib.suppress(LayoutError):  # a mesh the sample rig cannot be registered on: the bounds
+            ensure_landmarks(rig)
     if LANDMARKS in rig.landmarks and len(rig.landmarks[LANDMARKS]) == 68:
         return face_frame(rig)
     lo, hi = rig.bounds()
