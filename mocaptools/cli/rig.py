@@ -29,6 +29,7 @@ def info(rig_path: str, mesh: str | None, threshold_mm: float, as_json: bool) ->
     facts = {
         "file": rig_path,
         "name": r.name,
+        "mesh": r.meta.get("mesh"),
         "vertices": r.n_vertices,
         "triangles": r.n_triangles,
         "shapes": r.n_shapes,
@@ -47,11 +48,14 @@ def info(rig_path: str, mesh: str | None, threshold_mm: float, as_json: bool) ->
         return
     n_lm = sum(facts["landmarks"].values())
     click.echo(f"rig        {r.name or '-'} ({rig_path})")
+    if facts["mesh"] is not None:
+        click.echo(f"mesh       {facts['mesh']}")
     click.echo(f"vertices   {r.n_vertices:,}")
     click.echo(f"triangles  {r.n_triangles:,}")
     click.echo(f"shapes     {r.n_shapes}")
     lm_sets = ", ".join(f"{k}: {v}" for k, v in facts["landmarks"].items())
-    click.echo(f"landmarks  {n_lm}" + (f" ({lm_sets})" if lm_sets else ""))
+    click.echo(f"landmarks  {n_lm}" + (f" ({lm_sets})" if lm_sets else
+                                        " (commands that need them carry them over: see 'rig landmarks')"))
     if facts["regions"]:
         click.echo("regions    " + ", ".join(f"{k}: {v:,}" for k, v in facts["regions"].items()))
     click.echo(f"moving     {moving.size:,} vertices move > {threshold_mm:g} mm (largest motion {facts['max_motion_mm']:.1f} mm)")
@@ -59,6 +63,38 @@ def info(rig_path: str, mesh: str | None, threshold_mm: float, as_json: bool) ->
     click.echo(f"bbox       {size[0]:.1f} x {size[1]:.1f} x {size[2]:.1f} mm "
                f"(min {facts['bbox_min_mm']}, max {facts['bbox_max_mm']})")
     click.echo("shape names " + ", ".join(r.shape_names))
+
+
+@rig.command("landmarks")
+@click.argument("rig_path", metavar="RIG", type=click.Path())
+@options.output
+@options.mesh
+@click.option("--force", is_flag=True, help="Carry landmarks over even when the rig has its own (they are replaced).")
+def landmarks(rig_path: str, output: str, mesh: str | None, force: bool) -> None:
+    """Carry the sample rig's 68 landmarks and regions over onto RIG (registration), written as a glTF rig.
+
+    The output is the input file with the landmarks and regions in the face
+    mesh's extras (every other mesh, the skin and the textures kept).
+    Commands that need landmarks do this by themselves; the file saves the
+    seconds it takes and lets you check the result.
+    """
+    from ..io.gltf import write_annotated_rig
+    from ..landmarks import LANDMARKS, transfer_landmarks, with_landmarks
+
+    io.check_not_input(output, rig_path)
+    r = io.read_rig(rig_path, **({"mesh": mesh} if mesh else {}))
+    had = LANDMARKS in r.landmarks
+    if had and not force:
+        click.echo(f"{rig_path}: the rig has its own {LANDMARKS} landmarks; kept (--force replaces them)")
+    else:
+        r.landmarks.pop(LANDMARKS, None)
+        t = transfer_landmarks(r)
+        with_landmarks(r, t)
+        click.echo(f"carried {LANDMARKS} over from the sample rig: {t.method}, scale {t.scale:.3f}, "
+                   f"registered face {t.fit_mm:.2f} mm from the skin on average")
+        click.echo("regions    " + ", ".join(f"{k}: {v.size:,}" for k, v in r.regions.items()))
+    write_annotated_rig(r, output)
+    click.echo(f"wrote {output}")
 
 
 def _vertex_range(ctx, param, value: str | None):
