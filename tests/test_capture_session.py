@@ -59,8 +59,9 @@ def test_noise_free_take_solves_exactly(sample_rig, layout, model, curves):
     assert s.curves.fps == 60 and s.curves.shape_names == sample_rig.shape_names
     assert vertex_rms_mm(sample_rig, truth.curves.weights, s.curves.weights) < 1e-3
     assert s.report["residual_mm"]["max"] < 0.01 and s.report["flagged"]["frames"] == 0
-    np.testing.assert_allclose(s.head.rotations, np.broadcast_to(np.eye(3), s.head.rotations.shape), atol=1e-5)
-    assert np.abs(s.curves.channels["HeadYaw"]).max() < 1e-5
+    # the pose is refitted to the solved face, exact to the solver's ridge (1e-8): 0.003° at most
+    np.testing.assert_allclose(s.head.rotations, np.broadcast_to(np.eye(3), s.head.rotations.shape), atol=5e-5)
+    assert np.abs(s.curves.channels["HeadYaw"]).max() < 5e-5
 
 
 def test_head_motion_is_removed_and_recovered(sample_rig, layout, model, curves):

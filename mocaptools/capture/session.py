@@ -795,7 +795,7 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     W = np.zeros((X.shape[0], len(model.shape_names)))
     if ok.any():
         W[ok] = np.asarray(model.predict(inputs[ok]), dtype=np.float64)
-        if opts.refine_pose and model.stable.sum() < 3:  # no head markers: alternate pose and expression
+        if opts.refine_pose:  # alternate pose and expression
             for _ in range(POSE_REFITS):
                 use = ok & valid
                 if not use.any():
