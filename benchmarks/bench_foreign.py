@@ -121,8 +121,9 @@ def run_variant(folder: Path, variant: str, rig: Path, solver: str) -> dict:
     e = cli("evaluate", str(rig), "--truth", str(folder / "truth.json"), "--estimate", str(out), "-o", str(ev))
     vrms = json.loads((ev / "report.json").read_text())
     head = read_head_bvh(bvh)
-    R_true = truth["rotations"]
-    E = np.einsum("nji,njk->nik", head.rotations, R_true)  # constant when the BVH follows the head
+    Rs = np.asarray(json.loads(lay.read_text())["provenance"]["similarity"]["rotation"])
+    # the BVH is in the rig's frame: R_bvh = Rs R_true C for a constant C (the calibration's head frame)
+    E = np.einsum("nji,jk,nkl->nil", truth["rotations"], Rs.T, head.rotations)
     from scipy.spatial.transform import Rotation
 
     mean = Rotation.from_matrix(E).mean()

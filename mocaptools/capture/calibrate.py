@@ -27,7 +27,7 @@ is at rest most of the time, so the median shape is the neutral one.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from itertools import permutations, product
 from pathlib import Path
@@ -47,6 +47,10 @@ OFFSETS_KEY = "offsets_m"
 NEUTRAL_CANDIDATES = 2000
 #: Skin markers that move less than this (metres, any single shape) may serve as stabilisation markers.
 QUASI_RIGID_M = 3e-3
+#: Head markers on skin that moves less than this (metres, any single shape) get a rigid offset (the scalp).
+HEAD_SKIN_MOTION_M = 1e-3
+#: Markers this many times ``off_skin_mm`` from the skin that are not head markers are left out (a ghost).
+GHOST_FACTOR = 2.0
 #: A calibration whose trimmed fit RMS is above this (mm) is refused.
 MAX_FIT_RMS_MM = 5.0
 #: Actor-to-rig scales the automatic alignment considers.
@@ -71,6 +75,18 @@ class Similarity:
 
     def to_dict(self) -> dict[str, Any]:
         return {"scale": float(self.scale), "rotation": self.rotation.tolist(), "translation_m": self.translation.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "Similarity":
+        R = np.asarray(data["rotation"], dtype=np.float64)
+        t = np.asarray(data["translation_m"], dtype=np.float64)
+        s = float(data["scale"])
+        if R.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(t).all() and s > 0):
+            raise LayoutError("similarity: needs a scale > 0, a 3 x 3 rotation and 3 translation numbers")
+        return cls(s, R, t)
+
+    def inverse(self) -> "Similarity":
+        return Similarity(1.0 / self.scale, self.rotation.T, -self.rotation.T @ self.translation / self.scale)
 
 
 def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None, *,
@@ -353,20 +369,30 @@ class Calibration:
     distance_mm: dict[str, float]
     fit_rms_mm: float
     skipped: list[str] = field(default_factory=list)
+    left_out: list[str] = field(default_factory=list)
+    neutral: tuple[int, int] | None = None
 
     def summary(self) -> str:
         n_stab = int(self.layout.stabilisation.sum())
         off = len(self.layout.provenance.get(OFFSETS_KEY, {}))
         line = (f"calibrated {len(self.layout)} markers from frame {self.frame}: scale {self.similarity.scale:.4f}, "
                 f"fit RMS {self.fit_rms_mm:.2f} mm, {n_stab} stabilisation markers ({off} off the skin)")
+        if self.neutral is not None and self.neutral[1] - self.neutral[0] > 1:
+            line = line.replace(f"from frame {self.frame}", f"from the neutral frames {self.neutral[0]}:{self.neutral[1]}")
         if self.skipped:
             line += f"; not seen in that frame, left out: {', '.join(self.skipped)}"
+        if self.left_out:
+            line += f"; off the skin and not rigid with the head, left out: {', '.join(self.left_out)}"
+        head = self.layout.provenance.get("head", {})
+        if head:
+            line += f"\nhead markers: {', '.join(head.get('markers', [])) or 'none'} ({head.get('why', '')})"
         return line
 
 
-def calibrate(take: MarkerTake, rig, *, frame: int | None = None, correspondences: Mapping[str, int] | None = None,
-              off_skin_mm: float = 8.0, name: str | None = None, region: str | None = "face",
-              min_stabilisation: int = 3) -> Calibration:
+def calibrate(take: MarkerTake, rig, *, frame: int | None = None, neutral: Any = None,
+              correspondences: Mapping[str, int] | None = None, off_skin_mm: float = 8.0, name: str | None = None,
+              region: str | None = "face", min_stabilisation: int = 3, head: Sequence[str] | None = None,
+              ignore: Sequence[str] | None = None, frame_index: np.ndarray | None = None) -> Calibration:
     """Fit a rig to a session's markers and place each marker on its skin.
 
     Parameters
@@ -375,41 +401,207 @@ def calibrate(take: MarkerTake, rig, *, frame: int | None = None, correspondence
         Metres (any capture frame).
     rig : Rig
     frame : int, optional
-        The neutral frame (default: :func:`neutral_frame`, the most typical
-        face of the take; give the frame where the actor holds a neutral
-        face when there is one: markers are placed where that frame sees them).
+        Same as ``neutral=frame`` (kept for callers of the one-frame calibration).
+    neutral : None, int or (start, stop)
+        Where the face is neutral, in the frame numbers of ``frame_index``
+        (default: the take's own 0..n-1). None: the stretch whose solved
+        expression is smallest (:func:`neutral_stretch`). Markers are placed
+        where that stretch sees them (their median, head motion removed).
     correspondences : dict, optional
         Marker label → rig vertex id (:func:`read_correspondences`), at least 3.
     off_skin_mm : float, default=8.0
-        Markers farther from the skin become rigid stabilisation markers.
+        Markers farther from the skin are rigid stabilisation markers (a head
+        band) when no head markers are found; with head markers, face markers
+        more than :data:`GHOST_FACTOR` times this from the skin are left out
+        (a ghost, a stray marker).
     region : str or None, default="face"
         Rig region the alignment fits to (the whole mesh if the rig lacks it);
         markers are then placed on the whole skin.
     min_stabilisation : int, default=3
-        With fewer off-skin markers, the skin markers that move least under
-        the rig's shapes (at most :data:`QUASI_RIGID_M`) are made stabilisation
-        markers too, until there are this many.
+        Without head markers, the skin markers that move least under the
+        rig's shapes (at most :data:`QUASI_RIGID_M`) are made stabilisation
+        markers until there are this many.
+    head : list of glob patterns, optional
+        The head markers (``["root-*"]``); default: the largest rigid group of
+        the take (:func:`~mocaptools.capture.stabilise.rigid_group`).
+    ignore : list of glob patterns, optional
+        Markers to leave out (``["Unlabeled*"]``).
+    frame_index : int array (n_frames,), optional
+        The file frame of each frame of ``take`` (when it holds every k-th frame).
     """
+    from .stabilise import rigid_group
+
     if not np.isfinite(off_skin_mm) or off_skin_mm <= 0:
         raise LayoutError(f"calibrate: off_skin_mm must be a positive number, got {off_skin_mm}")
-    return _calibrate_at(take, rig, neutral_frame(take) if frame is None else frame, correspondences=correspondences,
-                         off_skin_mm=off_skin_mm, name=name, region=region, min_stabilisation=min_stabilisation)
+    source = str(take.meta.get("source", "take"))
+    index = np.arange(take.n_frames) if frame_index is None else np.asarray(frame_index, dtype=np.int64)
+    keep = ~_matching(take.labels, ignore)
+    if keep.sum() < 3:
+        raise LayoutError(f"{source}: --ignore leaves {int(keep.sum())} markers, calibration needs at least 3")
+    if not keep.all():
+        take = MarkerTake(take.positions[:, keep], [l for l, k in zip(take.labels, keep) if k], take.rate, dict(take.meta))
+    if head:
+        members = np.flatnonzero(_matching(take.labels, head)).tolist()
+        if len(members) < 3:
+            raise LayoutError(f"{source}: --head {' '.join(head)} matches {len(members)} markers, at least 3 are needed")
+        why = f"given by --head {' '.join(head)}"
+    else:
+        group = rigid_group(take.positions, take.labels)
+        members, why = group.members, group.reason
+    is_head = np.zeros(take.n_markers, dtype=bool)
+    is_head[members] = True
+    if frame is not None and neutral is None:
+        neutral = int(frame)
+    kw = dict(correspondences=correspondences, off_skin_mm=off_skin_mm, name=name, region=region,
+              min_stabilisation=min_stabilisation, is_head=is_head, head_reason=why)
+    if neutral is None:
+        if take.n_frames == 1:
+            rows = np.array([0])
+        else:
+            first = _calibrate_at(take, rig, np.array([neutral_frame(_regular(take, is_head))]), **kw)
+            rows = neutral_stretch(take, rig, first, is_head)
+        how = "auto"
+    else:
+        a, b = (int(neutral), int(neutral) + 1) if np.isscalar(neutral) else (int(neutral[0]), int(neutral[1]))
+        rows = np.flatnonzero((index >= a) & (index < b))
+        if b <= a or rows.size == 0:
+            raise LayoutError(f"{source}: neutral frames {a}:{b} are outside the take's frames (0..{int(index[-1])})")
+        how = "given"
+    cal = _calibrate_at(take, rig, rows, **kw)
+    cal.frame = int(index[rows[len(rows) // 2]])
+    cal.neutral = (int(index[rows[0]]), int(index[rows[-1]]) + 1)
+    cal.layout.provenance.update({"frame": cal.frame, "neutral": list(cal.neutral), "neutral_from": how})
+    return cal
 
 
-def _calibrate_at(take: MarkerTake, rig, frame: int, *, correspondences: Mapping[str, int] | None,
-                  off_skin_mm: float, name: str | None, region: str | None, min_stabilisation: int) -> Calibration:
-    """:func:`calibrate` at a given frame."""
+def _matching(labels: Sequence[str], patterns: Sequence[str] | None) -> np.ndarray:
+    """Boolean mask of the labels that match any of the glob patterns (case-insensitive)."""
+    import fnmatch
+
+    pats = [p.casefold() for p in (patterns or ())]
+    return np.array([any(fnmatch.fnmatchcase(l.casefold(), p) for p in pats) for l in labels], dtype=bool)
+
+
+def _regular(take: MarkerTake, is_head: np.ndarray) -> MarkerTake:
+    """The take without the columns seen in fewer than half of the frames (a ghost must not pick the neutral frame)."""
+    vis = (~take.missing).mean(0)
+    keep = (vis >= 0.5) | is_head
+    if keep.sum() < 3:
+        return take
+    return MarkerTake(take.positions[:, keep], [l for l, k in zip(take.labels, keep) if k], take.rate, dict(take.meta))
+
+
+#: Length (seconds) of the neutral stretch the automatic calibration looks for.
+NEUTRAL_SECONDS = 0.5
+#: Ridge term (relative to the mean diagonal) of the expression fit that scores frames for neutrality.
+SCORE_ALPHA = 1e-2
+
+
+def expression_scores(S: np.ndarray, x0: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """Per frame, how much expression head-frame markers ``S`` (n, K, 3) show on a point rig (x0, D).
+
+    The markers are fitted as ``x0 + u D`` (ridge, missing markers left out),
+    whatever ``x0`` holds: ``u`` is the expression relative to the reference.
+    Every shape is at rest somewhere in a take, so its rest value is its
+    2nd percentile over the take; the score is the summed weights above it.
+    """
+    n, K, _ = S.shape
+    L = D.shape[0]
+    A = D.reshape(L, -1)
+    seen = np.isfinite(S[..., 0])
+    Y = np.nan_to_num(S - x0).reshape(n, -1)
+    alpha = SCORE_ALPHA * np.trace(A @ A.T) / max(L, 1)
+    U = np.full((n, L), np.nan)
+    patterns, which = np.unique(seen, axis=0, return_inverse=True)
+    for p, pattern in enumerate(patterns):
+        rows = np.flatnonzero(which.ravel() == p)
+        if pattern.sum() < 3:
+            continue
+        m = np.repeat(pattern, 3)
+        Ap = A[:, m]
+        U[rows] = np.linalg.solve(Ap @ Ap.T + alpha * np.eye(L), Ap @ Y[rows][:, m].T).T
+    ok = np.isfinite(U).all(1)
+    if not ok.any():
+        return np.full(n, np.inf)
+    rest = np.percentile(U[ok], 2, axis=0)
+    score = np.abs(U - rest).sum(1)
+    return np.where(ok, score, np.inf)
+
+
+def _head_frame(take: MarkerTake, ref: np.ndarray, is_head: np.ndarray) -> np.ndarray:
+    """Every frame brought onto the head markers' reference positions ``ref`` (robust rigid fit); NaN without a fit."""
+    from .stabilise import stabilise
+
+    cols = np.flatnonzero(is_head)
+    if cols.size >= 3:
+        st = stabilise(take.positions, np.where(np.isfinite(ref), ref, 0.0), is_head & np.isfinite(ref).all(1),
+                       rate=take.rate)
+    else:
+        st = stabilise(take.positions, np.where(np.isfinite(ref), ref, 0.0), np.isfinite(ref).all(1), rate=take.rate)
+    return st.positions
+
+
+def neutral_stretch(take: MarkerTake, rig, first: Calibration, is_head: np.ndarray,
+                    seconds: float = NEUTRAL_SECONDS) -> np.ndarray:
+    """Frames (rows of ``take``) of the stretch whose solved expression is smallest.
+
+    ``first`` is a calibration at any frame: every frame is brought onto it
+    (head motion removed, its similarity applied) and scored by
+    :func:`expression_scores` on its layout; the window of ``seconds`` with
+    the smallest mean score wins.
+    """
+    labels = first.layout.labels
+    cols = [take.labels.index(l) for l in labels]
+    x0, D, skin = marker_rig(first.layout, rig)
+    ref = first.similarity.inverse().apply(x0)  # where the first calibration sees them, capture frame
+    sub = MarkerTake(take.positions[:, cols], labels, take.rate, {})
+    S = first.similarity.apply(_head_frame(sub, ref, is_head[cols]).reshape(-1, 3)).reshape(take.n_frames, len(cols), 3)
+    S[:, ~skin] = np.nan
+    score = expression_scores(S, x0, D)
+    w = max(1, int(round(seconds * take.rate)))
+    if take.n_frames <= w:
+        return np.arange(take.n_frames)
+    finite = np.isfinite(score)
+    c = np.concatenate([[0.0], np.cumsum(np.where(finite, score, 0.0))])
+    k = np.concatenate([[0], np.cumsum(finite)])
+    bad = np.concatenate([[0], np.cumsum(~finite)])
+    mean = (c[w:] - c[:-w]) / np.maximum(k[w:] - k[:-w], 1)
+    mean = np.where(bad[w:] - bad[:-w] > w // 2, np.inf, mean)
+    a = int(np.argmin(mean))
+    return np.arange(a, a + w)
+
+
+def _calibrate_at(take: MarkerTake, rig, rows: np.ndarray, *, correspondences: Mapping[str, int] | None,
+                  off_skin_mm: float, name: str | None, region: str | None, min_stabilisation: int,
+                  is_head: np.ndarray, head_reason: str) -> Calibration:
+    """:func:`calibrate` on the frames ``rows`` of the take (their median shape, head motion removed)."""
     from ..layout.geometry import snap
 
     source = str(take.meta.get("source", "take"))
-    if not 0 <= frame < take.n_frames:
-        raise LayoutError(f"{source}: neutral frame {frame} is outside the take's {take.n_frames} frames")
-    seen = ~take.missing[frame]
+    rows = np.asarray(rows, dtype=np.int64)
+    if rows.size == 0 or rows.min() < 0 or rows.max() >= take.n_frames:
+        raise LayoutError(f"{source}: neutral frames outside the take's {take.n_frames} frames")
+    X = take.positions[rows]
+    if rows.size > 1:
+        mid = X[len(rows) // 2]
+        seen_mid = np.isfinite(mid).all(1)
+        sub = MarkerTake(X, take.labels, take.rate, {})
+        ref_mask = is_head & seen_mid if (is_head & seen_mid).sum() >= 3 else seen_mid
+        H = _head_frame(sub, np.where(seen_mid[:, None], mid, np.nan), ref_mask)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            Pall = np.nanmedian(H, axis=0)
+        seen = np.isfinite(H[..., 0]).mean(0) >= 0.5
+    else:
+        Pall = X[0]
+        seen = np.isfinite(Pall).all(1)
+    frame = int(rows[len(rows) // 2])
     if seen.sum() < 3:
         raise LayoutError(f"{source}: frame {frame} sees {int(seen.sum())} markers, calibration needs at least 3")
     labels = [l for l, s in zip(take.labels, seen) if s]
     skipped = [l for l, s in zip(take.labels, seen) if not s]
-    P = take.positions[frame, seen]
+    P = Pall[seen]
+    head = is_head[seen]
     pairs = None
     if correspondences:
         unknown = [k for k in correspondences if k not in take.labels]
@@ -418,8 +610,15 @@ def _calibrate_at(take: MarkerTake, rig, frame: int, *, correspondences: Mapping
         pairs = {labels.index(k): int(v) for k, v in correspondences.items() if k in labels}
         if len(pairs) < 3:
             raise LayoutError(f"{source}: only {len(pairs)} corresponding markers are seen in frame {frame}, 3 needed")
-    _check_spread(P, rig, region, source)
-    sim, rms = align(P, rig, correspondences=pairs, region=region)
+    face = ~head if (~head).sum() >= 3 else np.ones(len(P), dtype=bool)
+    _check_spread(P[face], rig, region, source)
+    fpairs = None
+    if pairs:
+        rows_face = np.flatnonzero(face)
+        fpairs = {int(np.flatnonzero(rows_face == r)[0]): v for r, v in pairs.items() if face[r]}
+        if len(fpairs) < 3:
+            fpairs = None
+    sim, rms = align(P[face], rig, correspondences=fpairs, region=region)
     if not SCALE_RANGE[0] * 1.001 < sim.scale < SCALE_RANGE[1] / 1.001:
         raise LayoutError(
             f"{source}: the markers fit the rig only at the scale limit {sim.scale:.3g} (units wrong, or not a "
@@ -428,39 +627,55 @@ def _calibrate_at(take: MarkerTake, rig, frame: int, *, correspondences: Mapping
     if rms * 1e3 > MAX_FIT_RMS_MM:
         raise LayoutError(
             f"{source}: the markers do not fit the rig's skin (trimmed RMS {rms * 1e3:.1f} mm after alignment); "
-            "give landmark correspondences"
+            "not a face capture, or give landmark correspondences"
         )
     Z = sim.apply(P)
     tri, bary, closest = snap(rig, Z)
     dist = np.linalg.norm(Z - closest, axis=1)
     off = dist > off_skin_mm * 1e-3
     motion = _point_motion(rig, tri, bary)
-    role = np.where(off, STABILISATION, EXPRESSION).astype(object)
-    if off.sum() < min_stabilisation:
+    found = int(head.sum()) >= 3
+    rigid = head & (motion <= HEAD_SKIN_MOTION_M) if found else off
+    if found and rigid.sum() >= 3:
+        head = rigid  # rigid in this take, but on skin the rig moves (a lid, a cheekbone): a face marker
+    dropped = off & ~head & (dist > GHOST_FACTOR * off_skin_mm * 1e-3) if found else np.zeros(len(P), dtype=bool)
+    role = np.where(head | rigid, STABILISATION, EXPRESSION).astype(object)
+    if not found and rigid.sum() < min_stabilisation:
         order = [i for i in np.argsort(motion) if not off[i] and motion[i] <= QUASI_RIGID_M]
-        for i in order[: min_stabilisation - int(off.sum())]:
+        for i in order[: min_stabilisation - int(rigid.sum())]:
             role[i] = STABILISATION
     offsets: dict[str, list[float]] = {}
     markers = []
     for i, label in enumerate(labels):
+        if dropped[i]:
+            continue
         vertex = int(rig.triangles[tri[i]][int(np.argmax(bary[i]))])
-        if off[i]:
+        if rigid[i]:
             offsets[label] = (Z[i] - closest[i]).tolist()
-            note = f"calibrated: off the skin ({dist[i] * 1e3:.1f} mm), rigid stabilisation marker"
+            note = (f"calibrated: head marker ({dist[i] * 1e3:.1f} mm off the skin), rigid stabilisation marker"
+                    if found else f"calibrated: off the skin ({dist[i] * 1e3:.1f} mm), rigid stabilisation marker")
         elif role[i] == STABILISATION:
-            note = f"calibrated: on quasi-rigid skin (moves {motion[i] * 1e3:.1f} mm at most), stabilisation marker"
+            what = "head marker on skin that" if found else "on quasi-rigid skin,"
+            note = f"calibrated: {what} moves {motion[i] * 1e3:.1f} mm at most, stabilisation marker"
         else:
             note = f"calibrated: {dist[i] * 1e3:.2f} mm from the skin"
         markers.append(Marker(label, int(tri[i]), tuple(bary[i]), vertex, None, str(role[i]), note))
     provenance = {
-        "method": "calibrate", "source": source, "rig": rig.name, "frame": int(frame),
+        "method": "calibrate", "source": source, "rig": rig.name, "frame": frame,
         "alignment": "correspondences" if pairs else "auto", "similarity": sim.to_dict(),
+        "capture_up": (sim.rotation.T @ np.array([0.0, 1.0, 0.0])).round(6).tolist(),
         "fit_rms_mm": rms * 1e3, "off_skin_mm": float(off_skin_mm), OFFSETS_KEY: offsets,
+        "head": {"markers": [l for l, h in zip(labels, head) if h], "why": head_reason if found else
+                 f"no head markers ({head_reason}): markers off the skin, else the least-moving ones"},
     }
+    left = [l for l, d in zip(labels, dropped) if d]
+    if left:
+        provenance["left_out"] = left
     if skipped:
         provenance["skipped"] = skipped
     layout = Layout(markers, name or f"{Path(source).stem}-calibrated", provenance)
-    return Calibration(layout, sim, int(frame), {l: float(d * 1e3) for l, d in zip(labels, dist)}, rms * 1e3, skipped)
+    return Calibration(layout, sim, frame, {l: float(d * 1e3) for l, d in zip(labels, dist)}, rms * 1e3, skipped,
+                       left_out=left)
 
 
 def _check_spread(P: np.ndarray, rig, region: str | None, source: str) -> None:
@@ -507,6 +722,7 @@ def calibration_frames(path: str | Path, *, frame: int | None = None, max_frames
     if first is None:
         raise LayoutError(f"{path}: the take holds no frames")
     meta = {k: v for k, v in first.meta.items() if k not in ("frame_offset", "n_frames_total")}
+    meta["n_frames_file"] = total
     return MarkerTake(np.concatenate(parts), first.labels, first.rate, meta), np.concatenate(index)
 
 

@@ -127,6 +127,14 @@ class SessionModel:
     rig_path: str | None = None
     meta: dict[str, Any] = field(default_factory=dict)
 
+    @functools.cached_property
+    def similarity(self):
+        """Capture → rig similarity found by ``calibrate`` (stored in the layout), or None."""
+        from .calibrate import Similarity
+
+        data = getattr(self.layout, "provenance", {}).get("similarity")
+        return Similarity.from_dict(data) if data else None
+
     @property
     def stable(self) -> np.ndarray:
         return np.asarray(self.layout.stabilisation, dtype=bool)
@@ -235,7 +243,15 @@ class SessionOptions:
     ----------
     neutral_frames : int, default=0
         Remove the marker offsets seen over the first N frames (the actor
-        holds a neutral face there; at most one chunk is used). 0: off.
+        holds a neutral face there; at most one chunk is used). 0: see ``neutral``.
+    neutral : None, int, (start, stop) or "off"
+        Frames where the face is neutral: the marker offsets seen there are
+        removed from every frame. None: the stretch ``calibrate`` found when
+        the take is the one the layout was calibrated on, else off.
+    force : bool, default=False
+        Write curves even when the model does not explain the take.
+    refuse_mm : float, default=10.0
+        A median marker-fit residual above this refuses the take (unless ``force``).
     max_spline_frames, max_rigid_frames : int
         Gap lengths for spline and rigid fills (:func:`fill_gaps`).
     filter_hz, filter_order : float, int
@@ -258,6 +274,9 @@ class SessionOptions:
     """
 
     neutral_frames: int = 0
+    neutral: Any = None
+    force: bool = False
+    refuse_mm: float = 10.0
     max_spline_frames: int = 10
     max_rigid_frames: int | None = None
     filter_hz: float | None = None
@@ -343,7 +362,9 @@ class Session:
                          f"{sq['median']:.3f} mm, 95% {sq['p95']:.3f} mm; {st['unfitted']} frames without a pose")
         off = r.get("neutral", {}).get("offset_mm")
         if off:
-            lines.append(f"neutral: marker offsets from the first {r['neutral']['frames']} frames removed "
+            fr = r["neutral"]["frames"]
+            where = f"frames {fr[0]}:{fr[1]} ({r['neutral']['from']})" if isinstance(fr, list) else f"the first {fr} frames"
+            lines.append(f"neutral: marker offsets from {where} removed "
                          f"(median {off['median']:.2f} mm, max {off['max']:.2f} mm)")
         g = r["gaps"]
         lines.append(f"gaps: {g['spline']} samples spline-filled, {g['rigid']} rigid-filled, "
@@ -813,12 +834,27 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
     acc = _Accumulator(n_total, len(model.shape_names), len(model.layout))
     state: dict[str, Any] = {"offsets": None}
 
+    sim = model.similarity
+
+    def to_rig(P: np.ndarray) -> np.ndarray:
+        X = match.apply(P)
+        if factor != 1.0:
+            X *= factor
+        if sim is not None:  # the calibration's capture → rig similarity: head poses and outputs in the rig's frame
+            X = sim.apply(X.reshape(-1, 3)).reshape(X.shape)
+        return X
+
     def layout_chunks() -> Iterator[np.ndarray]:
         for part in _prepend(first, chunks):
-            X = match.apply(part.positions)
-            if factor != 1.0:
-                X *= factor
-            yield X
+            yield to_rig(part.positions)
+
+    stretch, neutral_how = _neutral_stretch(opts, model, name, n_total)
+    if stretch is not None:
+        a, b = stretch
+        Xn = to_rig(_frames_of(source, a, b, opts.chunk_frames, name))
+        _check_spacing(Xn, model, name, str(first.meta.get("units", "mm")) if opts.units is None else opts.units)
+        state["offsets"] = neutral_offsets(Xn, model, stable_mask, opts, rate)
+        state["neutral"] = {"frames": [a, b], "from": neutral_how}
 
     threads = threadpool_limits(limits=opts.blas_threads, user_api="blas") if opts.blas_threads else contextlib.nullcontext()
     with threads:
@@ -826,7 +862,49 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
                  progress)
     if acc.counts["observed"] == 0:
         raise ReadError(f"{name}: every sample of the {match.n_matched} matched markers is missing")
-    return _finish(acc, n, rate, model, match, opts, name, stable, first_take, state["offsets"])
+    return _finish(acc, n, rate, model, match, opts, name, stable, first_take, state["offsets"], state.get("neutral"))
+
+
+def _neutral_stretch(opts: SessionOptions, model: SessionModel, name: str,
+                     n_total: int) -> tuple[tuple[int, int] | None, str]:
+    """The neutral frames ``(start, stop)`` of this take, or None, and where they come from."""
+    if opts.neutral_frames:
+        return None, "first frames"
+    if isinstance(opts.neutral, str):
+        if opts.neutral != "off":
+            raise ConfigError(f"neutral must be a frame, (start, stop), 'off' or None, got {opts.neutral!r}")
+        return None, "off"
+    if opts.neutral is not None:
+        a, b = (int(opts.neutral), int(opts.neutral) + 1) if np.isscalar(opts.neutral) else map(int, opts.neutral)
+        if not 0 <= a < b <= n_total:
+            raise ConfigError(f"{name}: neutral frames {a}:{b} are outside the take's {n_total} frames")
+        return (a, b), "given"
+    prov = getattr(model.layout, "provenance", {}) or {}
+    stretch = prov.get("neutral")
+    same = (prov.get("method") == "calibrate" and stretch
+            and Path(str(prov.get("source", ""))).name == Path(name).name
+            and int(prov.get("take_frames", n_total)) == n_total)
+    if same:
+        return (int(stretch[0]), min(int(stretch[1]), n_total)), "calibration"
+    return None, "off"
+
+
+def _frames_of(source: MarkerTake | str | Path, a: int, b: int, chunk_frames: int, name: str) -> np.ndarray:
+    """Frames ``a:b`` of a take or a C3D file (capture columns, metres)."""
+    if isinstance(source, MarkerTake):
+        return source.positions[a:b]
+    from ..io.c3d import iter_markers
+
+    parts = []
+    for chunk in iter_markers(source, chunk_frames=chunk_frames):
+        s = int(chunk.meta["frame_offset"])
+        if s + chunk.n_frames > a and s < b:
+            parts.append(chunk.positions[max(a - s, 0) : b - s])
+        if s + chunk.n_frames >= b:
+            break
+    if not parts:
+        raise ReadError(f"{name}: neutral frames {a}:{b} are outside the take")
+    return np.concatenate(parts)
 
 
 def _run(chunks: Iterator[np.ndarray], overlap: int, state: dict[str, Any], opts: SessionOptions, model: SessionModel,
@@ -835,8 +913,10 @@ def _run(chunks: Iterator[np.ndarray], overlap: int, state: dict[str, Any], opts
     """Solve every window into ``acc``; returns the number of frames done."""
     done = 0
     for X, lo, hi in _windows(chunks, overlap):
-        if state["offsets"] is None:
+        if not state.get("checked"):
             _check_spacing(X, model, name, str(first.meta.get("units", "mm")) if opts.units is None else opts.units)
+            state["checked"] = True
+        if state["offsets"] is None:
             state["offsets"] = (neutral_offsets(X[: opts.neutral_frames], model, stable_mask, opts, rate)
                                 if opts.neutral_frames else np.zeros_like(model.neutral))
         out = _process(X, lo, hi, model, state["offsets"], stable_mask, match.matched, opts, rate)
@@ -861,7 +941,8 @@ def _prepend(first: MarkerTake, rest: Iterator[MarkerTake]) -> Iterator[MarkerTa
 
 
 def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: LabelMatch, opts: SessionOptions,
-            name: str, stable: np.ndarray, first: MarkerTake, offsets: np.ndarray | None) -> Session:
+            name: str, stable: np.ndarray, first: MarkerTake, offsets: np.ndarray | None,
+            neutral_info: dict[str, Any] | None = None) -> Session:
     flags = acc.flags[:n]
     valid = np.isfinite(acc.R[:n]).all((1, 2))
     if not valid.any():
@@ -891,7 +972,14 @@ def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: 
                    "refined": bool(opts.refine_pose),
                    "residual_mm": _quantiles(stab)}
     off_mm = np.linalg.norm(offsets, axis=1) * 1e3 if offsets is not None else np.zeros(0)
-    neutral = {"frames": opts.neutral_frames, "offset_mm": _quantiles(off_mm) if opts.neutral_frames else {}}
+    used = bool(opts.neutral_frames or neutral_info)
+    neutral = {"frames": neutral_info["frames"] if neutral_info else opts.neutral_frames,
+               "from": neutral_info["from"] if neutral_info else ("first frames" if opts.neutral_frames else "off"),
+               "offset_mm": _quantiles(off_mm) if used else {}}
+    med = float(np.nanmedian(res)) if np.isfinite(res).any() else np.inf
+    if med > opts.refuse_mm and not opts.force:
+        raise SolveError(f"{name}: the model does not explain this take: median marker-fit residual {med:.1f} mm "
+                         f"(over {opts.refuse_mm:g} mm); wrong model or not a face capture? (--force writes it anyway)")
     report = {
         "source": name, "frames": n, "rate": rate, "model": model.name, "layout": getattr(model.layout, "name", ""),
         "units": {"declared": first.meta.get("units", "mm"), "override": opts.units},

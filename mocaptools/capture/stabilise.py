@@ -13,6 +13,7 @@ quasi-rigid ones dominate). All frames are fitted at once (batched SVD).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -239,3 +240,121 @@ def stabilise(take: MarkerTake | np.ndarray, reference: np.ndarray, stable: np.n
         res = np.sqrt((W * r2).sum(1) / W.sum(1)) * 1e3
     res[~ok] = np.nan
     return Stabilised(out, motion, res, W, ok, fallback & ok)
+
+
+# -- head markers from the motion ---------------------------------------------------
+#: Pairs whose distance varies by more than this (mm, 95th percentile of |d - median d|) are not rigid.
+RIGID_MM = 1.0
+#: A marker seen in fewer than this share of the frames is never a head marker.
+MIN_HEAD_VISIBILITY = 0.5
+#: Pairs seen together in fewer frames than this (and than 10 % of the take) are not judged.
+MIN_PAIR_FRAMES = 20
+#: Name hints of head (stabilisation) markers, as vendors spell them: a tie-break only.
+HEAD_HINTS = ("head", "hd", "root", "stab", "skull", "cap", "band", "hat", "rfhd", "lfhd", "rbhd", "lbhd")
+
+
+@dataclass(eq=False)
+class RigidGroup:
+    """Result of :func:`rigid_group`: the head markers found from the motion, and why.
+
+    Attributes
+    ----------
+    members : list of int
+        Column indices of the group (empty when no rigid group of 3 was found).
+    spread_mm : array (K, K)
+        95th percentile of each pair's distance change (NaN: never judged).
+    visibility : array (K,)
+        Share of the frames each column is seen in.
+    reason : str
+    """
+
+    members: list[int]
+    spread_mm: np.ndarray
+    visibility: np.ndarray
+    reason: str
+
+
+def pair_spread(positions: np.ndarray, *, min_frames: int = MIN_PAIR_FRAMES) -> np.ndarray:
+    """Per pair of columns (K, K), the 95th percentile (mm) of how far their distance strays from its median.
+
+    Rigid motion keeps distances; gaps are ignored (each pair over the frames
+    that see both); pairs seen together in fewer than ``min_frames`` frames are NaN.
+    """
+    X = np.asarray(positions, dtype=np.float64)
+    n, K, _ = X.shape
+    out = np.full((K, K), np.nan)
+    seen = np.isfinite(X[..., 0])
+    for i in range(K):
+        both = seen[:, i, None] & seen[:, i + 1 :]
+        d = np.linalg.norm(X[:, i, None] - X[:, i + 1 :], axis=-1)
+        d = np.where(both, d, np.nan)
+        ok = both.sum(0) >= min_frames
+        if not ok.any():
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(d[:, ok], axis=0)
+            s = np.nanpercentile(np.abs(d[:, ok] - med), 95, axis=0) * 1e3
+        cols = np.flatnonzero(ok) + i + 1
+        out[i, cols] = out[cols, i] = s
+    np.fill_diagonal(out, 0.0)
+    return out
+
+
+def _cliques(adj: np.ndarray) -> list[list[int]]:
+    """Maximal cliques of a small graph (Bron–Kerbosch with pivoting)."""
+    out: list[list[int]] = []
+    nbrs = [set(np.flatnonzero(adj[i]).tolist()) for i in range(adj.shape[0])]
+
+    def grow(r: list[int], p: set[int], x: set[int]) -> None:
+        if not p and not x:
+            out.append(r)
+            return
+        pivot = max(p | x, key=lambda u: len(nbrs[u] & p))
+        for v in list(p - nbrs[pivot]):
+            grow(r + [v], p & nbrs[v], x & nbrs[v])
+            p.discard(v)
+            x.add(v)
+
+    grow([], set(range(adj.shape[0])), set())
+    return out
+
+
+def rigid_group(positions: np.ndarray, labels: list[str], *, rigid_mm: float = RIGID_MM,
+                min_visibility: float = MIN_HEAD_VISIBILITY, exclude: np.ndarray | None = None) -> RigidGroup:
+    """The head markers of a take: the largest group of columns that stay rigid with each other.
+
+    Candidates are seen in at least ``min_visibility`` of the frames; among
+    groups of equal size, the one with more head-like names (:data:`HEAD_HINTS`)
+    wins, then the stiffer one.
+    """
+    import fnmatch
+
+    X = np.asarray(positions, dtype=np.float64)
+    n, K, _ = X.shape
+    vis = np.isfinite(X[..., 0]).mean(0) if n else np.zeros(K)
+    spread = pair_spread(X, min_frames=max(MIN_PAIR_FRAMES, int(0.1 * n)))
+    cand = vis >= min_visibility
+    if exclude is not None:
+        cand &= ~np.asarray(exclude, dtype=bool)
+    idx = np.flatnonzero(cand)
+    if idx.size < 3:
+        return RigidGroup([], spread, vis, f"fewer than 3 markers are seen in {min_visibility:.0%} of the frames")
+    adj = np.nan_to_num(spread[np.ix_(idx, idx)], nan=np.inf) <= rigid_mm
+    np.fill_diagonal(adj, False)
+    groups = [g for g in _cliques(adj) if len(g) >= 3]
+    if not groups:
+        return RigidGroup([], spread, vis, f"no 3 markers keep their distances within {rigid_mm:g} mm")
+
+    def hints(g: list[int]) -> int:
+        return sum(any(fnmatch.fnmatch(labels[idx[i]].casefold(), f"*{h}*") for h in HEAD_HINTS) for i in g)
+
+    def stiffness(g: list[int]) -> float:
+        sub = spread[np.ix_(idx[g], idx[g])]
+        return float(np.nanmean(sub[~np.eye(len(g), dtype=bool)]))
+
+    best = max(groups, key=lambda g: (len(g), hints(g), -stiffness(g)))
+    members = sorted(int(idx[i]) for i in best)
+    why = (f"the largest rigid group ({len(members)} markers keep their distances within {rigid_mm:g} mm, "
+           f"worst pair {np.nanmax(spread[np.ix_(members, members)]):.2f} mm)")
+    return RigidGroup(members, spread, vis, why)

@@ -143,38 +143,70 @@ def simulate_cmd(rig_path, layout_arg, curves_path, output, jitter_mm, drift_mm,
 
 
 # -- calibrate -----------------------------------------------------------------------
+def parse_neutral(value: str | None) -> int | tuple[int, int] | None:
+    """``--neutral FRAME`` or ``START:END`` (end exclusive) → an int, a pair, or None (automatic)."""
+    if value is None or value.strip().lower() in ("", "auto"):
+        return None
+    a, sep, b = value.partition(":")
+    try:
+        start = int(a)
+        stop = int(b) if sep else None
+    except ValueError:
+        raise click.BadParameter(f"expected FRAME, START:END or auto, got {value!r}", param_hint="'--neutral'") from None
+    if start < 0 or (stop is not None and stop <= start):
+        raise click.BadParameter(f"expected FRAME >= 0 or START:END with END > START, got {value!r}", param_hint="'--neutral'")
+    return start if stop is None else (start, stop)
+
+
+neutral_option = click.option(
+    "--neutral", "neutral", default=None, metavar="FRAME|START:END",
+    help="Where the face is neutral (default: the stretch whose solved expression is smallest).")
+head_option = click.option(
+    "--head", "head", multiple=True, metavar="GLOB",
+    help="Head (stabilisation) markers, e.g. --head 'root-*' (repeat; default: the largest rigid group of the take).")
+ignore_option = click.option("--ignore", "ignore", multiple=True, metavar="GLOB",
+                             help="Markers to leave out, e.g. --ignore 'Unlabeled*' (repeat).")
+
+
 @click.command("calibrate")
 @click.argument("take_path", metavar="TAKE.c3d", type=click.Path())
 @click.argument("rig_path", metavar="RIG", type=click.Path())
 @options.output
-@click.option("--neutral-frame", type=click.IntRange(min=0), default=None,
-              help="Frame where the face is neutral (default: the frame whose marker distances are closest to the take's median).")
+@neutral_option
+@click.option("--neutral-frame", type=click.IntRange(min=0), default=None, help="Same as --neutral FRAME.")
+@head_option
+@ignore_option
 @click.option("--correspondences", type=click.Path(dir_okay=False), default=None,
               help="JSON {marker label: landmark index | 'landmark:N' | 'vertex:N'} (at least 3) instead of the automatic alignment.")
 @click.option("--off-skin-mm", type=click.FloatRange(min=0, min_open=True), default=8.0, show_default=True,
-              help="Markers farther from the skin become rigid stabilisation markers (a head band).")
+              help="Markers farther from the skin that are not head markers are left out (a ghost, a stray marker).")
 @click.option("--name", default=None, help="Layout name (default: the take's name + '-calibrated').")
 @options.mesh
-def calibrate(take_path, rig_path, output, neutral_frame, correspondences, off_skin_mm, name, mesh) -> None:
+def calibrate(take_path, rig_path, output, neutral, neutral_frame, head, ignore, correspondences, off_skin_mm, name,
+              mesh) -> None:
     """Fit RIG to the markers of TAKE.c3d and write the session's layout (train a model on it).
 
-    The rig is aligned to a neutral frame (rotation, translation, scale), each
-    marker is placed at its closest point on the skin, and markers off the
-    skin become stabilisation markers with their rigid offset.
+    The head markers are the largest group of markers that stay rigid over
+    the take (or --head); the rig is aligned (rotation, translation, scale)
+    to the neutral stretch, each marker is placed at its closest point on
+    the skin, head markers keep their rigid offset, and the similarity is
+    stored in the layout for solve to apply.
     """
     from ..capture.calibrate import calibrate as run, calibration_frames, read_correspondences
 
     out = Path(output)
     if out.suffix.lower() != ".json":
         raise WriteError(f"{out}: a layout is written as JSON (.json)")
+    where = parse_neutral(neutral)
+    if where is None and neutral_frame is not None:
+        where = int(neutral_frame)
     rig = io.read_rig(rig_path, **({"mesh": mesh} if mesh else {}))
     pairs = read_correspondences(correspondences, rig) if correspondences else None
-    take, frames = calibration_frames(take_path, frame=neutral_frame)
-    cal = run(take, rig, frame=0 if neutral_frame is not None else None, correspondences=pairs,
-              off_skin_mm=off_skin_mm, name=name)
-    cal.frame = int(frames[cal.frame])  # index in the file, not in the frames looked at
-    cal.layout.provenance["frame"] = cal.frame
+    take, frames = calibration_frames(take_path)
+    cal = run(take, rig, neutral=where, correspondences=pairs, off_skin_mm=off_skin_mm, name=name,
+              head=list(head) or None, ignore=list(ignore) or None, frame_index=frames)
     cal.layout.provenance["rig_file"] = str(rig_path)
+    cal.layout.provenance["take_frames"] = int(take.meta.get("n_frames_file", frames[-1] + 1))
     inputs = (take_path, rig_path) + ((correspondences,) if correspondences else ())
     cal.layout.save(out, inputs=inputs)
     click.echo(cal.summary())
@@ -197,6 +229,10 @@ def calibrate(take_path, rig_path, output, neutral_frame, correspondences, off_s
               help="Zero-phase Butterworth low-pass of the weights at this cut-off.")
 @click.option("--neutral-frames", type=click.IntRange(min=0), default=0, show_default=True,
               help="Calibrate out marker misplacement from the first N frames (the actor holds a neutral face).")
+@click.option("--neutral", "neutral", default=None, metavar="FRAME|START:END|off",
+              help="Frames where the face is neutral: marker offsets seen there are removed (default: the stretch "
+                   "calibrate found, on the take it calibrated).")
+@click.option("--force", is_flag=True, help="Write curves even when the marker-fit residual says the model does not explain the take.")
 @click.option("--max-spline-frames", type=click.IntRange(min=0), default=10, show_default=True,
               help="Gaps up to this long are spline-filled; longer ones rigid-filled from neighbours.")
 @click.option("--flag-mm", type=click.FloatRange(min=0, min_open=True), default=2.0, show_default=True,
@@ -206,7 +242,7 @@ def calibrate(take_path, rig_path, output, neutral_frame, correspondences, off_s
 @click.option("--chunk-frames", type=click.IntRange(min=16), default=8192, show_default=True,
               help="Frames read and solved at a time (memory bound for long sessions).")
 def solve(take_path, model_path, output, rig_path, bvh_path, mapping_path, report_path, filter_hz, neutral_frames,
-          max_spline_frames, flag_mm, units, chunk_frames) -> None:
+          neutral, force, max_spline_frames, flag_mm, units, chunk_frames) -> None:
     """Convert a C3D session into weight curves (.glb, .csv Live Link Face, .json) with a trained model."""
     from ..capture.labels import read_label_mapping
     from ..capture.session import SessionOptions, convert, load_session_model
@@ -230,8 +266,9 @@ def solve(take_path, model_path, output, rig_path, bvh_path, mapping_path, repor
     for target in targets:
         io.check_not_input(target, *inputs)
     mapping = read_label_mapping(mapping_path) if mapping_path else None
-    opts = SessionOptions(neutral_frames=neutral_frames, max_spline_frames=max_spline_frames, filter_hz=filter_hz,
-                          flag_mm=flag_mm, units=units, chunk_frames=chunk_frames)
+    where = "off" if neutral is not None and neutral.strip().lower() == "off" else parse_neutral(neutral)
+    opts = SessionOptions(neutral_frames=neutral_frames, neutral=where, force=force, max_spline_frames=max_spline_frames,
+                          filter_hz=filter_hz, flag_mm=flag_mm, units=units, chunk_frames=chunk_frames)
     with options.Progress("solving") as progress:
         session = convert(take_file, model, options=opts, mapping=mapping,
                           progress=lambda done, total: progress("frames", done, total))
