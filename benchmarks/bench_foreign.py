@@ -81,11 +81,13 @@ def make_takes(folder: Path, seconds: float, seed: int = 0) -> dict[str, Path]:
 def label_accuracy(report: dict, truth: np.lib.npyio.NpzFile, layout: dict, take_labels: list[str]) -> float:
     """Share of the solve's assigned samples that show the physical marker the layout marker was calibrated on."""
     identity = truth["identity"]
-    frame = int(layout["provenance"]["frame"])
+    a, b = layout["provenance"]["neutral"]
     segments = report["labels"]["segments"]
     right = total = 0
     for label, segs in segments.items():
-        phys = identity[frame, take_labels.index(label)] if label in take_labels else -1
+        ids = identity[a:b, take_labels.index(label)] if label in take_labels else np.array([-1])
+        ids = ids[ids >= 0]
+        phys = np.bincount(ids).argmax() if ids.size else -1  # the marker it was calibrated on
         for a, b, col in segs:
             ids = identity[a:b, take_labels.index(col)]
             right += int((ids == phys).sum())

@@ -78,6 +78,10 @@ POSE_ALPHA = 1e-5
 POSE_STEPS = 1
 #: Largest pose correction (degrees, millimetres) the refinement may make to the stabilisation fit.
 POSE_MAX_DEG, POSE_MAX_MM = 5.0, 10.0
+#: Huber steps of the robust solve, threshold (robust scales) and smallest scale (metres).
+ROBUST_STEPS, ROBUST_K, ROBUST_FLOOR_M = 3, 1.345, 0.5e-3
+#: Observed points farther than this (metres) from where the solved rig puts a marker are never assigned to it.
+ASSIGN_GATE_M = 5e-3
 #: Marker spacings this many times the layout's (or less than its inverse) mean wrong units.
 UNITS_RATIO = 3.0
 UNIT_FACTORS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
@@ -267,6 +271,11 @@ class SessionOptions:
         Frames seeing fewer stabilisation markers are stabilised on all.
     refine_pose : bool, default=True
         Correct the head poses with every marker (:func:`refine_poses`).
+    assign : bool, default=True
+        Re-label every frame: observed points (every capture column, the
+        unmatched ones too) go to the markers where the solved rig predicts
+        them (:func:`assign_markers`), within ``gate_mm``; the frame is then solved again.
+    gate_mm : float, default=5.0
     blas_threads : int or None, default=1
         BLAS threads while solving: the per-chunk algebra is small matrices,
         where threads only contend (twice as fast on a busy two-core machine).
@@ -287,6 +296,8 @@ class SessionOptions:
     units: str | None = None
     min_stable: int = 3
     refine_pose: bool = True
+    assign: bool = True
+    gate_mm: float = ASSIGN_GATE_M * 1e3
     blas_threads: int | None = 1
 
     def check(self, rate: float) -> None:
@@ -526,6 +537,7 @@ class _Accumulator:
         self.stab = np.full(self.n, np.nan, dtype=np.float32)
         self.res = np.full(self.n, np.nan, dtype=np.float32)
         self.flags = np.zeros(self.n, dtype=np.uint8)
+        self.assign = np.full((self.n, self.K), -1, dtype=np.int32)
         self.counts = {name: 0 for name in METHODS.values()} | {"from_rig": 0}
         self.observed = 0
         self.fallback = 0
@@ -541,6 +553,7 @@ class _Accumulator:
         self.stab = np.concatenate([self.stab, np.full(extra, np.nan, dtype=np.float32)])
         self.res = np.concatenate([self.res, np.full(extra, np.nan, dtype=np.float32)])
         self.flags = np.concatenate([self.flags, np.zeros(extra, dtype=np.uint8)])
+        self.assign = np.concatenate([self.assign, np.full((extra, self.K), -1, dtype=np.int32)])
         self.n = n
 
 
@@ -718,7 +731,7 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
             R[rows] = R[rows] @ E
     W = np.zeros((X.shape[0], len(model.shape_names)))
     if ok.any():
-        W[ok] = np.asarray(model.predict(inputs[ok]), dtype=np.float64)
+        W[ok] = _robust_predict(model, inputs[ok], (seen & skin[None])[ok])
     if not np.isfinite(W).all():
         raise SolveError("the model predicted non-finite weights")
     W = np.clip(W, model.lo, model.hi)
@@ -744,12 +757,74 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     m = filled.method[c]
     R[~valid] = np.nan
     t[~valid] = np.nan
+    head_fit = (W @ D).reshape(W.shape[0], -1, 3) + model.neutral + offsets
+    pred = np.einsum("nij,nkj->nki", R, head_fit) + t[:, None]  # where each marker should be seen (NaN: no pose)
     return {
-        "W": Wc, "R": R[c], "t": t[c], "stab": stab, "res": res,
+        "pred": pred, "W": Wc, "R": R[c], "t": t[c], "stab": stab, "res": res,
         "flags": flags, "observed": int((m == 0).sum()), "spline": int((m == SPLINE).sum()),
         "rigid": int((m == RIGID).sum()), "unfilled": int((m == UNFILLED).sum()),
         "from_rig": int(rig_filled.sum()), "fallback": int(fallback[c].sum()),
     }
+
+
+def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, steps: int = ROBUST_STEPS) -> np.ndarray:
+    """Weights of complete ``inputs`` (n, K, 3), markers that stray from the solved rig pulled in (Huber IRLS).
+
+    The model is a black box, so each step winsorises the observed markers
+    instead of weighting them: a marker farther than ``HUBER_K`` robust
+    scales from the rig at the current weights is moved onto that distance
+    (Huber's pseudo-observations), and the weights are predicted again. A
+    displaced or mislabelled marker then pulls like a marker at the
+    threshold, not like one 10 mm away.
+    """
+    W = np.asarray(model.predict(inputs), dtype=np.float64)
+    if steps <= 0 or not seen.any():
+        return W
+    D = model.input_deltas.reshape(model.input_deltas.shape[0], -1)
+    cur = inputs
+    for _ in range(steps):
+        fit = (np.clip(W, model.lo, model.hi) @ D).reshape(inputs.shape) + model.input_neutral
+        r = np.linalg.norm(inputs - fit, axis=-1)
+        med = np.median(np.where(seen, r, np.nan), axis=1, keepdims=True) if seen.all() else np.nanmedian(
+            np.where(seen, r, np.nan), axis=1, keepdims=True)
+        c = ROBUST_K * np.maximum(1.4826 * np.nan_to_num(med, nan=0.0), ROBUST_FLOOR_M)
+        f = np.where(seen & (r > c), c / np.maximum(r, 1e-12), 1.0)
+        if (f == 1.0).all():
+            break
+        cur = fit + f[..., None] * (inputs - fit)
+        rows = np.flatnonzero((f < 1.0).any(1))
+        W[rows] = np.asarray(model.predict(cur[rows]), dtype=np.float64)
+    return W
+
+
+def assign_markers(C: np.ndarray, pred: np.ndarray, gate_m: float) -> np.ndarray:
+    """Per frame, the capture column (or −1) of each predicted marker: ``linear_sum_assignment`` with a gate.
+
+    ``C`` (n, M, 3) are every capture column's points, ``pred`` (n, K, 3)
+    where the solved rig puts each marker; an assignment costs the squared
+    distance, and leaving a marker unassigned costs ``gate_m²``, so no point
+    farther than the gate is ever taken (a ghost, a displaced sample).
+    Frames without a prediction return −1 throughout.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    n, K, _ = pred.shape
+    out = np.full((n, K), -1, dtype=np.int64)
+    g2 = gate_m * gate_m
+    finite_c = np.isfinite(C[..., 0])
+    finite_p = np.isfinite(pred[..., 0])
+    for f in range(n):
+        cols = np.flatnonzero(finite_c[f])
+        ks = np.flatnonzero(finite_p[f])
+        if cols.size == 0 or ks.size == 0:
+            continue
+        d2 = ((pred[f, ks][:, None] - C[f, cols][None]) ** 2).sum(-1)
+        cost = np.hstack([d2, np.where(np.eye(ks.size, dtype=bool), g2, np.inf)])
+        cost = np.where(np.isfinite(cost), cost, 1e6 * g2 + d2.max(initial=0.0))
+        r, c = linear_sum_assignment(cost)
+        take = (c < cols.size) & (cost[r, np.minimum(c, cost.shape[1] - 1)] < g2)
+        out[f, ks[r[take]]] = cols[c[take]]
+    return out
 
 
 def _interpolate_poses(R: np.ndarray, t: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -844,9 +919,13 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
             X = sim.apply(X.reshape(-1, 3)).reshape(X.shape)
         return X
 
+
     def layout_chunks() -> Iterator[np.ndarray]:
+        # the layout's markers, then every capture column (for the per-frame assignment)
         for part in _prepend(first, chunks):
-            yield to_rig(part.positions)
+            P = part.positions * factor
+            C = sim.apply(P.reshape(-1, 3)).reshape(P.shape) if sim is not None else P
+            yield np.concatenate([to_rig(part.positions), C], axis=1)
 
     stretch, neutral_how = _neutral_stretch(opts, model, name, n_total)
     if stretch is not None:
@@ -912,7 +991,10 @@ def _run(chunks: Iterator[np.ndarray], overlap: int, state: dict[str, Any], opts
          acc: "_Accumulator", n_total: int, progress: Progress | None) -> int:
     """Solve every window into ``acc``; returns the number of frames done."""
     done = 0
-    for X, lo, hi in _windows(chunks, overlap):
+    K = len(model.layout)
+    base = np.where(match.matched, match.columns, -1)
+    for XC, lo, hi in _windows(chunks, overlap):
+        X, C = XC[:, :K], XC[:, K:]
         if not state.get("checked"):
             _check_spacing(X, model, name, str(first.meta.get("units", "mm")) if opts.units is None else opts.units)
             state["checked"] = True
@@ -920,8 +1002,19 @@ def _run(chunks: Iterator[np.ndarray], overlap: int, state: dict[str, Any], opts
             state["offsets"] = (neutral_offsets(X[: opts.neutral_frames], model, stable_mask, opts, rate)
                                 if opts.neutral_frames else np.zeros_like(model.neutral))
         out = _process(X, lo, hi, model, state["offsets"], stable_mask, match.matched, opts, rate)
+        A = np.where(np.isfinite(X[..., 0]), base[None], -1)
+        if opts.assign:
+            pred = out["pred"]
+            new = assign_markers(C, pred, opts.gate_mm * 1e-3)
+            keep = ~np.isfinite(pred[..., 0]).all(1)
+            new[keep] = A[keep]
+            if (new != A).any():
+                A = new
+                X2 = np.where((A >= 0)[..., None], np.take_along_axis(C, np.maximum(A, 0)[..., None], axis=1), np.nan)
+                out = _process(X2, lo, hi, model, state["offsets"], stable_mask, match.matched, opts, rate)
         s, e = done, done + (hi - lo)
         acc.grow(e)
+        acc.assign[s:e] = A[lo:hi]
         acc.W[s:e] = out["W"]
         acc.R[s:e], acc.t[s:e] = out["R"], out["t"]
         acc.stab[s:e], acc.res[s:e], acc.flags[s:e] = out["stab"], out["res"], out["flags"]
@@ -980,15 +1073,48 @@ def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: 
     if med > opts.refuse_mm and not opts.force:
         raise SolveError(f"{name}: the model does not explain this take: median marker-fit residual {med:.1f} mm "
                          f"(over {opts.refuse_mm:g} mm); wrong model or not a face capture? (--force writes it anyway)")
+    labels_report = match.to_dict() | _assignment_report(acc.assign[:n], match, first.labels, model.layout.labels)
     report = {
         "source": name, "frames": n, "rate": rate, "model": model.name, "layout": getattr(model.layout, "name", ""),
         "units": {"declared": first.meta.get("units", "mm"), "override": opts.units},
-        "labels": match.to_dict(), "labels_summary": match.summary(),
+        "labels": labels_report, "labels_summary": match.summary() + _assignment_line(labels_report),
         "stabilisation": stab_report, "neutral": neutral, "gaps": dict(acc.counts),
         "filter_hz": opts.filter_hz, "residual_mm": _quantiles(res), "flagged": flag_report,
         "per_frame": {"residual_mm": _rounded(res), "stabilisation_mm": _rounded(stab), "flags": flags.tolist()},
     }
     return Session(curves, head, res, stab, flags, report)
+
+
+#: Label segments kept per marker in a report.
+MAX_SEGMENTS = 2000
+
+
+def _assignment_report(A: np.ndarray, match: LabelMatch, capture: list[str], layout: list[str]) -> dict[str, Any]:
+    """Swaps and re-labels of the per-frame assignment, and each marker's segments ``[start, stop, capture label]``."""
+    base = np.where(match.matched, match.columns, -1)[None]
+    got = A >= 0
+    segments: dict[str, list[list[Any]]] = {}
+    for k, label in enumerate(layout):
+        a = A[:, k]
+        change = np.flatnonzero(np.diff(a) != 0) + 1
+        starts = np.concatenate([[0], change])
+        stops = np.concatenate([change, [a.size]])
+        segs = [[int(x), int(y), capture[int(a[x])]] for x, y in zip(starts, stops) if a[x] >= 0]
+        segments[label] = segs[:MAX_SEGMENTS]
+    return {
+        "assigned_samples": int(got.sum()),
+        "relabelled_samples": int((got & (A != base) & (base >= 0)).sum()),
+        "recovered_samples": int((got & (base < 0)).sum()),
+        "unassigned_samples": int((~got & (base >= 0)).sum()),
+        "segments": segments,
+    }
+
+
+def _assignment_line(r: dict[str, Any]) -> str:
+    if not (r["relabelled_samples"] or r["recovered_samples"]):
+        return ""
+    return (f"\nlabels: {r['assigned_samples']} samples assigned to the rig's predictions; "
+            f"{r['relabelled_samples']} re-labelled (swaps), {r['recovered_samples']} taken from other columns")
 
 
 def _rounded(x: np.ndarray) -> list[float | None]:
