@@ -88,19 +88,27 @@ def test_head_band_markers_become_rigid_stabilisation_markers(sample_rig, layout
     cal = calibrate(take, sample_rig)
     lay = cal.layout
     stab = [m.name for m in lay.markers if m.role == "stabilisation"]
-    assert stab == ["BAND0", "BAND1", "BAND2"]
-    assert set(lay.provenance[OFFSETS_KEY]) == set(stab)
-    assert all("off the skin" in m.note for m in lay.markers if m.name in stab)
+    # the band is rigid with the head; so are the skin markers this quiet take never moves, where the rig
+    # moves them less than 1 mm: all of them are the head group, with rigid offsets
+    assert {"BAND0", "BAND1", "BAND2"} <= set(stab) == set(lay.provenance[OFFSETS_KEY])
+    assert set(lay.provenance["head"]["markers"]) == set(stab)
+    assert all("head marker" in m.note for m in lay.markers if m.name in stab)
     x0, D, skin = marker_rig(lay, sample_rig)
-    assert skin.tolist() == [not n.startswith("BAND") for n in lay.labels]
-    np.testing.assert_allclose(x0[~skin], band, atol=1e-3)  # back at their rigid positions (1 mm)
+    assert skin.tolist() == [n not in stab for n in lay.labels]
+    band_rows = [lay.labels.index(f"BAND{i}") for i in range(3)]
+    np.testing.assert_allclose(x0[band_rows], band, atol=1e-3)  # back at their rigid positions (1 mm)
     assert np.abs(D[:, ~skin]).max() == 0.0
+    skin_stab = [i for i, n in enumerate(lay.labels) if n in stab and not n.startswith("BAND")]
+    assert np.linalg.norm(lay.point_rig(sample_rig)[1][:, skin_stab], axis=-1).max() <= 1e-3
     assert cal.distance_mm["BAND0"] == pytest.approx(14.0, abs=1.5)
 
 
 def test_quasi_rigid_skin_markers_stand_in_for_missing_stabilisation(sample_rig, layout):
-    take, _ = capture(sample_rig, layout, misplacement=0.5)
-    lay = calibrate(take, sample_rig).layout
+    take, truth = capture(sample_rig, layout, misplacement=0.5)
+    rest = int(np.flatnonzero(truth.curves.weights.max(1) == 0)[0])
+    one = MarkerTake(take.positions[rest : rest + 1], take.labels, take.rate, dict(take.meta))  # no motion to read
+    lay = calibrate(one, sample_rig).layout
+    assert lay.provenance["head"]["markers"] == []
     stab = lay.stabilisation
     assert stab.sum() == 3 and not lay.provenance[OFFSETS_KEY]
     motion = np.linalg.norm(lay.point_rig(sample_rig)[1], axis=-1).max(0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 import pytest
 
 from mocaptools import synth
@@ -209,13 +210,17 @@ def test_a_calibrated_head_band_session_solves(sample_rig):
     take, truth = simulate(sample_rig, face, curves, noise=[HeadMotion(8, 15), Jitter(0.03)], rate=60, seed=4)
     P = np.concatenate([take.positions, truth.head.apply(band)], axis=1)
     session = MarkerTake(P, take.labels + ["B1", "B2", "B3", "B4"], take.rate, {"source": "band.c3d"})
-    lay = calibrate(session, sample_rig, frame=20).layout  # a frame of the neutral start
-    assert [m.name for m in lay.markers if m.role == "stabilisation"] == ["B1", "B2", "B3", "B4"]
+    cal = calibrate(session, sample_rig, frame=20)  # a frame of the neutral start
+    lay = cal.layout
+    stab = [m.name for m in lay.markers if m.role == "stabilisation"]
+    assert {"B1", "B2", "B3", "B4"} <= set(stab)  # the band, and skin the take and the rig (< 1 mm) leave still
     rom = synth.rom(sample_rig.shape_names, seconds=30, fps=30)
     model = SessionModel.from_model(train_model(sample_rig, lay, rom, solver="lsq"), sample_rig)
-    assert model.skin.tolist() == [True] * 32 + [False] * 4
+    assert model.skin.tolist() == [n not in stab for n in lay.labels]
     s = convert(session, model)
-    assert s.report["stabilisation"]["markers"] == 4 and s.report["stabilisation"]["residual_mm"]["median"] < 0.5
+    assert s.report["stabilisation"]["markers"] == len(stab) and s.report["stabilisation"]["residual_mm"]["median"] < 0.5
     assert vertex_rms_mm(sample_rig, truth.curves.weights, s.curves.weights) < 0.1
-    E = np.einsum("nji,njk->nik", s.head.rotations, truth.head.rotations)
-    assert np.degrees(np.arccos(np.clip((np.trace(E, axis1=1, axis2=2) - 1) / 2, -1, 1))).max() < 0.3
+    # the head comes out in the rig's frame, the calibration's similarity S applied: R = S R_true C, C constant
+    Rs = cal.similarity.rotation
+    E = Rotation.from_matrix(np.einsum("nji,jk,nkl->nil", truth.head.rotations, Rs.T, s.head.rotations))
+    assert np.degrees((E * E.mean().inv()).magnitude()).max() < 0.3

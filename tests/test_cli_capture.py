@@ -79,7 +79,7 @@ def test_calibrate_writes_a_layout_that_trains_a_model(run, files, tmp_path, sam
     out = tmp_path / "calibrated.json"
     res = run("calibrate", take, files["rig"], "-o", out)
     assert res.exit_code == 0, res.output
-    assert "calibrated 35 markers from frame" in res.output
+    assert "calibrated 35 markers from the neutral frames" in res.output and "head markers:" in res.output
     lay = Layout.load(out)
     assert lay.labels == read_markers(take).labels and lay.provenance["method"] == "calibrate"
     designed = Layout.load(files["layout"]).positions(sample_rig)

@@ -47,8 +47,9 @@ OFFSETS_KEY = "offsets_m"
 NEUTRAL_CANDIDATES = 2000
 #: Skin markers that move less than this (metres, any single shape) may serve as stabilisation markers.
 QUASI_RIGID_M = 3e-3
-#: Head markers on skin that moves less than this (metres, any single shape) get a rigid offset (the scalp).
-HEAD_SKIN_MOTION_M = 1e-3
+#: Head markers off the skin, or on skin that moves less than this (metres, any single shape: the scalp),
+#: get a rigid offset; the others (a lid the take never moved) are face markers.
+HEAD_SKIN_MOTION_M = 0.25e-3
 #: Markers this many times ``off_skin_mm`` from the skin that are not head markers are left out (a ghost).
 GHOST_FACTOR = 2.0
 #: A calibration whose trimmed fit RMS is above this (mm) is refused.
@@ -610,7 +611,9 @@ def _calibrate_at(take: MarkerTake, rig, rows: np.ndarray, *, correspondences: M
         pairs = {labels.index(k): int(v) for k, v in correspondences.items() if k in labels}
         if len(pairs) < 3:
             raise LayoutError(f"{source}: only {len(pairs)} corresponding markers are seen in frame {frame}, 3 needed")
-    face = ~head if (~head).sum() >= 3 else np.ones(len(P), dtype=bool)
+    # align on the face markers (a cap on the scalp is off the rig's face region), unless the rigid group is
+    # most of the markers (a quiet take)
+    face = ~head if (~head).sum() >= max(3, len(P) // 2) else np.ones(len(P), dtype=bool)
     _check_spread(P[face], rig, region, source)
     fpairs = None
     if pairs:
@@ -635,9 +638,10 @@ def _calibrate_at(take: MarkerTake, rig, rows: np.ndarray, *, correspondences: M
     off = dist > off_skin_mm * 1e-3
     motion = _point_motion(rig, tri, bary)
     found = int(head.sum()) >= 3
-    rigid = head & (motion <= HEAD_SKIN_MOTION_M) if found else off
+    rigid = head & ((motion <= HEAD_SKIN_MOTION_M) | off) if found else off
     if found and rigid.sum() >= 3:
         head = rigid  # rigid in this take, but on skin the rig moves (a lid, a cheekbone): a face marker
+        head_reason += "; markers on skin that the rig moves were kept as skin markers"
     dropped = off & ~head & (dist > GHOST_FACTOR * off_skin_mm * 1e-3) if found else np.zeros(len(P), dtype=bool)
     role = np.where(head | rigid, STABILISATION, EXPRESSION).astype(object)
     if not found and rigid.sum() < min_stabilisation:

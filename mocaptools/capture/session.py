@@ -785,8 +785,9 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
     for _ in range(steps):
         fit = (np.clip(W, model.lo, model.hi) @ D).reshape(inputs.shape) + model.input_neutral
         r = np.linalg.norm(inputs - fit, axis=-1)
-        med = np.median(np.where(seen, r, np.nan), axis=1, keepdims=True) if seen.all() else np.nanmedian(
-            np.where(seen, r, np.nan), axis=1, keepdims=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # frames that see no skin marker: no scale, no change
+            med = np.nanmedian(np.where(seen, r, np.nan), axis=1, keepdims=True)
         c = ROBUST_K * np.maximum(1.4826 * np.nan_to_num(med, nan=0.0), ROBUST_FLOOR_M)
         f = np.where(seen & (r > c), c / np.maximum(r, 1e-12), 1.0)
         if (f == 1.0).all():

@@ -249,6 +249,8 @@ RIGID_MM = 1.0
 MIN_HEAD_VISIBILITY = 0.5
 #: Pairs seen together in fewer frames than this (and than 10 % of the take) are not judged.
 MIN_PAIR_FRAMES = 20
+#: Stiffest pairs the head group is grown from.
+SEEDS = 10
 #: Name hints of head (stabilisation) markers, as vendors spell them: a tie-break only.
 HEAD_HINTS = ("head", "hd", "root", "stab", "skull", "cap", "band", "hat", "rfhd", "lfhd", "rbhd", "lbhd")
 
@@ -301,32 +303,32 @@ def pair_spread(positions: np.ndarray, *, min_frames: int = MIN_PAIR_FRAMES) -> 
     return out
 
 
-def _cliques(adj: np.ndarray) -> list[list[int]]:
-    """Maximal cliques of a small graph (Bron–Kerbosch with pivoting)."""
-    out: list[list[int]] = []
-    nbrs = [set(np.flatnonzero(adj[i]).tolist()) for i in range(adj.shape[0])]
-
-    def grow(r: list[int], p: set[int], x: set[int]) -> None:
-        if not p and not x:
-            out.append(r)
-            return
-        pivot = max(p | x, key=lambda u: len(nbrs[u] & p))
-        for v in list(p - nbrs[pivot]):
-            grow(r + [v], p & nbrs[v], x & nbrs[v])
-            p.discard(v)
-            x.add(v)
-
-    grow([], set(range(adj.shape[0])), set())
-    return out
+def _grow(spread: np.ndarray, seed: tuple[int, int], limit: float) -> list[int]:
+    """A group grown from a seed pair: each step adds the marker whose worst spread to the group is smallest."""
+    group = list(seed)
+    worst = np.fmax(spread[seed[0]], spread[seed[1]])
+    worst = np.where(np.isnan(spread[seed[0]]) | np.isnan(spread[seed[1]]), np.inf, worst)
+    worst[group] = np.inf
+    while True:
+        k = int(np.argmin(worst))
+        if not worst[k] <= limit:
+            return group
+        group.append(k)
+        row = np.where(np.isnan(spread[k]), np.inf, spread[k])
+        worst = np.maximum(worst, row)
+        worst[group] = np.inf
 
 
 def rigid_group(positions: np.ndarray, labels: list[str], *, rigid_mm: float = RIGID_MM,
                 min_visibility: float = MIN_HEAD_VISIBILITY, exclude: np.ndarray | None = None) -> RigidGroup:
     """The head markers of a take: the largest group of columns that stay rigid with each other.
 
-    Candidates are seen in at least ``min_visibility`` of the frames; among
-    groups of equal size, the one with more head-like names (:data:`HEAD_HINTS`)
-    wins, then the stiffer one.
+    Candidates are seen in at least ``min_visibility`` of the frames. Groups
+    grow from each of the :data:`SEEDS` stiffest pairs, adding the marker
+    whose worst distance change to the group is smallest while it stays
+    within ``rigid_mm`` (so a cap or band, rigid to the noise, comes in
+    first); the largest group wins, then the one with more head-like names
+    (:data:`HEAD_HINTS`), then the stiffer one.
     """
     import fnmatch
 
@@ -340,9 +342,14 @@ def rigid_group(positions: np.ndarray, labels: list[str], *, rigid_mm: float = R
     idx = np.flatnonzero(cand)
     if idx.size < 3:
         return RigidGroup([], spread, vis, f"fewer than 3 markers are seen in {min_visibility:.0%} of the frames")
-    adj = np.nan_to_num(spread[np.ix_(idx, idx)], nan=np.inf) <= rigid_mm
-    np.fill_diagonal(adj, False)
-    groups = [g for g in _cliques(adj) if len(g) >= 3]
+    sub = spread[np.ix_(idx, idx)].copy()
+    np.fill_diagonal(sub, np.nan)
+    iu = np.triu_indices(idx.size, 1)
+    order = np.argsort(np.nan_to_num(sub[iu], nan=np.inf))[:SEEDS]
+    seeds = [(int(iu[0][o]), int(iu[1][o])) for o in order if sub[iu][o] <= rigid_mm]
+    np.fill_diagonal(sub, 0.0)
+    groups = [g for g in {tuple(sorted(_grow(sub, sd, rigid_mm))) for sd in seeds} if len(g) >= 3]
+    groups = [list(g) for g in groups]
     if not groups:
         return RigidGroup([], spread, vis, f"no 3 markers keep their distances within {rigid_mm:g} mm")
 
