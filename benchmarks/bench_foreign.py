@@ -19,7 +19,7 @@ Baseline in the same run: the labelled variant (the ratios of the other
 variants are to it). ICT: actor_B captured, actor_A solved (../shared);
 else the sample rig, seed 7 captured, seed 0 solved.
 
-    python benchmarks/bench_foreign.py [--solver lsq|prior] [--seconds 20] [--keep DIR]
+    python benchmarks/bench_foreign.py [--solver lsq|prior] [--seconds 20] [--sample] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -46,24 +46,24 @@ def cli(*args: str, check: bool = True):
     return out
 
 
-def rigs():
+def rigs(sample: bool = False):
     from mocaptools.io import read_rig
     from mocaptools.sample import make_sample_rig
 
     a, b = SHARED / "ict-facekit" / "actor_A.glb", SHARED / "ict-facekit" / "actor_B.glb"
-    if a.exists() and b.exists():
+    if a.exists() and b.exists() and not sample:
         return read_rig(b), a, "ICT actor_B captured, actor_A solved"
     return make_sample_rig(seed=7), None, "sample rig seed 7 captured, seed 0 solved"
 
 
-def make_takes(folder: Path, seconds: float, seed: int = 0) -> dict[str, Path]:
+def make_takes(folder: Path, seconds: float, seed: int = 0, sample: bool = False) -> dict[str, Path]:
     """Write the three variants' C3D files and truths; returns the paths."""
     from mocaptools import io, synth
     from mocaptools.capture.foreign import ForeignSettings, foreign_capture
     from mocaptools.io.c3d import write_markers
     from mocaptools.sample import make_sample_rig
 
-    actor, rig_path, what = rigs()
+    actor, rig_path, what = rigs(sample)
     if rig_path is None:
         rig_path = io.write_rig(make_sample_rig(), folder / "rig.glb")
     perf = synth.performance(actor.shape_names, seconds=seconds + 1, fps=30, seed=seed + 1)
@@ -149,12 +149,13 @@ def main() -> None:
     ap.add_argument("--solver", default="lsq", choices=("lsq", "prior"))
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--variants", default="labelled,stripped,corrupted")
+    ap.add_argument("--sample", action="store_true", help="The bundled sample rig even when ../shared is there.")
     ap.add_argument("--keep", type=Path, default=None, help="Keep the files in this folder.")
     args = ap.parse_args()
     ctx = tempfile.TemporaryDirectory() if args.keep is None else None
     folder = Path(ctx.name) if ctx else args.keep
     folder.mkdir(parents=True, exist_ok=True)
-    paths = make_takes(folder, args.seconds)
+    paths = make_takes(folder, args.seconds, sample=args.sample)
     print(f"foreign capture: {paths['what']}; {args.seconds:g} s; solver {args.solver}")
     results = {}
     for v in args.variants.split(","):

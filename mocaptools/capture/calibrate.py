@@ -274,7 +274,7 @@ def _axes(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def align(points: np.ndarray, rig, *, correspondences: Mapping[int, int] | None = None,
-          region: str | None = "face", keep: float = 0.8) -> tuple[Similarity, float]:
+          region: str | None = "face", keep: float = 0.8, start: Similarity | None = None) -> tuple[Similarity, float]:
     """Similarity taking capture ``points`` (M, 3) onto the rig's skin, and its trimmed RMS (m).
 
     ``correspondences`` maps row indices of ``points`` to rig vertex ids (at
@@ -302,6 +302,8 @@ def align(points: np.ndarray, rig, *, correspondences: Mapping[int, int] | None 
         C, _, t = trimesh.proximity.closest_point(mesh, Z)
         return np.asarray(C), normals[np.asarray(t, dtype=np.int64)]
 
+    if start is not None:  # refine a known alignment
+        return _icp(P, _icp(P, start, coarse, iterations=100, keep=keep)[0], exact, iterations=30, keep=keep)
     if correspondences:
         rows = np.array(list(correspondences), dtype=np.int64)
         start = umeyama(P[rows], rig.neutral[np.array([correspondences[r] for r in rows.tolist()])])
@@ -494,6 +496,12 @@ def _regular(take: MarkerTake, is_head: np.ndarray) -> MarkerTake:
 
 #: Length (seconds) of the neutral stretch the automatic calibration looks for.
 NEUTRAL_SECONDS = 0.5
+#: Points farther than this (metres) from a tracked marker's prediction are not that marker.
+TRACK_GATE_M = 8e-3
+#: Frames the neutral search tracks at most (evenly spaced).
+TRACK_FRAMES = 600
+#: Frames where fewer than this share of the markers are tracked are not neutral candidates.
+MIN_TRACKED = 0.9
 #: Ridge term (relative to the mean diagonal) of the expression fit that scores frames for neutrality.
 SCORE_ALPHA = 1e-2
 
@@ -542,25 +550,77 @@ def _head_frame(take: MarkerTake, ref: np.ndarray, is_head: np.ndarray) -> np.nd
     return st.positions
 
 
+def track(take: MarkerTake, ref: np.ndarray, is_head: np.ndarray, start: int, *,
+          gate_m: float = TRACK_GATE_M) -> np.ndarray:
+    """Where each reference marker is seen in every frame, whatever the column: (n, K, 3), NaN where not found.
+
+    From frame ``start`` (where ``ref`` (K, 3) was seen) forwards and then
+    backwards, each frame's points (every column) are assigned to the
+    reference markers moved by the previous frame's head pose
+    (``linear_sum_assignment``, squared distances, nothing beyond
+    ``gate_m``), the pose is refitted on the assigned head markers (all of
+    them when fewer than 3 head markers are assigned) and the assignment
+    made again. Columns that change marker mid-take, unlabelled fragments
+    and ghosts are so read as the markers they show.
+    """
+    from .pose import weighted_kabsch
+    from .session import assign_markers
+
+    X = take.positions
+    n, K = X.shape[0], ref.shape[0]
+    out = np.full((n, K, 3), np.nan)
+    head = np.asarray(is_head, dtype=bool)
+
+    def step(f: int, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        for _ in range(2):
+            pred = ref @ R.T + t
+            cols = assign_markers(X[f : f + 1], pred[None], gate_m)[0]
+            got = cols >= 0
+            use = got & head if (got & head).sum() >= 3 else got
+            if use.sum() < 3:
+                return R, t
+            P = np.where(got[:, None], X[f, np.maximum(cols, 0)], np.nan)
+            Rn, tn, ok = weighted_kabsch(ref, np.nan_to_num(P)[None], use[None].astype(np.float64))
+            if ok[0]:
+                R, t = Rn[0], tn[0]
+            out[f] = P
+        return R, t
+
+    for frames in (range(start, n), range(start - 1, -1, -1)):
+        R, t = np.eye(3), np.zeros(3)
+        for f in frames:
+            R, t = step(f, R, t)
+    return out
+
+
 def neutral_stretch(take: MarkerTake, rig, first: Calibration, is_head: np.ndarray,
                     seconds: float = NEUTRAL_SECONDS) -> np.ndarray:
     """Frames (rows of ``take``) of the stretch whose solved expression is smallest.
 
-    ``first`` is a calibration at any frame: every frame is brought onto it
-    (head motion removed, its similarity applied) and scored by
-    :func:`expression_scores` on its layout; the window of ``seconds`` with
-    the smallest mean score wins.
+    ``first`` is a calibration at any frame: its markers are tracked through
+    the take (:func:`track`), every frame brought onto it (head motion
+    removed, its similarity applied) and scored by :func:`expression_scores`
+    on its layout; the window of ``seconds`` with the smallest mean score
+    wins. Frames where fewer than :data:`MIN_TRACKED` of the markers were
+    found are not candidates.
     """
     labels = first.layout.labels
-    cols = [take.labels.index(l) for l in labels]
     x0, D, skin = marker_rig(first.layout, rig)
     ref = first.similarity.inverse().apply(x0)  # where the first calibration sees them, capture frame
-    sub = MarkerTake(take.positions[:, cols], labels, take.rate, {})
-    S = first.similarity.apply(_head_frame(sub, ref, is_head[cols]).reshape(-1, 3)).reshape(take.n_frames, len(cols), 3)
+    head = np.isin(labels, first.layout.provenance.get("head", {}).get("markers", []))
+    step = max(1, -(-take.n_frames // TRACK_FRAMES))
+    rows = np.arange(0, take.n_frames, step)
+    part = MarkerTake(take.positions[rows], take.labels, take.rate / step, {})
+    T = track(part, ref, head, int(np.argmin(np.abs(rows - first.frame))))
+    found = np.isfinite(T[..., 0]).mean(1)
+    sub = MarkerTake(T, labels, part.rate, {})
+    S = first.similarity.apply(_head_frame(sub, ref, head).reshape(-1, 3)).reshape(rows.size, len(labels), 3)
     S[:, ~skin] = np.nan
     score = expression_scores(S, x0, D)
-    w = max(1, int(round(seconds * take.rate)))
-    if take.n_frames <= w:
+    score[found < MIN_TRACKED] = np.inf
+    w_full = max(1, int(round(seconds * take.rate)))
+    w = max(1, int(round(w_full / step)))
+    if rows.size <= w:
         return np.arange(take.n_frames)
     finite = np.isfinite(score)
     c = np.concatenate([[0.0], np.cumsum(np.where(finite, score, 0.0))])
@@ -568,8 +628,8 @@ def neutral_stretch(take: MarkerTake, rig, first: Calibration, is_head: np.ndarr
     bad = np.concatenate([[0], np.cumsum(~finite)])
     mean = (c[w:] - c[:-w]) / np.maximum(k[w:] - k[:-w], 1)
     mean = np.where(bad[w:] - bad[:-w] > w // 2, np.inf, mean)
-    a = int(np.argmin(mean))
-    return np.arange(a, a + w)
+    a = int(rows[int(np.argmin(mean))])
+    return np.arange(a, min(a + w_full, take.n_frames))
 
 
 def _calibrate_at(take: MarkerTake, rig, rows: np.ndarray, *, correspondences: Mapping[str, int] | None,
@@ -639,9 +699,18 @@ def _calibrate_at(take: MarkerTake, rig, rows: np.ndarray, *, correspondences: M
     motion = _point_motion(rig, tri, bary)
     found = int(head.sum()) >= 3
     rigid = head & ((motion <= HEAD_SKIN_MOTION_M) | off) if found else off
-    if found and rigid.sum() >= 3:
-        head = rigid  # rigid in this take, but on skin the rig moves (a lid, a cheekbone): a face marker
+    if found and rigid.sum() >= 3 and (head & ~rigid).any():
+        # rigid in this take, but on skin the rig moves (a lid, a cheekbone): a skin marker, and one to align on
+        head = rigid
         head_reason += "; markers on skin that the rig moves were kept as skin markers"
+        if (~head).sum() >= max(3, len(P) // 2) and not fpairs:
+            sim, rms = align(P[~head], rig, region=region, start=sim)
+            Z = sim.apply(P)
+            tri, bary, closest = snap(rig, Z)
+            dist = np.linalg.norm(Z - closest, axis=1)
+            off = dist > off_skin_mm * 1e-3
+            motion = _point_motion(rig, tri, bary)
+            rigid = head & ((motion <= HEAD_SKIN_MOTION_M) | off)
     dropped = off & ~head & (dist > GHOST_FACTOR * off_skin_mm * 1e-3) if found else np.zeros(len(P), dtype=bool)
     role = np.where(head | rigid, STABILISATION, EXPRESSION).astype(object)
     if not found and rigid.sum() < min_stabilisation:
