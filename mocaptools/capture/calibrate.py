@@ -49,7 +49,7 @@ NEUTRAL_CANDIDATES = 2000
 QUASI_RIGID_M = 3e-3
 #: Head markers off the skin, or on skin that moves less than this (metres, any single shape: the scalp),
 #: get a rigid offset; the others (a lid the take never moved) are face markers.
-HEAD_SKIN_MOTION_M = 0.25e-3
+HEAD_SKIN_MOTION_M = 1e-3
 #: Markers this many times ``off_skin_mm`` from the skin that are not head markers are left out (a ghost).
 GHOST_FACTOR = 2.0
 #: A calibration whose trimmed fit RMS is above this (mm) is refused.
@@ -457,12 +457,25 @@ def calibrate(take: MarkerTake, rig, *, frame: int | None = None, neutral: Any =
         neutral = int(frame)
     kw = dict(correspondences=correspondences, off_skin_mm=off_skin_mm, name=name, region=region,
               min_stabilisation=min_stabilisation, is_head=is_head, head_reason=why)
+    f0 = int(neutral_frame(_regular(take, is_head))) if take.n_frames > 1 else 0
+    if neutral is not None:
+        a0 = int(neutral) if np.isscalar(neutral) else int(neutral[0])
+        f0 = int(np.clip(np.searchsorted(index, a0), 0, take.n_frames - 1))
+    first = _calibrate_at(take, rig, np.array([f0]), **kw) if take.n_frames > 1 else None
+    if first is not None and not head:
+        kept = set(first.layout.provenance["head"]["markers"])
+        moving = is_head & ~np.isin(take.labels, list(kept))
+        if moving.any() and len(kept) >= 3:
+            # markers rigid in this take but on skin the rig moves (brows the take never raised) are not the
+            # head: find the rigid group again without them, so the whole cap comes in
+            group = rigid_group(take.positions, take.labels, exclude=moving)
+            if len(group.members) >= 3:
+                is_head = np.zeros(take.n_markers, dtype=bool)
+                is_head[group.members] = True
+                kw.update(is_head=is_head, head_reason=group.reason + "; without the markers on skin the rig moves")
+                first = _calibrate_at(take, rig, np.array([f0]), **kw)
     if neutral is None:
-        if take.n_frames == 1:
-            rows = np.array([0])
-        else:
-            first = _calibrate_at(take, rig, np.array([neutral_frame(_regular(take, is_head))]), **kw)
-            rows = neutral_stretch(take, rig, first, is_head)
+        rows = neutral_stretch(take, rig, first, is_head) if first is not None else np.array([0])
         how = "auto"
     else:
         a, b = (int(neutral), int(neutral) + 1) if np.isscalar(neutral) else (int(neutral[0]), int(neutral[1]))

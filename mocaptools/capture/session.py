@@ -82,6 +82,8 @@ POSE_MAX_DEG, POSE_MAX_MM = 5.0, 10.0
 ROBUST_STEPS, ROBUST_K, ROBUST_FLOOR_M = 3, 1.345, 0.5e-3
 #: Observed points farther than this (metres) from where the solved rig puts a marker are never assigned to it.
 ASSIGN_GATE_M = 5e-3
+#: A window's assignment is used only if it keeps at least this share of the samples the labels gave.
+MIN_AGREEMENT = 0.5
 #: Marker spacings this many times the layout's (or less than its inverse) mean wrong units.
 UNITS_RATIO = 3.0
 UNIT_FACTORS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
@@ -1009,6 +1011,13 @@ def _run(chunks: Iterator[np.ndarray], overlap: int, state: dict[str, Any], opts
             new = assign_markers(C, pred, opts.gate_mm * 1e-3)
             keep = ~np.isfinite(pred[..., 0]).all(1)
             new[keep] = A[keep]
+            named = A >= 0
+            agree = float((new == A)[named].mean()) if named.any() else 1.0
+            if agree < MIN_AGREEMENT:
+                # the assignment would throw away most of the labelled samples: the labels are not what is
+                # wrong, the model is (the residual check below says so); keep the labels as they are
+                state["disagree"] = state.get("disagree", 0) + 1
+                new = A
             if (new != A).any():
                 A = new
                 X2 = np.where((A >= 0)[..., None], np.take_along_axis(C, np.maximum(A, 0)[..., None], axis=1), np.nan)
