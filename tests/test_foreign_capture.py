@@ -9,6 +9,7 @@ misplacement. Every figure is checked against the truth the generator keeps.
 from __future__ import annotations
 
 import json
+import struct
 
 import numpy as np
 import pytest
@@ -235,3 +236,31 @@ def test_vendor_body_captures_are_refused(session, tmp_path, shared_data, name):
         res = run("solve", path, "--model", model, "-o", tmp_path / "c.json", *args)
         assert res.exit_code != 0 and len(res.output.strip().splitlines()) == 1, res.output
     assert not (tmp_path / "l.json").exists() and not (tmp_path / "c.json").exists()
+
+
+def test_solve_fps_and_timecodes(session, tmp_path):
+    default_path(session, "labelled")
+    model = session["dir"] / "labelled-model.npz"
+    take = read_markers(session["labelled"])
+    late = write_markers(take, tmp_path / "late.c3d")
+    csv, bvh = tmp_path / "c.csv", tmp_path / "h.bvh"
+    res = run("solve", late, "--model", model, "-o", csv, "--bvh", bvh, "--fps", 30)
+    assert res.exit_code == 0, res.output and "at 30 fps" in res.output
+    curves, head = io.read_curves(csv), read_head_bvh(bvh)
+    assert curves.n_frames == 360 and head.n_frames == 360 and head.rate == pytest.approx(30.0)
+    assert curves.timecode[0] == "00:00:00:00.000" and curves.timecode[1] == "00:00:00:02.000"
+    res = run("solve", late, "--model", model, "-o", csv, "--start-timecode", "01:02:03:30")
+    assert res.exit_code == 0, res.output
+    curves = io.read_curves(csv)
+    assert curves.timecode[0] == "01:02:03:30.000" and curves.timecode[1] == "01:02:03:31.000"  # 60 Hz take, base 60
+    # a take that starts at frame 61 of the capture system (C3D header words 4 and 5): its timecode starts at 1 s
+    raw = bytearray(late.read_bytes())
+    first, last = struct.unpack_from("<HH", raw, 6)
+    struct.pack_into("<HH", raw, 6, 61, last - first + 61)
+    late.write_bytes(bytes(raw))
+    assert read_markers(late).meta["first_frame"] == 61
+    res = run("solve", late, "--model", model, "-o", csv)
+    assert res.exit_code == 0, res.output
+    assert io.read_curves(csv).timecode[0] == "00:00:01:00.000"
+    res = run("solve", late, "--model", model, "-o", csv, "--start-timecode", "1:2:3")
+    assert res.exit_code == 2 and "--start-timecode" in res.output

@@ -11,7 +11,7 @@ from hypothesis.extra.numpy import arrays
 from mocaptools.capture.pose import RigidMotion, euler_to_matrix
 from mocaptools.errors import ReadError, WriteError
 from mocaptools.io import find
-from mocaptools.io.bvh import read_head_bvh, write_head_bvh
+from mocaptools.io.bvh import read_head_bvh, safe_order, write_head_bvh
 
 
 def _random_rotations(q: np.ndarray) -> np.ndarray:
@@ -126,3 +126,33 @@ def test_write_guards(tmp_path):
     with pytest.raises(WriteError, match="units"):
         write_head_bvh(m, tmp_path / "a.bvh", units="inch")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_auto_order_stays_away_from_gimbal_lock(tmp_path):
+    # the head pitched 75-89 degrees about X: ZXY puts X in the middle (near lock), another order does not
+    n = 50
+    pitch = np.linspace(75, 89, n)
+    yaw = 20 * np.sin(np.linspace(0, 3, n))
+    m = RigidMotion.from_euler(np.stack([yaw, pitch, np.zeros(n)], 1), np.zeros((n, 3)), 60.0, order="YXZ")
+    order = safe_order(m.rotations)
+    assert order[1] != "X"
+    middle = np.abs(m.euler(order)[:, 1]).max()
+    assert middle < 60
+    back = read_head_bvh(write_head_bvh(m, tmp_path / "h.bvh", order="auto"))
+    assert back.meta["order"] == order
+    np.testing.assert_allclose(back.rotations, m.rotations, atol=1e-6)
+    assert np.abs(np.diff(back.euler(order), axis=0)).max() < 5  # no channel jumps between frames
+    assert np.abs(np.diff(m.euler("ZXY"), axis=0)).max() > np.abs(np.diff(m.euler(order), axis=0)).max()
+    assert safe_order(np.tile(np.eye(3), (3, 1, 1))) == "ZXY"  # a still head: the usual order
+
+
+@settings(max_examples=25, deadline=None)
+@given(q=quats, rate=st.sampled_from([30.0, 50.0, 120.0]), new=st.sampled_from([24.0, 60.0, 100.0]))
+def test_resampled_motion_keeps_the_poses_at_shared_times(q, rate, new):
+    Rm = _random_rotations(np.asarray(q))
+    n = Rm.shape[0]
+    m = RigidMotion(Rm, np.arange(n * 3, dtype=float).reshape(n, 3) * 1e-3, rate)
+    r = m.resample(new)
+    assert r.rate == new and r.n_frames == int(np.floor((n - 1) * new / rate + 1e-9)) + 1
+    np.testing.assert_allclose(r.rotations[0], m.rotations[0], atol=1e-9)
+    assert np.allclose(np.linalg.det(r.rotations), 1.0)

@@ -83,6 +83,22 @@ class RigidMotion:
         Rt = self.rotations.transpose(0, 2, 1)
         return RigidMotion(Rt, -np.einsum("nij,nj->ni", Rt, self.translations), self.rate, dict(self.meta))
 
+    def resample(self, rate: float) -> "RigidMotion":
+        """The same motion at another rate: rotations slerped, translations linear (never past the last frame)."""
+        from scipy.spatial.transform import Rotation, Slerp
+
+        rate = float(rate)
+        if not np.isfinite(rate) or rate <= 0:
+            raise MocapError(f"rigid motion: rate must be a positive number, got {rate}")
+        n = int(np.floor((self.n_frames - 1) * rate / self.rate + 1e-9)) + 1 if self.n_frames else 0
+        t_old = np.arange(self.n_frames) / self.rate
+        t_new = np.arange(n) / rate
+        if self.n_frames < 2:
+            return RigidMotion(self.rotations[:n].copy(), self.translations[:n].copy(), rate, dict(self.meta))
+        R = Slerp(t_old, Rotation.from_matrix(self.rotations))(np.minimum(t_new, t_old[-1])).as_matrix()
+        t = np.stack([np.interp(t_new, t_old, self.translations[:, k]) for k in range(3)], axis=1)
+        return RigidMotion(R, t, rate, dict(self.meta, resampled_from=self.rate))
+
     def angle_deg(self) -> np.ndarray:
         """Rotation angle of every frame, degrees (n_frames,)."""
         tr = np.trace(self.rotations, axis1=1, axis2=2)

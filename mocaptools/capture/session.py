@@ -1063,6 +1063,9 @@ def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: 
     ang = np.radians(matrix_to_euler(rel, "YXZ"))
     channels = {"HeadYaw": ang[:, 0], "HeadPitch": ang[:, 1], "HeadRoll": ang[:, 2]}
     meta = {"source": name, "generator": "mocaptools solve", "model": model.name, "layout": getattr(model.layout, "name", "")}
+    first_frame = int(first.meta.get("first_frame", 1) or 1)
+    if first_frame > 1:  # the capture system's frame number of the take's first frame: where its timecode starts
+        meta["start_seconds"] = (first_frame - 1) / rate
     curves = Curves(W, list(model.shape_names), rate, None, channels, meta)
     res, stab = acc.res[:n], acc.stab[:n]
     flagged = flags > 0

@@ -158,6 +158,21 @@ def parse_neutral(value: str | None) -> int | tuple[int, int] | None:
     return start if stop is None else (start, stop)
 
 
+def parse_timecode(value: str) -> float:
+    """``HH:MM:SS:FF[.fff]`` → seconds; FF counts frames of the Live Link timecode base (60)."""
+    import re
+
+    from ..io.csvfmt import LIVELINK_TIMEBASE
+
+    m = re.fullmatch(r"(\d+):(\d{2}):(\d{2})[:;.](\d{2})(\.\d+)?", value.strip())
+    if not m or int(m.group(2)) > 59 or int(m.group(3)) > 59 or int(m.group(4)) >= LIVELINK_TIMEBASE:
+        raise click.BadParameter(f"expected HH:MM:SS:FF[.fff] (FF below {LIVELINK_TIMEBASE}), got {value!r}",
+                                 param_hint="'--start-timecode'")
+    h, mi, s, ff = (int(m.group(k)) for k in range(1, 5))
+    sub = float(m.group(5) or 0.0)
+    return h * 3600 + mi * 60 + s + (ff + sub) / LIVELINK_TIMEBASE
+
+
 neutral_option = click.option(
     "--neutral", "neutral", default=None, metavar="FRAME|START:END",
     help="Where the face is neutral (default: the stretch whose solved expression is smallest).")
@@ -233,6 +248,10 @@ def calibrate(take_path, rig_path, output, neutral, neutral_frame, head, ignore,
               help="Frames where the face is neutral: marker offsets seen there are removed (default: the stretch "
                    "calibrate found, on the take it calibrated).")
 @click.option("--force", is_flag=True, help="Write curves even when the marker-fit residual says the model does not explain the take.")
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Resample the curves and the head motion to this rate (default: the take's).")
+@click.option("--start-timecode", default=None, metavar="HH:MM:SS:FF[.fff]",
+              help="Timecode of the first frame in Live Link CSV output (default: from the C3D's first frame number, else 0).")
 @click.option("--max-spline-frames", type=click.IntRange(min=0), default=10, show_default=True,
               help="Gaps up to this long are spline-filled; longer ones rigid-filled from neighbours.")
 @click.option("--flag-mm", type=click.FloatRange(min=0, min_open=True), default=2.0, show_default=True,
@@ -242,7 +261,7 @@ def calibrate(take_path, rig_path, output, neutral, neutral_frame, head, ignore,
 @click.option("--chunk-frames", type=click.IntRange(min=16), default=8192, show_default=True,
               help="Frames read and solved at a time (memory bound for long sessions).")
 def solve(take_path, model_path, output, rig_path, bvh_path, mapping_path, report_path, filter_hz, neutral_frames,
-          neutral, force, max_spline_frames, flag_mm, units, chunk_frames) -> None:
+          neutral, force, fps, start_timecode, max_spline_frames, flag_mm, units, chunk_frames) -> None:
     """Convert a C3D session into weight curves (.glb, .csv Live Link Face, .json) with a trained model."""
     from ..capture.labels import read_label_mapping
     from ..capture.session import SessionOptions, convert, load_session_model
@@ -267,26 +286,37 @@ def solve(take_path, model_path, output, rig_path, bvh_path, mapping_path, repor
         io.check_not_input(target, *inputs)
     mapping = read_label_mapping(mapping_path) if mapping_path else None
     where = "off" if neutral is not None and neutral.strip().lower() == "off" else parse_neutral(neutral)
+    start_s = parse_timecode(start_timecode) if start_timecode is not None else None
     opts = SessionOptions(neutral_frames=neutral_frames, neutral=where, force=force, max_spline_frames=max_spline_frames,
                           filter_hz=filter_hz, flag_mm=flag_mm, units=units, chunk_frames=chunk_frames)
     with options.Progress("solving") as progress:
         session = convert(take_file, model, options=opts, mapping=mapping,
                           progress=lambda done, total: progress("frames", done, total))
+    curves, head = session.curves, session.head
+    if fps is not None and abs(fps - curves.fps) > 1e-9:
+        curves, head = curves.resample(fps), head.resample(fps)
+    start_s = curves.meta.get("start_seconds", 0.0) if start_s is None else start_s
+    if out.suffix.lower() == ".csv":
+        from ..io.csvfmt import livelink_timecodes
+
+        curves.timecode = livelink_timecodes(curves.n_frames, curves.fps, start=int(round(start_s * curves.fps)))
+    session.report["output_fps"] = curves.fps
+    session.report["start_timecode_s"] = start_s
     session.report["model_file"] = str(model_path)
     session.report["outputs"] = {"curves": str(out), "bvh": bvh_path, "report": report_path}
     with staged(targets, inputs) as tmp:
         writer = io.find("curves", out, write=True)
         kw: dict[str, Any] = {"rig": rig} if needs_rig else {}
-        writer(session.curves, tmp[out], **kw)
+        writer(curves, tmp[out], **kw)
         if bvh_path:
             from ..io.bvh import write_head_bvh
 
-            write_head_bvh(session.head, tmp[Path(bvh_path)])
+            write_head_bvh(head, tmp[Path(bvh_path)], order="auto")
         if report_path:
             tmp[Path(report_path)].write_text(json.dumps(session.report, allow_nan=False) + "\n", encoding="utf-8")
     click.echo(session.summary())
     wrote = ", ".join(str(p) for p in targets)
-    click.echo(f"wrote {wrote}: {session.curves.n_frames} frames at {session.curves.fps:g} fps, {session.curves.n_shapes} shapes")
+    click.echo(f"wrote {wrote}: {curves.n_frames} frames at {curves.fps:g} fps, {curves.n_shapes} shapes")
 
 
 __all__ = ["calibrate", "capture", "solve"]

@@ -2,8 +2,9 @@
 
 One root joint (``Head`` by default) with six channels: ``Xposition
 Yposition Zposition`` then three rotations, ``Zrotation Xrotation
-Yrotation`` (ZXY, the order most BVH tools write) or ``Yrotation Xrotation
-Zrotation`` (YXZ: yaw, pitch, roll). Rotation channels apply left to right
+Yrotation`` (ZXY, the order most BVH tools write), ``Yrotation Xrotation
+Zrotation`` (YXZ: yaw, pitch, roll) or any other order; ``order="auto"``
+picks the one that stays away from gimbal lock over the take. Rotation channels apply left to right
 as intrinsic rotations, so ZXY means ``R = Rz @ Rx @ Ry``; a joint point
 ``x`` goes to ``R @ x + position``, the convention of
 :class:`~mocaptools.capture.RigidMotion`. BVH carries no unit: positions are
@@ -23,7 +24,7 @@ from ..errors import ReadError, WriteError
 from . import Format, atomic_path
 
 UNITS = {"cm": 100.0, "mm": 1000.0, "m": 1.0}
-ORDERS = ("ZXY", "YXZ")
+ORDERS = ("ZXY", "YXZ", "XYZ", "XZY", "YZX", "ZYX")
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 
 
@@ -31,6 +32,21 @@ def _scale(units: str, err: type[Exception], path: Path) -> float:
     if units not in UNITS:
         raise err(f"{path}: BVH units must be one of {', '.join(UNITS)}, got {units!r}")
     return UNITS[units]
+
+
+def safe_order(rotations: np.ndarray, orders: tuple[str, ...] = ORDERS) -> str:
+    """The Euler order whose middle angle stays farthest from ±90° over the take (no gimbal lock).
+
+    The middle rotation of an Euler triple is the one that locks the other
+    two at ±90°; near it the outer channels swing wildly from frame to frame.
+    Ties go to the first order of ``orders`` (ZXY: what most BVH tools write).
+    """
+    R = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    if R.shape[0] == 0:
+        return orders[0]
+    worst = [float(np.abs(matrix_to_euler(R, o, unwrap=False)[:, 1]).max()) for o in orders]
+    best = min(worst)
+    return next(o for o, w in zip(orders, worst) if w <= best + 1.0)
 
 
 def write_head_bvh(motion: RigidMotion, path: str | Path, *, units: str = "cm", order: str = "ZXY",
@@ -42,8 +58,8 @@ def write_head_bvh(motion: RigidMotion, path: str | Path, *, units: str = "cm", 
     motion : RigidMotion
         ``x_capture = R @ x_head + t`` per frame (metres).
     units : {"cm", "mm", "m"}, default="cm"
-    order : {"ZXY", "YXZ"}, default="ZXY"
-        Rotation channel order.
+    order : {"ZXY", "YXZ", "XYZ", "XZY", "YZX", "ZYX", "auto"}, default="ZXY"
+        Rotation channel order; ``"auto"``: :func:`safe_order` of the motion.
     joint : str
         Joint name (no spaces).
     end_site_m : float
@@ -54,6 +70,8 @@ def write_head_bvh(motion: RigidMotion, path: str | Path, *, units: str = "cm", 
         raise WriteError(f"{dest}: expected a RigidMotion, got {type(motion).__name__}")
     scale = _scale(units, WriteError, dest)
     order = str(order).upper()
+    if order == "AUTO" and np.isfinite(motion.rotations).all():
+        order = safe_order(motion.rotations)
     if order not in ORDERS:
         raise WriteError(f"{dest}: BVH rotation order must be one of {', '.join(ORDERS)}, got {order!r}")
     if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", joint):
