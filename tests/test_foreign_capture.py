@@ -264,3 +264,42 @@ def test_solve_fps_and_timecodes(session, tmp_path):
     assert io.read_curves(csv).timecode[0] == "00:00:01:00.000"
     res = run("solve", late, "--model", model, "-o", csv, "--start-timecode", "1:2:3")
     assert res.exit_code == 2 and "--start-timecode" in res.output
+
+
+def test_the_calibration_carries_through_solve(session, tmp_path):
+    """Solve applies the stored similarity: the same numbers as a take aligned by hand and a layout without it."""
+    default_path(session, "labelled")
+    d = session["dir"]
+    lay = json.loads((d / "labelled-layout.json").read_text())
+    sim = lay["provenance"].pop("similarity")
+    (tmp_path / "plain.json").write_text(json.dumps(lay))
+    model = tmp_path / "plain.npz"
+    assert run("train", session["rig"], tmp_path / "plain.json", "--rom", session["rom"], "--solver", "lsq",
+               "-o", model).exit_code == 0
+    take = read_markers(session["labelled"])
+    P = sim["scale"] * take.positions @ np.asarray(sim["rotation"]).T + np.asarray(sim["translation_m"])
+    (tmp_path / "aligned").mkdir()
+    aligned = write_markers(type(take)(P, take.labels, take.rate, {}), tmp_path / "aligned" / "labelled.c3d")
+    out = tmp_path / "aligned.json"
+    res = run("solve", aligned, "--model", model, "-o", out)
+    assert res.exit_code == 0, res.output
+    a, b = io.read_curves(out).weights, io.read_curves(d / "labelled.json").weights
+    assert np.abs(a - b).max() < 2e-3
+
+
+def test_another_take_of_the_session_finds_its_own_neutral(session, actor, sample_rig, tmp_path):
+    default_path(session, "labelled")
+    other = synth.performance(actor.shape_names, seconds=13, fps=30, seed=9)
+    take, truth = foreign_capture(actor, other, settings=SETTINGS, seed=0)  # same markers and cap, another take
+    path = write_markers(take, tmp_path / "take2.c3d")
+    out, rep = tmp_path / "take2.json", tmp_path / "take2-report.json"
+    res = run("solve", path, "--model", session["dir"] / "labelled-model.npz", "-o", out, "--report", rep)
+    assert res.exit_code == 0, res.output
+    neutral = json.loads(rep.read_text())["neutral"]
+    assert neutral["from"] == "smallest solved expression"
+    a, b = neutral["frames"]
+    assert truth.curves.weights[a:b].max() < 0.1
+    curves = io.read_curves(out)
+    h0, h1 = truth.hold
+    assert curves.weights[h0:h1, curves.shape_names.index("jawOpen")].max() <= 0.05
+    assert vertex_rms_mm(sample_rig, truth.curves.weights, curves.weights) <= 0.30

@@ -43,6 +43,8 @@ from ..markers import MarkerTake
 
 #: Key of the rigid offsets (metres, rig frame) of off-skin markers in a layout's provenance.
 OFFSETS_KEY = "offsets_m"
+#: Key of where the skin markers sat off their skin point at the neutral stretch (metres, rig frame).
+NEUTRAL_OFFSETS_KEY = "neutral_offsets_m"
 #: Frames looked at to choose the neutral frame (evenly spaced over the take).
 NEUTRAL_CANDIDATES = 2000
 #: Skin markers that move less than this (metres, any single shape) may serve as stabilisation markers.
@@ -754,6 +756,8 @@ def _calibrate_at(take: MarkerTake, rig, rows: np.ndarray, *, correspondences: M
         "head": {"markers": [l for l, h in zip(labels, head) if h], "why": head_reason if found else
                  f"no head markers ({head_reason}): markers off the skin, else the least-moving ones"},
     }
+    provenance[NEUTRAL_OFFSETS_KEY] = {m.name: (Z[labels.index(m.name)] - closest[labels.index(m.name)]).tolist()
+                                       for m in markers if m.name not in offsets}
     left = [l for l, d in zip(labels, dropped) if d]
     if left:
         provenance["left_out"] = left

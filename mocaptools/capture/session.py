@@ -82,6 +82,8 @@ POSE_MAX_DEG, POSE_MAX_MM = 5.0, 10.0
 ROBUST_STEPS, ROBUST_K, ROBUST_FLOOR_M = 3, 1.345, 0.5e-3
 #: Observed points farther than this (metres) from where the solved rig puts a marker are never assigned to it.
 ASSIGN_GATE_M = 5e-3
+#: Frames the automatic neutral search solves at most, the stretch it looks for (s), and how far from rest it may be.
+NEUTRAL_SCAN, NEUTRAL_SECONDS, NEUTRAL_MAX_WEIGHT = 2000, 0.5, 0.25
 #: A window's assignment is used only if it keeps at least this share of the samples the labels gave.
 MIN_AGREEMENT = 0.5
 #: Marker spacings this many times the layout's (or less than its inverse) mean wrong units.
@@ -252,8 +254,10 @@ class SessionOptions:
         holds a neutral face there; at most one chunk is used). 0: see ``neutral``.
     neutral : None, int, (start, stop) or "off"
         Frames where the face is neutral: the marker offsets seen there are
-        removed from every frame. None: the stretch ``calibrate`` found when
-        the take is the one the layout was calibrated on, else off.
+        removed from every frame. None, with a layout from ``calibrate``: the
+        stretch it found when the take is the one it calibrated, else the
+        stretch whose solved expression is smallest (:func:`_auto_stretch`),
+        if it is near rest; with any other layout, off.
     force : bool, default=False
         Write curves even when the model does not explain the take.
     refuse_mm : float, default=10.0
@@ -931,6 +935,17 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
             yield np.concatenate([to_rig(part.positions), C], axis=1)
 
     stretch, neutral_how = _neutral_stretch(opts, model, name, n_total)
+    if stretch is None and neutral_how == "auto":
+        stored = _stored_offsets(model)
+        stretch = _auto_stretch(source, opts, model, to_rig, stable_mask, match, rate, n_total, name, stored)
+        if stretch is not None:
+            neutral_how = "smallest solved expression"
+        elif stored is not None:
+            state["offsets"] = stored
+            neutral_how = "calibration offsets"
+        else:
+            neutral_how = "off (no stretch near rest)"
+    state["neutral_how"] = neutral_how
     if stretch is not None:
         a, b = stretch
         Xn = to_rig(_frames_of(source, a, b, opts.chunk_frames, name))
@@ -944,7 +959,8 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
                  progress)
     if acc.counts["observed"] == 0:
         raise ReadError(f"{name}: every sample of the {match.n_matched} matched markers is missing")
-    return _finish(acc, n, rate, model, match, opts, name, stable, first_take, state["offsets"], state.get("neutral"))
+    return _finish(acc, n, rate, model, match, opts, name, stable, first_take, state["offsets"], state.get("neutral"),
+                   state.get("neutral_how"))
 
 
 def _neutral_stretch(opts: SessionOptions, model: SessionModel, name: str,
@@ -968,7 +984,69 @@ def _neutral_stretch(opts: SessionOptions, model: SessionModel, name: str,
             and int(prov.get("take_frames", n_total)) == n_total)
     if same:
         return (int(stretch[0]), min(int(stretch[1]), n_total)), "calibration"
-    return None, "off"
+    # another take of a calibrated session: look for its own neutral stretch; a layout as designed (a simulated
+    # take, markers where the layout says) has nothing to calibrate out
+    return None, "auto" if prov.get("method") == "calibrate" else "off"
+
+
+def _stored_offsets(model: SessionModel) -> np.ndarray | None:
+    """The skin markers' offsets ``calibrate`` saw at its neutral stretch (K, 3), layout order, or None."""
+    from .calibrate import NEUTRAL_OFFSETS_KEY
+
+    stored = (getattr(model.layout, "provenance", {}) or {}).get(NEUTRAL_OFFSETS_KEY)
+    if not stored:
+        return None
+    out = np.zeros_like(model.neutral)
+    for k, label in enumerate(model.layout.labels):
+        if label in stored:
+            out[k] = np.asarray(stored[label], dtype=np.float64)
+    return out if np.isfinite(out).all() else None
+
+
+def _auto_stretch(source: MarkerTake | str | Path, opts: SessionOptions, model: SessionModel, to_rig, stable_mask,
+                  match: LabelMatch, rate: float, n_total: int, name: str,
+                  offsets: np.ndarray | None = None) -> tuple[int, int] | None:
+    """Solve every k-th frame (at most :data:`NEUTRAL_SCAN`), pick the stretch whose solved expression is smallest.
+
+    ``offsets`` are removed first (those ``calibrate`` stored, for another
+    take of a calibrated session).
+
+    None when even that stretch is not near rest (its frames' largest weight
+    above :data:`NEUTRAL_MAX_WEIGHT` on average): a take without a neutral
+    moment keeps its markers where they are.
+    """
+    from dataclasses import replace
+
+    step = max(1, -(-n_total // NEUTRAL_SCAN))
+    if isinstance(source, MarkerTake):
+        P = source.positions[::step]
+    else:
+        from ..io.c3d import iter_markers
+
+        parts = []
+        for chunk in iter_markers(source, chunk_frames=opts.chunk_frames):
+            g = int(chunk.meta["frame_offset"]) + np.arange(chunk.n_frames)
+            parts.append(chunk.positions[g % step == 0])
+        P = np.concatenate(parts) if parts else np.zeros((0, len(match.capture_labels), 3))
+    w = max(1, int(round(NEUTRAL_SECONDS * rate / step)))
+    if P.shape[0] < w:
+        return None
+    X = to_rig(P)
+    quick = replace(opts, filter_hz=None, assign=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        out = _process(X, 0, X.shape[0], model, np.zeros_like(model.neutral) if offsets is None else offsets,
+                       stable_mask, match.matched, quick, rate / step)
+    W = out["W"]
+    bad = (out["flags"] & (NO_DATA | NO_POSE)) > 0
+    score = np.where(bad, np.inf, W.sum(1))
+    top = np.where(bad, np.inf, W.max(1))
+    mean = np.convolve(np.where(np.isfinite(score), score, 1e6), np.ones(w) / w, mode="valid")
+    a = int(np.argmin(mean))
+    if not np.mean(top[a : a + w]) <= NEUTRAL_MAX_WEIGHT:
+        return None
+    start = a * step
+    return start, min(start + max(1, int(round(NEUTRAL_SECONDS * rate))), n_total)
 
 
 def _frames_of(source: MarkerTake | str | Path, a: int, b: int, chunk_frames: int, name: str) -> np.ndarray:
@@ -1045,7 +1123,7 @@ def _prepend(first: MarkerTake, rest: Iterator[MarkerTake]) -> Iterator[MarkerTa
 
 def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: LabelMatch, opts: SessionOptions,
             name: str, stable: np.ndarray, first: MarkerTake, offsets: np.ndarray | None,
-            neutral_info: dict[str, Any] | None = None) -> Session:
+            neutral_info: dict[str, Any] | None = None, state_how: str | None = None) -> Session:
     flags = acc.flags[:n]
     valid = np.isfinite(acc.R[:n]).all((1, 2))
     if not valid.any():
@@ -1080,7 +1158,8 @@ def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: 
     off_mm = np.linalg.norm(offsets, axis=1) * 1e3 if offsets is not None else np.zeros(0)
     used = bool(opts.neutral_frames or neutral_info)
     neutral = {"frames": neutral_info["frames"] if neutral_info else opts.neutral_frames,
-               "from": neutral_info["from"] if neutral_info else ("first frames" if opts.neutral_frames else "off"),
+               "from": neutral_info["from"] if neutral_info else ("first frames" if opts.neutral_frames else
+                                                                   state_how or "off"),
                "offset_mm": _quantiles(off_mm) if used else {}}
     med = float(np.nanmedian(res)) if np.isfinite(res).any() else np.inf
     if med > opts.refuse_mm and not opts.force:
