@@ -688,7 +688,7 @@ def _calibrate_at(take: MarkerTake, rig, rows: np.ndarray, *, correspondences: M
             raise LayoutError(f"{source}: only {len(pairs)} corresponding markers are seen in frame {frame}, 3 needed")
     # align on the face markers (a cap on the scalp is off the rig's face region), unless the rigid group is
     # most of the markers (a quiet take)
-    face = ~head if (~head).sum() >= max(3, len(P) // 2) else np.ones(len(P), dtype=bool)
+    face = ~head if (~head).sum() >= max(3, len(P) // 2) and not pairs else np.ones(len(P), dtype=bool)
     _check_spread(P[face], rig, region, source)
     fpairs = None
     if pairs:
