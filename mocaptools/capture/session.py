@@ -804,6 +804,27 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
     return W
 
 
+def _needs_assignment(X: np.ndarray, C: np.ndarray, pred: np.ndarray, base: np.ndarray, gate_m: float) -> np.ndarray:
+    """Frames whose labels the assignment could change: a labelled point beyond the gate of its marker's
+    prediction (a swap, a displaced sample), or a point of another column within the gate of a marker the
+    labels leave missing (an unlabelled fragment). The others keep their labels without an assignment."""
+    posed = np.isfinite(pred[..., 0]).all(1)
+    seen = np.isfinite(X[..., 0])
+    with np.errstate(invalid="ignore"):
+        far = (seen & ~(np.linalg.norm(X - pred, axis=-1) < gate_m)).any(1)
+    other = np.setdiff1d(np.arange(C.shape[1]), base[base >= 0])
+    near = np.zeros(X.shape[0], dtype=bool)
+    if other.size:
+        Co = C[:, other]
+        rows = np.flatnonzero(np.isfinite(Co[..., 0]).any(1) & (~seen).any(1) & posed)
+        for s in range(0, rows.size, 4096):
+            r = rows[s : s + 4096]
+            d = np.linalg.norm(Co[r][:, :, None] - pred[r][:, None], axis=-1)  # (n, M', K)
+            with np.errstate(invalid="ignore"):
+                near[r] = ((d < gate_m) & ~seen[r][:, None]).any((1, 2))
+    return posed & (far | near)
+
+
 def assign_markers(C: np.ndarray, pred: np.ndarray, gate_m: float) -> np.ndarray:
     """Per frame, the capture column (or −1) of each predicted marker: ``linear_sum_assignment`` with a gate.
 
@@ -1086,9 +1107,10 @@ def _run(chunks: Iterator[np.ndarray], overlap: int, state: dict[str, Any], opts
         A = np.where(np.isfinite(X[..., 0]), base[None], -1)
         if opts.assign:
             pred = out["pred"]
-            new = assign_markers(C, pred, opts.gate_mm * 1e-3)
-            keep = ~np.isfinite(pred[..., 0]).all(1)
-            new[keep] = A[keep]
+            need = _needs_assignment(X, C, pred, base, opts.gate_mm * 1e-3)
+            new = A.copy()
+            if need.any():
+                new[need] = assign_markers(C[need], pred[need], opts.gate_mm * 1e-3)
             named = A >= 0
             agree = float((new == A)[named].mean()) if named.any() else 1.0
             if agree < MIN_AGREEMENT:
