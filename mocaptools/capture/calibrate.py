@@ -1,15 +1,26 @@
 """Calibration for a foreign layout: where a session's markers sit on the rig.
 
-Real sessions use marker sets that are not ours. From one neutral frame of
-the take, the markers are brought into the rig's frame by a similarity
-transform (rotation, translation and one scale: the actor is not the rig's
-size), then each is put at its closest point on the rig's skin (a triangle
-and barycentric coordinates, as every layout marker). Markers farther than
-``off_skin_mm`` from the skin (a head band, a hat) become stabilisation
-markers, rigidly attached: their offset from the closest skin point is kept
-in ``layout.provenance["offsets_m"]`` and in the marker note, and
-:func:`marker_rig` puts them back where they are. The result is an ordinary
-:class:`~mocaptools.layout.core.Layout`: train a model on it for that session.
+Real sessions use marker sets that are not ours. The head markers are found
+from the motion itself (the largest group whose pairwise distances stay
+constant over the take, :func:`~mocaptools.capture.stabilise.rigid_group`;
+``head=`` globs to name them, ``ignore=`` to leave markers out). The
+neutral stretch is the half second whose solved expression is smallest
+(:func:`neutral_stretch`: calibrate at a first frame, track the markers
+through the take, score every frame's expression on the rig, pick, refit);
+``neutral=`` gives a frame or a stretch. At that stretch (the markers'
+median, head motion removed) the markers are brought into the rig's frame
+by a similarity transform (rotation, translation and one scale: the actor
+is not the rig's size, the capture not y-up metres), then each is put at
+its closest point on the rig's skin (a triangle and barycentric
+coordinates, as every layout marker). Head markers off the skin or on skin
+the rig does not move (a cap on the scalp, a head band) become rigid
+stabilisation markers: their offset from the closest skin point is kept in
+``layout.provenance["offsets_m"]`` and :func:`marker_rig` puts them back
+where they are. Markers far off the skin that are not head markers (a
+ghost) are left out. The similarity, the stretch and the skin markers'
+offsets at it are stored in the provenance, and ``solve`` applies them. The
+result is an ordinary :class:`~mocaptools.layout.core.Layout`: train a
+model on it for that session.
 
 The similarity comes from landmark correspondences when they are given
 (Umeyama on the pairs, then refined), else from an automatic alignment:
@@ -18,10 +29,9 @@ axis assignments that keep handedness, each start is refined by trimmed
 ICP with scale against dense samples of the skin (a k-d tree), the best
 fit is kept and polished against the exact surface (trimesh closest points).
 
-The neutral frame (when not given) is the frame, among those that see the
-most markers, whose pairwise marker distances are closest to the take's
-median distances: rigid head motion leaves distances unchanged, and a face
-is at rest most of the time, so the median shape is the neutral one.
+The first frame (:func:`neutral_frame`) is the frame, among those that see
+the most regularly seen markers, whose pairwise marker distances are
+closest to the take's median distances.
 """
 
 from __future__ import annotations

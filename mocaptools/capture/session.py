@@ -6,8 +6,11 @@ For every chunk of frames (a long session streams through in bounded memory):
    (:func:`~mocaptools.capture.labels.match_labels`: mapping file, exact,
    subject prefix, case and separators); layout markers the capture lacks
    are missing throughout;
-2. **units** — the reader gives metres; ``units=`` overrides what the file
-   declares, and marker spacings far from the layout's stop the conversion;
+2. **units and frame** — the reader gives metres; ``units=`` overrides what
+   the file declares, and marker spacings far from the layout's stop the
+   conversion; a layout from ``calibrate`` carries the capture → rig
+   similarity, applied to every frame (head poses and outputs are in the
+   rig's y-up frame);
 3. **head stabilisation**, in two steps. First a rigid fit of the layout's
    stabilisation markers to their positions as placed on the rig (robust,
    :func:`~mocaptools.capture.stabilise`, with four or more of them; with
@@ -18,9 +21,11 @@ For every chunk of frames (a long session streams through in bounded memory):
    2.5°. So, second, :func:`refine_poses` corrects every pose with all the
    markers, the rig's expression space projected out: the correction
    leaves only what no expression explains, the head's own motion;
-4. **neutral calibration** (``neutral_frames``): markers are never glued
-   exactly where the layout says; the offsets seen over the first frames,
-   held neutral, are removed from every frame;
+4. **neutral calibration** (``neutral``, ``neutral_frames``): markers are
+   never glued exactly where the layout says; the offsets seen over a
+   neutral stretch (the one ``calibrate`` found, the one whose solved
+   expression is smallest on another take of a calibrated session, or the
+   one given) are removed from every frame;
 5. **gap filling** in head coordinates (:func:`~mocaptools.capture.fill_gaps`):
    smoothing spline for short gaps, rigid fill from neighbours for long ones;
    samples still missing (and markers the capture lacks, and markers off
@@ -28,11 +33,19 @@ For every chunk of frames (a long session streams through in bounded memory):
    least-squares fit of the layout's point rig to the markers that were seen,
    and their frames are flagged;
 6. **solve** — the model maps the markers to weights, clipped to its bounds,
-   optionally low-passed (zero-phase Butterworth, ``filter_hz``);
+   markers that stray from the solved rig winsorised (Huber IRLS,
+   :func:`_robust_predict`), optionally low-passed (zero-phase
+   Butterworth, ``filter_hz``);
+6b. **labels** — every frame whose labels could be wrong (a labelled point
+   beyond the gate of its marker's prediction, an unlabelled point near a
+   missing marker) has its points, every capture column, assigned to the
+   solved rig's predictions (:func:`assign_markers`) and is solved again;
+   swaps and re-labels go in the report;
 7. **quality** — per frame, the RMS distance (mm) between the point rig at
    the solved weights and the stabilised markers that were seen (all skin
    markers: the marker-fit residual; the stabilisation markers alone: the
-   stabilisation residual).
+   stabilisation residual). A median marker-fit residual above
+   ``refuse_mm`` (10 mm) refuses the take unless ``force``.
 
 Chunks overlap by ``overlap_frames`` on each side, so gap fills and the
 filter see context across chunk boundaries (poses are per frame); only each
