@@ -303,3 +303,18 @@ def test_another_take_of_the_session_finds_its_own_neutral(session, actor, sampl
     h0, h1 = truth.hold
     assert curves.weights[h0:h1, curves.shape_names.index("jawOpen")].max() <= 0.05
     assert vertex_rms_mm(sample_rig, truth.curves.weights, curves.weights) <= 0.30
+
+
+def test_solve_head_and_ignore_globs(session, tmp_path):
+    default_path(session, "labelled")
+    model = session["dir"] / "labelled-model.npz"
+    rep = tmp_path / "r.json"
+    res = run("solve", session["labelled"], "--model", model, "-o", tmp_path / "c.json", "--report", rep,
+              "--head", "Cap[1-4]", "--ignore", "Unlabeled*", "--ignore", "chin")
+    assert res.exit_code == 0, res.output
+    r = json.loads(rep.read_text())
+    assert r["stabilisation"]["labels"] == ["Cap1", "Cap2", "Cap3", "Cap4"]
+    assert r["stabilisation"]["residual_mm"]["median"] <= 0.5
+    assert not r["labels"]["segments"]["chin"] and r["labels"]["segments"]["chin_bottom"]  # never read
+    res = run("solve", session["labelled"], "--model", model, "-o", tmp_path / "c.json", "--head", "nothing*")
+    assert res.exit_code == 2 and "matches 0 layout markers" in res.output

@@ -295,6 +295,10 @@ class SessionOptions:
         unmatched ones too) go to the markers where the solved rig predicts
         them (:func:`assign_markers`), within ``gate_mm``; the frame is then solved again.
     gate_mm : float, default=5.0
+    head : glob patterns
+        Layout markers to stabilise the head on, instead of the layout's stabilisation markers.
+    ignore : glob patterns
+        Capture columns to leave out (``Unlabeled*``, a broken marker).
     blas_threads : int or None, default=1
         BLAS threads while solving: the per-chunk algebra is small matrices,
         where threads only contend (twice as fast on a busy two-core machine).
@@ -317,6 +321,8 @@ class SessionOptions:
     refine_pose: bool = True
     assign: bool = True
     gate_mm: float = ASSIGN_GATE_M * 1e3
+    head: tuple[str, ...] = ()
+    ignore: tuple[str, ...] = ()
     blas_threads: int | None = 1
 
     def check(self, rate: float) -> None:
@@ -944,7 +950,16 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
     match = match_labels(first.labels, model.layout.labels, mapping=mapping,
                          original_labels=first.meta.get("labels_original"), source=name)
     factor = _units_factor(first, opts.units)
-    stable = model.stable & match.matched
+    from .calibrate import _matching
+
+    ignored = _matching(first.labels, opts.ignore)
+    stable_all = model.stable
+    if opts.head:
+        stable_all = _matching(model.layout.labels, opts.head)
+        if stable_all.sum() < 3:
+            raise ConfigError(f"{name}: --head {' '.join(opts.head)} matches {int(stable_all.sum())} layout markers, "
+                              "at least 3 are needed")
+    stable = stable_all & match.matched & ~np.isin(match.columns, np.flatnonzero(ignored))
     stable_mask = stable if stable.sum() >= 3 else None
     overlap = opts.overlap(rate)
     acc = _Accumulator(n_total, len(model.shape_names), len(model.layout))
@@ -953,6 +968,8 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
     sim = model.similarity
 
     def to_rig(P: np.ndarray) -> np.ndarray:
+        if ignored.any():
+            P = np.where(ignored[None, :, None], np.nan, P)
         X = match.apply(P)
         if factor != 1.0:
             X *= factor
@@ -964,7 +981,7 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
     def layout_chunks() -> Iterator[np.ndarray]:
         # the layout's markers, then every capture column (for the per-frame assignment)
         for part in _prepend(first, chunks):
-            P = part.positions * factor
+            P = np.where(ignored[None, :, None], np.nan, part.positions) * factor
             C = sim.apply(P.reshape(-1, 3)).reshape(P.shape) if sim is not None else P
             yield np.concatenate([to_rig(part.positions), C], axis=1)
 
