@@ -6,8 +6,11 @@ For every chunk of frames (a long session streams through in bounded memory):
    (:func:`~mocaptools.capture.labels.match_labels`: mapping file, exact,
    subject prefix, case and separators); layout markers the capture lacks
    are missing throughout;
-2. **units** — the reader gives metres; ``units=`` overrides what the file
-   declares, and marker spacings far from the layout's stop the conversion;
+2. **units and frame** — the reader gives metres; ``units=`` overrides what
+   the file declares, and marker spacings far from the layout's stop the
+   conversion; a layout from ``calibrate`` carries the capture → rig
+   similarity, applied to every frame (head poses and outputs are in the
+   rig's y-up frame);
 3. **head stabilisation**, in two steps. First a rigid fit of the layout's
    stabilisation markers to their positions as placed on the rig (robust,
    :func:`~mocaptools.capture.stabilise`, with four or more of them; with
@@ -18,9 +21,11 @@ For every chunk of frames (a long session streams through in bounded memory):
    2.5°. So, second, :func:`refine_poses` corrects every pose with all the
    markers, the rig's expression space projected out: the correction
    leaves only what no expression explains, the head's own motion;
-4. **neutral calibration** (``neutral_frames``): markers are never glued
-   exactly where the layout says; the offsets seen over the first frames,
-   held neutral, are removed from every frame;
+4. **neutral calibration** (``neutral``, ``neutral_frames``): markers are
+   never glued exactly where the layout says; the offsets seen over a
+   neutral stretch (the one ``calibrate`` found, the one whose solved
+   expression is smallest on another take of a calibrated session, or the
+   one given) are removed from every frame;
 5. **gap filling** in head coordinates (:func:`~mocaptools.capture.fill_gaps`):
    smoothing spline for short gaps, rigid fill from neighbours for long ones;
    samples still missing (and markers the capture lacks, and markers off
@@ -28,11 +33,19 @@ For every chunk of frames (a long session streams through in bounded memory):
    least-squares fit of the layout's point rig to the markers that were seen,
    and their frames are flagged;
 6. **solve** — the model maps the markers to weights, clipped to its bounds,
-   optionally low-passed (zero-phase Butterworth, ``filter_hz``);
+   markers that stray from the solved rig winsorised (Huber IRLS,
+   :func:`_robust_predict`), optionally low-passed (zero-phase
+   Butterworth, ``filter_hz``);
+6b. **labels** — every frame whose labels could be wrong (a labelled point
+   beyond the gate of its marker's prediction, an unlabelled point near a
+   missing marker) has its points, every capture column, assigned to the
+   solved rig's predictions (:func:`assign_markers`) and is solved again;
+   swaps and re-labels go in the report;
 7. **quality** — per frame, the RMS distance (mm) between the point rig at
    the solved weights and the stabilised markers that were seen (all skin
    markers: the marker-fit residual; the stabilisation markers alone: the
-   stabilisation residual).
+   stabilisation residual). A median marker-fit residual above
+   ``refuse_mm`` (10 mm) refuses the take unless ``force``.
 
 Chunks overlap by ``overlap_frames`` on each side, so gap fills and the
 filter see context across chunk boundaries (poses are per frame); only each
@@ -85,6 +98,14 @@ RIGID_SCALE_M = 1e-3
 POSE_REFITS = 2
 #: Largest pose correction (degrees, millimetres) the refinement may make to the stabilisation fit.
 POSE_MAX_DEG, POSE_MAX_MM = 5.0, 10.0
+#: Huber steps of the robust solve, threshold (robust scales) and smallest scale (metres).
+ROBUST_STEPS, ROBUST_K, ROBUST_FLOOR_M = 3, 1.345, 0.5e-3
+#: Observed points farther than this (metres) from where the solved rig puts a marker are never assigned to it.
+ASSIGN_GATE_M = 5e-3
+#: Frames the automatic neutral search solves at most, the stretch it looks for (s), and how far from rest it may be.
+NEUTRAL_SCAN, NEUTRAL_SECONDS, NEUTRAL_MAX_WEIGHT = 2000, 0.5, 0.25
+#: A window's assignment is used only if it keeps at least this share of the samples the labels gave.
+MIN_AGREEMENT = 0.5
 #: Marker spacings this many times the layout's (or less than its inverse) mean wrong units.
 UNITS_RATIO = 3.0
 UNIT_FACTORS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
@@ -134,6 +155,14 @@ class SessionModel:
     rig_path: str | None = None
     meta: dict[str, Any] = field(default_factory=dict)
     relocate: Callable[[np.ndarray], "SessionModel"] | None = None
+
+    @functools.cached_property
+    def similarity(self):
+        """Capture → rig similarity found by ``calibrate`` (stored in the layout), or None."""
+        from .calibrate import Similarity
+
+        data = getattr(self.layout, "provenance", {}).get("similarity")
+        return Similarity.from_dict(data) if data else None
 
     @property
     def stable(self) -> np.ndarray:
@@ -311,7 +340,17 @@ class SessionOptions:
     ----------
     neutral_frames : int, default=0
         Remove the marker offsets seen over the first N frames (the actor
-        holds a neutral face there; at most one chunk is used). 0: off.
+        holds a neutral face there; at most one chunk is used). 0: see ``neutral``.
+    neutral : None, int, (start, stop) or "off"
+        Frames where the face is neutral: the marker offsets seen there are
+        removed from every frame. None, with a layout from ``calibrate``: the
+        stretch it found when the take is the one it calibrated, else the
+        stretch whose solved expression is smallest (:func:`_auto_stretch`),
+        if it is near rest; with any other layout, off.
+    force : bool, default=False
+        Write curves even when the model does not explain the take.
+    refuse_mm : float, default=10.0
+        A median marker-fit residual above this refuses the take (unless ``force``).
     max_spline_frames, max_rigid_frames : int
         Gap lengths for spline and rigid fills (:func:`fill_gaps`).
     filter_hz, filter_order : float, int
@@ -327,6 +366,15 @@ class SessionOptions:
         Frames seeing fewer stabilisation markers are stabilised on all.
     refine_pose : bool, default=True
         Correct the head poses with every marker (:func:`refine_poses`).
+    assign : bool, default=True
+        Re-label every frame: observed points (every capture column, the
+        unmatched ones too) go to the markers where the solved rig predicts
+        them (:func:`assign_markers`), within ``gate_mm``; the frame is then solved again.
+    gate_mm : float, default=5.0
+    head : glob patterns
+        Layout markers to stabilise the head on, instead of the layout's stabilisation markers.
+    ignore : glob patterns
+        Capture columns to leave out (``Unlabeled*``, a broken marker).
     blas_threads : int or None, default=1
         BLAS threads while solving: the per-chunk algebra is small matrices,
         where threads only contend (twice as fast on a busy two-core machine).
@@ -334,6 +382,9 @@ class SessionOptions:
     """
 
     neutral_frames: int = 0
+    neutral: Any = None
+    force: bool = False
+    refuse_mm: float = 10.0
     max_spline_frames: int = 10
     max_rigid_frames: int | None = None
     filter_hz: float | None = None
@@ -344,6 +395,10 @@ class SessionOptions:
     units: str | None = None
     min_stable: int = 3
     refine_pose: bool = True
+    assign: bool = True
+    gate_mm: float = ASSIGN_GATE_M * 1e3
+    head: tuple[str, ...] = ()
+    ignore: tuple[str, ...] = ()
     blas_threads: int | None = 1
 
     def check(self, rate: float) -> None:
@@ -419,7 +474,9 @@ class Session:
                          f"{sq['median']:.3f} mm, 95% {sq['p95']:.3f} mm; {st['unfitted']} frames without a pose")
         off = r.get("neutral", {}).get("offset_mm")
         if off:
-            lines.append(f"neutral: marker offsets from the first {r['neutral']['frames']} frames removed "
+            fr = r["neutral"]["frames"]
+            where = f"frames {fr[0]}:{fr[1]} ({r['neutral']['from']})" if isinstance(fr, list) else f"the first {fr} frames"
+            lines.append(f"neutral: marker offsets from {where} removed "
                          f"(median {off['median']:.2f} mm, max {off['max']:.2f} mm)")
         g = r["gaps"]
         lines.append(f"gaps: {g['spline']} samples spline-filled, {g['rigid']} rigid-filled, "
@@ -602,6 +659,7 @@ class _Accumulator:
         self.stab = np.full(self.n, np.nan, dtype=np.float32)
         self.res = np.full(self.n, np.nan, dtype=np.float32)
         self.flags = np.zeros(self.n, dtype=np.uint8)
+        self.assign = np.full((self.n, self.K), -1, dtype=np.int32)
         self.counts = {name: 0 for name in METHODS.values()} | {"from_rig": 0}
         self.observed = 0
         self.fallback = 0
@@ -617,6 +675,7 @@ class _Accumulator:
         self.stab = np.concatenate([self.stab, np.full(extra, np.nan, dtype=np.float32)])
         self.res = np.concatenate([self.res, np.full(extra, np.nan, dtype=np.float32)])
         self.flags = np.concatenate([self.flags, np.zeros(extra, dtype=np.uint8)])
+        self.assign = np.concatenate([self.assign, np.full((extra, self.K), -1, dtype=np.int32)])
         self.n = n
 
 
@@ -794,8 +853,9 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
             R[rows] = R[rows] @ E
     W = np.zeros((X.shape[0], len(model.shape_names)))
     if ok.any():
-        W[ok] = np.asarray(model.predict(inputs[ok]), dtype=np.float64)
-        if opts.refine_pose:  # alternate pose and expression
+        robust_seen = seen & skin[None]
+        W[ok] = _robust_predict(model, inputs[ok], robust_seen[ok])
+        if opts.refine_pose and skin.all():  # no rigid head markers (a cap): alternate pose and expression
             for _ in range(POSE_REFITS):
                 use = ok & valid
                 if not use.any():
@@ -806,7 +866,7 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
                 inputs[rows] = np.matmul(inputs[rows] - d[:, None], E)
                 t[rows] = t[rows] + np.einsum("nij,nj->ni", R[rows], d)
                 R[rows] = R[rows] @ E
-                W[rows] = np.asarray(model.predict(inputs[rows]), dtype=np.float64)
+                W[rows] = _robust_predict(model, inputs[rows], robust_seen[rows])
     if not np.isfinite(W).all():
         raise SolveError("the model predicted non-finite weights")
     W = np.clip(W, model.lo, model.hi)
@@ -832,8 +892,10 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     m = filled.method[c]
     R[~valid] = np.nan
     t[~valid] = np.nan
+    head_fit = (W @ D).reshape(W.shape[0], -1, 3) + model.neutral + offsets
+    pred = np.einsum("nij,nkj->nki", R, head_fit) + t[:, None]  # where each marker should be seen (NaN: no pose)
     return {
-        "W": Wc, "R": R[c], "t": t[c], "stab": stab, "res": res,
+        "pred": pred, "W": Wc, "R": R[c], "t": t[c], "stab": stab, "res": res,
         "flags": flags, "observed": int((m == 0).sum()), "spline": int((m == SPLINE).sum()),
         "rigid": int((m == RIGID).sum()), "unfilled": int((m == UNFILLED).sum()),
         "from_rig": int(rig_filled.sum()), "fallback": int(fallback[c].sum()),
@@ -853,12 +915,96 @@ def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tu
     D = model.deltas[:, skin]
     fit = (W @ D.reshape(D.shape[0], -1)).reshape(len(W), -1, 3) + model.neutral[skin]
     motion2 = (D * D).sum(-1).mean(0)  # mean square motion of each marker over the shapes
-    weights = 1.0 / (RIGID_SCALE_M**2 + motion2)
-    Rk, tk, ok = weighted_kabsch(inputs[:, skin], fit, np.broadcast_to(weights, fit.shape[:2]))
+    r = np.linalg.norm(inputs[:, skin] - fit, axis=-1)
+    c = ROBUST_K * np.maximum(1.4826 * np.median(r, axis=1, keepdims=True), ROBUST_FLOOR_M)
+    weights = np.minimum(1.0, c / np.maximum(r, 1e-12)) / (RIGID_SCALE_M**2 + motion2)  # Huber: a stray marker counts less
+    Rk, tk, ok = weighted_kabsch(inputs[:, skin], fit, weights)
     E = np.swapaxes(Rk, 1, 2)
     d = -np.einsum("ni,nij->nj", tk, Rk)
     E[~ok], d[~ok] = np.eye(3), 0.0
     return E, d
+
+
+def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, steps: int = ROBUST_STEPS) -> np.ndarray:
+    """Weights of complete ``inputs`` (n, K, 3), markers that stray from the solved rig pulled in (Huber IRLS).
+
+    The model is a black box, so each step winsorises the observed markers
+    instead of weighting them: a marker farther than ``HUBER_K`` robust
+    scales from the rig at the current weights is moved onto that distance
+    (Huber's pseudo-observations), and the weights are predicted again. A
+    displaced or mislabelled marker then pulls like a marker at the
+    threshold, not like one 10 mm away.
+    """
+    W = np.asarray(model.predict(inputs), dtype=np.float64)
+    if steps <= 0 or not seen.any():
+        return W
+    D = model.input_deltas.reshape(model.input_deltas.shape[0], -1)
+    cur = inputs
+    for _ in range(steps):
+        fit = (np.clip(W, model.lo, model.hi) @ D).reshape(inputs.shape) + model.input_neutral
+        r = np.linalg.norm(inputs - fit, axis=-1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # frames that see no skin marker: no scale, no change
+            med = np.nanmedian(np.where(seen, r, np.nan), axis=1, keepdims=True)
+        c = ROBUST_K * np.maximum(1.4826 * np.nan_to_num(med, nan=0.0), ROBUST_FLOOR_M)
+        f = np.where(seen & (r > c), c / np.maximum(r, 1e-12), 1.0)
+        if (f == 1.0).all():
+            break
+        cur = fit + f[..., None] * (inputs - fit)
+        rows = np.flatnonzero((f < 1.0).any(1))
+        W[rows] = np.asarray(model.predict(cur[rows]), dtype=np.float64)
+    return W
+
+
+def _needs_assignment(X: np.ndarray, C: np.ndarray, pred: np.ndarray, base: np.ndarray, gate_m: float) -> np.ndarray:
+    """Frames whose labels the assignment could change: a labelled point beyond the gate of its marker's
+    prediction (a swap, a displaced sample), or a point of another column within the gate of a marker the
+    labels leave missing (an unlabelled fragment). The others keep their labels without an assignment."""
+    posed = np.isfinite(pred[..., 0]).all(1)
+    seen = np.isfinite(X[..., 0])
+    with np.errstate(invalid="ignore"):
+        far = (seen & ~(np.linalg.norm(X - pred, axis=-1) < gate_m)).any(1)
+    other = np.setdiff1d(np.arange(C.shape[1]), base[base >= 0])
+    near = np.zeros(X.shape[0], dtype=bool)
+    if other.size:
+        Co = C[:, other]
+        rows = np.flatnonzero(np.isfinite(Co[..., 0]).any(1) & (~seen).any(1) & posed)
+        for s in range(0, rows.size, 4096):
+            r = rows[s : s + 4096]
+            d = np.linalg.norm(Co[r][:, :, None] - pred[r][:, None], axis=-1)  # (n, M', K)
+            with np.errstate(invalid="ignore"):
+                near[r] = ((d < gate_m) & ~seen[r][:, None]).any((1, 2))
+    return posed & (far | near)
+
+
+def assign_markers(C: np.ndarray, pred: np.ndarray, gate_m: float) -> np.ndarray:
+    """Per frame, the capture column (or −1) of each predicted marker: ``linear_sum_assignment`` with a gate.
+
+    ``C`` (n, M, 3) are every capture column's points, ``pred`` (n, K, 3)
+    where the solved rig puts each marker; an assignment costs the squared
+    distance, and leaving a marker unassigned costs ``gate_m²``, so no point
+    farther than the gate is ever taken (a ghost, a displaced sample).
+    Frames without a prediction return −1 throughout.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    n, K, _ = pred.shape
+    out = np.full((n, K), -1, dtype=np.int64)
+    g2 = gate_m * gate_m
+    finite_c = np.isfinite(C[..., 0])
+    finite_p = np.isfinite(pred[..., 0])
+    for f in range(n):
+        cols = np.flatnonzero(finite_c[f])
+        ks = np.flatnonzero(finite_p[f])
+        if cols.size == 0 or ks.size == 0:
+            continue
+        d2 = ((pred[f, ks][:, None] - C[f, cols][None]) ** 2).sum(-1)
+        cost = np.hstack([d2, np.where(np.eye(ks.size, dtype=bool), g2, np.inf)])
+        cost = np.where(np.isfinite(cost), cost, 1e6 * g2 + d2.max(initial=0.0))
+        r, c = linear_sum_assignment(cost)
+        take = (c < cols.size) & (cost[r, np.minimum(c, cost.shape[1] - 1)] < g2)
+        out[f, ks[r[take]]] = cols[c[take]]
+    return out
 
 
 def _interpolate_poses(R: np.ndarray, t: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -937,20 +1083,61 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
     match = match_labels(first.labels, model.layout.labels, mapping=mapping,
                          original_labels=first.meta.get("labels_original"), source=name)
     factor = _units_factor(first, opts.units)
-    stable = model.stable & match.matched
-    if stable.sum() < 3:  # no stabilisation markers: the markers the rig's shapes move least stand in for them
-        stable = model.quiet & match.matched
+    from .calibrate import _matching
+
+    ignored = _matching(first.labels, opts.ignore)
+    stable_all = model.stable
+    if opts.head:
+        stable_all = _matching(model.layout.labels, opts.head)
+        if stable_all.sum() < 3:
+            raise ConfigError(f"{name}: --head {' '.join(opts.head)} matches {int(stable_all.sum())} layout markers, "
+                              "at least 3 are needed")
+    stable = stable_all & match.matched & ~np.isin(match.columns, np.flatnonzero(ignored))
+    if stable.sum() < 3 and not opts.head:  # no head markers: the markers the rig's shapes move least stand in
+        stable = model.quiet & match.matched & ~np.isin(match.columns, np.flatnonzero(ignored))
     stable_mask = stable if stable.sum() >= 3 else None
     overlap = opts.overlap(rate)
     acc = _Accumulator(n_total, len(model.shape_names), len(model.layout))
     state: dict[str, Any] = {"offsets": None}
 
+    sim = model.similarity
+
+    def to_rig(P: np.ndarray) -> np.ndarray:
+        if ignored.any():
+            P = np.where(ignored[None, :, None], np.nan, P)
+        X = match.apply(P)
+        if factor != 1.0:
+            X *= factor
+        if sim is not None:  # the calibration's capture → rig similarity: head poses and outputs in the rig's frame
+            X = sim.apply(X.reshape(-1, 3)).reshape(X.shape)
+        return X
+
+
     def layout_chunks() -> Iterator[np.ndarray]:
+        # the layout's markers, then every capture column (for the per-frame assignment)
         for part in _prepend(first, chunks):
-            X = match.apply(part.positions)
-            if factor != 1.0:
-                X *= factor
-            yield X
+            P = np.where(ignored[None, :, None], np.nan, part.positions) * factor
+            C = sim.apply(P.reshape(-1, 3)).reshape(P.shape) if sim is not None else P
+            yield np.concatenate([to_rig(part.positions), C], axis=1)
+
+    stretch, neutral_how = _neutral_stretch(opts, model, name, n_total)
+    if stretch is None and neutral_how == "auto":
+        stored = _stored_offsets(model)
+        stretch = _auto_stretch(source, opts, model, to_rig, stable_mask, match, rate, n_total, name, stored)
+        if stretch is not None:
+            neutral_how = "smallest solved expression"
+        elif stored is not None:
+            state["offsets"] = stored
+            neutral_how = "calibration offsets"
+        else:
+            neutral_how = "off (no stretch near rest)"
+    state["neutral_how"] = neutral_how
+    if stretch is not None:
+        a, b = stretch
+        Xn = to_rig(_frames_of(source, a, b, opts.chunk_frames, name))
+        _check_spacing(Xn, model, name, str(first.meta.get("units", "mm")) if opts.units is None else opts.units)
+        state["offsets"] = neutral_offsets(Xn, model, stable_mask, opts, rate)
+        state["neutral"] = {"frames": [a, b], "from": neutral_how}
 
     threads = threadpool_limits(limits=opts.blas_threads, user_api="blas") if opts.blas_threads else contextlib.nullcontext()
     with threads:
@@ -958,7 +1145,112 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
                  progress)
     if acc.counts["observed"] == 0:
         raise ReadError(f"{name}: every sample of the {match.n_matched} matched markers is missing")
-    return _finish(acc, n, rate, model, match, opts, name, stable, first_take, state["offsets"])
+    return _finish(acc, n, rate, model, match, opts, name, stable, first_take, state["offsets"], state.get("neutral"),
+                   state.get("neutral_how"))
+
+
+def _neutral_stretch(opts: SessionOptions, model: SessionModel, name: str,
+                     n_total: int) -> tuple[tuple[int, int] | None, str]:
+    """The neutral frames ``(start, stop)`` of this take, or None, and where they come from."""
+    if opts.neutral_frames:
+        return None, "first frames"
+    if isinstance(opts.neutral, str):
+        if opts.neutral != "off":
+            raise ConfigError(f"neutral must be a frame, (start, stop), 'off' or None, got {opts.neutral!r}")
+        return None, "off"
+    if opts.neutral is not None:
+        a, b = (int(opts.neutral), int(opts.neutral) + 1) if np.isscalar(opts.neutral) else map(int, opts.neutral)
+        if not 0 <= a < b <= n_total:
+            raise ConfigError(f"{name}: neutral frames {a}:{b} are outside the take's {n_total} frames")
+        return (a, b), "given"
+    prov = getattr(model.layout, "provenance", {}) or {}
+    stretch = prov.get("neutral")
+    same = (prov.get("method") == "calibrate" and stretch
+            and Path(str(prov.get("source", ""))).name == Path(name).name
+            and int(prov.get("take_frames", n_total)) == n_total)
+    if same:
+        return (int(stretch[0]), min(int(stretch[1]), n_total)), "calibration"
+    # another take of a calibrated session: look for its own neutral stretch; a layout as designed (a simulated
+    # take, markers where the layout says) has nothing to calibrate out
+    return None, "auto" if prov.get("method") == "calibrate" else "off"
+
+
+def _stored_offsets(model: SessionModel) -> np.ndarray | None:
+    """The skin markers' offsets ``calibrate`` saw at its neutral stretch (K, 3), layout order, or None."""
+    from .calibrate import NEUTRAL_OFFSETS_KEY
+
+    stored = (getattr(model.layout, "provenance", {}) or {}).get(NEUTRAL_OFFSETS_KEY)
+    if not stored:
+        return None
+    out = np.zeros_like(model.neutral)
+    for k, label in enumerate(model.layout.labels):
+        if label in stored:
+            out[k] = np.asarray(stored[label], dtype=np.float64)
+    return out if np.isfinite(out).all() else None
+
+
+def _auto_stretch(source: MarkerTake | str | Path, opts: SessionOptions, model: SessionModel, to_rig, stable_mask,
+                  match: LabelMatch, rate: float, n_total: int, name: str,
+                  offsets: np.ndarray | None = None) -> tuple[int, int] | None:
+    """Solve every k-th frame (at most :data:`NEUTRAL_SCAN`), pick the stretch whose solved expression is smallest.
+
+    ``offsets`` are removed first (those ``calibrate`` stored, for another
+    take of a calibrated session).
+
+    None when even that stretch is not near rest (its frames' largest weight
+    above :data:`NEUTRAL_MAX_WEIGHT` on average): a take without a neutral
+    moment keeps its markers where they are.
+    """
+    from dataclasses import replace
+
+    step = max(1, -(-n_total // NEUTRAL_SCAN))
+    if isinstance(source, MarkerTake):
+        P = source.positions[::step]
+    else:
+        from ..io.c3d import iter_markers
+
+        parts = []
+        for chunk in iter_markers(source, chunk_frames=opts.chunk_frames):
+            g = int(chunk.meta["frame_offset"]) + np.arange(chunk.n_frames)
+            parts.append(chunk.positions[g % step == 0])
+        P = np.concatenate(parts) if parts else np.zeros((0, len(match.capture_labels), 3))
+    w = max(1, int(round(NEUTRAL_SECONDS * rate / step)))
+    if P.shape[0] < w:
+        return None
+    X = to_rig(P)
+    quick = replace(opts, filter_hz=None, assign=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        out = _process(X, 0, X.shape[0], model, np.zeros_like(model.neutral) if offsets is None else offsets,
+                       stable_mask, match.matched, quick, rate / step)
+    W = out["W"]
+    bad = (out["flags"] & (NO_DATA | NO_POSE)) > 0
+    score = np.where(bad, np.inf, W.sum(1))
+    top = np.where(bad, np.inf, W.max(1))
+    mean = np.convolve(np.where(np.isfinite(score), score, 1e6), np.ones(w) / w, mode="valid")
+    a = int(np.argmin(mean))
+    if not np.mean(top[a : a + w]) <= NEUTRAL_MAX_WEIGHT:
+        return None
+    start = a * step
+    return start, min(start + max(1, int(round(NEUTRAL_SECONDS * rate))), n_total)
+
+
+def _frames_of(source: MarkerTake | str | Path, a: int, b: int, chunk_frames: int, name: str) -> np.ndarray:
+    """Frames ``a:b`` of a take or a C3D file (capture columns, metres)."""
+    if isinstance(source, MarkerTake):
+        return source.positions[a:b]
+    from ..io.c3d import iter_markers
+
+    parts = []
+    for chunk in iter_markers(source, chunk_frames=chunk_frames):
+        s = int(chunk.meta["frame_offset"])
+        if s + chunk.n_frames > a and s < b:
+            parts.append(chunk.positions[max(a - s, 0) : b - s])
+        if s + chunk.n_frames >= b:
+            break
+    if not parts:
+        raise ReadError(f"{name}: neutral frames {a}:{b} are outside the take")
+    return np.concatenate(parts)
 
 
 def _run(chunks: Iterator[np.ndarray], overlap: int, state: dict[str, Any], opts: SessionOptions, model: SessionModel,
@@ -966,16 +1258,41 @@ def _run(chunks: Iterator[np.ndarray], overlap: int, state: dict[str, Any], opts
          acc: "_Accumulator", n_total: int, progress: Progress | None) -> int:
     """Solve every window into ``acc``; returns the number of frames done."""
     done = 0
-    for X, lo, hi in _windows(chunks, overlap):
-        if state["offsets"] is None:
+    K = len(model.layout)
+    base = np.where(match.matched, match.columns, -1)
+    for XC, lo, hi in _windows(chunks, overlap):
+        X, C = XC[:, :K], XC[:, K:]
+        if not state.get("checked"):
             _check_spacing(X, model, name, str(first.meta.get("units", "mm")) if opts.units is None else opts.units)
+            state["checked"] = True
+        if state["offsets"] is None:
             state["offsets"] = (neutral_offsets(X[: opts.neutral_frames], model, stable_mask, opts, rate)
                                 if opts.neutral_frames else np.zeros_like(model.neutral))
-            if opts.neutral_frames:
-                model = model.relocated(state["offsets"])
+        if not state.get("relocated"):  # markers glued off their layout point: solve with the deltas where they are
+            model = model.relocated(state["offsets"])
+            state["relocated"] = True
         out = _process(X, lo, hi, model, state["offsets"], stable_mask, match.matched, opts, rate)
+        A = np.where(np.isfinite(X[..., 0]), base[None], -1)
+        if opts.assign:
+            pred = out["pred"]
+            need = _needs_assignment(X, C, pred, base, opts.gate_mm * 1e-3)
+            new = A.copy()
+            if need.any():
+                new[need] = assign_markers(C[need], pred[need], opts.gate_mm * 1e-3)
+            named = A >= 0
+            agree = float((new == A)[named].mean()) if named.any() else 1.0
+            if agree < MIN_AGREEMENT:
+                # the assignment would throw away most of the labelled samples: the labels are not what is
+                # wrong, the model is (the residual check below says so); keep the labels as they are
+                state["disagree"] = state.get("disagree", 0) + 1
+                new = A
+            if (new != A).any():
+                A = new
+                X2 = np.where((A >= 0)[..., None], np.take_along_axis(C, np.maximum(A, 0)[..., None], axis=1), np.nan)
+                out = _process(X2, lo, hi, model, state["offsets"], stable_mask, match.matched, opts, rate)
         s, e = done, done + (hi - lo)
         acc.grow(e)
+        acc.assign[s:e] = A[lo:hi]
         acc.W[s:e] = out["W"]
         acc.R[s:e], acc.t[s:e] = out["R"], out["t"]
         acc.stab[s:e], acc.res[s:e], acc.flags[s:e] = out["stab"], out["res"], out["flags"]
@@ -995,7 +1312,8 @@ def _prepend(first: MarkerTake, rest: Iterator[MarkerTake]) -> Iterator[MarkerTa
 
 
 def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: LabelMatch, opts: SessionOptions,
-            name: str, stable: np.ndarray, first: MarkerTake, offsets: np.ndarray | None) -> Session:
+            name: str, stable: np.ndarray, first: MarkerTake, offsets: np.ndarray | None,
+            neutral_info: dict[str, Any] | None = None, state_how: str | None = None) -> Session:
     flags = acc.flags[:n]
     valid = np.isfinite(acc.R[:n]).all((1, 2))
     if not valid.any():
@@ -1013,6 +1331,9 @@ def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: 
     ang = np.radians(matrix_to_euler(rel, "YXZ"))
     channels = {"HeadYaw": ang[:, 0], "HeadPitch": ang[:, 1], "HeadRoll": ang[:, 2]}
     meta = {"source": name, "generator": "mocaptools solve", "model": model.name, "layout": getattr(model.layout, "name", "")}
+    first_frame = int(first.meta.get("first_frame", 1) or 1)
+    if first_frame > 1:  # the capture system's frame number of the take's first frame: where its timecode starts
+        meta["start_seconds"] = (first_frame - 1) / rate
     curves = Curves(W, list(model.shape_names), rate, None, channels, meta)
     res, stab = acc.res[:n], acc.stab[:n]
     flagged = flags > 0
@@ -1025,16 +1346,57 @@ def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: 
                    "refined": bool(opts.refine_pose),
                    "residual_mm": _quantiles(stab)}
     off_mm = np.linalg.norm(offsets, axis=1) * 1e3 if offsets is not None else np.zeros(0)
-    neutral = {"frames": opts.neutral_frames, "offset_mm": _quantiles(off_mm) if opts.neutral_frames else {}}
+    used = bool(opts.neutral_frames or neutral_info)
+    neutral = {"frames": neutral_info["frames"] if neutral_info else opts.neutral_frames,
+               "from": neutral_info["from"] if neutral_info else ("first frames" if opts.neutral_frames else
+                                                                   state_how or "off"),
+               "offset_mm": _quantiles(off_mm) if used else {}}
+    med = float(np.nanmedian(res)) if np.isfinite(res).any() else np.inf
+    if med > opts.refuse_mm and not opts.force:
+        raise SolveError(f"{name}: the model does not explain this take: median marker-fit residual {med:.1f} mm "
+                         f"(over {opts.refuse_mm:g} mm); wrong model or not a face capture? (--force writes it anyway)")
+    labels_report = match.to_dict() | _assignment_report(acc.assign[:n], match, first.labels, model.layout.labels)
     report = {
         "source": name, "frames": n, "rate": rate, "model": model.name, "layout": getattr(model.layout, "name", ""),
         "units": {"declared": first.meta.get("units", "mm"), "override": opts.units},
-        "labels": match.to_dict(), "labels_summary": match.summary(),
+        "labels": labels_report, "labels_summary": match.summary() + _assignment_line(labels_report),
         "stabilisation": stab_report, "neutral": neutral, "gaps": dict(acc.counts),
         "filter_hz": opts.filter_hz, "residual_mm": _quantiles(res), "flagged": flag_report,
         "per_frame": {"residual_mm": _rounded(res), "stabilisation_mm": _rounded(stab), "flags": flags.tolist()},
     }
     return Session(curves, head, res, stab, flags, report)
+
+
+#: Label segments kept per marker in a report.
+MAX_SEGMENTS = 2000
+
+
+def _assignment_report(A: np.ndarray, match: LabelMatch, capture: list[str], layout: list[str]) -> dict[str, Any]:
+    """Swaps and re-labels of the per-frame assignment, and each marker's segments ``[start, stop, capture label]``."""
+    base = np.where(match.matched, match.columns, -1)[None]
+    got = A >= 0
+    segments: dict[str, list[list[Any]]] = {}
+    for k, label in enumerate(layout):
+        a = A[:, k]
+        change = np.flatnonzero(np.diff(a) != 0) + 1
+        starts = np.concatenate([[0], change])
+        stops = np.concatenate([change, [a.size]])
+        segs = [[int(x), int(y), capture[int(a[x])]] for x, y in zip(starts, stops) if a[x] >= 0]
+        segments[label] = segs[:MAX_SEGMENTS]
+    return {
+        "assigned_samples": int(got.sum()),
+        "relabelled_samples": int((got & (A != base) & (base >= 0)).sum()),
+        "recovered_samples": int((got & (base < 0)).sum()),
+        "unassigned_samples": int((~got & (base >= 0)).sum()),
+        "segments": segments,
+    }
+
+
+def _assignment_line(r: dict[str, Any]) -> str:
+    if not (r["relabelled_samples"] or r["recovered_samples"]):
+        return ""
+    return (f"\nlabels: {r['assigned_samples']} samples assigned to the rig's predictions; "
+            f"{r['relabelled_samples']} re-labelled (swaps), {r['recovered_samples']} taken from other columns")
 
 
 def _rounded(x: np.ndarray) -> list[float | None]:
