@@ -2,7 +2,7 @@
 
 ``MOCAPTOOLS_TEST_REQUIRE`` lists the prerequisites that must be present
 (comma-separated: ``shared``, ``bpy``, ``gltf-validator``, ``dask``,
-``fps-plugin``; ``all`` for every one). CI sets it to what it installed, so a
+``fps-plugin``, ``chromium``; ``all`` for every one). CI sets it to what it installed, so a
 test there fails instead of skipping when its prerequisite went missing.
 """
 
@@ -13,7 +13,7 @@ from typing import NoReturn
 
 import pytest
 
-PREREQUISITES = ("shared", "bpy", "gltf-validator", "dask", "fps-plugin")
+PREREQUISITES = ("shared", "bpy", "gltf-validator", "dask", "fps-plugin", "chromium")
 REQUIRED = {p.strip() for p in os.environ.get("MOCAPTOOLS_TEST_REQUIRE", "").split(",") if p.strip()}
 
 
