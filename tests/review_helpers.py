@@ -20,12 +20,16 @@ from mocaptools.solve.model import save_model, train_model
 LAYOUT = "facerobot35-like"
 
 
-def make_session(folder: Path, *, seconds: float = 6.0, rate: float = 120.0, swaps: int = 2, seed: int = 0) -> dict[str, Path]:
-    """Write rig.glb, layout.json, model.npz, take.c3d, then solve: take.glb and report.json. Returns their paths."""
+def make_session(folder: Path, *, seconds: float = 6.0, rate: float = 120.0, swaps: int = 2, seed: int = 0,
+                 rig=None) -> dict[str, Path]:
+    """Write rig.glb, layout.json, model.npz, take.c3d, then solve: take.glb and report.json. Returns their paths.
+
+    ``rig``: the face (default: the bundled sample rig).
+    """
     from cli_helpers import run
 
     folder.mkdir(parents=True, exist_ok=True)
-    rig = make_sample_rig()
+    rig = make_sample_rig() if rig is None else rig
     paths = {"rig": io.write_rig(rig, folder / "rig.glb")}
     layout = place(LAYOUT, rig)
     paths["layout"] = layout.save(folder / "layout.json")

@@ -125,7 +125,8 @@ def test_vendored_three_is_the_pinned_release():
     assert f'="{THREE_VERSION.split(".")[1]}"' in (VENDOR / "three.core.min.js").read_text()  # three's REVISION
 
 
-def test_page_is_self_contained(page, session):
+def test_page_is_self_contained(page, session, loaded, tmp_path):
+    report = loaded[3]
     text = page.read_text()
     assert "Copyright" in text and "three.js authors" in text.lower()  # the licence travels with the code
     # nothing loaded from elsewhere: every src/href is a data: URL, a fragment, or absent
@@ -133,11 +134,22 @@ def test_page_is_self_contained(page, session):
         assert attr.startswith(("data:", "#")), attr
     imports = json.loads(re.search(r'<script type="importmap">(.*?)</script>', text, re.S).group(1))["imports"]
     assert set(imports) == set(MODULES) and all(u.startswith("data:text/javascript;base64,") for u in imports.values())
-    glb = re.search(r'<script type="application/octet-stream" id="review-glb">(.*?)</script>', text, re.S).group(1)
     import base64
-    import gzip
 
-    assert gzip.decompress(base64.b64decode(glb)) == session["solved"].read_bytes()  # the glTF as solve wrote it
+    glb = "".join(re.findall(r'<script type="application/octet-stream" class="review-glb">(.*?)</script>', text, re.S))
+    embedded = tmp_path / "embedded.glb"
+    embedded.write_bytes(base64.b64decode(glb))
+    assert not io.gltf.validate(embedded)
+    # the solved glb, lighter: the same rig, the weights to 1/65535, no head channels (the viewer does not read them)
+    rig, solved = io.read_rig(session["solved"]), io.read_curves(session["solved"])
+    rig2, curves = io.read_rig(embedded), io.read_curves(embedded)
+    np.testing.assert_array_equal(rig2.neutral, rig.neutral)
+    np.testing.assert_array_equal(rig2.deltas, rig.deltas)
+    np.testing.assert_array_equal(rig2.triangles, rig.triangles)
+    assert curves.fps == solved.fps and curves.n_frames == report["frames"]
+    assert np.abs(curves.weights - solved.weights).max() <= 0.5 / 65535 + 1e-7
+    assert solved.channels and not curves.channels
+    assert embedded.stat().st_size < session["solved"].stat().st_size
 
 
 def test_cli_errors_are_one_line(session, run, tmp_path):

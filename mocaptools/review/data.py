@@ -190,10 +190,11 @@ def build_review(take: MarkerTake, rig, curves, *, layout=None, report: dict[str
     from ..capture.labels import match_labels
 
     n = take.n_frames
+    solved, src = curves.meta.get("source", "the solved curves"), take.meta.get("source", "the take")
     if curves.n_frames != n:
-        raise ReadError(f"{title}: the solved curves have {curves.n_frames} frames, the take {n}")
+        raise ReadError(f"{solved}: {curves.n_frames} frames, but {src} has {n}: not the solve of this take")
     if abs(curves.fps - take.rate) > 1e-6 * take.rate:
-        raise ReadError(f"{title}: the solved curves are at {curves.fps:g} fps, the take at {take.rate:g} Hz")
+        raise ReadError(f"{solved}: {curves.fps:g} fps, but {src} is at {take.rate:g} Hz: not the solve of this take")
     if report is not None:
         _check_report(report, report_path or Path("report"), n)
     summary: dict[str, str] = {}

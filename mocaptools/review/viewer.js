@@ -11,18 +11,6 @@ const review = window.review = { ready: false, frame: 0, playing: false, data, t
 document.getElementById('title').textContent = data.title;
 if (!data.virtual) for (const id of ['legend-virtual', 'show-solved-label']) document.getElementById(id).remove();
 
-function base64Bytes(text) {
-  if (Uint8Array.fromBase64) return Uint8Array.fromBase64(text);
-  const bin = atob(text), out = new Uint8Array(bin.length);
-  for (let i = 0; i < bin.length; i++) out[i] = bin.charCodeAt(i);
-  return out;
-}
-// the glb and the markers are gzipped and base64-encoded in script elements
-async function embedded(id) {
-  const gz = new Response(base64Bytes(document.getElementById(id).textContent)).body;
-  return new Response(gz.pipeThrough(new DecompressionStream('gzip'))).arrayBuffer();
-}
-
 // -- scene ------------------------------------------------------------------------------------
 const view = document.getElementById('view');
 const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
@@ -39,7 +27,8 @@ const controls = new OrbitControls(camera, renderer.domElement);
 let dirty = true;
 controls.addEventListener('change', () => { dirty = true; });
 
-const [glbBuffer, markerBuffer] = await Promise.all([embedded('review-glb'), embedded('review-markers')]);
+// decoding started while the page was parsed (decode.js): the promises are there
+const [glbBuffer, markerBuffer] = await Promise.all([window.reviewDecoding['review-glb'], window.reviewDecoding['review-markers']]);
 review.timings.decoded = performance.now();
 const gltf = await new GLTFLoader().parseAsync(glbBuffer, '');
 review.timings.parsed = performance.now();
@@ -48,7 +37,7 @@ let face = null;
 gltf.scene.traverse((o) => { if (!face && o.isMesh && o.morphTargetInfluences) face = o; });
 if (!face) throw new Error('the glTF holds no mesh with morph targets');
 face.geometry.computeVertexNormals();
-face.material = new THREE.MeshStandardMaterial({ color: 0xd8b8a0, roughness: 0.75, metalness: 0.0 });
+face.material = new THREE.MeshLambertMaterial({ color: 0xd8b8a0 });
 const mixer = new THREE.AnimationMixer(gltf.scene);
 const clip = gltf.animations[0];
 if (clip) {
@@ -312,6 +301,7 @@ renderer.domElement.addEventListener('pointerleave', () => { tip.hidden = true; 
 
 // -- loop -------------------------------------------------------------------------------------
 window.addEventListener('resize', resize);
+review.timings.setup = performance.now();
 resize();
 setFrame(hashFrame() ?? 0);
 function loop(now) {
@@ -322,9 +312,10 @@ function loop(now) {
   if (dirty) { renderer.render(scene, camera); dirty = false; }
   requestAnimationFrame(loop);
 }
+review.timings.framed = performance.now();
 renderer.render(scene, camera);
 dirty = false;
-review.loadMs = performance.now();
+review.loadMs = review.timings.drawn = performance.now();
 review.ready = true;
 document.body.dataset.ready = '1';
 requestAnimationFrame(loop);
