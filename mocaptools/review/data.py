@@ -161,9 +161,8 @@ def _report_summary(report: dict[str, Any]) -> dict[str, str]:
     if fl:
         by = ", ".join(f"{k}: {v}" for k, v in (fl.get("by") or {}).items() if v)
         out["flagged"] = f"{fl.get('frames', 0)} of {report.get('frames', '?')} frames" + (f" ({by})" if by else "")
-    for key in ("model", "source"):
-        if report.get(key):
-            out[key] = str(report[key])
+    if report.get("model"):
+        out["model"] = str(report["model"])
     return out
 
 

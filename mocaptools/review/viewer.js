@@ -122,10 +122,10 @@ function resize() {
   renderer.setSize(w, h, false);
   camera.aspect = w / h;
   const fov = THREE.MathUtils.degToRad(camera.fov);
-  const fitH = (extent.y * 1.15) / (2 * Math.tan(fov / 2));
-  const fitW = (extent.x * 1.15) / (2 * Math.tan(fov / 2) * camera.aspect);
+  const fitH = (extent.y * 1.08) / (2 * Math.tan(fov / 2));
+  const fitW = (extent.x * 1.08) / (2 * Math.tan(fov / 2) * camera.aspect);
   if (!review.framed) {
-    camera.position.set(centre.x, centre.y, centre.z + extent.z / 2 + Math.max(fitH, fitW));
+    camera.position.set(centre.x, centre.y, centre.z + extent.z / 4 + Math.max(fitH, fitW));
     controls.target.copy(centre);
     review.framed = true;
   }
@@ -235,6 +235,11 @@ function drawChart() {
     ctx.fillStyle = '#c8ccd2';
     ctx.font = `${11 * dpr}px sans-serif`;
     ctx.fillText(`residual, mm (0–${yMax.toFixed(2)})`, 4 * dpr, 13 * dpr);
+  }
+  if (!residual) {
+    ctx.fillStyle = '#9aa3ad';
+    ctx.font = `${12 * dpr}px sans-serif`;
+    ctx.fillText('no residual: review with --report (or --layout) to see it per frame', 8 * dpr, H / 2);
   }
   ctx.strokeStyle = '#ffffff';
   ctx.lineWidth = dpr;
