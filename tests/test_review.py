@@ -10,13 +10,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from mocaptools import io
 from mocaptools.errors import ReadError
 from mocaptools.layout import Layout
 from mocaptools.review import build_review, render
 from mocaptools.review.chromium import Chromium, find_chromium
-from mocaptools.review.page import MODULES, THREE_VERSION
+from mocaptools.review.page import MARKER_STEP_M, MODULES, THREE_VERSION, quantise_markers
 
 VENDOR = Path(__file__).resolve().parents[1] / "mocaptools" / "review" / "vendor" / "three"
 BACKGROUND = (0x20, 0x24, 0x2A)  # the viewer's clear colour
@@ -117,6 +120,28 @@ def test_mismatched_inputs_are_refused(loaded, session):
 
 
 # -- page -------------------------------------------------------------------------------------
+@settings(max_examples=60, deadline=None)
+@given(hnp.arrays(np.float64, hnp.array_shapes(min_dims=3, max_dims=3, min_side=1, max_side=6).map(lambda s: (*s[:2], 3)),
+                  elements=st.one_of(st.floats(-0.16, 0.16), st.just(np.nan))))
+def test_quantised_markers_come_back_within_half_a_step(markers):
+    """What the page decodes (steps × 10 µm + median) is within 5 µm of the markers; missing stays missing."""
+    markers[np.isnan(markers).any(-1)] = np.nan
+    q, offset = quantise_markers(markers)
+    n, K, _ = markers.shape
+    assert q.shape == (K, 3, n) and q.dtype == np.dtype("<i2")
+    back = np.where(q == -32768, np.nan, q * MARKER_STEP_M + offset[:, :, None]).transpose(2, 0, 1)
+    gone = np.isnan(back)
+    assert (gone == np.isnan(markers)).all()  # nothing farther than 327 mm from the median here: nothing dropped
+    np.testing.assert_array_less(np.abs(back[~gone] - markers[~gone]), MARKER_STEP_M / 2 + 1e-12)
+
+
+def test_markers_beyond_the_int16_range_are_drawn_missing():
+    markers = np.zeros((5, 2, 3))
+    markers[3, 1, 2] = 0.5  # half a metre from the marker's median: a glitch, not a face
+    q, _ = quantise_markers(markers)
+    assert q[1, 2, 3] == -32768 and (np.delete(q.reshape(-1), 1 * 15 + 2 * 5 + 3) == 0).all()
+
+
 def test_vendored_three_is_the_pinned_release():
     sums = dict(line.split()[::-1] for line in (VENDOR / "SHA256SUMS").read_text().splitlines())
     for name, digest in sums.items():
