@@ -9,7 +9,8 @@ solved by ``mocaptools solve --report`` and reviewed by ``mocaptools review``.
   the page's own ``performance.now()`` when it is ready) in headless Chromium
   with software WebGL, median of 3 opens. Target ≤ 3 s. Baseline in the same
   run: the page of a 6-second take of the same rig (browser start-up, three.js,
-  shader compilation: what does not grow with the take). Also printed: the CPU
+  shader compilation: what does not grow with the take), and the floor of any
+  three.js page: the same vendored modules drawing one lit sphere. Also printed: the CPU
   time all of Chromium's processes spent on an open, which other jobs on the
   machine do not inflate as they do the wall time.
 - Size: the page against the glb plus the marker data (the C3D file). Target ≤ 3×.
@@ -47,6 +48,29 @@ def _review(paths: dict[str, Path], out: Path) -> float:
     if result.exit_code != 0:
         raise SystemExit(result.output)
     return time.perf_counter() - t
+
+
+MINIMAL = """<!doctype html><html><body style="margin:0"><script type="importmap">IMPORTMAP</script>
+<script type="module">
+import * as THREE from 'three';
+const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+renderer.setSize(innerWidth, innerHeight);
+document.body.appendChild(renderer.domElement);
+const scene = new THREE.Scene(), camera = new THREE.PerspectiveCamera(30, innerWidth / innerHeight, 0.01, 10);
+camera.position.z = 3;
+scene.add(new THREE.HemisphereLight(0xffffff, 0x404040, 2));
+scene.add(new THREE.Mesh(new THREE.SphereGeometry(0.5, 64, 32), new THREE.MeshLambertMaterial({ color: 0xd8b8a0 })));
+renderer.render(scene, camera);
+window.review = { ready: true, loadMs: performance.now() };
+</script></body></html>"""
+
+
+def _minimal_page(path: Path) -> Path:
+    """The floor of any three.js page: the same vendored modules, one lit sphere drawn once."""
+    from mocaptools.review.page import import_map
+
+    path.write_text(MINIMAL.replace("IMPORTMAP", import_map()), encoding="utf-8")
+    return path
 
 
 def _tree_cpu(pid: int) -> float:
@@ -108,6 +132,7 @@ def main() -> None:
               f"{time.perf_counter() - t:.1f} s", flush=True)
         write_s = _review(long, tmp / "long.html")
         _review(short, tmp / "short.html")
+        floor_runs, floor_cpu = _open_times(_minimal_page(tmp / "minimal.html"))
         base_runs, base_cpu = _open_times(tmp / "short.html")
         base = statistics.median(base_runs)
         opens, cpu = _open_times(tmp / "long.html")
@@ -121,8 +146,10 @@ def main() -> None:
         print(f"open in headless Chromium: median {med:.2f} s (runs {', '.join(f'{x:.2f}' for x in opens)})  "
               f"[target <= {TARGET_S:g} s]")
         print(f"CPU time Chromium spent opening it (all its processes): median {statistics.median(cpu):.2f} s; "
-              f"6-second take page {statistics.median(base_cpu):.2f} s; load average {os.getloadavg()[0]:.1f} on "
-              f"{os.cpu_count()} cores")
+              f"6-second take page {statistics.median(base_cpu):.2f} s; one-sphere three.js page "
+              f"{statistics.median(floor_cpu):.2f} s; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        print(f"floor, a three.js page drawing one sphere (same modules, same browser): median "
+              f"{statistics.median(floor_runs):.2f} s (runs {', '.join(f'{x:.2f}' for x in floor_runs)})")
         print(f"baseline, 6-second take page: median {base:.2f} s (runs {', '.join(f'{x:.2f}' for x in base_runs)}); "
               f"the 10-minute take adds {med - base:.2f} s ({med / base:.1f}x)")
 

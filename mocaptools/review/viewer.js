@@ -13,7 +13,18 @@ if (!data.virtual) for (const id of ['legend-virtual', 'show-solved-label']) doc
 
 // -- scene ------------------------------------------------------------------------------------
 const view = document.getElementById('view');
-const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+// multisampling only with a GPU: software WebGL (SwiftShader, headless) would spend a second on it
+function softwareWebGL() {
+  const gl = document.createElement('canvas').getContext('webgl2');
+  if (!gl) return true;
+  const info = gl.getExtension('WEBGL_debug_renderer_info');
+  const name = info ? String(gl.getParameter(info.UNMASKED_RENDERER_WEBGL)) : '';
+  gl.getExtension('WEBGL_lose_context')?.loseContext();
+  return /swiftshader|llvmpipe|software/i.test(name);
+}
+const software = softwareWebGL();
+review.software = software;
+const renderer = new THREE.WebGLRenderer({ antialias: !software, preserveDrawingBuffer: true });
 renderer.setPixelRatio(window.devicePixelRatio);
 renderer.setClearColor(0x20242a);
 view.appendChild(renderer.domElement);
@@ -64,19 +75,28 @@ const radius = Math.max(size.x, size.y, size.z) / 110;
 const sphere = new THREE.SphereGeometry(radius, 14, 10);
 const capturedMat = new THREE.MeshBasicMaterial({ color: 0xff8c1a });
 const virtualMat = new THREE.MeshBasicMaterial({ color: 0x3fa9ff });
+// one instanced mesh per kind (two draw calls, not one per marker: software WebGL pays per draw);
+// markers.captured[k] / markers.virtual[k] hold each marker's position and whether it is seen
 const markers = { captured: [], virtual: [] };
+const meshes = { captured: new THREE.InstancedMesh(sphere, capturedMat, Math.max(K, 1)) };
+meshes.captured.userData.kind = 'captured';
+if (data.virtual) {
+  meshes.solved = new THREE.InstancedMesh(sphere, virtualMat, Math.max(K, 1));
+  meshes.solved.userData.kind = 'solved (virtual)';
+}
+for (const mesh of Object.values(meshes)) { mesh.frustumCulled = false; scene.add(mesh); }
 for (let k = 0; k < K; k++) {
-  const c = new THREE.Mesh(sphere, capturedMat);
-  c.userData = { k, kind: 'captured' };
-  markers.captured.push(c);
-  scene.add(c);
-  if (data.virtual) {
-    const v = new THREE.Mesh(sphere, virtualMat);
-    v.scale.setScalar(0.7);
-    v.userData = { k, kind: 'solved (virtual)' };
-    markers.virtual.push(v);
-    scene.add(v);
-  }
+  markers.captured.push({ position: new THREE.Vector3(), visible: false });
+  if (data.virtual) markers.virtual.push({ position: new THREE.Vector3(), visible: true });
+}
+const instance = new THREE.Matrix4();
+function syncInstances(mesh, list, scale) {
+  list.forEach((m, k) => {
+    const s = m.visible ? scale : 0;
+    mesh.setMatrixAt(k, instance.makeScale(s, s, s).setPosition(m.position));
+  });
+  mesh.instanceMatrix.needsUpdate = true;
+  mesh.computeBoundingSphere();
 }
 // a line from each captured marker to its solved position: what the solve did not explain
 const errorLines = new THREE.LineSegments(new THREE.BufferGeometry(), new THREE.LineBasicMaterial({ color: 0xff4d4d }));
@@ -91,6 +111,7 @@ function placeMarkers(f) {
     const m = markers.captured[k];
     m.visible = markerAt(f, k, m.position);
   }
+  syncInstances(meshes.captured, markers.captured, 1);
   if (!vD) return;
   const w = face.morphTargetInfluences, L = w.length, lines = errorLines.geometry.attributes.position.array;
   for (let k = 0; k < K; k++) {
@@ -106,6 +127,7 @@ function placeMarkers(f) {
     lines.set(seen ? [c.x, c.y, c.z, x, y, z] : [x, y, z, x, y, z], 6 * k);
   }
   errorLines.geometry.attributes.position.needsUpdate = true;
+  syncInstances(meshes.solved, markers.virtual, 0.7);
 }
 
 // -- camera framing ---------------------------------------------------------------------------
@@ -162,8 +184,7 @@ function play() {
 }
 function pause() { review.playing = false; playBtn.textContent = 'Play'; }
 function show(kind, on) {
-  const group = kind === 'captured' ? markers.captured : markers.virtual;
-  for (const m of group) m.layers.set(on ? 0 : 1);
+  if (meshes[kind]) meshes[kind].layers.set(on ? 0 : 1);
   if (kind === 'solved') errorLines.layers.set(on ? 0 : 1);
   const box = document.getElementById(`show-${kind}`);
   if (box) box.checked = on;
@@ -290,9 +311,9 @@ renderer.domElement.addEventListener('pointermove', (e) => {
   const rect = renderer.domElement.getBoundingClientRect();
   pointer.set(((e.clientX - rect.left) / rect.width) * 2 - 1, -((e.clientY - rect.top) / rect.height) * 2 + 1);
   ray.setFromCamera(pointer, camera);
-  const hits = ray.intersectObjects([...markers.captured, ...markers.virtual].filter((m) => m.visible && m.layers.test(camera.layers)), false);
-  if (!hits.length) { tip.hidden = true; return; }
-  const { k, kind } = hits[0].object.userData;
+  const hits = ray.intersectObjects(Object.values(meshes).filter((m) => m.layers.test(camera.layers)), false);
+  if (!hits.length || hits[0].instanceId >= K) { tip.hidden = true; return; }
+  const k = hits[0].instanceId, kind = hits[0].object.userData.kind;
   let text = `${data.labels[k]} — ${kind}`;
   if (markers.virtual.length && markers.captured[k].visible) {
     text += ` · ${(markers.captured[k].position.distanceTo(markers.virtual[k].position) * 1000).toFixed(2)} mm captured ↔ solved`;
