@@ -36,16 +36,20 @@ def review(take_path, solved_path, output, report_path, layout_path) -> None:
         raise ReadError(f"{solved}: no such file")
     if solved.suffix.lower() != ".glb":
         raise ReadError(f"{solved}: the solved animation must be a .glb (as solve -o take.glb writes it)")
-    take = read_markers(take_path)
-    rig = io.read_rig(solved)
-    curves = io.read_curves(solved)
-    report = io.read_json(report_path, "solve report") if report_path else None
-    layout = Layout.load(layout_path) if layout_path else None
-    if layout is None and report is not None:
-        layout = layout_from_report(report, Path(report_path))
-    data = build_review(take, rig, curves, layout=layout, report=report,
-                        report_path=Path(report_path) if report_path else None, title=Path(take_path).name)
-    write_page(data, solved, out, inputs=inputs)
+    with options.Progress("review") as progress:
+        take = read_markers(take_path)
+        rig = io.read_rig(solved)
+        curves = io.read_curves(solved)
+        report = io.read_json(report_path, "solve report") if report_path else None
+        layout = Layout.load(layout_path) if layout_path else None
+        if layout is None and report is not None:
+            layout = layout_from_report(report, Path(report_path))
+        progress("frames", 0, 2 * take.n_frames)
+        data = build_review(take, rig, curves, layout=layout, report=report,
+                            report_path=Path(report_path) if report_path else None, title=Path(take_path).name)
+        progress("frames", take.n_frames, 2 * take.n_frames)  # stabilised; then encoded and written
+        write_page(data, solved, out, inputs=inputs)
+        progress("frames", 2 * take.n_frames, 2 * take.n_frames)
     size = out.stat().st_size / 1e6
     where = "beside the face (no layout)" if data.beside else "over the face"
     click.echo(f"wrote {out}: {data.n_frames} frames at {data.rate:g} Hz, {len(data.labels)} markers {where}, "
