@@ -174,9 +174,9 @@ def viewer_glb(glb: bytes) -> bytes:
     return struct.pack("<4sII", b"glTF", 2, 12 + len(out)) + out
 
 
-#: Base64 characters per script element (a multiple of 4, so each decodes alone): Chromium parses many
-#: megabyte-sized text nodes in a third of the time it takes for one of tens of megabytes.
-CHUNK_CHARS = 1 << 20
+#: Base64 characters per script element (a multiple of 4, so each decodes alone): Chromium reads many
+#: text nodes of a quarter of a megabyte faster than one of tens of megabytes (about twice, headless).
+CHUNK_CHARS = 1 << 18
 
 
 def embed_binary(raw: bytes, name: str) -> str:
