@@ -20,7 +20,7 @@ checks of issue 10 follow it. ``--moonshot`` adds 15 greedy markers with the
 default solver at 0.1 mm. The lsq column is the baseline of the same run.
 
     python benchmarks/bench_defaults.py -o /tmp/bench-defaults            # all 7 actors
-    python benchmarks/bench_defaults.py -o /tmp/bd --actors actor_A --roms csv
+    python benchmarks/bench_defaults.py -o /tmp/bd --actors actor_A actor_G --layouts kmeans
 
 Cells run in-process through click (the same code as the ``mocaptools``
 command, without ~1 s of start-up per call) on ``--jobs`` processes; a cell
@@ -214,6 +214,7 @@ def main() -> int:
     ap.add_argument("-o", "--out", type=Path, required=True, help="work folder (resumable)")
     ap.add_argument("--actors", nargs="+", default=list(ACTORS))
     ap.add_argument("--roms", nargs="+", default=list(ROMS), choices=ROMS)
+    ap.add_argument("--layouts", nargs="+", default=list(LAYOUTS), choices=LAYOUTS)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--moonshot", action="store_true")
     args = ap.parse_args()
@@ -224,7 +225,7 @@ def main() -> int:
 
     t0 = time.perf_counter()
     Parallel(n_jobs=args.jobs)(delayed(prepare_actor)(a, args.out) for a in args.actors)
-    groups = [(a, r, m) for a in args.actors for r in args.roms for m in LAYOUTS]
+    groups = [(a, r, m) for a in args.actors for r in args.roms for m in args.layouts]
     rows = [row for part in Parallel(n_jobs=args.jobs)(delayed(run_group)(a, r, m, args.out) for a, r, m in groups)
             for row in part]
     with open(args.out / "results.csv", "w", newline="") as fh:

@@ -42,7 +42,9 @@ def make_session(folder: Path, *, seconds: float = 6.0, rate: float = 120.0, swa
     take, _ = simulate(rig, layout, perf, noise=noise, rate=rate, seed=seed)
     paths["take"] = write_markers(take, folder / "take.c3d")
     paths["solved"], paths["report"] = folder / "take.glb", folder / "report.json"
-    result = run("solve", paths["take"], "--model", paths["model"], "-o", paths["solved"], "--report", paths["report"])
+    # --keep-labels: the swaps stay in the solve (as without a labelling step) and are flagged, for the page to show
+    result = run("solve", paths["take"], "--model", paths["model"], "-o", paths["solved"], "--report", paths["report"],
+                 "--keep-labels")
     if result.exit_code != 0:
         raise RuntimeError(result.output)
     return paths

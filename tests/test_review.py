@@ -252,7 +252,8 @@ def test_face_is_drawn_and_moves(browser, page, loaded):
     assert 0.2 < cols.mean() / face.shape[1] < 0.8 and 0.2 < rows.mean() / face.shape[0] < 0.8
     changed = np.abs(shots[b][0] - shots[a][0]).max(-1) > 12
     assert changed.sum() > 200, f"{changed.sum()} pixels changed between frames {a} and {b}"
-    assert (changed & face).sum() > 0.9 * changed.sum()  # what moved is the face
+    face_b = np.abs(shots[b][0] - np.array(BACKGROUND)).max(-1) > 12
+    assert (changed & (face | face_b)).sum() > 0.9 * changed.sum()  # what moved is the face (where it was or went)
     # the same frame twice draws the same picture: the change above is the animation, not noise
     assert np.abs(shots[a][1] - shots[a][0]).max() <= 2
     requests = [e["params"]["request"]["url"] for e in browser.events if e.get("method") == "Network.requestWillBeSent"]

@@ -248,6 +248,8 @@ def calibrate(take_path, rig_path, output, neutral, neutral_frame, head, ignore,
               help="Frames where the face is neutral: marker offsets seen there are removed (default: the stretch "
                    "calibrate found, on the take it calibrated).")
 @click.option("--force", is_flag=True, help="Write curves even when the marker-fit residual says the model does not explain the take.")
+@click.option("--keep-labels", is_flag=True,
+              help="Trust the capture's labels: no re-assignment of points to the solved markers (swaps stay, and are flagged).")
 @click.option("--head", "head", multiple=True, metavar="GLOB",
               help="Layout markers to stabilise the head on, e.g. --head 'Cap*' (repeat; default: the layout's stabilisation markers).")
 @ignore_option
@@ -265,8 +267,8 @@ def calibrate(take_path, rig_path, output, neutral, neutral_frame, head, ignore,
               help="Frames read and solved at a time (memory bound for long sessions).")
 @options.mesh
 def solve(take_path, model_path, output, rig_path, bvh_path, mapping_path, report_path, filter_hz, neutral_frames,
-          neutral, force, head, ignore, fps, start_timecode, max_spline_frames, flag_mm, units, chunk_frames,
-          mesh) -> None:
+          neutral, force, keep_labels, head, ignore, fps, start_timecode, max_spline_frames, flag_mm, units,
+          chunk_frames, mesh) -> None:
     """Convert a C3D session into weight curves (.glb, .csv Live Link Face, .json) with a trained model."""
     from ..capture.labels import read_label_mapping
     from ..capture.session import SessionOptions, convert, load_session_model
@@ -292,7 +294,7 @@ def solve(take_path, model_path, output, rig_path, bvh_path, mapping_path, repor
     mapping = read_label_mapping(mapping_path) if mapping_path else None
     where = "off" if neutral is not None and neutral.strip().lower() == "off" else parse_neutral(neutral)
     start_s = parse_timecode(start_timecode) if start_timecode is not None else None
-    opts = SessionOptions(neutral_frames=neutral_frames, neutral=where, force=force, head=tuple(head),
+    opts = SessionOptions(neutral_frames=neutral_frames, neutral=where, force=force, assign=not keep_labels, head=tuple(head),
                           ignore=tuple(ignore), max_spline_frames=max_spline_frames,
                           filter_hz=filter_hz, flag_mm=flag_mm, units=units, chunk_frames=chunk_frames)
     with options.Progress("solving") as progress:
