@@ -17,7 +17,15 @@ over:
 3. **non-rigid ICP** (:func:`trimesh.registration.nricp_amberg`, Amberg et
    al. 2007) of the template's face mesh onto the rig's surface;
 4. each landmark goes to the rig vertex closest to where the registered
-   template puts it; template regions go to the rig vertices within reach of
+   template puts it, except the lower jaw contour (Multi-PIE 4-12, the chin
+   and the jaw below the mouth corners): the contour is the face's outline
+   seen from the front, so those go where the template defines them, at
+   their frontal (x, y) on the rig's front-most surface (a ray along the
+   template's view axis after the similarity). Registration slides them
+   down the jaw's underside on a rig whose jaw is wider or deeper than the
+   sample's (ICT: 9-30 mm off, 0-14 mm from the front); on the side of the
+   face (0-3, 13-16) the surface is grazing and the frontal position fixes
+   the point poorly, so the registration's stays; template regions go to the rig vertices within reach of
    the registered face (the narrow zones, eyelid margin, inner lips,
    nostrils, hairline, are then derived from the landmarks by
    :mod:`mocaptools.layout.constraints`); and the ``stabilisation`` region is
@@ -43,6 +51,10 @@ MIN_DISTINCT = 48
 DERIVED_ZONES = ("eyelid_margin", "inner_lips", "nostrils", "hairline")
 #: A rig vertex farther than this from the registered template face gets none of its regions (metres, template scale).
 REACH_M = 0.005
+#: Lower jaw contour landmarks placed by their frontal position (chin and jaw below the mouth corners).
+FRONTAL_LANDMARKS = np.arange(4, 13)
+#: A frontal hit farther than this from the registered landmark is not the face (template metres): keep the registration's.
+FRONTAL_REACH_M = 0.04
 #: Face skin that no shape moves more than this is rigid: where stabilisation markers go (metres)...
 RIGID_M = 0.0005
 #: ... or, on a rig whose whole face moves a little (ICT's forehead: up to 1.6 mm), its least-moving tenth.
@@ -158,7 +170,10 @@ def transfer_landmarks(rig: Rig, template: Rig | None = None) -> Transfer:
     lm = where[template.landmarks[LANDMARKS]]
     if (lm < 0).any():
         raise MocapError(f"template rig {template.name!r}: some landmarks are outside its 'face' region")
-    landmarks = _nearest_vertices(local, rig.triangles, target, registered[lm])
+    points = registered[lm]
+    points[FRONTAL_LANDMARKS] = _frontal(target, template.landmark_positions()[FRONTAL_LANDMARKS],
+                                         points[FRONTAL_LANDMARKS], FRONTAL_REACH_M)
+    landmarks = _nearest_vertices(local, rig.triangles, target, points)
     distinct = np.unique(landmarks).size
     if distinct < MIN_DISTINCT or landmarks[36] == landmarks[45]:
         raise MocapError(f"rig {rig.name!r}: the sample head does not fit this mesh (the 68 landmarks land on "
@@ -178,6 +193,25 @@ def transfer_landmarks(rig: Rig, template: Rig | None = None) -> Transfer:
     regions["stabilisation"] = np.flatnonzero(reach & (moves <= limit))
     registered = trimesh.transform_points(registered, T0)
     return Transfer(landmarks, regions, scale, float(dist.mean() * 1e3), method, registered)
+
+
+def _frontal(mesh, template_points: np.ndarray, fallback: np.ndarray, reach: float) -> np.ndarray:
+    """The front-most surface point at each template point's (x, y), along the template's view axis (-z).
+
+    Where the ray misses, or hits farther than ``reach`` from ``fallback``
+    (another part of the mesh), ``fallback`` stays.
+    """
+    origins = np.array(template_points, dtype=np.float64)
+    origins[:, 2] = float(mesh.vertices[:, 2].max()) + 1.0
+    hits, rays, _ = mesh.ray.intersects_location(origins, np.tile([0.0, 0.0, -1.0], (len(origins), 1)))
+    out = np.array(fallback, dtype=np.float64)
+    for k in range(len(origins)):
+        z = hits[rays == k]
+        if len(z):
+            front = z[z[:, 2].argmax()]
+            if np.linalg.norm(front - out[k]) <= reach:
+                out[k] = front
+    return out
 
 
 def _nearest_vertices(vertices: np.ndarray, triangles: np.ndarray, mesh, points: np.ndarray) -> np.ndarray:

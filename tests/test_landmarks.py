@@ -92,10 +92,11 @@ def test_ict_rigs_get_landmarks_near_their_own(name):
     truth = rig.landmarks.pop(LANDMARKS)
     t = transfer_landmarks(rig)
     err = _errors_mm(rig, t.landmarks, truth)
-    # measured: all 68 5.8-7.4 mm mean, 26-30 mm max (the jaw contour: the sample's jaw is narrower
-    # and its contour points sit on the side of the jaw, ICT's on its front); 17-67: 3.2-4.7 / 7.3-11.7 mm
+    # measured: all 68 4.6-5.8 mm mean, 16-21 mm max (the side of the jaw contour, 0-3 and 13-16);
+    # lower jaw contour 4-12 placed by its frontal position: 0-14 mm; 17-67: 3.2-4.7 / 7.3-11.7 mm
     assert err[17:].mean() < 5.0 and err[17:].max() < 13.0, err.round(1)
-    assert err.mean() < 8.0, err.round(1)
+    assert err[4:13].mean() < 8.0, err.round(1)
+    assert err.mean() < 6.5 and err.max() < 24.0, err.round(1)
     assert t.fit_mm < 1.0
 
 
@@ -115,10 +116,10 @@ def test_star_and_man_layouts_on_a_landmark_free_actor_sit_near_those_from_its_l
     gaps = {}
     for name in empirical.names():
         d, n = _layout_gaps_mm(name, rig, bare)
-        assert len(d) >= 0.85 * n, name  # MAN sets are pruned on each rig: a few markers may differ
+        assert len(d) >= 0.8 * n, name  # MAN sets are pruned on each rig: a few markers may differ
         gaps[name] = float(d.mean())
-    # measured: STAR sets 3.98-5.18 mm per marker on average, MAN sets 3.99-5.53 mm on the markers both keep
-    assert max(gaps.values()) < 6.5, gaps
+    # measured: STAR sets 3.45-3.76 mm per marker on average, MAN sets 3.32-4.03 mm on the markers both keep
+    assert max(gaps.values()) < 4.5, gaps
     assert "face" in bare.regions and bare.meta["landmarks_transferred"]["fit_mm"] < 1.0
 
 
