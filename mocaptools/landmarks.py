@@ -25,11 +25,12 @@ over:
    down the jaw's underside on a rig whose jaw is wider or deeper than the
    sample's (ICT: 9-30 mm off, 0-14 mm from the front); on the side of the
    face (0-3, 13-16) the surface is grazing and the frontal position fixes
-   the point poorly, so the registration's stays; template regions go to the rig vertices within reach of
-   the registered face (the narrow zones, eyelid margin, inner lips,
-   nostrils, hairline, are then derived from the landmarks by
-   :mod:`mocaptools.layout.constraints`); and the ``stabilisation`` region is
-   the rig's own rigid skin: face vertices that no shape moves (or its
+   the point poorly, so the registration's stays;
+5. template regions go to the rig vertices within reach of the registered
+   face (the narrow zones, eyelid margin, inner lips, nostrils, hairline,
+   are then derived from the landmarks by
+   :mod:`mocaptools.layout.constraints`); and the ``stabilisation`` region
+   is the rig's own rigid skin: face vertices that no shape moves (or its
    least-moving tenth).
 """
 
