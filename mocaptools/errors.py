@@ -1,7 +1,8 @@
 """One exception root for every user-facing mistake.
 
 The CLI turns any :class:`MocapError` into a single line on stderr and exit
-code 2; library callers can catch the specific subclass.
+code 1 (bad data or a failed run; 2 is for usage errors, as click reports
+them); library callers can catch the specific subclass.
 """
 
 from __future__ import annotations

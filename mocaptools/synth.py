@@ -118,6 +118,10 @@ class _Index:
         return sorted(out.items())
 
 
+#: Longest synthetic take (frames): 4.6 h at 30 fps, about 200 MB of weights for 52 shapes.
+MAX_FRAMES = 500_000
+
+
 def _check(shape_names: Sequence[str], seconds: float, fps: float, what: str) -> tuple[list[str], int]:
     names = [str(n) for n in shape_names]
     if not names:
@@ -129,6 +133,9 @@ def _check(shape_names: Sequence[str], seconds: float, fps: float, what: str) ->
         raise MocapError(f"{what}: seconds must be a positive number, got {seconds}")
     if not (np.isfinite(fps) and fps > 0):
         raise MocapError(f"{what}: fps must be a positive number, got {fps}")
+    if seconds * fps > MAX_FRAMES:
+        raise MocapError(f"{what}: {seconds:g} s at {fps:g} fps is {seconds * fps:.0f} frames; "
+                         f"synthetic takes are at most {MAX_FRAMES} frames")
     return names, max(1, int(round(seconds * fps)))
 
 

@@ -65,7 +65,7 @@ def test_simulate_takes_a_bundled_layout_name(run, files, tmp_path):
     assert res.exit_code == 0, res.output
     assert read_markers(out).n_markers == 60
     res = run("capture", "simulate", files["rig"], "no-such-layout", files["curves"], "-o", tmp_path / "x.c3d")
-    assert res.exit_code == 2 and "no such layout file, and not a bundled layout" in res.output
+    assert res.exit_code == 1 and "no such layout file, and not a bundled layout" in res.output
     assert not (tmp_path / "x.c3d").exists()
 
 
@@ -96,7 +96,7 @@ def test_calibrate_writes_a_layout_that_trains_a_model(run, files, tmp_path, sam
         errors[name] = vertex_rms(sample_rig, io.read_curves(truth).weights, io.read_curves(solved).weights)
     assert errors["calibrated"] < 0.5 * errors["designed"]
     res = run("calibrate", take, files["rig"], "-o", tmp_path / "bad.json", "--neutral-frame", 100000)
-    assert res.exit_code == 2 and "outside the take's" in res.output and not (tmp_path / "bad.json").exists()
+    assert res.exit_code == 1 and "outside the take's" in res.output and not (tmp_path / "bad.json").exists()
 
 
 # -- solve ------------------------------------------------------------------------------
@@ -160,7 +160,7 @@ def test_solve_matches_labels_through_a_mapping(run, files, session, tmp_path):
                      take.rate)
     path = write_markers(odd, tmp_path / "foreign.c3d")
     res = run("solve", path, "--model", session["model"], "-o", tmp_path / "x.json")
-    assert res.exit_code == 2 and "none of its 36 marker labels match the 35 layout markers" in res.output
+    assert res.exit_code == 1 and "none of its 36 marker labels match the 35 layout markers" in res.output
     mapping = tmp_path / "map.json"
     mapping.write_text(json.dumps({f"m{i:02d}": lab for i, lab in enumerate(take.labels[:-1])}))
     rep = tmp_path / "rep.json"
@@ -210,7 +210,7 @@ def test_bad_input_one_line_exit_2_no_output(run, files, session, tmp_path):
         res = run("solve", path, "--model", session["model"], "-o", out_dir / "c.glb", "--bvh", out_dir / "h.bvh",
                   "--report", out_dir / "r.json")
         lines = res.output.strip().splitlines()
-        assert res.exit_code == 2, (kind, res.output)
+        assert res.exit_code == 1, (kind, res.output)
         assert len(lines) == 1 and lines[0].startswith("Error: ") and needle in lines[0], (kind, res.output)
         assert str(path) in lines[0]
         assert not list(out_dir.iterdir()), kind
@@ -218,18 +218,18 @@ def test_bad_input_one_line_exit_2_no_output(run, files, session, tmp_path):
 
 def test_solve_refuses_before_working(run, files, session, tmp_path):
     res = run("solve", session["take"], "--model", tmp_path / "none.npz", "-o", tmp_path / "c.json")
-    assert res.exit_code == 2 and "no such file" in res.output
+    assert res.exit_code == 1 and "no such file" in res.output
     res = run("solve", session["take"], "--model", session["model"], "-o", tmp_path / "c.txt")
-    assert res.exit_code == 2 and "curves are written as .glb, .gltf, .csv, .json" in res.output
+    assert res.exit_code == 1 and "curves are written as .glb, .gltf, .csv, .json" in res.output
     res = run("solve", session["take"], "--model", session["model"], "-o", session["take"].with_suffix(".json"),
               "--report", session["take"].with_suffix(".json"))
-    assert res.exit_code == 2 and "must be different files" in res.output
+    assert res.exit_code == 1 and "must be different files" in res.output
     res = run("solve", session["take"], "--model", session["model"], "-o", tmp_path / "c.json", "--filter-hz", 40)
-    assert res.exit_code == 2 and "half the capture rate (30 Hz)" in res.output
+    assert res.exit_code == 1 and "half the capture rate (30 Hz)" in res.output
     assert outputs(tmp_path) == set()
     rig_bytes = files["rig"].read_bytes()
     res = run("solve", session["take"], "--model", session["model"], "-o", files["rig"])
-    assert res.exit_code == 2 and "refusing to overwrite an input file" in res.output
+    assert res.exit_code == 1 and "refusing to overwrite an input file" in res.output
     assert files["rig"].read_bytes() == rig_bytes
 
 

@@ -103,7 +103,7 @@ def test_empirical_and_template_commands(files):
 ])
 def test_bad_input_is_one_line_and_exit_2(files, args, message):
     res = CliRunner().invoke(cli, [a.format(d=files) for a in args])
-    assert res.exit_code == 2, res.output
+    assert res.exit_code == 1, res.output
     lines = [l for l in res.output.splitlines() if l.startswith("Error:")]
     assert len(lines) == 1 and message in lines[0], res.output
     assert "Traceback" not in res.output

@@ -96,7 +96,7 @@ def _bad_inputs(tmp_path, rig_file):
 def test_bad_input_one_line_exit_2_no_output(run, tmp_path, rig_file):
     for args, name in _bad_inputs(tmp_path, rig_file):
         res = run(*args)
-        assert res.exit_code == 2, (args, res.output)
+        assert res.exit_code == 1, (args, res.output)
         lines = [l for l in res.output.splitlines() if l.strip()]
         assert len(lines) == 1 and name in lines[0] and lines[0].startswith("Error:"), res.output
     assert not list(tmp_path.glob("out*")) and not list(tmp_path.glob(".*part"))
@@ -107,7 +107,7 @@ def test_convert_refuses_to_overwrite_its_input(run, rig_file, tmp_path):
     run("curves", "rom", rig_file, "-o", rom, "--seconds", 30)
     before = rom.read_bytes()
     res = run("curves", "convert", rom, rom)
-    assert res.exit_code == 2 and "input" in res.output
+    assert res.exit_code == 1 and "input" in res.output
     assert rom.read_bytes() == before
 
 

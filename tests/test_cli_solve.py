@@ -70,26 +70,26 @@ def test_user_mistakes_exit_2_with_one_line(files, tmp_path, sample_rig):
     d, layout, truth, P = files
     r = run("train", d / "rig.glb", d / "layout.json", "--rom", d / "rom.json", "-o", tmp_path / "bad.npz",
             "--solver", "sogp", "-p", "capacity=-1")
-    assert r.exit_code == 2 and "Error: The 'capacity' parameter of SOGPRegressor" in r.output
+    assert r.exit_code == 1 and "Error: The 'capacity' parameter of SOGPRegressor" in r.output
     assert not (tmp_path / "bad.npz").exists()
     r = run("train", d / "rig.glb", d / "layout.json", "--rom", d / "rom.json", "-o", tmp_path / "m.txt")
-    assert r.exit_code == 2 and "written as .npz" in r.output
+    assert r.exit_code == 1 and "written as .npz" in r.output
     run("train", d / "rig.glb", d / "layout.json", "--rom", d / "rom.json", "-o", tmp_path / "m.npz", "--solver", "ridge")
     np.savez(tmp_path / "other.npz", positions=P, labels=np.array([f"X{i}" for i in range(P.shape[1])]), rate=30.0)
     r = run("predict", tmp_path / "m.npz", tmp_path / "other.npz", "-o", tmp_path / "o.json")
-    assert r.exit_code == 2 and "another layout" in r.output and not (tmp_path / "o.json").exists()
+    assert r.exit_code == 1 and "another layout" in r.output and not (tmp_path / "o.json").exists()
     holed = P.copy()
     holed[5, 0] = np.nan
     np.savez(tmp_path / "holed.npz", positions=holed, labels=np.array(layout.labels), rate=30.0)
     r = run("predict", tmp_path / "m.npz", tmp_path / "holed.npz", "-o", tmp_path / "h.json")
-    assert r.exit_code == 2 and "needs every marker" in r.output
+    assert r.exit_code == 1 and "needs every marker" in r.output
     assert run("predict", tmp_path / "m.npz", tmp_path / "holed.npz", "-o", tmp_path / "h.json", "--missing", "neutral").exit_code == 0
     (tmp_path / "junk.npz").write_bytes(b"junk")
     r = run("predict", tmp_path / "junk.npz", d / "take.npz", "-o", tmp_path / "j.json")
-    assert r.exit_code == 2 and "junk.npz: not a mocaptools model" in r.output
+    assert r.exit_code == 1 and "junk.npz: not a mocaptools model" in r.output
     r = run("predict", tmp_path / "m.npz", d / "take.npz", "-o", d / "take.npz")
-    assert r.exit_code == 2 and "refusing to overwrite an input" in r.output
+    assert r.exit_code == 1 and "refusing to overwrite an input" in r.output
     short = tmp_path / "short.json"
     io.write_curves(truth.slice(0, 10), short)
     r = run("evaluate", d / "rig.glb", "--truth", d / "truth.json", "--estimate", short, "-o", tmp_path / "rep")
-    assert r.exit_code == 2 and "10 frames" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 1 and "10 frames" in r.output and "Traceback" not in r.output

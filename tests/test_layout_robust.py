@@ -143,7 +143,7 @@ def test_generic_layout_command(small, tmp_path):
     lay = Layout.load(tmp_path / "r.json")
     assert len(lay) == 9 and lay.provenance["params"]["misplacement_mm"] == 1.0 and lay.provenance["params"]["exclude"] == []
     res = CliRunner().invoke(root, args[:2] + [str(tmp_path / "rig.glb"), "-k", "9", "-o", str(tmp_path / "s.json")])
-    assert res.exit_code == 2 and "needs ROM curves" in res.output and not (tmp_path / "s.json").exists()
+    assert res.exit_code == 1 and "needs ROM curves" in res.output and not (tmp_path / "s.json").exists()
 
 
 def test_from_noise_reads_the_simulation_models():

@@ -269,7 +269,7 @@ def test_rigs_of_different_topology_fail_in_one_line(tmp_path):
     small = tmp_path / "small.glb"
     io.write_rig(make_sample_rig(n_vertices_hint=1200), small)
     r = run("paper", "--rigs", ROOT / "samples" / "sample_rig.glb", small, "-o", tmp_path / "out")
-    assert r.exit_code == 2
+    assert r.exit_code == 1
     line = r.output.strip().splitlines()[-1]
     assert line.startswith("Error: small.glb:") and "topology" in line
     assert not (tmp_path / "out" / "cells").exists()
@@ -288,7 +288,7 @@ def test_bad_arguments_fail_in_one_line(tmp_path, args, message):
         (tmp_path / name).write_text(json.dumps({"file": i}))
     args = tuple(str(tmp_path / a) if a.startswith("r") and a.endswith(".json") else a for a in args)
     r = run("paper", *args, "-o", tmp_path / "out")
-    assert r.exit_code == 2
+    assert r.exit_code == 1
     last = r.output.strip().splitlines()[-1]
     assert last.startswith("Error:")
     assert (message or "ROM files for 4 actors") in last
@@ -296,7 +296,7 @@ def test_bad_arguments_fail_in_one_line(tmp_path, args, message):
 
 def test_bad_marker_counts_are_a_usage_error(tmp_path):
     r = run("paper", "--sample", "--markers", "10,x", "-o", tmp_path / "out")
-    assert r.exit_code == 2 and "marker counts" in r.output
+    assert r.exit_code == 1 and "marker counts" in r.output
 
 
 def test_sample_and_rig_file_of_other_actor_are_rejected_before_work(tmp_path):

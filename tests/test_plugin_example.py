@@ -62,7 +62,7 @@ def test_usable_from_the_cli(rig_file, tmp_path):
     b = Layout.load(tmp_path / "b.json")
     assert len(b) == 9 and b.provenance["params"]["metric"] == "euclidean"
     res = runner.invoke(root, ["layout", "fit", "fps", str(rig_file), "-p", "metrik=euclidean", "-o", str(tmp_path / "c.json")])
-    assert res.exit_code == 2 and "has no parameter 'metrik'" in res.output
+    assert res.exit_code == 1 and "has no parameter 'metrik'" in res.output
     assert not (tmp_path / "c.json").exists()
 
 

@@ -48,4 +48,4 @@ def test_run_resume_fresh_and_check(tmp_path):
 
 def test_missing_config_is_one_line(tmp_path):
     res = CliRunner().invoke(cli, ["study", str(tmp_path / "none.toml"), "-o", str(tmp_path / "o")])
-    assert res.exit_code == 2 and res.output.strip() == f"Error: {tmp_path / 'none.toml'}: no such file"
+    assert res.exit_code == 1 and res.output.strip() == f"Error: {tmp_path / 'none.toml'}: no such file"

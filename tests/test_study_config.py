@@ -155,7 +155,7 @@ def test_no_work_starts_for_a_bad_config(tmp_path):
     p = write(tmp_path, GOOD.replace("n_markers = [8, 12]", "n_markers = [8, 5000]"))
     out = tmp_path / "results"
     res = CliRunner().invoke(cli, ["study", str(p), "-o", str(out)])
-    assert res.exit_code == 2
+    assert res.exit_code == 1
     err = res.output.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"Error: {p}:{line_of(GOOD, 'n_markers')}: impossible sweep")
     assert not out.exists()

@@ -17,14 +17,18 @@ from ..errors import MocapError
 
 
 class MocapGroup(click.Group):
-    """A group that turns :class:`MocapError` into one line and exit code 2."""
+    """A group that turns :class:`MocapError` into one line and exit code 1.
+
+    Exit codes as rasterio's ``rio``: 2 for usage errors (click's own: a bad
+    option or argument), 1 for bad data or a failed run, 130 when interrupted.
+    """
 
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
         except MocapError as exc:
             click.echo(f"Error: {exc}", err=True)
-            ctx.exit(2)
+            ctx.exit(1)
         except KeyboardInterrupt:
             click.echo("Interrupted: finished results were kept.", err=True)
             ctx.exit(130)
@@ -45,6 +49,8 @@ def cli() -> None:
     """Facial motion capture: marker layouts, capture, solving and evaluation.
 
     Data flows rig → curves → layout → capture → solve → evaluate.
+    Exit codes: 0 done, 1 bad data or a failed run (one line naming the
+    file and the problem), 2 usage error (bad option), 130 interrupted.
     """
 
 

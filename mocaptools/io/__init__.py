@@ -100,13 +100,15 @@ def read_json(path: str | Path, what: str) -> Any:
     """Parse a JSON file, or raise one :class:`ReadError` line naming the file and ``what`` it should be."""
     import json
 
+    from .untrusted import parse_json, read_file
+
     path = Path(path)
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ReadError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return parse_json(read_file(path, f"a JSON {what}"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ReadError(f"{path}: not a JSON {what} ({type(exc).__name__}: {exc})") from None
+    except ValueError as exc:
+        raise ReadError(f"{path}: not a JSON {what} ({exc})") from None
 
 
 def json_default(obj: Any) -> Any:

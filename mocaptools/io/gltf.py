@@ -18,7 +18,6 @@ document with :mod:`pygltflib`'s schema classes.
 from __future__ import annotations
 
 import base64
-import binascii
 import contextlib
 import json
 import math
@@ -27,7 +26,6 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-from urllib.parse import unquote, unquote_to_bytes
 
 import numpy as np
 import pygltflib
@@ -36,6 +34,7 @@ from ..curves import Curves
 from ..errors import ReadError, WriteError
 from ..rig import Rig
 from . import Format, atomic_path
+from .untrusted import parse_json, read_file, read_uri
 
 #: componentType → (little-endian numpy dtype, divisor of the normalized form).
 COMPONENTS: dict[int, tuple[str, float]] = {
@@ -116,21 +115,8 @@ class _Source:
             data: bytes | memoryview = self.bin_chunk
         elif not isinstance(uri, str):
             raise self.error(f"buffer {index} has a non-text uri")
-        elif uri.startswith("data:"):
-            header, _, payload = uri.partition(",")
-            try:
-                if header.endswith(";base64"):
-                    data = base64.b64decode(payload, validate=True)
-                else:
-                    data = unquote_to_bytes(payload)
-            except (binascii.Error, ValueError) as exc:
-                raise self.error(f"buffer {index} has a bad data URI ({exc})") from None
         else:
-            file = self.path.parent / unquote(uri)
-            try:
-                data = file.read_bytes()
-            except OSError:
-                raise self.error(f"buffer {index} file {uri!r} not found next to the glTF") from None
+            data = read_uri(self.path, uri, max(length, 0), f"buffer {index}")
         if len(data) < length:
             raise self.error(f"buffer {index} is too short: {len(data)} bytes, byteLength says {length}")
         view = memoryview(data)[:length] if length else memoryview(data)
@@ -172,12 +158,14 @@ def _parse_container(path: Path, data: bytes) -> tuple[dict[str, Any], memoryvie
             raise ReadError(f"{path}: not a binary glTF file (starts with {bytes(data[:4])!r}, expected b'glTF')")
         text, binary, glb = data, None, False
     try:
-        doc = json.loads(text.decode("utf-8-sig"))
+        doc = parse_json(text)
     except UnicodeDecodeError:
         raise ReadError(f"{path}: not a glTF file (neither GLB nor UTF-8 JSON)") from None
     except json.JSONDecodeError as exc:
         where = "bad JSON chunk" if glb else "not a glTF file: invalid JSON"
         raise ReadError(f"{path}: {where} (line {exc.lineno} column {exc.colno}: {exc.msg})") from None
+    except ValueError as exc:
+        raise ReadError(f"{path}: bad glTF JSON ({exc})") from None
     if not isinstance(doc, dict):
         raise ReadError(f"{path}: not a glTF file (the JSON is not an object)")
     return doc, binary, glb
@@ -195,10 +183,7 @@ def _malformed(path: Path) -> Iterator[None]:
 def _open(path: str | Path) -> _Source:
     """Read and check a glTF file: container, version and required extensions."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise ReadError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    data = read_file(path, "a glTF")
     doc, binary, glb = _parse_container(path, data)
     asset = doc.get("asset")
     version = asset.get("version") if isinstance(asset, dict) else None
@@ -230,6 +215,8 @@ def _view_array(src: _Source, bv_index: Any, offset: int, count: int, n: int, dt
     itemsize = np.dtype(dtype).itemsize
     element = itemsize * n
     stride = int(bv.get("byteStride") or element)
+    if stride < element:  # a zero or short stride would let a few bytes stand for any count
+        raise src.error(f"{what}: bufferView {bv_index} byteStride {stride} is narrower than its {element}-byte elements")
     need = offset + stride * (count - 1) + element if count else 0
     if offset < 0 or need > length:
         raise src.error(f"{what} needs {need} bytes of bufferView {bv_index}, which holds {length}")
@@ -253,9 +240,7 @@ def _accessor(src: _Source, index: Any, what: str, *, integer: bool = False) -> 
         raise src.error(f"{what} has unknown type {acc.get('type')!r}")
     dtype, divisor = COMPONENTS[ctype]
     n = N_COMPONENTS[acc["type"]]
-    count = acc.get("count")
-    if not isinstance(count, int) or count < 0:
-        raise src.error(f"{what} has a bad count {count!r}")
+    count = _backed_count(src, acc, what, n)
     if acc.get("bufferView") is None:
         out = np.zeros((count, n), dtype=dtype)
     else:
@@ -283,6 +268,39 @@ def _accessor(src: _Source, index: Any, what: str, *, integer: bool = False) -> 
         values /= divisor
         np.maximum(values, -1.0, out=values)
     return values
+
+
+def _backed_count(src: _Source, acc: dict[str, Any], what: str, n: int) -> int:
+    """An accessor's count, checked against the bytes that back it before anything is allocated.
+
+    With a bufferView the view must hold ``count`` elements; without one
+    (all zeros, or sparse) the accessor may not hold more values than the
+    file's buffers hold bytes (a zero morph target matches a stored POSITION).
+    """
+    count = acc.get("count")
+    if not isinstance(count, int) or isinstance(count, bool) or count < 0:
+        raise src.error(f"{what} has a bad count {count!r}")
+    if acc.get("bufferView") is not None:
+        return count
+    backing = sum(len(src.buffer(i)) for i in range(len(src.items("buffers"))))
+    if count * n > max(backing, 4096):
+        raise src.error(f"{what} claims {count} elements without a bufferView, more than the file's "
+                        f"{backing} bytes of buffers can describe")
+    return count
+
+
+def _check_accessor_extent(src: _Source, index: Any, what: str) -> int:
+    """The count of accessor ``index`` once its elements are known to fit the bytes behind it."""
+    acc = src.item("accessors", index)
+    what = f"accessor {index} ({what})"
+    ctype, kind = acc.get("componentType"), acc.get("type")
+    if ctype not in COMPONENTS or kind not in N_COMPONENTS:
+        raise src.error(f"{what} has componentType {ctype} / type {kind!r}")
+    n = N_COMPONENTS[kind]
+    count = _backed_count(src, acc, what, n)
+    if acc.get("bufferView") is not None:
+        _view_array(src, acc["bufferView"], int(acc.get("byteOffset", 0)), count, n, COMPONENTS[ctype][0], what)
+    return count
 
 
 # ---------------------------------------------------------------------------
@@ -439,7 +457,10 @@ def _geometry(src: _Source, mesh_index: int) -> tuple[np.ndarray, np.ndarray, np
         key = (attributes["POSITION"], tuple(t["POSITION"] for t in targets))
         groups.setdefault(key, len(groups))
         layout.append((prim, groups[key]))
-    sizes = [int(src.item("accessors", key[0]).get("count", 0)) for key in groups]
+    sizes = [_check_accessor_extent(src, key[0], f"mesh {label} POSITION") for key in groups]
+    for (_, target_ids) in groups:
+        for k, t_id in enumerate(target_ids):
+            _check_accessor_extent(src, t_id, f"mesh {label} target {k} POSITION")
     offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     P = int(offsets[-1])
     positions = np.empty((P, 3), dtype=np.float64)
@@ -529,10 +550,8 @@ def _annotations(where: str, extras: Mapping[str, Any], n_vertices: int,
 def _sidecar(path: Path, n_vertices: int) -> tuple[dict, dict]:
     """Landmarks from a JSON file ``{"multipie68": [...]}`` (or ``{"landmarks": {...}, "regions": {...}}``)."""
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ReadError(f"{path}: cannot read landmark file ({exc.strerror or exc})") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        data = parse_json(read_file(path, "a landmark file"))
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, nesting and overflow
         raise ReadError(f"{path}: not a landmark JSON file ({exc})") from None
     if not isinstance(data, dict):
         raise ReadError(f"{path}: a landmark file must be a JSON object {{name: [vertex ids]}}")

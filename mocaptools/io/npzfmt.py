@@ -10,6 +10,7 @@ cannot run code. (Trained models are ``.npz`` too, with their own layout:
 from __future__ import annotations
 
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -19,13 +20,52 @@ from ..markers import MarkerTake
 from . import Format, atomic_path
 
 
+#: A member may expand to at most this many times its compressed size (plus a small allowance); a bomb does not.
+MAX_RATIO = 200
+_ALLOWANCE = 1 << 20
+
+
 def load_arrays(path: str | Path, what: str) -> dict[str, np.ndarray]:
-    """Every array of an ``.npz`` file, without pickle; :class:`ReadError` "PATH: not WHAT (reason)" otherwise."""
+    """Every array of an ``.npz`` file, without pickle; :class:`ReadError` "PATH: not WHAT (reason)" otherwise.
+
+    Before anything is decompressed or allocated, each member's declared size
+    is checked against its compressed bytes (no decompression bomb) and each
+    array header's shape against the member's size (no count the data cannot back).
+    """
     try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise ReadError(f"{path}: not {what} ({exc})") from None
+        with zipfile.ZipFile(path) as zf:
+            return {name.removesuffix(".npy"): _member(zf, info, path) for info in zf.infolist()
+                    if (name := info.filename).endswith(".npy")}
+    except FileNotFoundError:
+        raise ReadError(f"{path}: no such file") from None
+    except (OSError, ValueError, zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, zlib.error,
+            NotImplementedError, RuntimeError) as exc:
+        raise ReadError(f"{path}: not {what} ({type(exc).__name__}: {exc})") from None
+
+
+def _member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: str | Path) -> np.ndarray:
+    """One ``.npy`` member, its sizes checked before it is read."""
+    if info.file_size > MAX_RATIO * info.compress_size + _ALLOWANCE:
+        raise ValueError(f"member {info.filename!r} expands {info.compress_size} bytes to {info.file_size} "
+                         f"(more than {MAX_RATIO}x): refused")
+    with zf.open(info) as fh:
+        version = np.lib.format.read_magic(fh)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+        else:
+            raise ValueError(f"member {info.filename!r} has .npy format version {version}, not 1.0 or 2.0")
+        if dtype.hasobject:
+            raise ValueError(f"member {info.filename!r} holds Python objects (not read: no pickle)")
+        n_bytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+        if n_bytes > info.file_size:
+            raise ValueError(f"member {info.filename!r} claims shape {shape} ({n_bytes} bytes) in "
+                             f"{info.file_size} bytes")
+        data = fh.read(n_bytes)
+    if len(data) != n_bytes:
+        raise ValueError(f"member {info.filename!r} is truncated")
+    return np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C").copy()
 
 
 def read_markers(path: str | Path) -> MarkerTake:

@@ -32,7 +32,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial.distance import pdist, squareform
 
-from ..errors import LayoutError
+from ..errors import LayoutError, ReadError
+from ..io.untrusted import loads_toml
 from .constraints import STABILISATION_SITES
 from .core import EXPRESSION, STABILISATION, Layout, Marker
 from .geometry import SiteRule, face_frame, landmark_ids, snap
@@ -93,8 +94,8 @@ def definition(name: str) -> Definition:
 @lru_cache(maxsize=None)
 def _load(path: Path) -> Definition:
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raw = loads_toml(path.read_text(encoding="utf-8"), path)
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, ReadError) as exc:
         raise LayoutError(f"{path}: not a readable layout definition ({exc})") from None
     where = str(path)
     try:

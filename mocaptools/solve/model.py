@@ -278,36 +278,106 @@ def save_model(model: Model, path: str | Path, *, inputs: Sequence[str | Path] =
     return path
 
 
+#: Shapes of the arrays a model file holds: K markers, D = 3K coordinates, L shapes, T basis or training points.
+#: Arrays a plugin solver adds are checked as numbers only; its ``from_state`` and one prediction check the rest.
+ARRAY_SCHEMA: dict[str, tuple[str | int, ...]] = {
+    "neutral": ("K", 3), "normaliser/mean": ("D",), "normaliser/scale": ("D",),
+    "solver/basis": ("T", "D"), "solver/alpha": ("T", "L"), "solver/C": ("T", "T"), "solver/Q": ("T", "T"),
+    "solver/gram": ("T", "T"), "solver/y_mean": ("L",), "solver/lin_x_mean": ("D",), "solver/lin_y_mean": ("L",),
+    "solver/lin_coef": ("D", "L"), "solver/X_train_": ("T", "D"), "solver/dual_coef_": ("T", "L"),
+    "solver/chol_": ("T", "T"), "solver/y_mean_": ("L",), "solver/x0_": ("D",), "solver/A_": ("D", "L"),
+    "solver/prior_mean_": ("L",), "solver/prior_cov_": ("L", "L"),
+}
+
+
+def check_arrays(path: Path, files: dict[str, np.ndarray], n_markers: int, n_shapes: int) -> None:
+    """Raise :class:`ReadError` unless every array is finite numbers of the shape :data:`ARRAY_SCHEMA` gives it."""
+    dims: dict[str | int, int] = {"K": n_markers, "D": 3 * n_markers, "L": n_shapes, 3: 3}
+    for name, arr in files.items():
+        if name == "header":
+            continue
+        if arr.dtype.kind not in "fiub":
+            raise ReadError(f"{path}: damaged model file (array {name!r} holds {arr.dtype}, not numbers)")
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            raise ReadError(f"{path}: damaged model file (array {name!r} holds non-finite values)")
+        spec = ARRAY_SCHEMA.get(name)
+        if spec is None:
+            continue
+        if len(spec) == arr.ndim:
+            for sym, size in zip(spec, arr.shape):
+                dims.setdefault(sym, size)  # T: the first array that has it sets it
+        expected = tuple(dims.get(sym, -1) for sym in spec)
+        if arr.shape != expected:
+            want = "×".join(str(dims.get(sym, sym)) for sym in spec)
+            raise ReadError(f"{path}: damaged model file (array {name!r} is {'×'.join(map(str, arr.shape)) or 'a scalar'}, "
+                            f"expected {want} for {n_markers} markers and {n_shapes} shapes)")
+
+
+def _header(path: Path, files: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The JSON header, its fields of the right types."""
+    from ..io.untrusted import parse_json
+
+    if "header" not in files:
+        raise ReadError(f"{path}: not a mocaptools model file (no header)")
+    try:
+        header = parse_json(files["header"].tobytes())
+    except ValueError as exc:  # not UTF-8, not JSON, too deep, numbers out of range
+        raise ReadError(f"{path}: model header is not valid JSON ({exc})") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT_TAG:
+        raise ReadError(f"{path}: not a mocaptools model file (format is {header.get('format') if isinstance(header, dict) else None!r})")
+    version = header.get("version", 0)
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise ReadError(f"{path}: damaged model file (version {version!r} is not a whole number)")
+    if version > FORMAT_VERSION:
+        raise ReadError(f"{path}: model format version {version} is newer than this mocaptools reads ({FORMAT_VERSION})")
+    kinds = {"layout": dict, "solver": str, "solver_meta": dict, "rig_name": str, "shape_names": list}
+    for key, kind in kinds.items():
+        if not isinstance(header.get(key), kind):
+            raise ReadError(f"{path}: damaged model file (header {key!r} is not a {kind.__name__})")
+    if not all(isinstance(n, str) for n in header["shape_names"]) or not header["shape_names"]:
+        raise ReadError(f"{path}: damaged model file (header 'shape_names' is not a list of names)")
+    if not isinstance(header.get("provenance", {}), dict):
+        raise ReadError(f"{path}: damaged model file (header 'provenance' is not an object)")
+    return header
+
+
 def load_model(path: str | Path) -> Model:
-    """Read a model written by :func:`save_model` (no pickle: arrays and JSON only)."""
+    """Read a model written by :func:`save_model` (no pickle: arrays and JSON only).
+
+    The arrays are checked against :data:`ARRAY_SCHEMA` (shapes, numbers,
+    finite) and the model predicts its own neutral before it is returned, so
+    a damaged file is one :class:`ReadError` line here, never a traceback later.
+    """
     path = Path(path)
     if not path.exists():
         raise ReadError(f"{path}: no such file")
     files = load_arrays(path, "a mocaptools model file")
-    if "header" not in files:
-        raise ReadError(f"{path}: not a mocaptools model file (no header)")
-    try:
-        header = json.loads(files["header"].tobytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ReadError(f"{path}: model header is not valid JSON ({exc})") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT_TAG:
-        raise ReadError(f"{path}: not a mocaptools model file (format is {header.get('format') if isinstance(header, dict) else None!r})")
-    if int(header.get("version", 0)) > FORMAT_VERSION:
-        raise ReadError(f"{path}: model format version {header['version']} is newer than this mocaptools reads ({FORMAT_VERSION})")
+    header = _header(path, files)
     try:
         layout = Layout.from_dict(header["layout"], source=str(path))
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ReadError(f"{path}: damaged model file ({type(exc).__name__}: {exc})") from None
+    check_arrays(path, files, len(layout), len(header["shape_names"]))
+    try:
         norm = Normaliser.from_arrays({k.split("/", 1)[1]: v for k, v in files.items() if k.startswith("normaliser/")})
         arrays = {k.split("/", 1)[1]: v for k, v in files.items() if k.startswith("solver/")}
         cls = solver_class(header["solver"])
         solver = cls.from_state(header["solver_meta"], arrays)
         model = Model(layout, norm, solver, header["solver"], header["rig_name"], list(header["shape_names"]),
                       np.asarray(files["neutral"], dtype=np.float64), dict(header.get("provenance", {})))
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
         raise ReadError(f"{path}: damaged model file ({type(exc).__name__}: {exc})") from None
     except (SolveError, ConfigError) as exc:
         raise ReadError(f"{path}: {exc}") from None
     if model.neutral.shape != (model.n_markers, 3):
         raise ReadError(f"{path}: damaged model file (neutral markers {model.neutral.shape} for {model.n_markers} markers)")
+    try:  # the solver's own state (meta numbers, plugin arrays) must give weights for the neutral face
+        W = model.predict(model.neutral[None], missing="neutral", source=str(path))
+    except (SolveError, TypeError, ValueError, IndexError, KeyError, AttributeError, ZeroDivisionError,
+            np.linalg.LinAlgError) as exc:
+        raise ReadError(f"{path}: damaged model file (cannot predict: {type(exc).__name__}: {exc})") from None
+    if W.shape != (1, len(model.shape_names)):
+        raise ReadError(f"{path}: damaged model file (predicts {W.shape[1]} weights for {len(model.shape_names)} shapes)")
     return model
 
 

@@ -54,6 +54,7 @@ from typing import Any
 
 from ..errors import ConfigError, MocapError
 from ..io import json_default
+from ..io.untrusted import loads_toml
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -478,7 +479,7 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not a UTF-8 text file") from None
     try:
-        data = tomllib.loads(text)
+        data = loads_toml(text, path)
     except tomllib.TOMLDecodeError as exc:
         msg = str(exc)
         m = re.search(r"\(at line (\d+), column \d+\)", msg)
@@ -499,6 +500,7 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
     rate = ck.number(st, "study", "rate", None)
     take_seconds = float(ck.number(st, "study", "take_seconds", 20.0))
     take_fps = float(ck.number(st, "study", "take_fps", 30.0))
+    _check_length(ck, "study", "take_seconds", take_seconds, take_fps, "take")
     solve_with = st.get("solve_with", "auto")
     if solve_with not in SOLVE_WITH:
         raise ck.fail(f"'solve_with' must be one of {', '.join(SOLVE_WITH)}, got {solve_with!r}", "study", "solve_with")
@@ -583,6 +585,7 @@ def _rom(ck: _Checker, base: Path, data: Any) -> RomSpec:
         return RomSpec(seconds, fps, seed, p, f"file:{file_fingerprint(p)}")
     if seconds * fps < 2:
         raise ck.fail(f"a {seconds:g} s ROM at {fps:g} fps has fewer than 2 frames", "rom", "seconds")
+    _check_length(ck, "rom", "seconds", seconds, fps, "ROM")
     return RomSpec(seconds, fps, seed)
 
 
@@ -799,6 +802,15 @@ def _session(ck: _Checker, data: Any) -> dict[str, Any]:
         key = _quoted_key(str(exc), data) or next(iter(data), None)
         raise ck.fail(f"[session]: {exc}", "session", key) from None
     return dict(data)
+
+
+def _check_length(ck: _Checker, section: str, key: str, seconds: float, fps: float, what: str) -> None:
+    """A synthetic take or ROM no longer than :data:`mocaptools.synth.MAX_FRAMES`, refused before it is built."""
+    from ..synth import MAX_FRAMES
+
+    if seconds * fps > MAX_FRAMES:
+        raise ck.fail(f"a {seconds:g} s {what} at {fps:g} fps is {seconds * fps:.0f} frames; synthetic takes are at "
+                      f"most {MAX_FRAMES} frames", section, key)
 
 
 def _check_rigs(ck: _Checker, cfg: StudyConfig) -> None:

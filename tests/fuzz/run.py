@@ -1,0 +1,50 @@
+"""Full fuzz run: ``python tests/fuzz/run.py`` (300 mutants per format, seed 0); prints the outcome table.
+
+Options: ``--n N`` mutants per format, ``--seed S``, ``--formats glb,c3d,...``,
+``--mem-mb`` (memory cap per case), ``--timeout`` (seconds per case),
+``--spawn`` (a fresh interpreter per case instead of a fork), ``--work DIR``
+(default: a temporary folder; failing mutants are kept in DIR/failures).
+Exit status 1 when any case gave a traceback, hang, crash or left an output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from harness import FORMATS, fuzz  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=300)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--formats", default=",".join(FORMATS))
+    ap.add_argument("--mem-mb", type=float, default=1024)
+    ap.add_argument("--timeout", type=float, default=30.0)
+    ap.add_argument("--spawn", action="store_true")
+    ap.add_argument("--work", type=Path, default=None)
+    ap.add_argument("-v", "--verbose", action="store_true", help="print every failing case")
+    a = ap.parse_args()
+    work = a.work or Path(tempfile.mkdtemp(prefix="mocaptools-fuzz-"))
+    t0 = time.perf_counter()
+    log = (lambda s: print(s, file=sys.stderr, flush=True)) if a.verbose else None
+    report = fuzz(work, formats=tuple(a.formats.split(",")), n=a.n, seed=a.seed, mem_mb=a.mem_mb,
+                  timeout=a.timeout, spawn=a.spawn, log=log)
+    print(report.table())
+    print(f"{sum(sum(c.values()) for c in report.counts.values())} cases in {time.perf_counter() - t0:.0f} s, "
+          f"seed {a.seed}, memory cap +{a.mem_mb:g} MB, timeout {a.timeout:g} s; {report.n_failed} failed"
+          + (f" (mutants kept in {work / 'failures'})" if report.n_failed else ""))
+    for fmt, i, out in report.failures[:20]:
+        last = out.output.strip().splitlines()[-1:] or [""]
+        print(f"  {fmt} #{i} {out.kind}: {' '.join(out.argv)[:160]} :: {last[0][:200]}")
+    return 1 if report.n_failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
