@@ -267,3 +267,220 @@ def test_npy_header_claiming_more_than_its_bytes(tmp_path):
         zf.writestr("positions.npy", buf.getvalue() + bytes(64))
     with pytest.raises(ReadError, match=r"claims shape \(1000000000000,\)"):
         load_arrays(tmp_path / "lie.npz", "markers")
+
+
+# -- 3, 4, 12, 14. studies: one at a time per folder, exit 1 on failed cells, workers die with the study ----------
+
+STUDY = """\
+[study]
+name = "hostile"
+actors = ["sample:0"]
+takes = ["performance:5"]
+seeds = [0, 1, 2, 3, 4, 5, 6, 7]
+take_seconds = 4.0
+sample_vertices = 1200
+
+[rom]
+seconds = 20.0
+
+[layouts]
+methods = ["kmeans", "greedy"]
+n_markers = [8, 12]
+
+[solvers]
+names = ["ridge"]
+
+[[noise]]
+name = "jitter"
+levels.sigma_mm = [0.05, 0.5, 1.0]
+"""
+
+
+def _start_study(cfg: Path, root: Path, jobs: int = 2):
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-c", "from mocaptools.cli.main import cli; cli()", "study", str(cfg), "-o", str(root),
+           "--jobs", str(jobs)]
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+
+
+def _wait_cells(proc, root: Path, n: int, timeout: float = 180.0) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (root / "cells").is_dir() and len(list((root / "cells").glob("*.json"))) >= n:
+            return
+        time.sleep(0.02)
+    assert proc.poll() is None, f"the study ended before the test could act: {proc.stderr.read().decode()[-500:]}"
+    raise AssertionError("the study wrote no cells in time")
+
+
+def _workers_of(pid: int) -> list[int]:
+    """Live processes started for the study of ``pid`` (they carry its pid in their environment)."""
+    from mocaptools.study.run import OWNER_ENV
+
+    mark = f"{OWNER_ENV}={pid}".encode()
+    found = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit() or int(proc.name) == pid:
+            continue
+        try:
+            if mark in (proc / "environ").read_bytes().split(b"\0") and "Z" not in (proc / "stat").read_text().split()[2]:
+                found.append(int(proc.name))
+        except OSError:
+            continue
+    return found
+
+
+def _kill_all(proc) -> None:
+    import signal
+
+    for pid in _workers_of(proc.pid) + [proc.pid]:
+        with contextlib_suppress():
+            os.kill(pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+
+
+class contextlib_suppress:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return exc[0] is not None and issubclass(exc[0], ProcessLookupError)
+
+
+def test_second_study_into_a_running_folder_is_refused_at_once(tmp_path):
+    import time
+
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(STUDY)
+    root = tmp_path / "out"
+    proc = _start_study(cfg, root, jobs=1)
+    try:
+        _wait_cells(proc, root, 2)
+        before = {p.name for p in (root / "cells").iterdir()}
+        t0 = time.monotonic()
+        res = run("study", cfg, "-o", root, "--fresh", "--jobs", "1")
+        took = time.monotonic() - t0
+        assert res.exit_code == 1, res.output
+        assert res.output.strip().splitlines() == [
+            f"Error: {root}: another study is running in this folder (pid {proc.pid}); wait for it to finish or "
+            "choose another -o"]
+        assert took < 5
+        assert before <= {p.name for p in (root / "cells").iterdir()}  # --fresh deleted nothing of the running study
+        assert proc.poll() is None
+    finally:
+        _kill_all(proc)
+
+
+def test_killed_study_leaves_no_worker_running(tmp_path):
+    import signal
+    import time
+
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(STUDY)
+    root = tmp_path / "out"
+    proc = _start_study(cfg, root, jobs=2)
+    try:
+        _wait_cells(proc, root, 3)
+        assert _workers_of(proc.pid), "the study runs its cells in worker processes"
+        os.kill(proc.pid, signal.SIGKILL)  # the study only, as a crash or the OOM killer would
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 2.0
+        while _workers_of(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _workers_of(proc.pid) == []
+        time.sleep(0.3)
+        assert not list((root / "cells").glob(".*.part")) and not list((root / "cache").rglob(".*.part"))
+    finally:
+        _kill_all(proc)
+
+
+FAILING = STUDY.replace("seeds = [0, 1, 2, 3, 4, 5, 6, 7]", "seeds = [0]").replace(
+    "[solvers]", "[layouts.greedy]\nmin_spacing_mm = 300.0\n\n[solvers]")
+
+
+def test_study_with_failed_cells_exits_1_and_retry_failed_recomputes_them(tmp_path):
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(FAILING)
+    root = tmp_path / "out"
+    res = run("study", cfg, "-o", root, "--jobs", "1")
+    assert res.exit_code == 1
+    assert "12 cells: 12 computed, 0 reused, 6 failed" in res.output
+    assert res.output.strip().splitlines()[-1].startswith(f"Error: {root}: 6 of 12 cells failed (first: layout greedy")
+    assert "--retry-failed" in res.output
+    res = run("study", cfg, "-o", root, "--jobs", "1")  # a plain resume reuses the failures, and says so
+    assert res.exit_code == 1 and "12 cells: 0 computed, 12 reused, 6 failed" in res.output
+    cfg.write_text(FAILING.replace("min_spacing_mm = 300.0", "min_spacing_mm = 5.0"))  # the cause fixed
+    res = run("study", cfg, "-o", root, "--jobs", "1", "--retry-failed")
+    assert res.exit_code == 0, res.output
+    assert "12 cells: 6 computed, 6 reused in" in res.output
+
+
+def test_resume_does_not_follow_a_cells_symlink(tmp_path):
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(FAILING)
+    root = tmp_path / "out"
+    root.mkdir()
+    (root / "study.json").write_text('{"format": "mocaptools.study"}')
+    outside = tmp_path / "precious"
+    outside.mkdir()
+    (outside / ".notes.part").write_text("keep me")
+    (outside / "a.json").write_text("{}")
+    (root / "cells").symlink_to(outside)
+    for extra in ((), ("--fresh",)):
+        res = run("study", cfg, "-o", root, "--jobs", "1", *extra)
+        assert res.exit_code == 1 and "cells: is a symbolic link" in res.output
+    assert sorted(p.name for p in outside.iterdir()) == [".notes.part", "a.json"]
+
+
+# -- 8, 13. C3D labels: one decoding for both readers; a duplicated label is refused -----------------------------
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory) -> dict[str, Path]:
+    """A rig, a 10-marker layout, a model and a simulated C3D take of it, made by the suite."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent / "fuzz"))
+    from harness import make_corpus
+
+    return make_corpus(tmp_path_factory.mktemp("corpus"))
+
+
+def _relabel(src: Path, dst: Path, old: bytes, new: bytes) -> Path:
+    data = src.read_bytes()
+    head = data[: 512 * 40]
+    assert head.count(old) == 1 and len(old) == len(new)
+    dst.write_bytes(head.replace(old, new) + data[512 * 40 :])
+    return dst
+
+
+def test_both_c3d_readers_decode_labels_the_same(tmp_path, session):
+    from mocaptools.io.c3d import iter_markers, read_markers
+
+    path = _relabel(session["c3d"], tmp_path / "k.c3d", b"M01", "Kö".encode("utf-8"))
+    whole = read_markers(path)
+    chunked = next(iter_markers(path, chunk_frames=16))
+    assert whole.meta["reader"] == "ezc3d"
+    assert whole.labels[0] == chunked.labels[0] == "Kö"
+    assert whole.labels == chunked.labels
+    latin = _relabel(session["c3d"], tmp_path / "l.c3d", b"M01", b"K\xf6 ")  # not UTF-8: read as Latin-1 by both
+    assert read_markers(latin, reader="numpy").labels[0] == next(iter_markers(latin)).labels[0] == "Kö"
+
+
+def test_duplicated_c3d_label_is_refused_with_one_line(tmp_path, session):
+    folder = session["c3d"].parent
+    path = _relabel(session["c3d"], tmp_path / "dup.c3d", b"M02", b"M01")
+    res = run("solve", path, "--model", folder / "model.npz", "--rig", folder / "rig.glb", "-o", tmp_path / "o.json")
+    assert res.exit_code == 1, res.output
+    assert res.output.strip().splitlines()[-1] == (
+        f"Error: {path}: marker label 'M01' is on 2 capture columns (0, 1, read as 'M01', 'M01_2'): relabel the take, "
+        "or map one of these to the layout marker in a label mapping file")
+    assert not (tmp_path / "o.json").exists()
+    mapping = tmp_path / "labels.json"
+    mapping.write_text(json.dumps({"M01_2": "M02"}))
+    res = run("solve", path, "--model", folder / "model.npz", "--rig", folder / "rig.glb", "-o", tmp_path / "o.json",
+              "--mapping", mapping)
+    assert res.exit_code == 0, res.output

@@ -127,6 +127,20 @@ def read_label_mapping(path: str | Path) -> dict[str, str]:
     return dict(data)
 
 
+def _refuse_duplicates(orig: list[str], cap: list[str], taken: np.ndarray, free_layout: list[str], source: str) -> None:
+    """Raise :class:`LayoutError` when a layout marker's label is on two capture columns: which one it is cannot be told."""
+    columns: dict[str, list[int]] = {}
+    for c in np.flatnonzero(~taken).tolist():
+        columns.setdefault(orig[c], []).append(c)
+    wanted = set(free_layout)
+    for label, cs in columns.items():
+        if len(cs) > 1 and (label in wanted or strip_prefix(label) in wanted):
+            raise LayoutError(
+                f"{source}: marker label {label!r} is on {len(cs)} capture columns ({', '.join(str(c) for c in cs)}, "
+                f"read as {', '.join(repr(cap[c]) for c in cs)}): relabel the take, or map one of these to the "
+                "layout marker in a label mapping file")
+
+
 def match_labels(capture_labels: Sequence[str], layout_labels: Sequence[str], *,
                  mapping: Mapping[str, str] | None = None, original_labels: Sequence[str] | None = None,
                  source: str = "capture", min_matched: int = MIN_MATCHED) -> LabelMatch:
@@ -170,6 +184,7 @@ def match_labels(capture_labels: Sequence[str], layout_labels: Sequence[str], *,
                 used_keys.add(key)
                 break
     unused = [k for k in mapping if k not in used_keys]
+    _refuse_duplicates(orig, cap, taken, [lay[j] for j in np.flatnonzero(columns < 0)], source)
     stages = (("exact", lambda s: s), ("prefix", strip_prefix), ("loose", lambda s: loose_key(strip_prefix(s))))
     for why, key in stages:
         free_cols: dict[str, list[int]] = {}

@@ -147,6 +147,18 @@ def check_not_input(target: str | Path, *inputs: str | Path | None) -> None:
                 raise WriteError(f"{target}: refusing to overwrite an input file")
 
 
+#: Temporary files of writes in progress in this process (removed by :func:`discard_pending`).
+_PENDING: set[Path] = set()
+
+
+def discard_pending() -> None:
+    """Remove the temporary files of writes still in progress: what a process does before it dies on purpose."""
+    for tmp in list(_PENDING):
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        _PENDING.discard(tmp)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; rename it over ``path`` on success.
@@ -164,6 +176,7 @@ def atomic_path(path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Ite
     os.umask(umask)
     os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; outputs get the usual permissions
     tmp_path = Path(tmp)
+    _PENDING.add(tmp_path)
     try:
         yield tmp_path
         os.replace(tmp_path, path)
@@ -171,3 +184,5 @@ def atomic_path(path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Ite
         with contextlib.suppress(OSError):
             tmp_path.unlink()
         raise
+    finally:
+        _PENDING.discard(tmp_path)

@@ -258,12 +258,24 @@ class _DescriptionError(ValueError):
         self.param = param
 
 
+def decode_text(raw: bytes) -> str:
+    """A C3D character value as text: UTF-8 when it is valid UTF-8 (what ezc3d and most tools write), else Latin-1.
+
+    The one decoding of labels and other strings, whichever reader read the
+    points, so a label mapping matches the same names under both.
+    """
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return raw.decode("latin-1")
+
+
 def _values(ptype: int, dims: tuple[int, ...], data: bytes, proc: int) -> Any:
     count = int(np.prod(dims)) if dims else 1
     if ptype == -1:
         width = dims[0] if dims else 1
         n = count // width if width else 0
-        return [data[k * width : (k + 1) * width].decode("latin-1").rstrip(" \x00") for k in range(n)]
+        return [decode_text(data[k * width : (k + 1) * width]).rstrip(" \x00") for k in range(n)]
     if ptype == 1:
         return np.frombuffer(data, dtype=np.uint8).astype(np.int64)
     if ptype == 2:
@@ -623,7 +635,8 @@ def read_markers(path: str | Path, *, prefix_strip: bool = True, reader: str = "
             skipped.insert(0, f"ezc3d rejected the file ({_one_line(exc)})")
         else:
             if xyz.shape[:2] == (plan.n_frames, plan.n_points):
-                return _take(path, xyz, labels or plan.raw_labels, rate, units, plan, sec, "ezc3d", skipped, prefix_strip)
+                # labels as the parameter parser decoded them (decode_text), not ezc3d's own decoding
+                return _take(path, xyz, plan.raw_labels or labels, rate, units, plan, sec, "ezc3d", skipped, prefix_strip)
             skipped.insert(0, f"ezc3d read {xyz.shape[0]} frames x {xyz.shape[1]} points, the file declares {plan.n_frames} x {plan.n_points}")
     if skipped:
         warnings.warn(f"{path}: read with the tolerant C3D reader: {'; '.join(skipped)}", C3DWarning, stacklevel=2)

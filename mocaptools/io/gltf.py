@@ -176,7 +176,7 @@ def _malformed(path: Path) -> Iterator[None]:
     """Turn a structural surprise deep in a hand-edited file into one ReadError line."""
     try:
         yield
-    except (TypeError, ValueError, KeyError, AttributeError, IndexError) as exc:
+    except (TypeError, ValueError, KeyError, AttributeError, IndexError, OverflowError) as exc:
         raise ReadError(f"{path}: malformed glTF ({type(exc).__name__}: {exc})") from None
 
 

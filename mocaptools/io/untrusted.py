@@ -59,8 +59,15 @@ def _parse_float(text: str) -> float:
     return value
 
 
+def _refuse_constant(name: str) -> float:
+    raise OverflowError(f"{name} is not a JSON number")
+
+
 def parse_json(data: bytes | str) -> Any:
     """``json.loads`` for untrusted text: depth bounded before parsing, overflowing numbers refused.
+
+    ``NaN`` and ``Infinity`` (not JSON, though Python writes them) are refused too:
+    no reader of the suite has a use for them and each would fail later, less clearly.
 
     Raises ``UnicodeDecodeError`` and ``json.JSONDecodeError`` as ``json`` does,
     and ``ValueError`` naming the problem for nesting and numbers; callers word the error line.
@@ -73,7 +80,7 @@ def parse_json(data: bytes | str) -> Any:
         raise ValueError(f"nested {depth} levels deep; at most {MAX_DEPTH} are read")
     text = raw.decode("utf-8-sig")
     try:
-        return json.loads(text, parse_int=_parse_int, parse_float=_parse_float)
+        return json.loads(text, parse_int=_parse_int, parse_float=_parse_float, parse_constant=_refuse_constant)
     except (OverflowError, RecursionError) as exc:
         raise ValueError(str(exc) or type(exc).__name__) from None
 

@@ -21,9 +21,11 @@ differences between layouts are not drowned by the draw).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -33,15 +35,44 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, MocapError
-from ..io import atomic_path, json_default
+from ..io import atomic_path, discard_pending, json_default
 from .config import Cell, LayoutSpec, SolverSpec, Source, StudyConfig
 
 Progress = Callable[[str, int, int], None]
 MANIFEST = "study.json"
 FORMAT_TAG = "mocaptools.study"
 
+LOCK = ".study.lock"
+#: The pid of the study process, in the environment its worker processes inherit.
+OWNER_ENV = "MOCAPTOOLS_STUDY_PID"
+
 #: Per-process memo of rigs, ROMs and takes (loky workers live across tasks).
 _MEMO: dict[tuple[Any, ...], Any] = {}
+_WATCHING: list[int] = []
+
+
+def _watch_owner() -> None:
+    """In a worker process: die (removing its half-written files) within 0.1 s of the study process dying.
+
+    A worker is a child of the study process; when that is killed (even
+    ``kill -9``) the worker is re-parented and its parent pid changes.
+    Started once per worker, by the first task it runs; nothing in the
+    study process itself.
+    """
+    owner = os.environ.get(OWNER_ENV)
+    if not owner or int(owner) == os.getpid() or _WATCHING:
+        return
+    _WATCHING.append(int(owner))
+
+    def watch() -> None:
+        while os.getppid() == int(owner):
+            time.sleep(0.1)
+        discard_pending()
+        os._exit(1)
+
+    if os.getppid() != int(owner):  # the study is already gone
+        os._exit(1)
+    threading.Thread(target=watch, name="mocaptools-study-owner", daemon=True).start()
 
 
 # -- inputs ---------------------------------------------------------------------------------
@@ -144,6 +175,7 @@ class Paths:
 
 def fit_layout(cfg: StudyConfig, actor: Source, spec: LayoutSpec, paths: Paths) -> str:
     """Fit one layout on the actor's ROM and cache it (a failure is cached too, with its reason)."""
+    _watch_owner()
     from .. import registry
 
     key = cfg.layout_key(actor, spec)
@@ -163,6 +195,7 @@ def fit_layout(cfg: StudyConfig, actor: Source, spec: LayoutSpec, paths: Paths) 
 
 def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: SolverSpec, paths: Paths) -> str:
     """Train one solver on virtual markers of the actor's ROM and cache the model."""
+    _watch_owner()
     from ..layout.core import Layout
 
     lkey = cfg.layout_key(actor, layout_spec)
@@ -186,6 +219,7 @@ def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: Solv
 
 def run_cell(cfg: StudyConfig, cell: Cell, paths: Paths) -> dict[str, Any]:
     """Simulate, solve and measure one cell; the worker writes its result file before returning."""
+    _watch_owner()
     from ..capture.noise import from_settings
     from ..capture.simulate import simulate
     from ..layout.core import Layout
@@ -277,30 +311,83 @@ def _manifest(cfg: StudyConfig, root: Path, n_cells: int) -> dict[str, Any]:
             "solve_with": cfg.solve_with}
 
 
-def prepare(root: Path, *, fresh: bool) -> None:
+def prepare(root: Path, *, fresh: bool, retry_failed: bool = False) -> None:
     """Make RESULTS_DIR; ``fresh`` removes the cells and caches of an earlier study there (nothing else).
 
-    Left-over temporary files of interrupted writes are removed too.
+    Left-over temporary files of interrupted writes are removed too;
+    ``retry_failed`` removes the recorded failures of layouts and models so
+    they are tried again. Nothing is followed or removed through a symbolic
+    link: a results folder whose ``cells``/``cache`` is a link is refused.
     """
     if root.exists() and not root.is_dir():
         raise ConfigError(f"{root}: exists and is not a folder")
     has_manifest = (root / MANIFEST).is_file()
     ours = [root / "cells", root / "cache"]
+    for p in ours:
+        if p.is_symlink() or (p.exists() and not p.is_dir()):
+            raise ConfigError(f"{p}: is a symbolic link or not a folder; a study keeps its own files in its "
+                              "results folder, choose another -o")
     if not has_manifest and any(p.exists() for p in ours):
         raise ConfigError(f"{root}: holds cells/ or cache/ but no {MANIFEST}: not a study results folder, choose another -o")
     if fresh and has_manifest:
         for p in ours:
             if p.exists():
                 shutil.rmtree(p)
-    for p in ours:  # temporary files of writes a kill interrupted (never read: results have exact names)
-        if p.exists():
-            for part in p.rglob(".*.part"):
-                part.unlink(missing_ok=True)
+    # temporary files of writes a kill interrupted (never read: results have exact names), and retried failures
+    pattern = {".*.part"} | ({"*.error.json"} if retry_failed else set())
+    for part in _own_files(root, pattern):
+        part.unlink(missing_ok=True)
     root.mkdir(parents=True, exist_ok=True)
 
 
+def _own_files(root: Path, patterns: set[str]) -> list[Path]:
+    """Files matching ``patterns`` in RESULTS_DIR, its ``cells/`` and ``cache/`` trees, never through a link."""
+    import fnmatch
+
+    if not root.is_dir():
+        return []
+    out = [p for p in root.iterdir() if any(fnmatch.fnmatch(p.name, pat) for pat in patterns) and p.is_file()
+           and not p.is_symlink()]
+    for top in (root / "cells", root / "cache"):
+        if not top.is_dir() or top.is_symlink():
+            continue
+        for folder, dirs, files in os.walk(top, followlinks=False):
+            out += [Path(folder) / f for f in files if any(fnmatch.fnmatch(f, pat) for pat in patterns)]
+    return out
+
+
+@contextlib.contextmanager
+def lock(root: Path) -> Iterator[None]:
+    """Hold an exclusive lock on RESULTS_DIR (``fcntl.flock`` on ``.study.lock``) or refuse at once.
+
+    The kernel drops the lock when the holder dies, however it dies, so a
+    killed study never leaves the folder locked.
+    """
+    import fcntl
+
+    if root.exists() and not root.is_dir():
+        raise ConfigError(f"{root}: exists and is not a folder")
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / LOCK
+    if path.is_symlink():
+        raise ConfigError(f"{path}: is a symbolic link; choose another -o")
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "another process"
+            raise ConfigError(f"{root}: another study is running in this folder (pid {holder}); "
+                              "wait for it to finish or choose another -o") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)
+
+
 def run_study(cfg: StudyConfig, root: str | Path, *, jobs: int = 2, fresh: bool = False,
-              progress: Progress | None = None, report: bool = True) -> StudyRun:
+              progress: Progress | None = None, report: bool = True, retry_failed: bool = False) -> StudyRun:
     """Run (or resume) a study into ``root``; returns what was done and every cell's result.
 
     Parameters
@@ -317,6 +404,12 @@ def run_study(cfg: StudyConfig, root: str | Path, *, jobs: int = 2, fresh: bool 
         Called for the stages "layouts", "models", "cells".
     report : bool, default=True
         Write ``report.md``, ``results.csv`` and the plots at the end.
+    retry_failed : bool, default=False
+        Recompute the cells, layouts and models that failed in an earlier
+        run (otherwise their recorded failures are reused).
+
+    A second study into the same ``root`` while this one runs is refused at
+    once (:func:`lock`); the worker processes die with this process.
     """
     t0 = time.perf_counter()
     root = Path(root)
@@ -324,11 +417,15 @@ def run_study(cfg: StudyConfig, root: str | Path, *, jobs: int = 2, fresh: bool 
     keys = [cfg.cell_key(c) for c in cells]
     if len(set(keys)) != len(keys):
         raise ConfigError(f"{cfg.path}: two cells of the sweep have the same parameters (a value is listed twice)")
-    with _Backend(cfg, jobs) as parallel:  # connect to a cluster before touching RESULTS_DIR
-        prepare(root, fresh=fresh)
+    os.environ[OWNER_ENV] = str(os.getpid())  # workers inherit it and die when this process does
+    with contextlib.ExitStack() as stack:  # the lock is held until the report is written
+        parallel = stack.enter_context(_Backend(cfg, jobs))  # connect to a cluster before touching RESULTS_DIR
+        stack.enter_context(lock(root))
+        prepare(root, fresh=fresh, retry_failed=retry_failed)
         paths = Paths(root)
         write_json(root / MANIFEST, _manifest(cfg, root, len(cells)))
-        done = {k: r for k in keys if (r := read_json(paths.cell(k))) is not None and r.get("key") == k}
+        done = {k: r for k in keys if (r := read_json(paths.cell(k))) is not None and r.get("key") == k
+                and not (retry_failed and "error" in r)}
         todo = [c for c, k in zip(cells, keys) if k not in done]
         layout_jobs: dict[str, tuple[Source, LayoutSpec]] = {}
         model_jobs: dict[str, tuple[Source, LayoutSpec, SolverSpec]] = {}
@@ -343,17 +440,17 @@ def run_study(cfg: StudyConfig, root: str | Path, *, jobs: int = 2, fresh: bool 
         _stage(parallel, "models", [(train, (cfg, a, l, s, paths)) for a, l, s in model_jobs.values()], progress)
         new = _stage(parallel, "cells", [(run_cell, (cfg, c, paths)) for c in todo], progress, offset=len(done),
                      total=len(cells))
-    for r in new:
-        done[r["key"]] = r
-    # a reused cell may come from another study with other names for the same work: describe it as this one does
-    results = [{**done[k], **c.describe()} for c, k in zip(cells, keys) if k in done]
-    run = StudyRun(root, len(cells), len(cells) - len(todo), len(new), len(layout_jobs), len(model_jobs),
-                   time.perf_counter() - t0, results)
-    _log_run(root, run)
-    if report:
-        from .report import write_report
+        for r in new:
+            done[r["key"]] = r
+        # a reused cell may come from another study with other names for the same work: describe it as this one does
+        results = [{**done[k], **c.describe()} for c, k in zip(cells, keys) if k in done]
+        run = StudyRun(root, len(cells), len(cells) - len(todo), len(new), len(layout_jobs), len(model_jobs),
+                       time.perf_counter() - t0, results)
+        _log_run(root, run)
+        if report:
+            from .report import write_report
 
-        write_report(cfg, root, results, run)
+            write_report(cfg, root, results, run)
     return run
 
 
