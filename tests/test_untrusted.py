@@ -484,3 +484,48 @@ def test_duplicated_c3d_label_is_refused_with_one_line(tmp_path, session):
     res = run("solve", path, "--model", folder / "model.npz", "--rig", folder / "rig.glb", "-o", tmp_path / "o.json",
               "--mapping", mapping)
     assert res.exit_code == 0, res.output
+
+
+# -- 5, 6, 7. every input protected; template all-or-nothing; predict checks units like solve ---------------------
+
+def test_curves_convert_never_overwrites_its_mapping(tmp_path, session):
+    folder = session["c3d"].parent
+    mapping = tmp_path / "m.json"
+    original = session["mapping"].read_bytes()
+    mapping.write_bytes(original)
+    res = run("curves", "convert", folder / "short.json", mapping, "--rig", folder / "rig.glb", "--mapping", mapping)
+    assert res.exit_code == 1 and f"Error: {mapping}: refusing to overwrite an input file" in res.output
+    assert mapping.read_bytes() == original
+    res = run("capture", "simulate", folder / "rig.glb", folder / "layout.json", folder / "short.json",
+              "-o", tmp_path / "t.c3d", "--truth", mapping, "--mapping", mapping)
+    assert res.exit_code == 1 and "refusing to overwrite an input file" in res.output
+    assert mapping.read_bytes() == original and not (tmp_path / "t.c3d").exists()
+
+
+def test_template_is_all_or_nothing(tmp_path, session):
+    folder = session["c3d"].parent
+    doc = json.loads(session["layout"].read_text())
+    doc["markers"][-1]["name"] = "Kö"  # the C3D, written last, cannot carry it
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    out = tmp_path / "tpl"
+    res = run("template", bad, folder / "rig.glb", "-o", out)
+    assert res.exit_code == 1 and "Traceback" not in res.output
+    assert not out.exists() or list(out.rglob("*")) == []
+    assert not list(tmp_path.rglob("*.part"))
+    res = run("template", session["layout"], folder / "rig.glb", "-o", out)
+    assert res.exit_code == 0 and len(list(out.iterdir())) == 5
+
+
+@pytest.mark.parametrize("scale, expect", [(0.0, "0 times as far apart"), (0.001, "0.001 times as far apart")])
+def test_predict_checks_units_like_solve(tmp_path, session, scale, expect):
+    from mocaptools.io.c3d import read_markers
+    from mocaptools.io.npzfmt import write_markers
+
+    take = read_markers(session["c3d"])
+    take.positions[:] = take.positions * scale
+    path = tmp_path / "take.npz"
+    write_markers(take, path)
+    res = run("predict", session["model"], path, "-o", tmp_path / "o.json", "--missing", "neutral")
+    assert res.exit_code == 1 and expect in res.output and "wrong units" in res.output
+    assert not (tmp_path / "o.json").exists()

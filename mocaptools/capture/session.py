@@ -78,8 +78,6 @@ POSE_ALPHA = 1e-5
 POSE_STEPS = 1
 #: Largest pose correction (degrees, millimetres) the refinement may make to the stabilisation fit.
 POSE_MAX_DEG, POSE_MAX_MM = 5.0, 10.0
-#: Marker spacings this many times the layout's (or less than its inverse) mean wrong units.
-UNITS_RATIO = 3.0
 UNIT_FACTORS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 
 
@@ -473,23 +471,9 @@ def _units_factor(take: MarkerTake, units: str | None) -> float:
 
 def _check_spacing(X: np.ndarray, model: SessionModel, source: str, declared: str) -> None:
     """Stop when marker spacings are far from the layout's (wrong units)."""
-    seen = np.isfinite(X[..., 0])
-    rows = np.flatnonzero(seen.sum(1) >= 3)
-    if rows.size == 0:
-        return
-    f = rows[np.argmax(seen[rows].sum(1))]
-    cols = np.flatnonzero(seen[f])
-    P = X[f, cols]
-    Q = model.neutral[cols]
-    d_take = np.linalg.norm(P[:, None] - P[None], axis=-1)
-    d_lay = np.linalg.norm(Q[:, None] - Q[None], axis=-1)
-    iu = np.triu_indices(cols.size, 1)
-    ratio = float(np.median(d_take[iu]) / max(np.median(d_lay[iu]), 1e-12))
-    if not 1 / UNITS_RATIO <= ratio <= UNITS_RATIO:
-        raise ReadError(
-            f"{source}: markers are {ratio:.3g} times as far apart as on the model's layout "
-            f"(the file says its units are {declared!r}): wrong units? pass units mm, cm or m"
-        )
+    from ..solve.model import check_spacing
+
+    check_spacing(X, model.neutral, source, declared)
 
 
 @dataclass

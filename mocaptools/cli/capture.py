@@ -2,12 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import shutil
-import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -15,39 +10,10 @@ import click
 
 from .. import io
 from ..errors import ReadError, WriteError
+from ..io import staged
 from . import options
 
 CURVE_EXTENSIONS = (".glb", ".gltf", ".csv", ".json")
-
-
-@contextlib.contextmanager
-def staged(paths: list[Path], inputs: tuple[str | Path, ...] = ()) -> Iterator[dict[Path, Path]]:
-    """Temporary paths (same file names, in hidden folders next to each target) renamed over the targets at the end.
-
-    Several outputs of one command appear together or not at all: on any
-    exception (Ctrl-C included) the temporaries are removed and the targets
-    are left as they were. Never overwrites one of ``inputs``.
-    """
-    for p in paths:
-        io.check_not_input(p, *inputs)
-    dirs: dict[Path, Path] = {}
-    out: dict[Path, Path] = {}
-    try:
-        for p in paths:
-            parent = p.parent if str(p.parent) else Path(".")
-            parent.mkdir(parents=True, exist_ok=True)
-            if parent not in dirs:
-                dirs[parent] = Path(tempfile.mkdtemp(prefix=".mocaptools-", suffix=".part", dir=parent))
-            out[p] = dirs[parent] / p.name
-        yield out
-        for p, tmp in out.items():
-            if not tmp.exists():
-                raise WriteError(f"{p}: the output was not written")
-        for p, tmp in out.items():
-            os.replace(tmp, p)
-    finally:
-        for d in dirs.values():
-            shutil.rmtree(d, ignore_errors=True)
 
 
 def _layout_arg(value: str, rig) -> Any:
@@ -130,7 +96,7 @@ def simulate_cmd(rig_path, layout_arg, curves_path, output, jitter_mm, drift_mm,
     table = read_mapping(mapping) if mapping else None
     take, truth = simulate(rig, layout, curves, noise=noise, rate=rate, seed=seed, mapping=table)
     take.meta["simulation"]["curves"] = str(curves_path)
-    inputs = (rig_path, curves_path) + ((layout_arg,) if Path(layout_arg).exists() else ())
+    inputs = (rig_path, curves_path, mapping) + ((layout_arg,) if Path(layout_arg).exists() else ())
     targets = [out] + ([Path(truth_path)] if truth_path else [])
     with staged(targets, inputs) as tmp:
         write_markers(take, tmp[out], inputs=inputs)

@@ -82,6 +82,6 @@ def convert(source, target, rig_path, mesh, mapping, fps, flavour) -> None:
     opts = {"rig": r, "mapping": mp}
     if target.lower().endswith(".csv"):
         opts["flavour"] = flavour
-    io.check_not_input(target, source, rig_path)
+    io.check_not_input(target, source, rig_path, mapping)
     io.write_curves(c, target, **opts)
     click.echo(f"wrote {target}: {c.n_frames} frames at {c.fps:g} fps, {c.n_shapes} shapes")

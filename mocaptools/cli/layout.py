@@ -97,7 +97,7 @@ def kmeans(rig_paths, rom_paths, n_markers, seed, output, n_init, min_spacing_mm
               stabilisation=tuple(stabilisation), n_init=n_init)
     with options.Progress("K-means") as progress:
         est.fit(rigs if len(rigs) > 1 else rigs[0], roms if len(roms) > 1 else roms[0], progress=progress)
-    est.layout_.save(output, inputs=tuple(rig_paths) + tuple(rom_paths))
+    est.layout_.save(output, inputs=tuple(rig_paths) + tuple(rom_paths) + (mapping,))
     _report(est.layout_, rigs[0], output)
 
 
@@ -129,7 +129,7 @@ def _optimiser(method: str) -> click.Command:
         with options.Progress(f"{method} choice") as progress:
             est.fit(rigs if len(rigs) > 1 else rigs[0], None if roms is None else (roms if len(roms) > 1 else roms[0]),
                     progress=progress)
-        est.layout_.save(output, inputs=tuple(rig_paths) + tuple(rom_paths))
+        est.layout_.save(output, inputs=tuple(rig_paths) + tuple(rom_paths) + (mapping,))
         _report(est.layout_, rigs[0], output)
 
     if method == "greedy":

@@ -71,7 +71,7 @@ def fit_method(method: str, rig_paths: tuple[str, ...], rom_paths: tuple[str, ..
     lay = getattr(est, "layout_", None)
     if lay is None:
         raise LayoutError(f"layout method {method!r} set no layout_ after fit (not a mocaptools layout estimator)")
-    lay.save(output, inputs=tuple(rig_paths) + tuple(rom_paths))
+    lay.save(output, inputs=tuple(rig_paths) + tuple(rom_paths) + (mapping,))
     base._report(lay, rigs[0], output)
 
 

@@ -24,6 +24,7 @@ class MocapGroup(click.Group):
     """
 
     def invoke(self, ctx: click.Context):
+        _exit_on_sigterm()
         try:
             return super().invoke(ctx)
         except MocapError as exc:
@@ -32,6 +33,15 @@ class MocapGroup(click.Group):
         except KeyboardInterrupt:
             click.echo("Interrupted: finished results were kept.", err=True)
             ctx.exit(130)
+
+
+def _exit_on_sigterm() -> None:
+    """SIGTERM (``timeout``, ``kill``, a scheduler) unwinds like Ctrl-C: temporary files removed, exit 143."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
 
 
 def _broken_command(name: str, exc: BaseException) -> click.Command:

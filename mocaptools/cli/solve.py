@@ -87,10 +87,18 @@ def train(rig_path, layout_path, rom_paths, output, solver, params, jitter_mm, s
         roms.append(c.conform(rig.shape_names, table, source=str(p)))
     model = train_model(rig, layout, roms, solver=solver, params=_parse_params(params), jitter_mm=jitter_mm,
                         seed=seed, rom_files=rom_paths, rig_path=str(rig_path))
-    save_model(model, out, inputs=(rig_path, layout_path, *rom_paths))
+    save_model(model, out, inputs=(rig_path, layout_path, *rom_paths, mapping))
     frames = model.provenance["rom_frames"]
     click.echo(f"wrote {out}: {solver} model, {model.n_markers} markers → {len(model.shape_names)} shapes, "
                f"trained on {frames} ROM frames")
+
+
+def _check_units(model, take: MarkerTake, source: str) -> None:
+    """The sanity check ``solve`` makes: marker spacing like the model's layout (units, markers all at one point)."""
+    from ..solve.model import check_spacing
+
+    X = model.marker_array(take, source=str(source))
+    check_spacing(X, model.neutral, str(source), str(take.meta.get("units", "m")))
 
 
 @click.command("predict")
@@ -109,6 +117,7 @@ def predict(model_path, markers_path, output, missing, rig_path, mesh) -> None:
     out = Path(output)
     model = load_model(model_path)
     take = read_markers(markers_path)
+    _check_units(model, take, markers_path)
     curves = model.predict_curves(take, missing=missing, source=str(markers_path))
     kwargs: dict[str, Any] = {}
     if out.suffix.lower() in GLTF:
@@ -155,7 +164,7 @@ def evaluate(rig_path, truth_path, estimate_path, output, layout_path, title, me
     sources = {"rig": str(rig_path), "truth": str(truth_path), "estimate": str(estimate_path)}
     out = Path(output)
     paths = write_report(ev, rig, out, title=title or Path(estimate_path).name, sources=sources, markers=markers,
-                         inputs=(rig_path, truth_path, estimate_path))
+                         inputs=(rig_path, truth_path, estimate_path, layout_path, mapping))
     click.echo(f"per-vertex RMS {ev.vertex_rms_mm:.4f} mm, mesh RMSE (eq. 5) {ev.mesh_rmse_mm:.3f} mm, "
                f"weight RMSE {ev.weight_rmse:.5f} over {ev.n_frames} frames")
     click.echo(f"wrote {paths['markdown']}, {paths['json'].name}, {paths['heatmap'].name}")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -186,3 +187,33 @@ def atomic_path(path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Ite
         raise
     finally:
         _PENDING.discard(tmp_path)
+
+
+@contextlib.contextmanager
+def staged(paths: list[Path], inputs: tuple[str | Path, ...] = ()) -> Iterator[dict[Path, Path]]:
+    """Temporary paths (same file names, in hidden folders next to each target) renamed over the targets at the end.
+
+    Several outputs of one command appear together or not at all: on any
+    exception (Ctrl-C included) the temporaries are removed and the targets
+    are left as they were. Never overwrites one of ``inputs``.
+    """
+    for p in paths:
+        check_not_input(p, *inputs)
+    dirs: dict[Path, Path] = {}
+    out: dict[Path, Path] = {}
+    try:
+        for p in paths:
+            parent = p.parent if str(p.parent) else Path(".")
+            parent.mkdir(parents=True, exist_ok=True)
+            if parent not in dirs:
+                dirs[parent] = Path(tempfile.mkdtemp(prefix=".mocaptools-", suffix=".part", dir=parent))
+            out[p] = dirs[parent] / p.name
+        yield out
+        for p, tmp in out.items():
+            if not tmp.exists():
+                raise WriteError(f"{p}: the output was not written")
+        for p, tmp in out.items():
+            os.replace(tmp, p)
+    finally:
+        for d in dirs.values():
+            shutil.rmtree(d, ignore_errors=True)

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import LayoutError, WriteError
-from ..io import atomic_path
+from ..io import atomic_path, staged
 from .core import STABILISATION, Layout
 from .geometry import LANDMARKS, landmark_label, mirror_frame
 
@@ -94,16 +94,15 @@ def write_template(layout: Layout, rig, out_dir: str | Path, *, name: str | None
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise WriteError(f"{out}: exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
     stem = _safe(name or layout.name or "layout")
     files = TemplateFiles(out / f"{stem}.json", out / f"{stem}.glb", out / f"{stem}_front.png",
                           out / f"{stem}_side.png", out / f"{stem}.c3d")
-    with atomic_path(files.layout, inputs=inputs) as tmp:
-        tmp.write_text(json.dumps(template_dict(layout, rig), indent=1) + "\n", encoding="utf-8")
-    write_gltf(layout, rig, files.gltf, inputs=inputs)
-    write_sheet(layout, rig, files.front, view="front", inputs=inputs)
-    write_sheet(layout, rig, files.side, view="side", inputs=inputs)
-    write_static_c3d(layout, rig, files.c3d, inputs=inputs)
+    with staged(list(files.all()), inputs) as tmp:  # all five files appear together, or none does
+        tmp[files.layout].write_text(json.dumps(template_dict(layout, rig), indent=1) + "\n", encoding="utf-8")
+        write_gltf(layout, rig, tmp[files.gltf])
+        write_sheet(layout, rig, tmp[files.front], view="front")
+        write_sheet(layout, rig, tmp[files.side], view="side")
+        write_static_c3d(layout, rig, tmp[files.c3d])
     return files
 
 

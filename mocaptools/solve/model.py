@@ -44,6 +44,36 @@ GROUP = "mocaptools.solvers"
 MAX_MEDIAN_OFFSET = 0.5
 
 
+#: Marker spacings this many times the layout's (or less than its inverse) mean wrong units.
+UNITS_RATIO = 3.0
+
+
+def check_spacing(X: np.ndarray, neutral: np.ndarray, source: str, declared: str) -> None:
+    """Raise :class:`ReadError` when the markers' spacing is far from the layout's: wrong units, or no real markers.
+
+    ``X`` (N, K, 3) in the model's marker order, NaN where missing; the
+    frame with the most markers seen is compared with ``neutral`` (K, 3).
+    Markers all at one point (spacing 0) fail as well as millimetres read as metres.
+    """
+    seen = np.isfinite(X[..., 0])
+    rows = np.flatnonzero(seen.sum(1) >= 3)
+    if rows.size == 0:
+        return
+    f = rows[np.argmax(seen[rows].sum(1))]
+    cols = np.flatnonzero(seen[f])
+    P = X[f, cols]
+    Q = neutral[cols]
+    d_take = np.linalg.norm(P[:, None] - P[None], axis=-1)
+    d_lay = np.linalg.norm(Q[:, None] - Q[None], axis=-1)
+    iu = np.triu_indices(cols.size, 1)
+    ratio = float(np.median(d_take[iu]) / max(np.median(d_lay[iu]), 1e-12))
+    if not 1 / UNITS_RATIO <= ratio <= UNITS_RATIO:
+        raise ReadError(
+            f"{source}: markers are {ratio:.3g} times as far apart as on the model's layout "
+            f"(the file says its units are {declared!r}): wrong units? pass units mm, cm or m"
+        )
+
+
 def solver_class(name: str):
     """The solver class registered as ``name`` in ``mocaptools.solvers``."""
     return registry.get(GROUP, name)
