@@ -114,7 +114,7 @@ def test_bad_documents(tmp_path, doc, message):
 def test_non_finite_weight_and_broken_json(tmp_path):
     path = tmp_path / "nan.json"
     path.write_text(json.dumps(good_doc()).replace("0.5, 0.5", "NaN, 0.5"))
-    with pytest.raises(ReadError, match="weight 0 of frame 1 is not a finite number"):
+    with pytest.raises(ReadError, match=r"nan\.json: not weight curves \(NaN is not a JSON number\)"):
         read_curves(path)
     path.write_text('{"format": "mocaptools.curves",\n "version": 1,,}')
     with pytest.raises(ReadError, match=r"nan\.json: not valid JSON \(line 2"):

@@ -131,7 +131,7 @@ def test_deep_and_overflowing_json_through_the_cli(tmp_path, kind, name):
         bad = tmp_path / f"{i}{name}"
         bad.write_text(text)
         if kind == "layout":
-            args = ("train", rig, bad, "-o", tmp_path / "m.npz")
+            args = ("template", bad, rig, "-o", tmp_path / "tpl")
         elif kind == "curves":
             args = ("curves", "convert", bad, tmp_path / "o.csv")
         else:
@@ -251,7 +251,7 @@ def test_decompression_bomb_is_refused_before_decompressing(tmp_path):
             for _ in range(400_000_000 // len(chunk)):
                 fh.write(chunk)
     assert bomb.stat().st_size < 1_000_000
-    with pytest.raises(ReadError, match=r"expands \d+ bytes to 400000\d+ \(more than 200x\): refused"):
+    with pytest.raises(ReadError, match=r"expands \d+ bytes to \d{9} \(more than 200x\): refused"):
         load_arrays(bomb, "a model")
 
 

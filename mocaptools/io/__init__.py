@@ -150,14 +150,25 @@ def check_not_input(target: str | Path, *inputs: str | Path | None) -> None:
 
 #: Temporary files of writes in progress in this process (removed by :func:`discard_pending`).
 _PENDING: set[Path] = set()
+_CLOSING: list[bool] = []
 
 
-def discard_pending() -> None:
-    """Remove the temporary files of writes still in progress: what a process does before it dies on purpose."""
-    for tmp in list(_PENDING):
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        _PENDING.discard(tmp)
+def discard_pending(rounds: int = 3, pause: float = 0.02) -> None:
+    """Remove the temporary files of writes in progress and refuse new ones: what a process does before it dies on purpose.
+
+    Called from another thread than the writer's: a writer that reopens its
+    temporary file by name just after it was removed recreates it, so the
+    removal is repeated ``rounds`` times ``pause`` seconds apart.
+    """
+    import time
+
+    _CLOSING.append(True)
+    for k in range(rounds):
+        for tmp in list(_PENDING):
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        if k + 1 < rounds:
+            time.sleep(pause)
 
 
 @contextlib.contextmanager
@@ -169,6 +180,8 @@ def atomic_path(path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Ite
     """
     path = Path(path)
     check_not_input(path, *inputs)
+    if _CLOSING:
+        raise WriteError(f"{path}: not written, the process is exiting")
     if path.parent and not path.parent.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix + ".part", dir=path.parent)
