@@ -19,7 +19,6 @@ from cli_helpers import run
 from gltf_helpers import glb_bytes, grid_rig, read_glb
 from mocaptools.errors import ReadError
 from mocaptools.io import read_rig, write_rig
-from mocaptools.io.untrusted import json_depth, loads_json, loads_toml, read_uri
 
 
 @pytest.fixture
@@ -72,6 +71,8 @@ def test_buffer_file_inside_the_folder_is_read_up_to_byte_length(tmp_path, glb):
     gltf = tmp_path / "ext.gltf"
     gltf.write_text(json.dumps(d))
     assert read_rig(gltf).n_vertices == 9
+    from mocaptools.io.untrusted import read_uri
+
     assert len(read_uri(gltf, "bin/data.bin", 16, "buffer 0")) == 16
     with pytest.raises(ReadError, match="too short"):
         read_uri(gltf, "bin/data.bin", 10**9, "buffer 0")
@@ -109,6 +110,8 @@ def test_index_accessor_without_view_is_bounded(tmp_path, glb):
 # -- 10. bounded JSON / TOML --------------------------------------------------------------------------------
 
 def test_json_depth_ignores_brackets_in_strings():
+    from mocaptools.io.untrusted import json_depth
+
     assert json_depth(b'{"a": "[[[[", "b": [[1], {"c": "\\"]]"}]}') == 3
     assert json_depth(b"[" * 5000 + b"]" * 5000) == 5000
 
@@ -119,6 +122,8 @@ def test_json_depth_ignores_brackets_in_strings():
     ('{"vertex": -1e400}', "out of the range of a float"),
 ])
 def test_bounded_json(text, message):
+    from mocaptools.io.untrusted import loads_json
+
     with pytest.raises(ReadError, match=message):
         loads_json(text, "x.json", "a layout")
 
@@ -157,6 +162,8 @@ def _curves(tmp_path: Path) -> Path:
     ("[study]\nseeds = [99999999999999999999]", r"study\.seeds\[0\] is an integer out of range"),
 ])
 def test_bounded_toml(text, message):
+    from mocaptools.io.untrusted import loads_toml
+
     with pytest.raises(ReadError, match=message):
         loads_toml(text, "s.toml")
 
@@ -213,7 +220,7 @@ def _rewrite(src: Path, dst: Path, change) -> Path:
     (lambda a: a.update({"normaliser/mean": np.array(["x"] * 24)}), r"'normaliser/mean' holds <U1, not numbers"),
     (lambda a: a.update({"neutral": np.full((8, 3), np.inf)}), "'neutral' holds non-finite values"),
     (lambda a: a.update({"solver/lin_coef": a["solver/lin_coef"].T[:5]}), "'solver/lin_coef' is 5×24"),
-    (lambda a: a.pop("solver/basis"), "damaged model file"),
+    (lambda a: a.update({"solver/basis": a["solver/basis"][:, :5]}), r"'solver/basis' is \d+×5, expected \d+×24"),
     (lambda a: a.update({"header": np.frombuffer(b'{"format": "mocaptools.model", "version": "x"}', np.uint8)}),
      "version 'x' is not a whole number"),
 ])
@@ -223,8 +230,10 @@ def test_damaged_model_is_one_line(tmp_path, model_file, change, message):
     bad = _rewrite(model_file, tmp_path / "bad.npz", change)
     with pytest.raises(ReadError, match=message):
         load_model(bad)
-    res = run("predict", bad, "--help")  # sanity: the command exists
-    assert res.exit_code == 0
+    markers = tmp_path / "m.npz"
+    np.savez(markers, positions=np.zeros((3, 8, 3)), rate=30.0)
+    res = run("predict", bad, markers, "-o", tmp_path / "o.json")
+    assert res.exit_code == 1 and res.output.startswith(f"Error: {bad}: ") and len(res.output.splitlines()) == 1
 
 
 def test_corrupt_deflate_stream_is_one_line(tmp_path, model_file):
