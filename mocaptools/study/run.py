@@ -51,27 +51,41 @@ _MEMO: dict[tuple[Any, ...], Any] = {}
 _WATCHING: list[int] = []
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _watch_owner() -> None:
     """In a worker process: die (removing its half-written files) within 0.1 s of the study process dying.
 
-    A worker is a child of the study process; when that is killed (even
-    ``kill -9``) the worker is re-parented and its parent pid changes.
-    Started once per worker, by the first task it runs; nothing in the
-    study process itself.
+    A loky worker is a child of the study process: when that is killed (even
+    ``kill -9``) the worker is re-parented and its parent pid changes. A
+    worker further down (a local Dask cluster's, under its nanny) watches
+    the study's pid instead. Started once per worker, by the first task it
+    runs; nothing in the study process itself, nor on remote machines (they
+    do not inherit :data:`OWNER_ENV`).
     """
     owner = os.environ.get(OWNER_ENV)
-    if not owner or int(owner) == os.getpid() or _WATCHING:
+    if not owner or not owner.isdigit() or int(owner) == os.getpid() or _WATCHING:
         return
-    _WATCHING.append(int(owner))
+    pid = int(owner)
+    _WATCHING.append(pid)
+    direct = os.getppid() == pid
+    if not direct and not _alive(pid):  # the study is already gone
+        os._exit(1)
 
     def watch() -> None:
-        while os.getppid() == int(owner):
+        while (os.getppid() == pid) if direct else _alive(pid):
             time.sleep(0.1)
         discard_pending()
         os._exit(1)
 
-    if os.getppid() != int(owner):  # the study is already gone
-        os._exit(1)
     threading.Thread(target=watch, name="mocaptools-study-owner", daemon=True).start()
 
 

@@ -60,6 +60,7 @@ class Outcome:
     signal: int | None = None
     timed_out: bool = False
     left: list[str] = field(default_factory=list)
+    cpu_seconds: float = 0.0
 
     @property
     def kind(self) -> str:
@@ -170,7 +171,8 @@ def run_cli(argv: list[str], cwd: Path, *, mem_mb: float = 1024, timeout: float 
     log.unlink(missing_ok=True)
     sig = os.WTERMSIG(status) if os.WIFSIGNALED(status) and not timed_out else None
     rc = os.WEXITSTATUS(status) if os.WIFEXITED(status) else None
-    out = Outcome(argv, rc, output, seconds, usage.ru_maxrss / 1024, sig, timed_out)
+    out = Outcome(argv, rc, output, seconds, usage.ru_maxrss / 1024, sig, timed_out,
+                  cpu_seconds=usage.ru_utime + usage.ru_stime)
     if rc != 0:  # a failed run leaves nothing: no output (inside an output folder either) and no temporary file
         left = [p for o in outputs for p in ([o] if o.is_file() else o.rglob("*") if o.is_dir() else [])]
         out.left = [str(p) for p in left] + [str(p) for p in cwd.rglob("*.part")]

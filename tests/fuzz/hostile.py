@@ -156,10 +156,10 @@ def run_hostile(work: Path, *, timeout: float = 60.0, mem_mb: float = 4096) -> l
 
 
 def table(results: list[tuple[str, Outcome]]) -> str:
-    rows = [f"{'hostile input':<32}{'outcome':>10}{'s':>7}{'RSS MB':>8}  message"]
+    rows = [f"{'hostile input':<32}{'outcome':>10}{'wall s':>8}{'CPU s':>7}{'RSS MB':>8}  message"]
     for name, o in results:
-        msg = (o.output.strip().splitlines() or [""])[-1]
-        rows.append(f"{name:<32}{o.kind:>10}{o.seconds:>7.2f}{o.max_rss_mb:>8.0f}  {msg[:150]}")
+        msg = (o.output.strip().splitlines() or [""])[-1].split(": ", 2)[-1]  # the problem, without the long path
+        rows.append(f"{name:<32}{o.kind:>10}{o.seconds:>8.2f}{o.cpu_seconds:>7.2f}{o.max_rss_mb:>8.0f}  {msg[:110]}")
     return "\n".join(rows)
 
 

@@ -34,6 +34,7 @@ def main() -> int:
     ap.add_argument("--spawn", action="store_true")
     ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--no-hostile", action="store_true", help="skip the table of the issue's hostile files")
+    ap.add_argument("--hostile-only", action="store_true", help="only the table of the issue's hostile files")
     ap.add_argument("-v", "--verbose", action="store_true", help="print every failing case")
     a = ap.parse_args()
     work = a.work or Path(tempfile.mkdtemp(prefix="mocaptools-fuzz-"))
@@ -44,7 +45,9 @@ def main() -> int:
         results = run_hostile(work / "hostile")
         print(table(results), flush=True)
         bad_hostile = sum(o.kind != "refused" or o.seconds > 5 or o.max_rss_mb > 300 for _, o in results)
-        print(f"{len(results)} hostile inputs: {bad_hostile} not refused within 5 s and 300 MB\n", flush=True)
+        print(f"{len(results)} hostile inputs: {bad_hostile} not refused within 5 s (wall) and 300 MB\n", flush=True)
+        if a.hostile_only:
+            return 1 if bad_hostile else 0
     report = fuzz(work, formats=tuple(a.formats.split(",")), n=a.n, seed=a.seed, mem_mb=a.mem_mb,
                   timeout=a.timeout, spawn=a.spawn, log=log)
     print(report.table())
