@@ -538,3 +538,11 @@ def test_predict_checks_units_like_solve(tmp_path, session, scale, expect):
     res = run("predict", session["model"], path, "-o", tmp_path / "o.json", "--missing", "neutral")
     assert res.exit_code == 1 and expect in res.output and "wrong units" in res.output
     assert not (tmp_path / "o.json").exists()
+
+
+def test_c3d_fifo_is_refused_without_blocking(tmp_path):
+    from mocaptools.io.c3d import read_markers
+
+    os.mkfifo(tmp_path / "take.c3d")
+    with pytest.raises(ReadError, match=r"take\.c3d: not a regular file"):  # without the check: blocks on open
+        read_markers(tmp_path / "take.c3d")

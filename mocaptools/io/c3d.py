@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import stat
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -422,7 +423,10 @@ def _ezc3d_unsafe(header: Header, sec: Section) -> list[str]:
 def _read_head(path: Path) -> tuple[bytes, int]:
     """The header and parameter blocks of a file, and the file's size."""
     try:
-        size = path.stat().st_size
+        st = path.stat()
+        size = st.st_size
+        if not stat.S_ISREG(st.st_mode) and not stat.S_ISDIR(st.st_mode):  # a FIFO or device would block or never end
+            raise _fail(path, "not a regular file")
         with open(path, "rb") as fh:
             head = fh.read(BLOCK)
             if len(head) < BLOCK or head[0] < 2:
