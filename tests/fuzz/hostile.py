@@ -163,4 +163,91 @@ def table(results: list[tuple[str, Outcome]]) -> str:
     return "\n".join(rows)
 
 
-__all__ = ["cases", "run_hostile", "table"]
+RACE_STUDY = """[study]
+name = "race"
+actors = ["sample:0"]
+takes = ["performance:5"]
+seeds = [0, 1, 2, 3, 4, 5, 6, 7]
+take_seconds = 4.0
+sample_vertices = 1200
+
+[rom]
+seconds = 20.0
+
+[layouts]
+methods = ["kmeans", "greedy"]
+n_markers = [8, 12]
+
+[solvers]
+names = ["ridge"]
+
+[[noise]]
+name = "jitter"
+levels.sigma_mm = [0.05, 0.5, 1.0]
+"""
+
+
+def _workers(pid: int) -> list[int]:
+    mark = f"MOCAPTOOLS_STUDY_PID={pid}".encode()
+    out = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit() and int(proc.name) != pid:
+            try:
+                if (mark in (proc / "environ").read_bytes().split(b"\0")
+                        and (proc / "stat").read_text().split()[2] != "Z"):
+                    out.append(int(proc.name))
+            except OSError:
+                continue
+    return out
+
+
+def study_races(work: Path) -> list[str]:
+    """A second study into a running study's folder, and ``kill -9`` of a running study: what happens, how fast."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    work.mkdir(parents=True, exist_ok=True)
+    cfg = work / "race.toml"
+    cfg.write_text(RACE_STUDY)
+    lines = []
+    for what in ("second study", "kill -9"):
+        root = work / what.replace(" ", "-")
+        cmd = [sys.executable, "-c", "from mocaptools.cli.main import main; main()", "study", str(cfg), "-o", str(root),
+               "--jobs", "2"]
+        first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        try:
+            while first.poll() is None and len(list((root / "cells").glob("*.json")) if (root / "cells").is_dir()
+                                               else []) < 3:
+                time.sleep(0.02)
+            if what == "second study":
+                t0 = time.perf_counter()
+                second = subprocess.run(cmd + ["--fresh"], capture_output=True, text=True)
+                took = time.perf_counter() - t0
+                err = second.stderr.strip().splitlines()
+                lines.append(f"second study into a running one: exit {second.returncode} after {took:.2f} s "
+                             f"(interpreter start included), {len(err)} line: {err[-1] if err else ''}")
+            else:
+                n = len(_workers(first.pid))
+                os.kill(first.pid, signal.SIGKILL)
+                first.wait()
+                t0 = time.perf_counter()
+                while _workers(first.pid) and time.perf_counter() - t0 < 10:
+                    time.sleep(0.01)
+                gone = time.perf_counter() - t0
+                time.sleep(0.5)
+                parts = list(root.rglob("*.part"))
+                lines.append(f"kill -9 of a study with {n} worker processes: {len(_workers(first.pid))} left running "
+                             f"after {gone:.2f} s; {len(parts)} .part files left")
+        finally:
+            for pid in _workers(first.pid) + [first.pid]:
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            first.wait()
+    return lines
+
+
+__all__ = ["cases", "run_hostile", "study_races", "table"]

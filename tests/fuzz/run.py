@@ -21,7 +21,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from harness import FORMATS, fuzz  # noqa: E402
-from hostile import run_hostile, table  # noqa: E402
+from hostile import run_hostile, study_races, table  # noqa: E402
 
 
 def main() -> int:
@@ -45,7 +45,10 @@ def main() -> int:
         results = run_hostile(work / "hostile")
         print(table(results), flush=True)
         bad_hostile = sum(o.kind != "refused" or o.seconds > 5 or o.max_rss_mb > 300 for _, o in results)
-        print(f"{len(results)} hostile inputs: {bad_hostile} not refused within 5 s (wall) and 300 MB\n", flush=True)
+        print(f"{len(results)} hostile inputs: {bad_hostile} not refused within 5 s (wall) and 300 MB", flush=True)
+        for line in study_races(work / "races"):
+            print(line, flush=True)
+        print(flush=True)
         if a.hostile_only:
             return 1 if bad_hostile else 0
     report = fuzz(work, formats=tuple(a.formats.split(",")), n=a.n, seed=a.seed, mem_mb=a.mem_mb,
