@@ -546,3 +546,22 @@ def test_c3d_fifo_is_refused_without_blocking(tmp_path):
     os.mkfifo(tmp_path / "take.c3d")
     with pytest.raises(ReadError, match=r"take\.c3d: not a regular file"):  # without the check: blocks on open
         read_markers(tmp_path / "take.c3d")
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"version": {}}, "'version' must be a whole number, got {}"),
+    ({"version": None}, "'version' must be a whole number, got None"),
+    ({"provenance": [1]}, "'provenance' must be an object"),
+    ({"markers": []}, "'markers' must be a non-empty list"),
+    ({"markers": 3}, "'markers' must be a non-empty list"),
+    ({"markers": [{"name": "A", "triangle": 0, "bary": [1, 0, 0], "vertex": {}}]}, "bad marker entry"),
+    ({"markers": [{"name": "A", "triangle": "", "bary": [1, 0, 0]}]}, "bad marker entry"),
+])
+def test_damaged_layout_is_one_line(tmp_path, session, change, message):
+    """Mutants the fuzz harness found (tracebacks in Layout.from_dict before the fix)."""
+    doc = json.loads(session["layout"].read_text()) | change
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    folder = session["c3d"].parent
+    res = run("capture", "simulate", folder / "rig.glb", bad, folder / "short.json", "-o", tmp_path / "o.c3d")
+    assert res.exit_code == 1 and res.output.startswith(f"Error: {bad}: ") and message in res.output, res.output

@@ -135,8 +135,16 @@ class Layout:
     def from_dict(cls, data: dict[str, Any], *, source: str = "layout") -> "Layout":
         if not isinstance(data, dict) or data.get("format") != FORMAT_TAG:
             raise ReadError(f"{source}: not a mocaptools layout file (no \"format\": \"{FORMAT_TAG}\")")
-        if int(data.get("version", 0)) > FORMAT_VERSION:
-            raise ReadError(f"{source}: layout format version {data.get('version')} is newer than this mocaptools reads ({FORMAT_VERSION})")
+        version = data.get("version", 0)
+        if not isinstance(version, int) or isinstance(version, bool):
+            raise ReadError(f"{source}: layout 'version' must be a whole number, got {version!r}")
+        if version > FORMAT_VERSION:
+            raise ReadError(f"{source}: layout format version {version} is newer than this mocaptools reads ({FORMAT_VERSION})")
+        entries, provenance = data.get("markers"), data.get("provenance", {})
+        if not isinstance(entries, list) or not entries or not all(isinstance(m, dict) for m in entries):
+            raise ReadError(f"{source}: 'markers' must be a non-empty list of marker objects")
+        if not isinstance(provenance, dict):
+            raise ReadError(f"{source}: 'provenance' must be an object")
         try:
             markers = [
                 Marker(
@@ -144,16 +152,16 @@ class Layout:
                     vertex=m.get("vertex"), mirror=m.get("mirror"),
                     role=m.get("role", EXPRESSION), note=m.get("note", ""),
                 )
-                for m in data["markers"]
+                for m in entries
             ]
-        except (KeyError, TypeError, ValueError) as exc:
+            for m in markers:
+                if len(m.bary) != 3 or not abs(sum(m.bary) - 1) <= 1e-6 or not min(m.bary) >= -1e-9:
+                    raise ReadError(f"{source}: marker {m.name!r} has barycentric coordinates {m.bary} that do not sum to 1")
+            return cls(markers, str(data.get("name", "")), dict(provenance))
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
             raise ReadError(f"{source}: bad marker entry ({type(exc).__name__}: {exc})") from None
         except LayoutError as exc:
             raise ReadError(f"{source}: {exc}") from None
-        for m in markers:
-            if len(m.bary) != 3 or abs(sum(m.bary) - 1) > 1e-6 or min(m.bary) < -1e-9:
-                raise ReadError(f"{source}: marker {m.name!r} has barycentric coordinates {m.bary} that do not sum to 1")
-        return cls(markers, str(data.get("name", "")), dict(data.get("provenance", {})))
 
     @classmethod
     def load(cls, path: str | Path) -> "Layout":
