@@ -565,3 +565,23 @@ def test_damaged_layout_is_one_line(tmp_path, session, change, message):
     folder = session["c3d"].parent
     res = run("capture", "simulate", folder / "rig.glb", bad, folder / "short.json", "-o", tmp_path / "o.c3d")
     assert res.exit_code == 1 and res.output.startswith(f"Error: {bad}: ") and message in res.output, res.output
+
+
+@pytest.mark.parametrize("old, new, message", [
+    ("take_seconds = 2.0", "take_seconds = 65535", "1966050 frames; synthetic takes are at most 500000 frames"),
+    ("take_seconds = 2.0", "take_seconds = 4294967296", "synthetic takes are at most 500000 frames"),
+    ("[rom]\nseconds = 30.0", "[rom]\nseconds = 1e7", "ROM at 30 fps is 300000000 frames"),
+    ("seeds = [0]", "seeds = 4294967296", "'seeds' = 4294967296: a study has at most 1000000 cells"),
+    ("sample_vertices = 800", "sample_vertices = 3000000", "'sample_vertices' must be at most 100000"),
+])
+def test_study_check_refuses_what_it_cannot_build(tmp_path, old, new, message):
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent / "fuzz"))
+    from harness import STUDY
+
+    assert old in STUDY
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(STUDY.replace(old, new))
+    res = run("study", cfg, "-o", tmp_path / "out", "--check")
+    assert res.exit_code == 1 and message in res.output and res.output.count("\n") == 1, res.output

@@ -66,6 +66,9 @@ else:  # pragma: no cover - Python 3.10 needs the tomli backport
 
 #: Bump when what a cell computes changes: old results then no longer match.
 STUDY_VERSION = 1
+#: Limits on what a config can make the study generate (checked before anything is built).
+MAX_CELLS = 1_000_000
+MAX_SAMPLE_VERTICES = 100_000
 SOLVE_WITH = ("auto", "direct", "session")
 #: Noise models the direct path cannot handle (missing samples, head motion, wrong labels).
 NEEDS_SESSION = ("head", "gaps", "dropout", "swap")
@@ -494,6 +497,9 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
     st = ck.table(data["study"], "study")
     ck.known(st, "study", _SECTIONS["study"])
     sample_vertices = ck.number(st, "study", "sample_vertices", 3000, low=800, open_low=False, integer=True)
+    if sample_vertices > MAX_SAMPLE_VERTICES:
+        raise ck.fail(f"'sample_vertices' must be at most {MAX_SAMPLE_VERTICES}, got {sample_vertices}", "study",
+                      "sample_vertices")
     actors = [_source(ck, base, s, "actors", "sample") for s in ck.strings(st, "study", "actors")]
     takes = [_source(ck, base, s, "takes", "performance") for s in ck.strings(st, "study", "takes")]
     seeds = _seeds(ck, st)
@@ -527,6 +533,9 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
         if not isinstance(scheduler, str) or not scheduler:
             raise ck.fail(f"'scheduler' must be a Dask scheduler address (\"tcp://host:8786\") or \"local\", got {scheduler!r}",
                           "cluster", "scheduler")
+    n_cells = len(actors) * len(takes) * len(layouts) * len(solvers) * len(noise) * len(seeds)
+    if n_cells > MAX_CELLS:
+        raise ck.fail(f"the sweep has {n_cells} cells; a study has at most {MAX_CELLS}", "study", "seeds")
     cfg = StudyConfig(path, name, actors, takes, rom, layouts, solvers, noise, seeds, rate, take_seconds, take_fps,
                       int(sample_vertices), solve_with, region, session, scheduler, text, noise_text, training_jitter,
                       noise_fixed)
@@ -565,6 +574,8 @@ def _seeds(ck: _Checker, st: dict[str, Any]) -> list[int]:
     if isinstance(value, int) and not isinstance(value, bool):
         if value < 1:
             raise ck.fail(f"'seeds' as a count must be >= 1, got {value}", "study", "seeds")
+        if value > MAX_CELLS:
+            raise ck.fail(f"'seeds' = {value}: a study has at most {MAX_CELLS} cells", "study", "seeds")
         return list(range(value))
     return ck.integers({"seeds": value}, "study", "seeds", low=0)
 
