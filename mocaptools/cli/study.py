@@ -29,12 +29,11 @@ def study(config: str, output: str, jobs: int, resume: bool, retry_failed: bool,
     (a second is refused at once); exit code 1 when any cell failed.
     """
     from ..study import load_config, run_study
-    from ..study.run import lock
+    from ..study.run import refuse_if_locked
 
-    cfg = load_config(config)
     if not check:
-        with lock(Path(output)):  # refuse before saying anything when another study holds the folder
-            pass
+        refuse_if_locked(Path(output))  # at once, before the config's rigs are built
+    cfg = load_config(config)
     n = len(cfg.cells())
     click.echo(f"study {cfg.name!r}: {n} cells ({len(cfg.methods)} methods × {len(cfg.marker_counts)} marker counts × "
                f"{len(cfg.solvers)} solvers × {len(cfg.noise)} noise conditions × {len(cfg.actors)} actors × "

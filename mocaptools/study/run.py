@@ -370,6 +370,32 @@ def _own_files(root: Path, patterns: set[str]) -> list[Path]:
     return out
 
 
+def _locked(root: Path, fd: int) -> ConfigError:
+    holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "another process"
+    return ConfigError(f"{root}: another study is running in this folder (pid {holder}); "
+                       "wait for it to finish or choose another -o")
+
+
+def refuse_if_locked(root: Path) -> None:
+    """Raise :class:`ConfigError` now if a running study holds RESULTS_DIR (creates nothing; :func:`lock` decides)."""
+    import fcntl
+
+    path = root / LOCK
+    if not path.is_file() or path.is_symlink():
+        return
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise _locked(root, fd) from None
+    finally:
+        os.close(fd)
+
+
 @contextlib.contextmanager
 def lock(root: Path) -> Iterator[None]:
     """Hold an exclusive lock on RESULTS_DIR (``fcntl.flock`` on ``.study.lock``) or refuse at once.
@@ -390,9 +416,7 @@ def lock(root: Path) -> Iterator[None]:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "another process"
-            raise ConfigError(f"{root}: another study is running in this folder (pid {holder}); "
-                              "wait for it to finish or choose another -o") from None
+            raise _locked(root, fd) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         yield
