@@ -296,7 +296,7 @@ def test_bad_arguments_fail_in_one_line(tmp_path, args, message):
 
 def test_bad_marker_counts_are_a_usage_error(tmp_path):
     r = run("paper", "--sample", "--markers", "10,x", "-o", tmp_path / "out")
-    assert r.exit_code == 1 and "marker counts" in r.output
+    assert r.exit_code == 2 and "marker counts" in r.output
 
 
 def test_sample_and_rig_file_of_other_actor_are_rejected_before_work(tmp_path):

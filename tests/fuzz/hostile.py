@@ -216,18 +216,25 @@ def study_races(work: Path) -> list[str]:
         root = work / what.replace(" ", "-")
         cmd = [sys.executable, "-c", "from mocaptools.cli.main import main; main()", "study", str(cfg), "-o", str(root),
                "--jobs", "2"]
-        first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        log = open(work / f"{root.name}.log", "w+b")  # noqa: SIM115 - closed in the finally
+        first = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         try:
             while first.poll() is None and len(list((root / "cells").glob("*.json")) if (root / "cells").is_dir()
                                                else []) < 3:
                 time.sleep(0.02)
-            if what == "second study":
+            if first.poll() is not None:
+                log.seek(0)
+                lines.append(f"{what}: the first study ended (exit {first.returncode}) before the race: "
+                             f"{log.read().decode(errors='replace')[-300:]}")
+            elif what == "second study":
                 t0 = time.perf_counter()
                 second = subprocess.run(cmd + ["--fresh"], capture_output=True, text=True)
                 took = time.perf_counter() - t0
                 err = second.stderr.strip().splitlines()
+                alive = first.poll() is None
                 lines.append(f"second study into a running one: exit {second.returncode} after {took:.2f} s "
-                             f"(interpreter start included), {len(err)} line: {err[-1] if err else ''}")
+                             f"(interpreter start included), {len(err)} line(s): {err[-1] if err else ''}"
+                             + ("" if alive else f" [the first study had ended meanwhile, exit {first.returncode}]"))
             else:
                 n = len(_workers(first.pid))
                 os.kill(first.pid, signal.SIGKILL)
@@ -247,6 +254,7 @@ def study_races(work: Path) -> list[str]:
                 except ProcessLookupError:
                     pass
             first.wait()
+            log.close()
     return lines
 
 

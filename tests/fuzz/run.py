@@ -51,12 +51,12 @@ def main() -> int:
         print(flush=True)
         if a.hostile_only:
             return 1 if bad_hostile else 0
-    report = fuzz(work, formats=tuple(a.formats.split(",")), n=a.n, seed=a.seed, mem_mb=a.mem_mb,
+    report = fuzz(work / "fuzz", formats=tuple(a.formats.split(",")), n=a.n, seed=a.seed, mem_mb=a.mem_mb,
                   timeout=a.timeout, spawn=a.spawn, log=log)
     print(report.table())
     print(f"{sum(sum(c.values()) for c in report.counts.values())} cases in {time.perf_counter() - t0:.0f} s, "
           f"seed {a.seed}, memory cap +{a.mem_mb:g} MB, timeout {a.timeout:g} s; {report.n_failed} failed"
-          + (f" (mutants kept in {work / 'failures'})" if report.n_failed else ""))
+          + (f" (mutants kept in {work / 'fuzz' / 'failures'})" if report.n_failed else ""))
     for fmt, i, out in report.failures[:20]:
         last = out.output.strip().splitlines()[-1:] or [""]
         print(f"  {fmt} #{i} {out.kind}: {' '.join(out.argv)[:160]} :: {last[0][:200]}")
