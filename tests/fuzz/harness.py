@@ -504,7 +504,7 @@ def fuzz(work: Path, *, formats: tuple[str, ...] = FORMATS, n: int = 300, seed: 
     corpus = make_corpus(work / "corpus")
     os.mkfifo(work / "corpus" / "fifo")
     report = Report()
-    for f_index, fmt in enumerate(formats):
+    for fmt in formats:
         target = TARGETS[fmt]
         for k, command in enumerate(target.commands):  # the unmutated file must go through, or the run proves nothing
             case = work / "cases" / f"{fmt}-baseline-{k}"
@@ -519,7 +519,7 @@ def fuzz(work: Path, *, formats: tuple[str, ...] = FORMATS, n: int = 300, seed: 
             shutil.rmtree(case)
         counts: Counter = Counter()
         for i in range(n):
-            rng = np.random.default_rng([seed, f_index, i])
+            rng = np.random.default_rng([seed, FORMATS.index(fmt), i])  # the same mutants whichever formats run
             source = corpus["glb-curves"] if fmt == "glb" and i % 2 else corpus[fmt]
             case = work / "cases" / f"{fmt}-{i}"
             case.mkdir(parents=True)
