@@ -88,7 +88,7 @@ def edited(**changes) -> dict:
         (edited(version="1"), "'version' must be a positive integer"),
         (edited(fps=0), "'fps' must be a positive number"),
         (edited(fps="30"), "'fps' must be a positive number"),
-        (edited(fps=10**400), "'fps' must be a positive number"),
+        (edited(fps=10**400), r"integer 1000.* is out of range"),
         (edited(shape_names=["a", 3]), "'shape_names' must be a list of strings"),
         (edited(weights={"a": 1}), "'weights' must be a list of frames"),
         (edited(weights=[[0.0, 1.0], [0.5]]), "weights of frame 1 must be a list of 2 numbers, got 1 values"),
@@ -114,7 +114,7 @@ def test_bad_documents(tmp_path, doc, message):
 def test_non_finite_weight_and_broken_json(tmp_path):
     path = tmp_path / "nan.json"
     path.write_text(json.dumps(good_doc()).replace("0.5, 0.5", "NaN, 0.5"))
-    with pytest.raises(ReadError, match="weight 0 of frame 1 is not a finite number"):
+    with pytest.raises(ReadError, match=r"nan\.json: not weight curves \(NaN is not a JSON number\)"):
         read_curves(path)
     path.write_text('{"format": "mocaptools.curves",\n "version": 1,,}')
     with pytest.raises(ReadError, match=r"nan\.json: not valid JSON \(line 2"):

@@ -17,17 +17,31 @@ from ..errors import MocapError
 
 
 class MocapGroup(click.Group):
-    """A group that turns :class:`MocapError` into one line and exit code 2."""
+    """A group that turns :class:`MocapError` into one line and exit code 1.
+
+    Exit codes as rasterio's ``rio``: 2 for usage errors (click's own: a bad
+    option or argument), 1 for bad data or a failed run, 130 when interrupted.
+    """
 
     def invoke(self, ctx: click.Context):
+        _exit_on_sigterm()
         try:
             return super().invoke(ctx)
         except MocapError as exc:
             click.echo(f"Error: {exc}", err=True)
-            ctx.exit(2)
+            ctx.exit(1)
         except KeyboardInterrupt:
             click.echo("Interrupted: finished results were kept.", err=True)
             ctx.exit(130)
+
+
+def _exit_on_sigterm() -> None:
+    """SIGTERM (``timeout``, ``kill``, a scheduler) unwinds like Ctrl-C: temporary files removed, exit 143."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
 
 
 def _broken_command(name: str, exc: BaseException) -> click.Command:
@@ -45,6 +59,8 @@ def cli() -> None:
     """Facial motion capture: marker layouts, capture, solving and evaluation.
 
     Data flows rig → curves → layout → capture → solve → evaluate.
+    Exit codes: 0 done, 1 bad data or a failed run (one line naming the
+    file and the problem), 2 usage error (bad option), 130 interrupted.
     """
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -100,13 +101,15 @@ def read_json(path: str | Path, what: str) -> Any:
     """Parse a JSON file, or raise one :class:`ReadError` line naming the file and ``what`` it should be."""
     import json
 
+    from .untrusted import parse_json, read_file
+
     path = Path(path)
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ReadError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return parse_json(read_file(path, f"a JSON {what}"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ReadError(f"{path}: not a JSON {what} ({type(exc).__name__}: {exc})") from None
+    except ValueError as exc:
+        raise ReadError(f"{path}: not a JSON {what} ({exc})") from None
 
 
 def json_default(obj: Any) -> Any:
@@ -145,6 +148,29 @@ def check_not_input(target: str | Path, *inputs: str | Path | None) -> None:
                 raise WriteError(f"{target}: refusing to overwrite an input file")
 
 
+#: Temporary files of writes in progress in this process (removed by :func:`discard_pending`).
+_PENDING: set[Path] = set()
+_CLOSING: list[bool] = []
+
+
+def discard_pending(rounds: int = 3, pause: float = 0.02) -> None:
+    """Remove the temporary files of writes in progress and refuse new ones: what a process does before it dies on purpose.
+
+    Called from another thread than the writer's: a writer that reopens its
+    temporary file by name just after it was removed recreates it, so the
+    removal is repeated ``rounds`` times ``pause`` seconds apart.
+    """
+    import time
+
+    _CLOSING.append(True)
+    for k in range(rounds):
+        for tmp in list(_PENDING):
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        if k + 1 < rounds:
+            time.sleep(pause)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; rename it over ``path`` on success.
@@ -154,6 +180,8 @@ def atomic_path(path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Ite
     """
     path = Path(path)
     check_not_input(path, *inputs)
+    if _CLOSING:
+        raise WriteError(f"{path}: not written, the process is exiting")
     if path.parent and not path.parent.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix + ".part", dir=path.parent)
@@ -162,6 +190,7 @@ def atomic_path(path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Ite
     os.umask(umask)
     os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; outputs get the usual permissions
     tmp_path = Path(tmp)
+    _PENDING.add(tmp_path)
     try:
         yield tmp_path
         os.replace(tmp_path, path)
@@ -169,3 +198,35 @@ def atomic_path(path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Ite
         with contextlib.suppress(OSError):
             tmp_path.unlink()
         raise
+    finally:
+        _PENDING.discard(tmp_path)
+
+
+@contextlib.contextmanager
+def staged(paths: list[Path], inputs: tuple[str | Path, ...] = ()) -> Iterator[dict[Path, Path]]:
+    """Temporary paths (same file names, in hidden folders next to each target) renamed over the targets at the end.
+
+    Several outputs of one command appear together or not at all: on any
+    exception (Ctrl-C included) the temporaries are removed and the targets
+    are left as they were. Never overwrites one of ``inputs``.
+    """
+    for p in paths:
+        check_not_input(p, *inputs)
+    dirs: dict[Path, Path] = {}
+    out: dict[Path, Path] = {}
+    try:
+        for p in paths:
+            parent = p.parent if str(p.parent) else Path(".")
+            parent.mkdir(parents=True, exist_ok=True)
+            if parent not in dirs:
+                dirs[parent] = Path(tempfile.mkdtemp(prefix=".mocaptools-", suffix=".part", dir=parent))
+            out[p] = dirs[parent] / p.name
+        yield out
+        for p, tmp in out.items():
+            if not tmp.exists():
+                raise WriteError(f"{p}: the output was not written")
+        for p, tmp in out.items():
+            os.replace(tmp, p)
+    finally:
+        for d in dirs.values():
+            shutil.rmtree(d, ignore_errors=True)

@@ -54,6 +54,7 @@ from typing import Any
 
 from ..errors import ConfigError, MocapError
 from ..io import json_default
+from ..io.untrusted import loads_toml
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -65,6 +66,9 @@ else:  # pragma: no cover - Python 3.10 needs the tomli backport
 
 #: Bump when what a cell computes changes: old results then no longer match.
 STUDY_VERSION = 1
+#: Limits on what a config can make the study generate (checked before anything is built).
+MAX_CELLS = 1_000_000
+MAX_SAMPLE_VERTICES = 100_000
 SOLVE_WITH = ("auto", "direct", "session")
 #: Noise models the direct path cannot handle (missing samples, head motion, wrong labels).
 NEEDS_SESSION = ("head", "gaps", "dropout", "swap")
@@ -478,7 +482,7 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not a UTF-8 text file") from None
     try:
-        data = tomllib.loads(text)
+        data = loads_toml(text, path)
     except tomllib.TOMLDecodeError as exc:
         msg = str(exc)
         m = re.search(r"\(at line (\d+), column \d+\)", msg)
@@ -493,12 +497,16 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
     st = ck.table(data["study"], "study")
     ck.known(st, "study", _SECTIONS["study"])
     sample_vertices = ck.number(st, "study", "sample_vertices", 3000, low=800, open_low=False, integer=True)
+    if sample_vertices > MAX_SAMPLE_VERTICES:
+        raise ck.fail(f"'sample_vertices' must be at most {MAX_SAMPLE_VERTICES}, got {sample_vertices}", "study",
+                      "sample_vertices")
     actors = [_source(ck, base, s, "actors", "sample") for s in ck.strings(st, "study", "actors")]
     takes = [_source(ck, base, s, "takes", "performance") for s in ck.strings(st, "study", "takes")]
     seeds = _seeds(ck, st)
     rate = ck.number(st, "study", "rate", None)
     take_seconds = float(ck.number(st, "study", "take_seconds", 20.0))
     take_fps = float(ck.number(st, "study", "take_fps", 30.0))
+    _check_length(ck, "study", "take_seconds", take_seconds, take_fps, "take")
     solve_with = st.get("solve_with", "auto")
     if solve_with not in SOLVE_WITH:
         raise ck.fail(f"'solve_with' must be one of {', '.join(SOLVE_WITH)}, got {solve_with!r}", "study", "solve_with")
@@ -525,6 +533,9 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
         if not isinstance(scheduler, str) or not scheduler:
             raise ck.fail(f"'scheduler' must be a Dask scheduler address (\"tcp://host:8786\") or \"local\", got {scheduler!r}",
                           "cluster", "scheduler")
+    n_cells = len(actors) * len(takes) * len(layouts) * len(solvers) * len(noise) * len(seeds)
+    if n_cells > MAX_CELLS:
+        raise ck.fail(f"the sweep has {n_cells} cells; a study has at most {MAX_CELLS}", "study", "seeds")
     cfg = StudyConfig(path, name, actors, takes, rom, layouts, solvers, noise, seeds, rate, take_seconds, take_fps,
                       int(sample_vertices), solve_with, region, session, scheduler, text, noise_text, training_jitter,
                       noise_fixed)
@@ -563,6 +574,8 @@ def _seeds(ck: _Checker, st: dict[str, Any]) -> list[int]:
     if isinstance(value, int) and not isinstance(value, bool):
         if value < 1:
             raise ck.fail(f"'seeds' as a count must be >= 1, got {value}", "study", "seeds")
+        if value > MAX_CELLS:
+            raise ck.fail(f"'seeds' = {value}: a study has at most {MAX_CELLS} cells", "study", "seeds")
         return list(range(value))
     return ck.integers({"seeds": value}, "study", "seeds", low=0)
 
@@ -583,6 +596,7 @@ def _rom(ck: _Checker, base: Path, data: Any) -> RomSpec:
         return RomSpec(seconds, fps, seed, p, f"file:{file_fingerprint(p)}")
     if seconds * fps < 2:
         raise ck.fail(f"a {seconds:g} s ROM at {fps:g} fps has fewer than 2 frames", "rom", "seconds")
+    _check_length(ck, "rom", "seconds", seconds, fps, "ROM")
     return RomSpec(seconds, fps, seed)
 
 
@@ -801,6 +815,15 @@ def _session(ck: _Checker, data: Any) -> dict[str, Any]:
         key = _quoted_key(str(exc), data) or next(iter(data), None)
         raise ck.fail(f"[session]: {exc}", "session", key) from None
     return dict(data)
+
+
+def _check_length(ck: _Checker, section: str, key: str, seconds: float, fps: float, what: str) -> None:
+    """A synthetic take or ROM no longer than :data:`mocaptools.synth.MAX_FRAMES`, refused before it is built."""
+    from ..synth import MAX_FRAMES
+
+    if seconds * fps > MAX_FRAMES:
+        raise ck.fail(f"a {seconds:g} s {what} at {fps:g} fps is {seconds * fps:.0f} frames; synthetic takes are at "
+                      f"most {MAX_FRAMES} frames", section, key)
 
 
 def _check_rigs(ck: _Checker, cfg: StudyConfig) -> None:
