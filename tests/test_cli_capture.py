@@ -1,4 +1,4 @@
-"""CLI: `capture simulate`, `calibrate`, `solve` (outputs, report, streaming, bad input: one line, exit 2, no output)."""
+"""CLI: `capture simulate`, `calibrate`, `solve` (outputs, report, streaming, bad input: one line, exit 1, no output)."""
 
 from __future__ import annotations
 

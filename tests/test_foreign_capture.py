@@ -180,7 +180,7 @@ def test_head_and_ignore_globs(session, tmp_path):
     assert lay.provenance["head"]["markers"] == [f"Cap{i}" for i in range(1, 7)]
     assert "given by --head cap*" in lay.provenance["head"]["why"] and GHOST_LABEL not in lay.labels
     res = run("calibrate", session["labelled"], session["rig"], "-o", tmp_path / "bad.json", "--head", "nose*")
-    assert res.exit_code == 2 and "matches 0 markers" in res.output and len(res.output.strip().splitlines()) == 1
+    assert res.exit_code == 1 and "matches 0 markers" in res.output and len(res.output.strip().splitlines()) == 1
     assert not (tmp_path / "bad.json").exists()
     res = run("calibrate", session["labelled"], session["rig"], "-o", tmp_path / "n.json", "--neutral", "300:330")
     assert res.exit_code == 0 and Layout.load(tmp_path / "n.json").provenance["neutral"] == [300, 330]
@@ -317,4 +317,4 @@ def test_solve_head_and_ignore_globs(session, tmp_path):
     assert r["stabilisation"]["residual_mm"]["median"] <= 0.5
     assert not r["labels"]["segments"]["chin"] and r["labels"]["segments"]["chin_bottom"]  # never read
     res = run("solve", session["labelled"], "--model", model, "-o", tmp_path / "c.json", "--head", "nothing*")
-    assert res.exit_code == 2 and "matches 0 layout markers" in res.output
+    assert res.exit_code == 1 and "matches 0 layout markers" in res.output

@@ -134,4 +134,4 @@ def test_rig_landmarks_command_writes_the_whole_avatar_with_them(tmp_path):
     assert {"face", "stabilisation"} <= set(rig.regions)
     assert read_rig(out, mesh="Teeth").landmarks == {}  # the sets sit in the head mesh's extras
     res = CliRunner().invoke(cli, ["rig", "landmarks", str(out), "-o", str(out)])
-    assert res.exit_code == 2 and "refusing to overwrite an input file" in res.output
+    assert res.exit_code == 1 and "refusing to overwrite an input file" in res.output

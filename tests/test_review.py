@@ -179,13 +179,13 @@ def test_page_is_self_contained(page, session, loaded, tmp_path):
 
 def test_cli_errors_are_one_line(session, run, tmp_path):
     r = run("review", session["take"], session["solved"], "-o", tmp_path / "x.png")
-    assert r.exit_code == 2 and "written as .html" in r.output
+    assert r.exit_code == 1 and "written as .html" in r.output
     r = run("review", session["take"], tmp_path / "nope.glb", "-o", tmp_path / "x.html")
-    assert r.exit_code == 2 and "no such file" in r.output
+    assert r.exit_code == 1 and "no such file" in r.output
     r = run("review", session["take"], session["report"], "-o", tmp_path / "x.html")
-    assert r.exit_code == 2 and ".glb" in r.output
+    assert r.exit_code == 1 and ".glb" in r.output
     r = run("review", session["take"], session["solved"], "-o", session["report"], "--report", session["report"])
-    assert r.exit_code == 2
+    assert r.exit_code == 1
     assert not (tmp_path / "x.html").exists()
     assert "Traceback" not in r.output
 
