@@ -95,3 +95,20 @@ def test_neutral_offsets_are_each_markers_own(sample_rig, setup):
     own = np.matmul(sm.neutral + true - t[0], R[0]) - sm.neutral
     err = np.linalg.norm(off - own, axis=1)
     assert np.median(err) < 0.05 * np.median(np.linalg.norm(own, axis=1))  # 0.11 of it with the tilt left in
+
+
+def test_learned_models_are_not_pulled_by_the_rig_aware_steps(sample_rig):
+    """The robust reweighting and the pose refit trust the solved face: for a learned map (rougher than the
+    rig fit) they made SOGP on ICT 2x worse through solve than through predict; they are off for it."""
+    from mocaptools.layout import vertex_markers
+
+    rig = sample_rig
+    D = np.linalg.norm(rig.deltas.astype(np.float64), axis=-1).max(0)
+    layout = vertex_markers(rig, np.random.default_rng(4).choice(np.flatnonzero(D > 2e-3), 24, replace=False))
+    model = train_model(rig, layout, rom(rig, 20.0), solver="ridge")
+    captured, truth = simulate(rig, layout, take(rig, 8.0, seed=6), noise=[Jitter(0.1)], seed=3)
+    sm = SessionModel.from_model(model, rig)
+    assert sm.meta["rig_aware"] is False and sm.relocate is None
+    W = truth.curves.weights
+    direct = vertex_rms_mm(rig, W, model.predict(captured))
+    assert vertex_rms_mm(rig, W, convert(captured, sm).curves.weights) < 1.15 * direct

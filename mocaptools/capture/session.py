@@ -231,7 +231,8 @@ class SessionModel:
             return np.clip(W.reshape(X.shape[0], -1), 0.0, 1.0)
 
         name = f"{model.solver_name} ({model.layout.name or 'layout'}, {model.rig_name or 'rig'})"
-        session_model = cls.from_rig(rig, model.layout, predict, name=name, rig_path=rig_path, solver=model.solver_name)
+        session_model = cls.from_rig(rig, model.layout, predict, name=name, rig_path=rig_path, solver=model.solver_name,
+                                     rig_aware=metric)
         if metric and hasattr(model.solver, "A_"):
             session_model.relocate = functools.partial(_relocated, session_model, model.solver, rig)
         return session_model
@@ -839,7 +840,7 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     if ok.any():
         robust_seen = seen & skin[None]
         W[ok] = _robust_predict(model, inputs[ok], robust_seen[ok])
-        if opts.refine_pose and skin.all():  # no rigid head markers (a cap): alternate pose and expression
+        if opts.refine_pose and skin.all() and model.meta.get("rig_aware"):  # no cap: alternate pose and expression
             for _ in range(POSE_REFITS):
                 use = ok & valid
                 if not use.any():
@@ -920,8 +921,8 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
     threshold, not like one 10 mm away.
     """
     W = np.asarray(model.predict(inputs), dtype=np.float64)
-    if steps <= 0 or not seen.any():
-        return W
+    if steps <= 0 or not seen.any() or not model.meta.get("rig_aware", True):
+        return W  # a learned map's solved face is too rough to tell a stray marker (SOGP: 0.33 -> 0.72 mm with it)
     D = model.input_deltas.reshape(model.input_deltas.shape[0], -1)
     cur = inputs
     for _ in range(steps):
