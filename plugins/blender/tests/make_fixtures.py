@@ -97,6 +97,20 @@ def make(out: str | Path) -> Path:
                           "frames": take.n_frames, "jaw_shape": FOLLOW_SHAPE,
                           "jaw": take.weights[:, jaw].astype(np.float32).tolist()}
 
+    # head motion as solve writes it (a one-joint BVH, rotation order chosen away from gimbal lock), at 120 Hz
+    from scipy.spatial.transform import Rotation
+
+    from mocaptools.capture.pose import RigidMotion
+    from mocaptools.io.bvh import write_head_bvh
+
+    n = int(2.0 * 120)
+    t = np.arange(n) / 120.0
+    euler = np.stack([25 * np.sin(2 * np.pi * 0.7 * t), 15 * np.sin(2 * np.pi * 1.1 * t + 1), 10 * np.sin(2 * np.pi * 0.4 * t)], 1)
+    R = Rotation.from_euler("yxz", euler, degrees=True).as_matrix()
+    write_head_bvh(RigidMotion(R, np.zeros((n, 3)), 120.0), out / "head.bvh", order="auto")
+    angles = np.degrees(Rotation.from_matrix(R).magnitude())
+    expected["bvh"] = {"file": "head.bvh", "fps": 120.0, "frames": n, "angle_deg": angles.tolist()}
+
     path = out / "expected.json"
     path.write_text(json.dumps(expected) + "\n", encoding="utf-8")
     return path
