@@ -585,3 +585,22 @@ def test_study_check_refuses_what_it_cannot_build(tmp_path, old, new, message):
     cfg.write_text(STUDY.replace(old, new))
     res = run("study", cfg, "-o", tmp_path / "out", "--check")
     assert res.exit_code == 1 and message in res.output and res.output.count("\n") == 1, res.output
+
+
+def test_a_killed_templates_staging_folder_is_removed_by_the_next_run(tmp_path, session):
+    """kill -9 runs no cleanup: the hidden staging folder it leaves is removed by the next write into that folder."""
+    import subprocess
+    import sys
+
+    folder = session["c3d"].parent
+    out = tmp_path / "tpl"
+    out.mkdir()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    orphan = out / f".mocaptools-{int(dead.stdout)}-abc.part"
+    orphan.mkdir()
+    (orphan / "template.json").write_text("{}")
+    alive = out / f".mocaptools-{os.getpid()}-def.part"  # a run still going (this process): left alone
+    alive.mkdir()
+    res = run("template", session["layout"], folder / "rig.glb", "-o", out)
+    assert res.exit_code == 0 and not orphan.exists() and alive.exists()
+    assert len([p for p in out.iterdir() if not p.name.startswith(".")]) == 5

@@ -202,6 +202,20 @@ def atomic_path(path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Ite
         _PENDING.discard(tmp_path)
 
 
+def _remove_orphans(folder: Path) -> None:
+    """Remove the staging folders of :func:`staged` that a killed process (kill -9: no cleanup ran) left in ``folder``."""
+    for d in folder.glob(".mocaptools-*-*.part"):
+        pid = d.name.split("-")[1]
+        if not pid.isdigit() or d.is_symlink() or not d.is_dir():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(d, ignore_errors=True)
+        except (PermissionError, OverflowError):
+            pass  # alive under another user, or not a pid: not ours to remove
+
+
 @contextlib.contextmanager
 def staged(paths: list[Path], inputs: tuple[str | Path, ...] = ()) -> Iterator[dict[Path, Path]]:
     """Temporary paths (same file names, in hidden folders next to each target) renamed over the targets at the end.
@@ -219,7 +233,8 @@ def staged(paths: list[Path], inputs: tuple[str | Path, ...] = ()) -> Iterator[d
             parent = p.parent if str(p.parent) else Path(".")
             parent.mkdir(parents=True, exist_ok=True)
             if parent not in dirs:
-                dirs[parent] = Path(tempfile.mkdtemp(prefix=".mocaptools-", suffix=".part", dir=parent))
+                _remove_orphans(parent)
+                dirs[parent] = Path(tempfile.mkdtemp(prefix=f".mocaptools-{os.getpid()}-", suffix=".part", dir=parent))
             out[p] = dirs[parent] / p.name
         yield out
         for p, tmp in out.items():
