@@ -13,7 +13,7 @@ output_dir = click.option("-o", "--output", "output", type=click.Path(file_okay=
 mesh = click.option("--mesh", default=None, help="Name of the face mesh in a multi-mesh glTF (default: the one whose targets move the most surface).")
 
 
-def RegistryChoice(group: str) -> click.Choice:
+def registry_choice(group: str) -> click.Choice:
     """The names registered in an entry-point group (plugins included), as a click choice."""
     from .. import registry
 

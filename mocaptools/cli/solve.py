@@ -63,7 +63,7 @@ def read_markers(path: str | Path) -> MarkerTake:
 @click.option("--rom", "rom_paths", multiple=True, required=True, type=click.Path(dir_okay=False),
               help="ROM weight curves (repeat to concatenate takes).")
 @options.output
-@click.option("--solver", type=options.RegistryChoice("mocaptools.solvers"), default=DEFAULT_SOLVER, show_default=True,
+@click.option("--solver", type=options.registry_choice("mocaptools.solvers"), default=DEFAULT_SOLVER, show_default=True,
               help="prior (MAP: rig fit, ROM prior, smoothness; the most accurate), lsq (bounded least squares), "
                    "sogp (the paper's), gp (exact, subsample), ridge, or a plugin's.")
 @click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE",
