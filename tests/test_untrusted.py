@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import struct
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,10 @@ import pytest
 
 from cli_helpers import run
 from gltf_helpers import glb_bytes, grid_rig, read_glb
+
+sys.path.insert(0, str(Path(__file__).parent / "fuzz"))  # the fuzz harness's builders and hostile files
+from hostile import RACE_STUDY  # noqa: E402
+
 from mocaptools.errors import ReadError
 from mocaptools.io import read_rig, write_rig
 
@@ -280,29 +285,7 @@ def test_npy_header_claiming_more_than_its_bytes(tmp_path):
 
 # -- 3, 4, 12, 14. studies: one at a time per folder, exit 1 on failed cells, workers die with the study ----------
 
-STUDY = """\
-[study]
-name = "hostile"
-actors = ["sample:0"]
-takes = ["performance:5"]
-seeds = [0, 1, 2, 3, 4, 5, 6, 7]
-take_seconds = 4.0
-sample_vertices = 1200
-
-[rom]
-seconds = 20.0
-
-[layouts]
-methods = ["kmeans", "greedy"]
-n_markers = [8, 12]
-
-[solvers]
-names = ["ridge"]
-
-[[noise]]
-name = "jitter"
-levels.sigma_mm = [0.05, 0.5, 1.0]
-"""
+STUDY = RACE_STUDY  # the study of the fuzz run's races: 16 cells of a few seconds each
 
 
 def _start_study(cfg: Path, root: Path, jobs: int = 2):
@@ -450,9 +433,6 @@ def test_resume_does_not_follow_a_cells_symlink(tmp_path):
 @pytest.fixture(scope="module")
 def session(tmp_path_factory) -> dict[str, Path]:
     """A rig, a 10-marker layout, a model and a simulated C3D take of it, made by the suite."""
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).parent / "fuzz"))
     from harness import make_corpus
 
     return make_corpus(tmp_path_factory.mktemp("corpus"))
@@ -575,9 +555,6 @@ def test_damaged_layout_is_one_line(tmp_path, session, change, message):
     ("sample_vertices = 800", "sample_vertices = 3000000", "'sample_vertices' must be at most 100000"),
 ])
 def test_study_check_refuses_what_it_cannot_build(tmp_path, old, new, message):
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).parent / "fuzz"))
     from harness import STUDY
 
     assert old in STUDY

@@ -26,7 +26,7 @@ import numpy as np
 from ..curves import Curves
 from ..errors import MocapError, ReadError, WriteError
 from . import Format, atomic_path, json_default
-from .untrusted import parse_json, read_file
+from .untrusted import loads_json, read_file
 
 FORMAT_NAME = "mocaptools.curves"
 VERSION = 1
@@ -35,14 +35,7 @@ VERSION = 1
 def read_curves(path: str | Path, *, fps: float | None = None) -> Curves:
     """Read curves written by :func:`write_curves`; ``fps`` overrides the stored rate."""
     path = Path(path)
-    try:
-        doc = parse_json(read_file(path, "weight curves"))
-    except UnicodeDecodeError:
-        raise ReadError(f"{path}: not a JSON text file (not UTF-8)") from None
-    except json.JSONDecodeError as exc:
-        raise ReadError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
-    except ValueError as exc:
-        raise ReadError(f"{path}: not weight curves ({exc})") from None
+    doc = loads_json(read_file(path, "weight curves"), path, "weight curves")
     if not isinstance(doc, dict):
         raise ReadError(f"{path}: expected a JSON object, found {type(doc).__name__}")
     kind = doc.get("format")

@@ -39,7 +39,7 @@ def load_arrays(path: str | Path, what: str) -> dict[str, np.ndarray]:
     except FileNotFoundError:
         raise ReadError(f"{path}: no such file") from None
     except (OSError, ValueError, zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, zlib.error,
-            NotImplementedError, RuntimeError) as exc:
+            NotImplementedError, RuntimeError) as exc:  # zipfile raises NotImplementedError for an unknown compression
         raise ReadError(f"{path}: not {what} ({type(exc).__name__}: {exc})") from None
 
 

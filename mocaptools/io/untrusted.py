@@ -94,7 +94,7 @@ def loads_json(data: bytes | str, source: str | Path, what: str) -> Any:
     except UnicodeDecodeError:
         raise ReadError(f"{source}: not {what} (not UTF-8 text)") from None
     except json.JSONDecodeError as exc:
-        raise ReadError(f"{source}: not {what} (invalid JSON, line {exc.lineno} column {exc.colno}: {exc.msg})") from None
+        raise ReadError(f"{source}: not valid JSON (line {exc.lineno} column {exc.colno}: {exc.msg})") from None
     except ValueError as exc:
         raise ReadError(f"{source}: not {what} ({exc})") from None
 
