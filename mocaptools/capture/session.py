@@ -167,6 +167,11 @@ class SessionModel:
         return np.asarray(self.layout.stabilisation, dtype=bool)
 
     @functools.cached_property
+    def rigidity(self) -> np.ndarray:
+        """Weight (K,) of each marker in a pose fit: 1 / (RIGID_SCALE² + its mean square motion over the shapes)."""
+        return 1.0 / (RIGID_SCALE_M**2 + (self.deltas * self.deltas).sum(-1).mean(0))
+
+    @functools.cached_property
     def quiet(self) -> np.ndarray:
         """Stand-ins for stabilisation markers (K,): the third of the skin markers the shapes move least (at least 4).
 
@@ -899,10 +904,9 @@ def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tu
     skin = model.skin
     D = model.deltas[:, skin]
     fit = (W @ D.reshape(D.shape[0], -1)).reshape(len(W), -1, 3) + model.neutral[skin]
-    motion2 = (D * D).sum(-1).mean(0)  # mean square motion of each marker over the shapes
     r = np.linalg.norm(inputs[:, skin] - fit, axis=-1)
     c = ROBUST_K * np.maximum(1.4826 * np.median(r, axis=1, keepdims=True), ROBUST_FLOOR_M)
-    weights = np.minimum(1.0, c / np.maximum(r, 1e-12)) / (RIGID_SCALE_M**2 + motion2)  # Huber: a stray marker counts less
+    weights = np.minimum(1.0, c / np.maximum(r, 1e-12)) * model.rigidity[skin]  # Huber: a stray marker counts less
     Rk, tk, ok = weighted_kabsch(inputs[:, skin], fit, weights)
     E = np.swapaxes(Rk, 1, 2)
     d = -np.einsum("ni,nij->nj", tk, Rk)
