@@ -309,6 +309,11 @@ def _wait_cells(proc, root: Path, n: int, timeout: float = 180.0) -> None:
     raise AssertionError("the study wrote no cells in time")
 
 
+def _finished_cells(root: Path) -> set[str]:
+    """Names of the cells written so far (a cell being written is a hidden ``.part`` file, renamed when done)."""
+    return {p.name for p in (root / "cells").glob("*.json") if not p.name.startswith(".")}
+
+
 def _workers_of(pid: int) -> list[int]:
     """Live processes started for the study of ``pid`` (they carry its pid in their environment)."""
     from mocaptools.study.run import OWNER_ENV
@@ -352,7 +357,7 @@ def test_second_study_into_a_running_folder_is_refused_at_once(tmp_path):
     proc = _start_study(cfg, root, jobs=1)
     try:
         _wait_cells(proc, root, 2)
-        before = {p.name for p in (root / "cells").iterdir()}
+        before = _finished_cells(root)
         t0 = time.monotonic()
         res = run("study", cfg, "-o", root, "--fresh", "--jobs", "1")
         took = time.monotonic() - t0
@@ -361,7 +366,7 @@ def test_second_study_into_a_running_folder_is_refused_at_once(tmp_path):
             f"Error: {root}: another study is running in this folder (pid {proc.pid}); wait for it to finish or "
             "choose another -o"]
         assert took < 5
-        assert before <= {p.name for p in (root / "cells").iterdir()}  # --fresh deleted nothing of the running study
+        assert before <= _finished_cells(root)  # --fresh deleted nothing of the running study
         assert proc.poll() is None
     finally:
         _kill_all(proc)
