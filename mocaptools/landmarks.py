@@ -56,6 +56,20 @@ REACH_M = 0.005
 FRONTAL_LANDMARKS = np.arange(4, 13)
 #: A frontal hit farther than this from the registered landmark is not the face (template metres): keep the registration's.
 FRONTAL_REACH_M = 0.04
+#: Step of the frontal ray grid that finds the openings and the outline (template metres).
+RAY_STEP_M = 0.0005
+#: How far around the registered eye (its landmarks' box) the eye opening is looked for (template metres).
+EYE_MARGIN_M = 0.008
+#: How far above and below the registered inner lips the line where the lips meet is looked for (template metres).
+LIP_MARGIN_M = 0.004
+#: Each eye: corner, upper lid, upper lid, corner, lower lid, lower lid (Multi-PIE order).
+EYES = (np.arange(36, 42), np.arange(42, 48))
+#: Inner lips: (upper, lower) pairs across the mouth, and the two corners.
+INNER_LIP_PAIRS = ((61, 67), (62, 66), (63, 65))
+INNER_LIP_CORNERS = (60, 64)
+INNER_LIPS = np.arange(60, 68)
+#: The mouth is cut open (the inner lips are on the cut) when the skin has an open edge this near them (template metres).
+LIP_REACH_M = 0.010
 #: Face skin that no shape moves more than this is rigid: where stabilisation markers go (metres)...
 RIGID_M = 0.0005
 #: ... or, on a rig whose whole face moves a little (ICT's forehead: up to 1.6 mm), its least-moving tenth.
@@ -174,6 +188,7 @@ def transfer_landmarks(rig: Rig, template: Rig | None = None) -> Transfer:
     points = registered[lm]
     points[FRONTAL_LANDMARKS] = _frontal(target, template.landmark_positions()[FRONTAL_LANDMARKS],
                                          points[FRONTAL_LANDMARKS], FRONTAL_REACH_M)
+    points = _refine(_Front.of(target), points, template.landmark_positions())
     landmarks = _nearest_vertices(local, rig.triangles, target, points)
     distinct = np.unique(landmarks).size
     if distinct < MIN_DISTINCT or landmarks[36] == landmarks[45]:
@@ -213,6 +228,134 @@ def _frontal(mesh, template_points: np.ndarray, fallback: np.ndarray, reach: flo
             if np.linalg.norm(front - out[k]) <= reach:
                 out[k] = front
     return out
+
+
+@dataclass
+class _Front:
+    """The rig's surface seen from the front, along the template's view axis (-z) after the similarity."""
+
+    mesh: Any
+    #: +1 when the faces are wound outwards (normals along +z on the front of the face), else -1.
+    facing: float = 1.0
+    #: Vertices on the mesh's open edges (edges of one triangle): where the skin is cut open.
+    edge: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))
+
+    @classmethod
+    def of(cls, mesh) -> "_Front":
+        from trimesh.grouping import group_rows
+
+        front = mesh.vertices[:, 2] > np.quantile(mesh.vertices[:, 2], 0.9)
+        open_edges = mesh.edges_sorted[group_rows(mesh.edges_sorted, require_count=1)]
+        return cls(mesh, 1.0 if mesh.vertex_normals[front, 2].sum() >= 0 else -1.0,
+                   mesh.vertices[np.unique(open_edges)])
+
+    def cut_near(self, points: np.ndarray, reach: float) -> bool:
+        """Whether the skin is cut open within ``reach`` of any of ``points``."""
+        from scipy.spatial import cKDTree
+
+        return len(self.edge) > 0 and bool(np.isfinite(cKDTree(self.edge).query(points, distance_upper_bound=reach)[0]).any())
+
+    def depth(self, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Front-most depth (z) at each (x, y) of the grid ``xs`` × ``ys`` (-inf on a miss), and whether the
+        ray goes through the skin there: it misses, or first meets a face from behind (the inside of the
+        head, seen through an eye or mouth opening)."""
+        X, Y = np.meshgrid(xs, ys, indexing="ij")
+        origins = np.c_[X.ravel(), Y.ravel(), np.full(X.size, float(self.mesh.vertices[:, 2].max()) + 1.0)]
+        hits, rays, tris = self.mesh.ray.intersects_location(origins, np.tile([0.0, 0.0, -1.0], (len(origins), 1)))
+        Z = np.full(X.size, -np.inf)
+        np.maximum.at(Z, rays, hits[:, 2])
+        first = np.flatnonzero(hits[:, 2] >= Z[rays])
+        through = np.ones(X.size, dtype=bool)
+        through[rays[first]] = self.mesh.face_normals[tris[first], 2] * self.facing < 0
+        return Z.reshape(X.shape), through.reshape(X.shape)
+
+
+def _axis(lo: float, hi: float) -> np.ndarray:
+    return np.arange(lo, hi + 0.5 * RAY_STEP_M, RAY_STEP_M)
+
+
+def _refine(front: _Front, points: np.ndarray, template: np.ndarray) -> np.ndarray:
+    """Eye and inner lip landmarks moved onto the openings the rig has there.
+
+    Registration leaves them where the template's features were, and the
+    template's eyes and lips are not the rig's (ICT's eyes are wider than the
+    sample's, its lower lids and lips higher). Where the rig's skin is cut
+    open (the usual face mesh: eyeballs and mouth are other meshes), the
+    cut says where they are, seen from the front (the template's view axis
+    after the similarity): eye corners at the ends of the eye opening, the
+    lids on its upper and lower edges, the inner lips on the line where the
+    lips meet. A rig whose eyes or mouth are closed skin (the sample rig
+    itself) keeps the registration's points, so the template onto itself
+    still gets its own landmarks.
+    """
+    out = np.array(points, dtype=np.float64)
+    for ids in EYES:
+        out[ids] = _eye(front, out[ids], template[ids])
+    if front.cut_near(out[INNER_LIPS], LIP_REACH_M):
+        for ids in [list(pair) for pair in INNER_LIP_PAIRS] + [[k] for k in INNER_LIP_CORNERS]:
+            out[ids] = _lip_line(front, out[ids])
+    return out
+
+
+def _eye(front: _Front, points: np.ndarray, template: np.ndarray) -> np.ndarray:
+    """An eye's six landmarks on the opening the rig has there (rays through the skin, seen from the front).
+
+    The corners go to the opening's ends, the lids to its upper and lower
+    edges at the template's proportions between the corners. No opening
+    enclosed near the registered eye: the points stay.
+    """
+    from scipy import ndimage
+
+    margin = EYE_MARGIN_M * np.ones(2)
+    lo, hi = points[:, :2].min(0) - margin, points[:, :2].max(0) + margin
+    xs, ys = _axis(lo[0], hi[0]), _axis(lo[1], hi[1])
+    Z, through = front.depth(xs, ys)
+    labels, _ = ndimage.label(through)
+    if not labels.any():
+        return points
+    centre = points[:, :2].mean(0)
+    cells = np.argwhere(labels > 0)
+    hole = labels == labels[tuple(cells[((np.c_[xs[cells[:, 0]], ys[cells[:, 1]]] - centre) ** 2).sum(1).argmin()])]
+    cols = np.flatnonzero(hole.any(1))
+    if cols[0] == 0 or cols[-1] == len(xs) - 1 or hole[:, 0].any() or hole[:, -1].any():
+        return points  # not enclosed: not an eye opening
+    out = np.array(points)
+    ends = {}
+    for i, step in ((cols[0], -1), (cols[-1], 1)):
+        j = int(round(np.flatnonzero(hole[i]).mean()))
+        ends[i] = np.array([xs[i + step], ys[j], Z[i + step, j]])
+    a, b = (0, 3) if abs(points[0, 0] - xs[cols[0]]) < abs(points[3, 0] - xs[cols[0]]) else (3, 0)
+    out[a], out[b] = ends[cols[0]], ends[cols[-1]]
+    for k, upper in ((1, True), (2, True), (4, False), (5, False)):
+        f = (template[k, 0] - template[a, 0]) / (template[b, 0] - template[a, 0])
+        i = int(np.abs(xs - (out[a, 0] + f * (out[b, 0] - out[a, 0]))).argmin())
+        rows = np.flatnonzero(hole[i])
+        if rows.size:
+            j = rows[-1] + 1 if upper else rows[0] - 1
+            out[k] = [xs[i], ys[j], Z[i, j]]
+    return out
+
+
+def _lip_line(front: _Front, points: np.ndarray) -> np.ndarray:
+    """Inner lip landmarks (an upper/lower pair at one x, or a corner) on the line where the lips meet.
+
+    Seen from the front, the lips meet in a groove: the gap the rays pass
+    through, or else the deepest point of the skin's profile down the
+    column. The upper landmark goes to the upper edge, the lower one to the
+    lower edge, a corner to the upper edge. A groove at the window's edge is
+    no groove: the points stay.
+    """
+    x, mid = float(points[:, 0].mean()), float(points[:, 1].mean())
+    half = 0.5 * float(np.ptp(points[:, 1])) + LIP_MARGIN_M
+    ys = _axis(mid - half, mid + half)
+    z, through = front.depth(np.array([x]), ys)
+    z, gap = z[0], through[0]
+    rows = np.flatnonzero(gap) if gap.any() else np.array([int(z.argmin())])
+    if rows[0] == 0 or rows[-1] == len(ys) - 1:
+        return points
+    top, bottom = (rows[-1] + 1, rows[0] - 1) if gap.any() else (rows[0], rows[0])
+    picked = [top] if len(points) == 1 else [top, bottom]
+    return np.array([[x, ys[j], z[j]] for j in picked])
 
 
 def _nearest_vertices(vertices: np.ndarray, triangles: np.ndarray, mesh, points: np.ndarray) -> np.ndarray:
