@@ -2,7 +2,9 @@
 
 For ICT generic and actor_A … actor_D (landmarks removed before the
 transfer): mean and largest landmark error in mm, all 68 and without the
-jaw contour (0-16), the registration's fit and time. Then, on a
+jaw contour (0-16), then per group (mean / max: the jaw contour's side 0-3
+and 13-16, its lower part 4-12, brows, nose, eyes, outer and inner lips),
+the registration's fit and time. Then, on a
 landmark-free actor_A, how far each empirical layout lands from the same
 layout placed with actor_A's own landmarks (mm per marker, over the
 markers of the same name: a MAN set is pruned on each rig, a few differ). The baseline
@@ -21,6 +23,11 @@ from mocaptools.landmarks import LANDMARKS, transfer_landmarks, with_landmarks
 from mocaptools.layout import empirical
 
 RIGS = ("generic", "actor_A", "actor_B", "actor_C", "actor_D")
+GROUPS = {
+    "jaw side": np.r_[0:4, 13:17], "jaw low": np.arange(4, 13), "brows": np.arange(17, 27),
+    "nose": np.arange(27, 36), "eyes": np.arange(36, 48), "outer lips": np.arange(48, 60),
+    "inner lips": np.arange(60, 68),
+}
 
 
 def _similarity_only(rig) -> np.ndarray:
@@ -51,6 +58,7 @@ def main() -> None:
         print(f"{name:8s} all 68: mean {err.mean():5.2f} max {err.max():5.2f} mm | 17-67: mean {err[17:].mean():5.2f} "
               f"max {err[17:].max():5.2f} mm | jaw 0-16 mean {err[:17].mean():5.2f} | similarity only: mean "
               f"{base.mean():5.2f} ({base.mean() / err.mean():.2f}x) | fit {t.fit_mm:.2f} mm, {seconds:.1f} s")
+        print("         " + " | ".join(f"{g} {err[i].mean():4.1f} / {err[i].max():4.1f}" for g, i in GROUPS.items()))
     rig, bare = ict_rig("actor_A"), ict_rig("actor_A")
     bare.landmarks.clear()
     bare.regions.clear()

@@ -26,7 +26,14 @@ over:
    sample's (ICT: 9-30 mm off, 0-14 mm from the front); on the side of the
    face (0-3, 13-16) the surface is grazing and the frontal position fixes
    the point poorly, so the registration's stays;
-5. template regions go to the rig vertices within reach of the registered
+5. where the rig's skin is cut open, as a face mesh usually is (eyeballs
+   and mouth are other meshes), the eye and inner lip landmarks go onto the
+   cut, seen along the same axis: eye corners at the ends of the opening
+   that frontal rays pass through (they miss, or meet the inside of the
+   head), lids on its upper and lower edges at the template's proportions,
+   inner lips on the line where the lips meet (:func:`_refine`). A closed
+   eye or mouth (the sample rig itself) keeps the registration's points;
+6. template regions go to the rig vertices within reach of the registered
    face (the narrow zones, eyelid margin, inner lips, nostrils, hairline,
    are then derived from the landmarks by
    :mod:`mocaptools.layout.constraints`); and the ``stabilisation`` region
@@ -60,6 +67,8 @@ FRONTAL_REACH_M = 0.04
 RAY_STEP_M = 0.0005
 #: How far around the registered eye (its landmarks' box) the eye opening is looked for (template metres).
 EYE_MARGIN_M = 0.008
+#: A registered eye or lip pair wider than this is no face feature: nothing is looked for (template metres).
+MAX_FEATURE_M = 0.06
 #: How far above and below the registered inner lips the line where the lips meet is looked for (template metres).
 LIP_MARGIN_M = 0.004
 #: Each eye: corner, upper lid, upper lid, corner, lower lid, lower lid (Multi-PIE order).
@@ -306,6 +315,8 @@ def _eye(front: _Front, points: np.ndarray, template: np.ndarray) -> np.ndarray:
     """
     from scipy import ndimage
 
+    if np.ptp(points[:, :2], axis=0).max() > MAX_FEATURE_M:
+        return points  # the template did not land on a face here
     margin = EYE_MARGIN_M * np.ones(2)
     lo, hi = points[:, :2].min(0) - margin, points[:, :2].max(0) + margin
     xs, ys = _axis(lo[0], hi[0]), _axis(lo[1], hi[1])
@@ -347,6 +358,8 @@ def _lip_line(front: _Front, points: np.ndarray) -> np.ndarray:
     """
     x, mid = float(points[:, 0].mean()), float(points[:, 1].mean())
     half = 0.5 * float(np.ptp(points[:, 1])) + LIP_MARGIN_M
+    if half > MAX_FEATURE_M:
+        return points
     ys = _axis(mid - half, mid + half)
     z, through = front.depth(np.array([x]), ys)
     z, gap = z[0], through[0]

@@ -79,6 +79,37 @@ def test_a_mesh_that_is_no_face_is_one_clear_error_and_keeps_the_bounds_mirror()
     assert LANDMARKS not in tiny.landmarks
 
 
+def _cut_open(rig: Rig) -> Rig:
+    """``rig`` without landmarks, its eyes and mouth cut open as a face mesh usually is (eyeballs and mouth
+    are other meshes): the triangles whose centre is, seen from the front, inside an eye's six landmarks or
+    the inner lips' eight."""
+    from matplotlib.path import Path as Polygon
+
+    L, centres = rig.landmark_positions(), rig.neutral[rig.triangles].mean(1)
+    keep = np.ones(rig.n_triangles, dtype=bool)
+    for ring in (range(36, 42), range(42, 48), range(60, 68)):
+        keep &= ~(Polygon(L[list(ring), :2]).contains_points(centres[:, :2]) & (centres[:, 2] > 0))
+    return Rig(rig.neutral, rig.triangles[keep], rig.deltas, rig.shape_names, {}, {}, "cut")
+
+
+def test_eyes_and_inner_lips_come_from_the_openings_of_a_cut_open_face_turned_or_not():
+    actor = make_sample_rig(n_vertices_hint=5000, seed=9)  # other proportions, other topology
+    cut = _cut_open(actor)
+    assert cut.n_triangles < actor.n_triangles
+    truth = actor.landmarks[LANDMARKS]
+    closed, opened = transfer_landmarks(_bare(actor)), transfer_landmarks(cut)
+    features = np.r_[36:48, 60:68]
+    before = _errors_mm(actor, closed.landmarks, truth)[features]
+    after = _errors_mm(actor, opened.landmarks, truth)[features]
+    # measured: eyes 1.99 -> 1.04 mm mean, inner lips 1.09 -> 0.00 mm (registration alone -> the cut)
+    assert after.mean() < 0.8 * before.mean() and after.mean() < 1.2, (before.round(1), after.round(1))
+    np.testing.assert_array_equal(opened.landmarks[60:68], truth[60:68])
+    R = Rotation.from_euler("y", 25, degrees=True).as_matrix()
+    turned = Rig(100 * (cut.neutral @ R.T) + [3.0, 160.0, -20.0], cut.triangles,
+                 (100 * cut.deltas.astype(np.float64)) @ R.T, cut.shape_names, {}, {}, "avatar")
+    np.testing.assert_array_equal(transfer_landmarks(turned).landmarks, opened.landmarks)
+
+
 def _ict(name: str) -> Path:
     path = ICT / f"{name}.glb"
     if not path.exists():
@@ -92,11 +123,14 @@ def test_ict_rigs_get_landmarks_near_their_own(name):
     truth = rig.landmarks.pop(LANDMARKS)
     t = transfer_landmarks(rig)
     err = _errors_mm(rig, t.landmarks, truth)
-    # measured: all 68 4.6-5.8 mm mean, 16-21 mm max (the side of the jaw contour, 0-3 and 13-16);
-    # lower jaw contour 4-12 placed by its frontal position: 0-14 mm; 17-67: 3.2-4.7 / 7.3-11.7 mm
-    assert err[17:].mean() < 5.0 and err[17:].max() < 13.0, err.round(1)
+    # measured (bench_landmarks.py): eyes 36-47 1.2-1.7 mm mean, 3.2-4.4 max, inner lips 60-67 1.1-1.5 / 1.9-4.0
+    # (on the eye and mouth openings); 17-67 1.9-2.7 / 4.3-8.5; all 68 3.6-4.4 / 15.7-20.5 (the jaw contour's
+    # side, 0-3 and 13-16: 11-16 mm mean; the issue's 3 / 8 mm is not met)
+    assert err[36:48].mean() < 2.0 and err[36:48].max() < 5.0, err.round(1)
+    assert err[60:68].mean() < 2.0 and err[60:68].max() < 4.5, err.round(1)
+    assert err[17:].mean() < 3.2 and err[17:].max() < 9.5, err.round(1)
     assert err[4:13].mean() < 8.0, err.round(1)
-    assert err.mean() < 6.5 and err.max() < 24.0, err.round(1)
+    assert err.mean() < 4.8 and err.max() < 22.0, err.round(1)
     assert t.fit_mm < 1.0
 
 
@@ -118,8 +152,9 @@ def test_star_and_man_layouts_on_a_landmark_free_actor_sit_near_those_from_its_l
         d, n = _layout_gaps_mm(name, rig, bare)
         assert len(d) >= 0.8 * n, name  # MAN sets are pruned on each rig: a few markers may differ
         gaps[name] = float(d.mean())
-    # measured: STAR sets 3.45-3.76 mm per marker on average, MAN sets 3.32-4.03 mm on the markers both keep
-    assert max(gaps.values()) < 4.5, gaps
+    # measured: STAR sets 3.00-3.33 mm per marker on average, MAN sets 2.15-3.52 mm on the markers both keep
+    # (the jaw angle, brow ends and cheeks follow the jaw contour and brows: the issue's 3 mm is not met)
+    assert max(gaps.values()) < 3.9 and np.mean(list(gaps.values())) < 3.4, gaps
     assert "face" in bare.regions and bare.meta["landmarks_transferred"]["fit_mm"] < 1.0
 
 
