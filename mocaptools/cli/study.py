@@ -37,7 +37,9 @@ def study(config: str, output: str, jobs: int, resume: bool, retry_failed: bool,
     n = len(cfg.cells())
     click.echo(f"study {cfg.name!r}: {n} cells ({len(cfg.methods)} methods × {len(cfg.marker_counts)} marker counts × "
                f"{len(cfg.solvers)} solvers × {len(cfg.noise)} noise conditions × {len(cfg.actors)} actors × "
-               f"{len(cfg.takes)} takes × {len(cfg.seeds)} seeds)", err=True)
+               f"{len(cfg.takes)} takes × {len(cfg.seeds)} seeds"
+               + (f" × {len(cfg.trained_on)} layout sources" if len(cfg.trained_on) > 1 else "")
+               + (f" × {len(cfg.model_rigs)} model rigs" if len(cfg.model_rigs) > 1 else "") + ")", err=True)
     if check:
         click.echo("config OK")
         return

@@ -52,6 +52,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ..errors import ConfigError, MocapError
 from ..io import json_default
 from ..io.untrusted import loads_toml
@@ -70,13 +72,18 @@ STUDY_VERSION = 1
 MAX_CELLS = 1_000_000
 MAX_SAMPLE_VERTICES = 100_000
 SOLVE_WITH = ("auto", "direct", "session")
+#: Where a cell's layout is chosen: on the cell's actor, on every other actor of the study (leave one actor
+#: out: the layout is fitted on their stacked ROMs and used on the unseen actor), or on all of them.
+TRAINED_ON = ("self", "others", "all")
+#: ``model_rigs`` entry for a model trained on the cell's own actor.
+OWN_RIG = "self"
 #: Noise models the direct path cannot handle (missing samples, head motion, wrong labels).
 NEEDS_SESSION = ("head", "gaps", "dropout", "swap")
 
 _SECTIONS: dict[str | None, tuple[str, ...]] = {
     None: ("study", "rom", "layouts", "solvers", "noise", "session", "cluster"),
     "study": ("name", "actors", "takes", "seeds", "rate", "take_seconds", "take_fps", "sample_vertices",
-              "solve_with", "evaluate_region"),
+              "solve_with", "evaluate_region", "model_rigs"),
     "rom": ("seconds", "fps", "seed", "file"),
     "cluster": ("scheduler",),
 }
@@ -270,13 +277,26 @@ class Cell:
     solver: SolverSpec
     noise: NoiseCondition
     seed: int
+    trained_on: str = "self"
+    model_rig: Source | None = None  # None: the model is trained on the actor's own rig
+
+    @property
+    def variant(self) -> str:
+        """The layout method, with where it was chosen and which rig solved it when not the actor's own."""
+        out = self.layout.method
+        if self.trained_on != "self":
+            out += f"@{self.trained_on}"
+        if self.model_rig is not None:
+            out += f"/{self.model_rig.label}"
+        return out
 
     def describe(self) -> dict[str, Any]:
         """Human-readable parameters (stored in the cell's result)."""
         return {
             "actor": self.actor.label, "take": self.take.label, "method": self.layout.method,
             "n_markers": self.layout.n_markers, "solver": self.solver.name, "noise": self.noise.label,
-            "factors": dict(self.noise.factors), "seed": self.seed,
+            "factors": dict(self.noise.factors), "seed": self.seed, "trained_on": self.trained_on,
+            "model_rig": self.model_rig.label if self.model_rig is not None else OWN_RIG, "variant": self.variant,
         }
 
 
@@ -305,10 +325,21 @@ class StudyConfig:
     noise_text: list[str] = field(default_factory=list)
     training_jitter_mm: float = 0.2
     noise_fixed: list[str] = field(default_factory=list)
+    trained_on: list[str] = field(default_factory=lambda: ["self"])
+    model_rigs: list[Source | None] = field(default_factory=lambda: [None])
 
     @property
     def methods(self) -> list[str]:
         return list(dict.fromkeys(l.method for l in self.layouts))
+
+    @property
+    def variants(self) -> list[str]:
+        """Layout methods crossed with ``trained_on`` and ``model_rigs`` (just the methods when those are defaults)."""
+        return list(dict.fromkeys(c.variant for c in self._variant_cells()))
+
+    def _variant_cells(self) -> list[Cell]:
+        a, t, s, n = self.actors[0], self.takes[0], self.solvers[0], self.noise[0]
+        return [Cell(a, t, l, s, n, 0, tr, mr) for l in self.layouts for tr in self.trained_on for mr in self.model_rigs]
 
     @property
     def marker_counts(self) -> list[int]:
@@ -324,24 +355,46 @@ class StudyConfig:
         return list(out)
 
     def cells(self) -> list[Cell]:
-        """Every cell, in a fixed order (actors, takes, layouts, solvers, noise, seeds)."""
-        return [Cell(a, t, l, s, n, seed)
-                for a in self.actors for t in self.takes for l in self.layouts
-                for s in self.solvers for n in self.noise for seed in self.seeds]
+        """Every cell, in a fixed order (actors, takes, layouts, where chosen, model rigs, solvers, noise, seeds)."""
+        return [Cell(a, t, l, s, n, seed, tr, mr)
+                for a in self.actors for t in self.takes for l in self.layouts for tr in self.trained_on
+                for mr in self.model_rigs for s in self.solvers for n in self.noise for seed in self.seeds]
+
+    def layout_actors(self, actor: Source, trained_on: str = "self") -> list[Source]:
+        """The actors a layout used on ``actor`` is chosen on (their ROMs stacked)."""
+        if trained_on == "self":
+            return [actor]
+        if trained_on == "others":
+            return [a for a in self.actors if a.fingerprint != actor.fingerprint]
+        return list(self.actors)
 
     # -- stable keys of the shared work ------------------------------------------------
-    def layout_key(self, actor: Source, layout: LayoutSpec) -> str:
-        return stable_hash({"v": STUDY_VERSION, "actor": actor.fingerprint, "sample_vertices": self._sample_n(actor),
+    def layout_key(self, actor: Source, layout: LayoutSpec, trained_on: str = "self") -> str:
+        """One layout per (actors it is chosen on, method, K): a leave-one-out layout is shared by no other actor."""
+        sources = self.layout_actors(actor, trained_on)
+        who: dict[str, Any] = ({"actor": actor.fingerprint} if len(sources) == 1 and sources[0] == actor else
+                               {"actors": [a.fingerprint for a in sources]})
+        return stable_hash({"v": STUDY_VERSION, **who, "sample_vertices": self._sample_n(actor),
                             "rom": self.rom.key(), "method": layout.registered, "n_markers": layout.n_markers,
                             "params": dict(layout.params)})
 
-    def model_key(self, actor: Source, layout: LayoutSpec, solver: SolverSpec) -> str:
-        return stable_hash({"layout": self.layout_key(actor, layout), "solver": solver.name,
-                            "params": dict(solver.params), "training_jitter_mm": self.training_jitter_mm})
+    def model_key(self, actor: Source, layout: LayoutSpec, solver: SolverSpec, trained_on: str = "self",
+                  model_rig: Source | None = None) -> str:
+        """One model per (layout, rig it is trained on, solver); the rig is the actor's unless ``model_rig``."""
+        rig = model_rig or actor
+        extra = ({} if model_rig is None and trained_on == "self" else
+                 {"rig": rig.fingerprint, "rig_n": self._sample_n(rig)})
+        return stable_hash({"layout": self.layout_key(actor, layout, trained_on), "solver": solver.name,
+                            "params": dict(solver.params), "training_jitter_mm": self.training_jitter_mm, **extra})
+
+    def cell_model_key(self, cell: Cell) -> str:
+        return self.model_key(cell.actor, cell.layout, cell.solver, cell.trained_on, cell.model_rig)
 
     def cell_key(self, cell: Cell) -> str:
+        # a model of another rig solves takes of many actors: the cell then names its actor too
+        actor = {} if cell.model_rig is None and cell.trained_on == "self" else {"actor": cell.actor.fingerprint}
         return stable_hash({
-            "model": self.model_key(cell.actor, cell.layout, cell.solver), "take": cell.take.fingerprint,
+            **actor, "model": self.cell_model_key(cell), "take": cell.take.fingerprint,
             "take_seconds": self.take_seconds if cell.take.path is None else None,
             "take_fps": self.take_fps if cell.take.path is None else None,
             "noise": list(cell.noise.models), "seed": cell.seed, "rate": self.rate, "solve_with": self.solve_with,
@@ -517,14 +570,20 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
     if not isinstance(name, str):
         raise ck.fail(f"'name' must be a string, got {name!r}", "study", "name")
 
+    model_rigs = _model_rigs(ck, base, st)
     rom = _rom(ck, base, data.get("rom", {}))
     layouts = _layouts(ck, data)
+    trained_on = _trained_on(ck, data["layouts"], len(actors))
     solvers, training_jitter = _solvers(ck, data)
     noise, noise_text, noise_fixed = _noise(ck, data)
     if solve_with == "auto":
         needs = any(n in NEEDS_SESSION for c in noise for n in c.names())
         solve_with = "session" if needs else "direct"
     session = _session(ck, data.get("session", {}))
+    if solve_with == "session" and any(r is not None for r in model_rigs):
+        raise ck.fail("'model_rigs' solves each take with the model rig's neutral put in place of the actor's, on "
+                      "the direct path; it cannot be combined with noise that needs the session (head motion, "
+                      "gaps, dropouts, swaps) or solve_with = \"session\"", "study", "model_rigs")
     scheduler = None
     if "cluster" in data:
         cl = ck.table(data["cluster"], "cluster")
@@ -533,12 +592,13 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
         if not isinstance(scheduler, str) or not scheduler:
             raise ck.fail(f"'scheduler' must be a Dask scheduler address (\"tcp://host:8786\") or \"local\", got {scheduler!r}",
                           "cluster", "scheduler")
-    n_cells = len(actors) * len(takes) * len(layouts) * len(solvers) * len(noise) * len(seeds)
+    n_cells = (len(actors) * len(takes) * len(layouts) * len(solvers) * len(noise) * len(seeds) * len(trained_on)
+               * len(model_rigs))
     if n_cells > MAX_CELLS:
         raise ck.fail(f"the sweep has {n_cells} cells; a study has at most {MAX_CELLS}", "study", "seeds")
     cfg = StudyConfig(path, name, actors, takes, rom, layouts, solvers, noise, seeds, rate, take_seconds, take_fps,
                       int(sample_vertices), solve_with, region, session, scheduler, text, noise_text, training_jitter,
-                      noise_fixed)
+                      noise_fixed, trained_on, model_rigs)
     if check_rigs:
         _check_rigs(ck, cfg)
     return cfg
@@ -567,6 +627,25 @@ def _source(ck: _Checker, base: Path, spec: str, key: str, generator: str) -> So
     except MocapError as exc:
         raise ck.fail(f"{key!r} entry {spec!r}: {exc}", "study", key, spec) from None
     return Source(spec, p, None, f"file:{file_fingerprint(p)}")
+
+
+def _model_rigs(ck: _Checker, base: Path, st: dict[str, Any]) -> list[Source | None]:
+    """``model_rigs``: "self" (the actor's own rig) or rig files the models are trained on instead (the character)."""
+    specs = ck.strings(st, "study", "model_rigs", required=False) or [OWN_RIG]
+    return [None if s == OWN_RIG else _source(ck, base, s, "model_rigs", "sample") for s in specs]
+
+
+def _trained_on(ck: _Checker, lt: dict[str, Any], n_actors: int) -> list[str]:
+    """``[layouts] trained_on``: where each layout is chosen (:data:`TRAINED_ON`)."""
+    values = ck.strings(lt, "layouts", "trained_on", required=False) or ["self"]
+    for v in values:
+        if v not in TRAINED_ON:
+            raise ck.fail(f"'trained_on' must hold {', '.join(repr(t) for t in TRAINED_ON)}, got {v!r}",
+                          "layouts", "trained_on", v)
+    if "others" in values and n_actors < 2:
+        raise ck.fail("trained_on = \"others\" chooses each actor's layout on the other actors: it needs at "
+                      f"least 2 actors, {n_actors} given", "layouts", "trained_on", "others")
+    return values
 
 
 def _seeds(ck: _Checker, st: dict[str, Any]) -> list[int]:
@@ -615,10 +694,11 @@ def _layouts(ck: _Checker, data: dict[str, Any]) -> list[LayoutSpec]:
             raise ck.fail(f"unknown layout method {m!r} (installed: {', '.join(installed)})", "layouts", "methods", m)
     tables: dict[str, dict[str, Any]] = {}
     for key, value in lt.items():
-        if key in ("methods", "n_markers"):
+        if key in ("methods", "n_markers", "trained_on"):
             continue
         if not isinstance(value, dict):
-            raise ck.fail(f"unknown key {key!r} in [layouts] (expected methods, n_markers, or a [layouts.METHOD] table)",
+            raise ck.fail(f"unknown key {key!r} in [layouts] (expected methods, n_markers, trained_on, or a "
+                          "[layouts.METHOD] table)",
                           "layouts", key)
         if key not in methods:
             raise ck.fail(f"[layouts.{key}] sets parameters of {key!r}, which is not in 'methods'", f"layouts.{key}")
@@ -826,11 +906,40 @@ def _check_length(ck: _Checker, section: str, key: str, seconds: float, fps: flo
                       f"most {MAX_FRAMES} frames", section, key)
 
 
+def _check_shared_mesh(ck: _Checker, cfg: StudyConfig) -> None:
+    """A layout chosen on other actors, or a model of another rig, needs one mesh and one shape set for all."""
+    from .run import load_actor
+
+    cross = [a for a in cfg.model_rigs if a is not None]
+    if not cross and cfg.trained_on == ["self"]:
+        return
+    key = "model_rigs" if cross else "trained_on"
+    section = "study" if cross else "layouts"
+    rigs = []
+    for src in [*cfg.actors, *cross]:
+        try:
+            rigs.append((src, load_actor(src, cfg.sample_vertices)))
+        except MocapError as exc:
+            raise ck.fail(f"rig {src.spec!r}: {exc}", "study", "model_rigs" if src in cross else "actors",
+                          src.spec) from None
+    (s0, r0) = rigs[0]
+    for src, r in rigs[1:]:
+        same = r.n_vertices == r0.n_vertices and r.n_triangles == r0.n_triangles
+        if not same or not np.array_equal(r.triangles, r0.triangles):
+            raise ck.fail(f"{key}: {src.spec!r} ({r.n_vertices} vertices) and {s0.spec!r} ({r0.n_vertices}) do not "
+                          "share one mesh: a layout moves between rigs by triangle and barycentric coordinates",
+                          section, key)
+        if list(r.shape_names) != list(r0.shape_names):
+            raise ck.fail(f"{key}: {src.spec!r} and {s0.spec!r} have different blendshapes (the weights a model "
+                          "solves must mean the same on both)", section, key)
+
+
 def _check_rigs(ck: _Checker, cfg: StudyConfig) -> None:
     """Each actor's rig, ROM and takes can be made; marker counts fit its candidate vertices; the region exists."""
     from ..layout.constraints import candidate_vertices
     from .run import load_actor, load_rom, load_take
 
+    _check_shared_mesh(ck, cfg)
     for actor in cfg.actors:
         try:
             rig = load_actor(actor, cfg.sample_vertices)

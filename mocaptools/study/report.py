@@ -62,6 +62,8 @@ def summarise(rows: Sequence[dict[str, Any]], by: Sequence[str], *, metric: str 
 def _field(row: dict[str, Any], name: str) -> Any:
     if name.startswith("factor:"):
         return row["factors"].get(name[len("factor:"):])
+    if name == "variant":  # the method, with where its layout was chosen and the model's rig when not the actor's
+        return row.get("variant", row["method"])
     return row[name]
 
 
@@ -70,7 +72,7 @@ def _field(row: dict[str, Any], name: str) -> Any:
 def write_csv(results: Sequence[dict[str, Any]], factors: Sequence[str], path: Path) -> Path:
     """One row per cell, failed cells included (with their error)."""
     cols = ["key", "actor", "take", "method", "n_markers", "solver", "noise", *factors, "seed", *CSV_METRICS,
-            "n_frames", "seconds", "error"]
+            "n_frames", "seconds", "error", "trained_on", "model_rig"]
     buf = _io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
@@ -79,7 +81,7 @@ def write_csv(results: Sequence[dict[str, Any]], factors: Sequence[str], path: P
         w.writerow([r["key"], r["actor"], r["take"], r["method"], r["n_markers"], r["solver"], r["noise"],
                     *[r["factors"].get(f, "") for f in factors], r["seed"],
                     *[f"{m[k]:.6g}" if k in m else "" for k in CSV_METRICS], r.get("n_frames", ""),
-                    r.get("seconds", ""), r.get("error", "")])
+                    r.get("seconds", ""), r.get("error", ""), r.get("trained_on", "self"), r.get("model_rig", "self")])
     with atomic_path(path) as tmp:
         tmp.write_text(buf.getvalue(), encoding="utf-8")
     return path
@@ -113,7 +115,7 @@ def plot_markers(rows: Sequence[dict[str, Any]], methods: Sequence[str], conditi
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    stats = summarise(rows, ("noise", "method", "n_markers"))
+    stats = summarise(rows, ("noise", "variant", "n_markers"))
     colours = _colours(methods)
     nr, nc = _grid(len(conditions))
     fig, axes = plt.subplots(nr, nc, figsize=(4.6 * nc + 0.4, 3.7 * nr + 0.9), sharey=True, squeeze=False)
@@ -160,7 +162,7 @@ def plot_factor(rows: Sequence[dict[str, Any]], methods: Sequence[str], factor: 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    stats = summarise(rows, (f"factor:{factor}", "method", "n_markers"))
+    stats = summarise(rows, (f"factor:{factor}", "variant", "n_markers"))
     counts = sorted({k for (_, _, k) in stats})
     colours = _colours(methods)
     nr, nc = _grid(len(counts))
@@ -184,7 +186,7 @@ def plot_factor(rows: Sequence[dict[str, Any]], methods: Sequence[str], factor: 
 
 def robustness(rows: Sequence[dict[str, Any]], methods: Sequence[str], conditions: Sequence[str]) -> list[dict[str, Any]]:
     """Per (solver, K): every method's worst-case and mean RMS over conditions; the most robust first."""
-    stats = summarise(rows, ("solver", "n_markers", "method", "noise"))
+    stats = summarise(rows, ("solver", "n_markers", "variant", "noise"))
     out = []
     for solver, k in sorted({(s, k) for (s, k, _, _) in stats}):
         ranked = []
@@ -214,7 +216,7 @@ def write_report(cfg: Any, root: Path, results: Sequence[dict[str, Any]], run: A
     factors = cfg.factors
     write_csv(results, factors, root / "results.csv")
     rows = ok_rows(results)
-    methods = cfg.methods
+    methods = getattr(cfg, "variants", cfg.methods)
     conditions = [c.label for c in cfg.noise]
     solvers = [s.name for s in cfg.solvers]
     region = cfg.evaluate_region or "all vertices"
@@ -244,7 +246,7 @@ def write_report(cfg: Any, root: Path, results: Sequence[dict[str, Any]], run: A
             continue
         suffix = f"_{solver}" if len(solvers) > 1 else ""
         lines += [f"## Vertex RMS (mm), solver `{solver}`", ""]
-        stats = summarise(srows, ("method", "n_markers", "noise"))
+        stats = summarise(srows, ("variant", "n_markers", "noise"))
         body = []
         for m in methods:
             for k in cfg.marker_counts:
@@ -279,13 +281,15 @@ def write_report(cfg: Any, root: Path, results: Sequence[dict[str, Any]], run: A
                         "degradation", "others (worst-case RMS)"], body) + [""]
     if n_a > 1:
         lines += ["## Per actor (mean over noise conditions and seeds, mm)", ""]
-        stats = summarise(rows, ("actor", "method", "n_markers"))
+        stats = summarise(rows, ("actor", "variant", "n_markers"))
         actors = [a.label for a in cfg.actors]
         body = []
         for m in methods:
             for k in cfg.marker_counts:
                 body.append([m, str(k), *[f"{stats[(a, m, k)].mean:.3f}" if (a, m, k) in stats else "—" for a in actors]])
         lines += _md_table(["method", "K", *actors], body) + [""]
+    lines += _transfer_section(cfg, rows, conditions)
+    lines += _rig_section(cfg, rows, conditions)
     lines += ["## Plots", ""]
     for caption, p in plots:
         lines += [f"### {caption}", "", f"![{caption}]({p.name})", ""]
@@ -294,6 +298,77 @@ def write_report(cfg: Any, root: Path, results: Sequence[dict[str, Any]], run: A
     with atomic_path(path) as tmp:
         tmp.write_text("\n".join(lines), encoding="utf-8")
     return path
+
+
+def _ratio_text(a: float, b: float) -> str:
+    return f"×{a / b:.2f}" if b > 0 and np.isfinite(a) and np.isfinite(b) else "—"
+
+
+def _transfer_section(cfg: Any, rows: Sequence[dict[str, Any]], conditions: Sequence[str]) -> list[str]:
+    """Leave one actor out: the error on each actor of a layout chosen on the others vs on itself."""
+    if "others" not in getattr(cfg, "trained_on", ["self"]) or "self" not in cfg.trained_on:
+        return []
+    rows = [r for r in rows if r.get("model_rig", "self") == "self"]
+    stats = summarise(rows, ("solver", "method", "n_markers", "noise", "actor", "trained_on"))
+    actors = [a.label for a in cfg.actors]
+    lines = ["## Leave one actor out: layout chosen on the other actors vs on the actor itself", "",
+             "Vertex RMS (mm) on each actor of the layout chosen on the other actors (their ROMs stacked: K-means "
+             "on the concatenated trajectories, greedy/robust on the stacked actors) / the layout chosen on the "
+             "actor itself, and their ratio (> 1: the unseen actor loses).", ""]
+    for solver in [s.name for s in cfg.solvers]:
+        for cond in conditions:
+            body = []
+            for m in cfg.methods:
+                for k in cfg.marker_counts:
+                    cells, ratios = [], []
+                    for a in actors:
+                        o = stats.get((solver, m, k, cond, a, "others"))
+                        s_ = stats.get((solver, m, k, cond, a, "self"))
+                        if o is None or s_ is None:
+                            cells.append("—")
+                            continue
+                        cells.append(f"{o.mean:.3f} / {s_.mean:.3f} ({_ratio_text(o.mean, s_.mean)})")
+                        ratios.append(o.mean / s_.mean if s_.mean > 0 else np.nan)
+                    mean = f"×{np.nanmean(ratios):.2f}" if ratios else "—"
+                    body.append([m, str(k), *cells, mean])
+            lines += [f"Solver `{solver}`, noise {cond}:", ""]
+            lines += _md_table(["method", "K", *[f"unseen {a}" for a in actors], "mean ratio"], body) + [""]
+    return lines
+
+
+def _rig_section(cfg: Any, rows: Sequence[dict[str, Any]], conditions: Sequence[str]) -> list[str]:
+    """The rig is not the actor: error on the actor solved with another rig's model vs with its own."""
+    others = [r.label for r in getattr(cfg, "model_rigs", [None]) if r is not None]
+    if not others:
+        return []
+    rows = [r for r in rows if r.get("trained_on", "self") == "self"]
+    stats = summarise(rows, ("solver", "method", "n_markers", "noise", "actor", "model_rig"))
+    actors = [a.label for a in cfg.actors]
+    lines = ["## The rig is not the actor: solved with another rig's model", "",
+             "Vertex RMS (mm) on the actor of the weights solved with a model of another rig (its layout is the "
+             "actor's, carried onto that rig by triangle and barycentric coordinates; the take's neutral offset "
+             "removed, as a neutral calibration does) vs with the actor's own model. *Rig share*: the part of the "
+             "squared error the rig mismatch adds, 1 − own² / other²; the rest is the markers (their noise and "
+             "count).", ""]
+    for solver in [s.name for s in cfg.solvers]:
+        for rig in others:
+            body = []
+            for a in actors:
+                for m in cfg.methods:
+                    for k in cfg.marker_counts:
+                        row = [a, m, str(k)]
+                        for cond in conditions:
+                            o = stats.get((solver, m, k, cond, a, rig))
+                            s_ = stats.get((solver, m, k, cond, a, "self"))
+                            if o is None or s_ is None:
+                                row.append("—")
+                                continue
+                            share = 1 - (s_.mean / o.mean) ** 2 if o.mean > 0 else np.nan
+                            row.append(f"{o.mean:.3f} / {s_.mean:.3f} ({100 * share:.0f} %)")
+                        body.append(row)
+            lines += [f"Solver `{solver}`: model of `{rig}` / the actor's own model (rig share):", ""]
+            lines += _md_table(["actor", "method", "K", *conditions], body) + [""]
+    return lines
 
 
 __all__ = ["Stat", "factor_axis", "ok_rows", "plot_factor", "plot_markers", "robustness", "summarise", "write_csv",

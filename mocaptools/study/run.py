@@ -187,39 +187,50 @@ class Paths:
         return self.cells / f"{key}.json"
 
 
-def fit_layout(cfg: StudyConfig, actor: Source, spec: LayoutSpec, paths: Paths) -> str:
-    """Fit one layout on the actor's ROM and cache it (a failure is cached too, with its reason)."""
+def fit_layout(cfg: StudyConfig, actor: Source, spec: LayoutSpec, paths: Paths, trained_on: str = "self") -> str:
+    """Fit one layout for ``actor`` and cache it (a failure is cached too, with its reason).
+
+    The layout is chosen on :meth:`StudyConfig.layout_actors`: the actor's
+    own ROM, or the other actors' (``trained_on="others"``: each method's
+    several-actor fit — K-means on the concatenated trajectories, greedy and
+    robust on the stacked actors).
+    """
     _watch_owner()
     from .. import registry
 
-    key = cfg.layout_key(actor, spec)
+    key = cfg.layout_key(actor, spec, trained_on)
+    sources = cfg.layout_actors(actor, trained_on)
+    who = "+".join(a.label for a in sources)
     t0 = time.perf_counter()
     try:
-        rig = load_actor(actor, cfg.sample_vertices)
-        rom = load_rom(cfg, rig)
+        rigs = [load_actor(a, cfg.sample_vertices) for a in sources]
+        roms = [load_rom(cfg, r) for r in rigs]
         cls = registry.get("mocaptools.layouts", spec.registered)
-        est = cls(n_markers=spec.n_markers, **spec.kwargs()).fit(rig, rom)
+        est = cls(n_markers=spec.n_markers, **spec.kwargs())
+        est.fit(rigs[0], roms[0]) if len(rigs) == 1 else est.fit(rigs, roms)
         layout = est.layout_
     except MocapError as exc:
-        write_json(paths.failure("layouts", key), {"error": f"layout {spec.label} on {actor.label}: {exc}"})
+        write_json(paths.failure("layouts", key), {"error": f"layout {spec.label} on {who}: {exc}"})
         return key
-    layout.save(paths.layout(key), extra={"study": {"actor": actor.spec, "seconds": time.perf_counter() - t0}})
+    layout.save(paths.layout(key), extra={"study": {"actor": actor.spec, "trained_on": [a.spec for a in sources],
+                                                    "seconds": time.perf_counter() - t0}})
     return key
 
 
-def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: SolverSpec, paths: Paths) -> str:
-    """Train one solver on virtual markers of the actor's ROM and cache the model."""
+def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: SolverSpec, paths: Paths,
+          trained_on: str = "self", model_rig: Source | None = None) -> str:
+    """Train one solver on virtual markers of the ROM on the actor's rig (or ``model_rig``) and cache the model."""
     _watch_owner()
     from ..layout.core import Layout
 
-    lkey = cfg.layout_key(actor, layout_spec)
-    key = cfg.model_key(actor, layout_spec, solver)
+    lkey = cfg.layout_key(actor, layout_spec, trained_on)
+    key = cfg.model_key(actor, layout_spec, solver, trained_on, model_rig)
     failed = read_json(paths.failure("layouts", lkey))
     if failed is not None:
         write_json(paths.failure("models", key), failed)
         return key
     try:
-        rig = load_actor(actor, cfg.sample_vertices)
+        rig = load_actor(model_rig or actor, cfg.sample_vertices)
         layout = Layout.load(paths.layout(lkey))
         model = _train_model(cfg, rig, layout, load_rom(cfg, rig), solver)
     except MocapError as exc:
@@ -240,8 +251,8 @@ def run_cell(cfg: StudyConfig, cell: Cell, paths: Paths) -> dict[str, Any]:
     from ..solve.model import load_model
 
     key = cfg.cell_key(cell)
-    lkey = cfg.layout_key(cell.actor, cell.layout)
-    mkey = cfg.model_key(cell.actor, cell.layout, cell.solver)
+    lkey = cfg.layout_key(cell.actor, cell.layout, cell.trained_on)
+    mkey = cfg.cell_model_key(cell)
     result: dict[str, Any] = {"format": "mocaptools.study.cell", "key": key, "layout_key": lkey, "model_key": mkey,
                               **cell.describe(), "noise_settings": cell.noise.settings}
     t0 = time.perf_counter()
@@ -256,7 +267,11 @@ def run_cell(cfg: StudyConfig, cell: Cell, paths: Paths) -> dict[str, Any]:
             curves = load_take(cfg, cell.take, rig)
             noise = [from_settings(s) for s in cell.noise.settings]
             take, truth = simulate(rig, layout, curves, noise=noise, rate=cfg.rate, seed=cell.seed)
-            W = _solve(cfg, rig, layout, model, take)
+            solve_rig = rig
+            if cell.model_rig is not None:
+                solve_rig = load_actor(cell.model_rig, cfg.sample_vertices)
+                take = relocate(take, layout, rig, solve_rig)
+            W = _solve(cfg, solve_rig, layout, model, take)
             result["metrics"] = _metrics(rig, truth.curves.weights, W, cfg.evaluate_region)
             result["n_frames"] = int(W.shape[0])
         except MocapError as exc:
@@ -265,6 +280,21 @@ def run_cell(cfg: StudyConfig, cell: Cell, paths: Paths) -> dict[str, Any]:
     result["pid"] = os.getpid()
     write_json(paths.cell(key), result)
     return result
+
+
+def relocate(take, layout, actor_rig, model_rig):
+    """The take's markers moved from the actor's neutral to the model rig's: the neutral calibration of a session.
+
+    A technician solving an actor with a model of another rig (the
+    character) removes the offset between where the markers sit on the
+    actor's neutral face and on the rig's (``solve --neutral``); here the
+    offset is exact (from the two neutral faces), so what is left is the
+    rig mismatch: the actor's expressions are not the rig's.
+    """
+    from dataclasses import replace
+
+    offset = layout.positions(model_rig) - layout.positions(actor_rig)
+    return replace(take, positions=take.positions + offset[None])
 
 
 def _solve(cfg: StudyConfig, rig, layout, model, take) -> np.ndarray:
@@ -468,14 +498,15 @@ def run_study(cfg: StudyConfig, root: str | Path, *, jobs: int = 2, fresh: bool 
         layout_jobs: dict[str, tuple[Source, LayoutSpec]] = {}
         model_jobs: dict[str, tuple[Source, LayoutSpec, SolverSpec]] = {}
         for c in todo:
-            lk = cfg.layout_key(c.actor, c.layout)
+            lk = cfg.layout_key(c.actor, c.layout, c.trained_on)
             if not paths.layout(lk).exists() and not paths.failure("layouts", lk).exists():
-                layout_jobs.setdefault(lk, (c.actor, c.layout))
-            mk = cfg.model_key(c.actor, c.layout, c.solver)
+                layout_jobs.setdefault(lk, (c.actor, c.layout, c.trained_on))
+            mk = cfg.cell_model_key(c)
             if not paths.model(mk).exists() and not paths.failure("models", mk).exists():
-                model_jobs.setdefault(mk, (c.actor, c.layout, c.solver))
-        _stage(parallel, "layouts", [(fit_layout, (cfg, a, s, paths)) for a, s in layout_jobs.values()], progress)
-        _stage(parallel, "models", [(train, (cfg, a, l, s, paths)) for a, l, s in model_jobs.values()], progress)
+                model_jobs.setdefault(mk, (c.actor, c.layout, c.solver, c.trained_on, c.model_rig))
+        _stage(parallel, "layouts", [(fit_layout, (cfg, a, s, paths, tr)) for a, s, tr in layout_jobs.values()],
+               progress)
+        _stage(parallel, "models", [(train, (cfg, a, l, s, paths, tr, mr)) for a, l, s, tr, mr in model_jobs.values()], progress)
         new = _stage(parallel, "cells", [(run_cell, (cfg, c, paths)) for c in todo], progress, offset=len(done),
                      total=len(cells))
         for r in new:
