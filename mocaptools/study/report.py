@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from ..io import atomic_path
-from .config import factor_axis
+from .schema import factor_axis
 
 METRIC = "vertex_rms_mm"
 CSV_METRICS = ("vertex_rms_mm", "frame_rms_p95_mm", "weight_rms")
