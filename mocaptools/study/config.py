@@ -42,19 +42,35 @@ table.
 
 from __future__ import annotations
 
-import hashlib
 import inspect
 import itertools
 import json
 import re
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from ..errors import ConfigError, MocapError
 from ..io import json_default
 from ..io.untrusted import loads_toml
+from .schema import (
+    OWN_RIG,
+    TRAINED_ON,
+    Cell,
+    LayoutSpec,
+    NoiseCondition,
+    RomSpec,
+    SolverSpec,
+    Source,
+    StudyConfig,
+    _freeze,
+    factor_axis,
+    factor_text,
+    file_fingerprint,
+    stable_hash,
+)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -64,8 +80,6 @@ else:  # pragma: no cover - Python 3.10 needs the tomli backport
     except ImportError:  # the error is raised when a config is read
         tomllib = None
 
-#: Bump when what a cell computes changes: old results then no longer match.
-STUDY_VERSION = 1
 #: Limits on what a config can make the study generate (checked before anything is built).
 MAX_CELLS = 1_000_000
 MAX_SAMPLE_VERTICES = 100_000
@@ -76,7 +90,7 @@ NEEDS_SESSION = ("head", "gaps", "dropout", "swap")
 _SECTIONS: dict[str | None, tuple[str, ...]] = {
     None: ("study", "rom", "layouts", "solvers", "noise", "session", "cluster"),
     "study": ("name", "actors", "takes", "seeds", "rate", "take_seconds", "take_fps", "sample_vertices",
-              "solve_with", "evaluate_region"),
+              "solve_with", "evaluate_region", "model_rigs"),
     "rom": ("seconds", "fps", "seed", "file"),
     "cluster": ("scheduler",),
 }
@@ -150,239 +164,6 @@ class Locator:
             if any(t.search(text) for t in tokens):
                 return i
         return None
-
-
-# -- the parsed study -----------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Source:
-    """An actor or a take: a file, or a generated one (``sample:SEED`` / ``performance:SEED``)."""
-
-    spec: str
-    path: Path | None = None
-    seed: int | None = None
-    fingerprint: str = ""
-
-    @property
-    def label(self) -> str:
-        return self.path.stem if self.path is not None else self.spec
-
-
-@dataclass(frozen=True)
-class LayoutSpec:
-    """A layout method at one marker count with its estimator keywords."""
-
-    method: str
-    n_markers: int
-    params: tuple[tuple[str, Any], ...] = ()
-    entry: str = ""  # the registered method when ``method`` is an alias ([layouts.NAME] method = "...")
-
-    @property
-    def registered(self) -> str:
-        return self.entry or self.method
-
-    @property
-    def label(self) -> str:
-        return f"{self.method}{self.n_markers}"
-
-    def kwargs(self) -> dict[str, Any]:
-        return {k: _unfreeze(v) for k, v in self.params}
-
-
-@dataclass(frozen=True)
-class SolverSpec:
-    name: str
-    params: tuple[tuple[str, Any], ...] = ()
-
-    def kwargs(self) -> dict[str, Any]:
-        return {k: _unfreeze(v) for k, v in self.params}
-
-
-@dataclass(frozen=True)
-class NoiseCondition:
-    """The noise models of one condition (full settings) and the swept values that define it."""
-
-    models: tuple[str, ...]  # canonical JSON of each model's settings
-    factors: tuple[tuple[str, float], ...] = ()
-
-    @property
-    def settings(self) -> list[dict[str, Any]]:
-        return [json.loads(m) for m in self.models]
-
-    @property
-    def label(self) -> str:
-        if self.factors:
-            return ", ".join(factor_text(k, v) for k, v in self.factors)
-        names = [json.loads(m)["name"] for m in self.models]
-        return "+".join(names) if names else "clean"
-
-    def names(self) -> list[str]:
-        return [json.loads(m)["name"] for m in self.models]
-
-
-_UNITS = {"_mm": "mm", "_deg": "°", "_hz": "Hz", "_frames": "frames"}
-_WORDS = {"sigma": "σ", "mean_length": "mean length"}
-
-
-def _split_factor(name: str) -> tuple[str, str]:
-    model, _, param = name.partition(".")
-    unit = ""
-    for suffix, u in _UNITS.items():
-        if param.endswith(suffix):
-            param, unit = param[: -len(suffix)], u
-            break
-    return f"{model} {_WORDS.get(param, param.replace('_', ' '))}", unit
-
-
-def factor_axis(name: str) -> str:
-    """Axis label of a swept noise parameter: ``misplacement.sigma_mm`` → ``misplacement σ (mm)``."""
-    text, unit = _split_factor(name)
-    return f"{text} ({unit})" if unit else text
-
-
-def factor_text(name: str, value: float) -> str:
-    """One level of a swept parameter: ``misplacement σ 2 mm``."""
-    text, unit = _split_factor(name)
-    return f"{text} {value:g}" + (f" {unit}" if unit and unit != "°" else unit)
-
-
-@dataclass(frozen=True)
-class RomSpec:
-    seconds: float = 60.0
-    fps: float = 30.0
-    seed: int = 0
-    path: Path | None = None
-    fingerprint: str = ""
-
-    def key(self) -> dict[str, Any]:
-        if self.path is not None:
-            return {"file": self.fingerprint}
-        return {"synth": "rom", "seconds": self.seconds, "fps": self.fps, "seed": self.seed}
-
-
-@dataclass(frozen=True)
-class Cell:
-    """One run: an actor, a take, a layout, a solver, a noise condition and a seed."""
-
-    actor: Source
-    take: Source
-    layout: LayoutSpec
-    solver: SolverSpec
-    noise: NoiseCondition
-    seed: int
-
-    def describe(self) -> dict[str, Any]:
-        """Human-readable parameters (stored in the cell's result)."""
-        return {
-            "actor": self.actor.label, "take": self.take.label, "method": self.layout.method,
-            "n_markers": self.layout.n_markers, "solver": self.solver.name, "noise": self.noise.label,
-            "factors": dict(self.noise.factors), "seed": self.seed,
-        }
-
-
-@dataclass
-class StudyConfig:
-    """A checked study: what to sweep and how to run each cell."""
-
-    path: Path
-    name: str
-    actors: list[Source]
-    takes: list[Source]
-    rom: RomSpec
-    layouts: list[LayoutSpec]
-    solvers: list[SolverSpec]
-    noise: list[NoiseCondition]
-    seeds: list[int]
-    rate: float | None = None
-    take_seconds: float = 20.0
-    take_fps: float = 30.0
-    sample_vertices: int = 3000
-    solve_with: str = "direct"
-    evaluate_region: str | None = "face"
-    session: dict[str, Any] = field(default_factory=dict)
-    scheduler: str | None = None
-    text: str = ""
-    noise_text: list[str] = field(default_factory=list)
-    training_jitter_mm: float = 0.2
-    noise_fixed: list[str] = field(default_factory=list)
-
-    @property
-    def methods(self) -> list[str]:
-        return list(dict.fromkeys(l.method for l in self.layouts))
-
-    @property
-    def marker_counts(self) -> list[int]:
-        return sorted({l.n_markers for l in self.layouts})
-
-    @property
-    def factors(self) -> list[str]:
-        """Swept noise parameters, in config order (``misplacement.sigma_mm``...)."""
-        out: dict[str, None] = {}
-        for c in self.noise:
-            for k, _ in c.factors:
-                out[k] = None
-        return list(out)
-
-    def cells(self) -> list[Cell]:
-        """Every cell, in a fixed order (actors, takes, layouts, solvers, noise, seeds)."""
-        return [Cell(a, t, l, s, n, seed)
-                for a in self.actors for t in self.takes for l in self.layouts
-                for s in self.solvers for n in self.noise for seed in self.seeds]
-
-    # -- stable keys of the shared work ------------------------------------------------
-    def layout_key(self, actor: Source, layout: LayoutSpec) -> str:
-        return stable_hash({"v": STUDY_VERSION, "actor": actor.fingerprint, "sample_vertices": self._sample_n(actor),
-                            "rom": self.rom.key(), "method": layout.registered, "n_markers": layout.n_markers,
-                            "params": dict(layout.params)})
-
-    def model_key(self, actor: Source, layout: LayoutSpec, solver: SolverSpec) -> str:
-        return stable_hash({"layout": self.layout_key(actor, layout), "solver": solver.name,
-                            "params": dict(solver.params), "training_jitter_mm": self.training_jitter_mm})
-
-    def cell_key(self, cell: Cell) -> str:
-        return stable_hash({
-            "model": self.model_key(cell.actor, cell.layout, cell.solver), "take": cell.take.fingerprint,
-            "take_seconds": self.take_seconds if cell.take.path is None else None,
-            "take_fps": self.take_fps if cell.take.path is None else None,
-            "noise": list(cell.noise.models), "seed": cell.seed, "rate": self.rate, "solve_with": self.solve_with,
-            "session": self.session if self.solve_with == "session" else None, "region": self.evaluate_region,
-        })
-
-    def _sample_n(self, actor: Source) -> int | None:
-        return self.sample_vertices if actor.path is None else None
-
-
-def stable_hash(obj: Any) -> str:
-    """16 hex digits of the SHA-256 of ``obj`` as canonical JSON: the same parameters, the same name."""
-    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=json_default)
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
-
-
-
-
-def _freeze(v: Any) -> Any:
-    if isinstance(v, list):
-        return tuple(_freeze(x) for x in v)
-    if isinstance(v, dict):
-        return tuple(sorted((k, _freeze(x)) for k, x in v.items()))
-    return v
-
-
-def _unfreeze(v: Any) -> Any:
-    if isinstance(v, tuple) and v and all(isinstance(x, tuple) and len(x) == 2 and isinstance(x[0], str) for x in v):
-        return {k: _unfreeze(x) for k, x in v}
-    if isinstance(v, tuple):
-        return [_unfreeze(x) for x in v]
-    return v
-
-
-def file_fingerprint(path: Path) -> str:
-    """SHA-256 of a file's bytes: a changed input file gives new cells, never stale ones."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
 
 
 # -- reading and checking ----------------------------------------------------------------
@@ -517,14 +298,20 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
     if not isinstance(name, str):
         raise ck.fail(f"'name' must be a string, got {name!r}", "study", "name")
 
+    model_rigs = _model_rigs(ck, base, st)
     rom = _rom(ck, base, data.get("rom", {}))
     layouts = _layouts(ck, data)
+    trained_on = _trained_on(ck, data["layouts"], len(actors))
     solvers, training_jitter = _solvers(ck, data)
     noise, noise_text, noise_fixed = _noise(ck, data)
     if solve_with == "auto":
         needs = any(n in NEEDS_SESSION for c in noise for n in c.names())
         solve_with = "session" if needs else "direct"
     session = _session(ck, data.get("session", {}))
+    if solve_with == "session" and any(r is not None for r in model_rigs):
+        raise ck.fail("'model_rigs' solves each take with the model rig's neutral put in place of the actor's, on "
+                      "the direct path; it cannot be combined with noise that needs the session (head motion, "
+                      "gaps, dropouts, swaps) or solve_with = \"session\"", "study", "model_rigs")
     scheduler = None
     if "cluster" in data:
         cl = ck.table(data["cluster"], "cluster")
@@ -533,12 +320,13 @@ def load_config(path: str | Path, *, check_rigs: bool = True) -> StudyConfig:
         if not isinstance(scheduler, str) or not scheduler:
             raise ck.fail(f"'scheduler' must be a Dask scheduler address (\"tcp://host:8786\") or \"local\", got {scheduler!r}",
                           "cluster", "scheduler")
-    n_cells = len(actors) * len(takes) * len(layouts) * len(solvers) * len(noise) * len(seeds)
+    n_cells = (len(actors) * len(takes) * len(layouts) * len(solvers) * len(noise) * len(seeds) * len(trained_on)
+               * len(model_rigs))
     if n_cells > MAX_CELLS:
         raise ck.fail(f"the sweep has {n_cells} cells; a study has at most {MAX_CELLS}", "study", "seeds")
     cfg = StudyConfig(path, name, actors, takes, rom, layouts, solvers, noise, seeds, rate, take_seconds, take_fps,
                       int(sample_vertices), solve_with, region, session, scheduler, text, noise_text, training_jitter,
-                      noise_fixed)
+                      noise_fixed, trained_on, model_rigs)
     if check_rigs:
         _check_rigs(ck, cfg)
     return cfg
@@ -567,6 +355,25 @@ def _source(ck: _Checker, base: Path, spec: str, key: str, generator: str) -> So
     except MocapError as exc:
         raise ck.fail(f"{key!r} entry {spec!r}: {exc}", "study", key, spec) from None
     return Source(spec, p, None, f"file:{file_fingerprint(p)}")
+
+
+def _model_rigs(ck: _Checker, base: Path, st: dict[str, Any]) -> list[Source | None]:
+    """``model_rigs``: "self" (the actor's own rig) or rig files the models are trained on instead (the character)."""
+    specs = ck.strings(st, "study", "model_rigs", required=False) or [OWN_RIG]
+    return [None if s == OWN_RIG else _source(ck, base, s, "model_rigs", "sample") for s in specs]
+
+
+def _trained_on(ck: _Checker, lt: dict[str, Any], n_actors: int) -> list[str]:
+    """``[layouts] trained_on``: where each layout is chosen (:data:`TRAINED_ON`)."""
+    values = ck.strings(lt, "layouts", "trained_on", required=False) or ["self"]
+    for v in values:
+        if v not in TRAINED_ON:
+            raise ck.fail(f"'trained_on' must hold {', '.join(repr(t) for t in TRAINED_ON)}, got {v!r}",
+                          "layouts", "trained_on", v)
+    if "others" in values and n_actors < 2:
+        raise ck.fail("trained_on = \"others\" chooses each actor's layout on the other actors: it needs at "
+                      f"least 2 actors, {n_actors} given", "layouts", "trained_on", "others")
+    return values
 
 
 def _seeds(ck: _Checker, st: dict[str, Any]) -> list[int]:
@@ -615,10 +422,11 @@ def _layouts(ck: _Checker, data: dict[str, Any]) -> list[LayoutSpec]:
             raise ck.fail(f"unknown layout method {m!r} (installed: {', '.join(installed)})", "layouts", "methods", m)
     tables: dict[str, dict[str, Any]] = {}
     for key, value in lt.items():
-        if key in ("methods", "n_markers"):
+        if key in ("methods", "n_markers", "trained_on"):
             continue
         if not isinstance(value, dict):
-            raise ck.fail(f"unknown key {key!r} in [layouts] (expected methods, n_markers, or a [layouts.METHOD] table)",
+            raise ck.fail(f"unknown key {key!r} in [layouts] (expected methods, n_markers, trained_on, or a "
+                          "[layouts.METHOD] table)",
                           "layouts", key)
         if key not in methods:
             raise ck.fail(f"[layouts.{key}] sets parameters of {key!r}, which is not in 'methods'", f"layouts.{key}")
@@ -826,11 +634,40 @@ def _check_length(ck: _Checker, section: str, key: str, seconds: float, fps: flo
                       f"most {MAX_FRAMES} frames", section, key)
 
 
+def _check_shared_mesh(ck: _Checker, cfg: StudyConfig) -> None:
+    """A layout chosen on other actors, or a model of another rig, needs one mesh and one shape set for all."""
+    from .inputs import load_actor
+
+    cross = [a for a in cfg.model_rigs if a is not None]
+    if not cross and cfg.trained_on == ["self"]:
+        return
+    key = "model_rigs" if cross else "trained_on"
+    section = "study" if cross else "layouts"
+    rigs = []
+    for src in [*cfg.actors, *cross]:
+        try:
+            rigs.append((src, load_actor(src, cfg.sample_vertices)))
+        except MocapError as exc:
+            raise ck.fail(f"rig {src.spec!r}: {exc}", "study", "model_rigs" if src in cross else "actors",
+                          src.spec) from None
+    (s0, r0) = rigs[0]
+    for src, r in rigs[1:]:
+        same = r.n_vertices == r0.n_vertices and r.n_triangles == r0.n_triangles
+        if not same or not np.array_equal(r.triangles, r0.triangles):
+            raise ck.fail(f"{key}: {src.spec!r} ({r.n_vertices} vertices) and {s0.spec!r} ({r0.n_vertices}) do not "
+                          "share one mesh: a layout moves between rigs by triangle and barycentric coordinates",
+                          section, key)
+        if list(r.shape_names) != list(r0.shape_names):
+            raise ck.fail(f"{key}: {src.spec!r} and {s0.spec!r} have different blendshapes (the weights a model "
+                          "solves must mean the same on both)", section, key)
+
+
 def _check_rigs(ck: _Checker, cfg: StudyConfig) -> None:
     """Each actor's rig, ROM and takes can be made; marker counts fit its candidate vertices; the region exists."""
     from ..layout.constraints import candidate_vertices
-    from .run import load_actor, load_rom, load_take
+    from .inputs import load_actor, load_rom, load_take
 
+    _check_shared_mesh(ck, cfg)
     for actor in cfg.actors:
         try:
             rig = load_actor(actor, cfg.sample_vertices)
