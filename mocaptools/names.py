@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ReadError, ShapeNameError
-from .io import read_json
+from .files import read_json
 
 #: The 52 ARKit blendshapes, spelt and ordered as Live Link Face CSV columns.
 ARKIT_52: tuple[str, ...] = (

@@ -498,7 +498,7 @@ def build_layouts(plan: Plan, inputs: Inputs, settings: PaperSettings, root: Pat
     from .layout import empirical
     from .layout.core import Layout
     from .layout.kmeans import KMeansLayout
-    from .study.run import read_json
+    from .files import read_result
 
     by = {a.label: a for a in inputs.actors}
     out: dict[str, Any] = {}
@@ -508,7 +508,7 @@ def build_layouts(plan: Plan, inputs: Inputs, settings: PaperSettings, root: Pat
             progress("layouts", i, len(todo))
         path = root / "layouts" / f"{lp.id}.json"
         sig = layout_signature(lp, inputs, settings)
-        data = read_json(path)
+        data = read_result(path)
         if data is not None and data.get("paper", {}).get("signature") == sig:
             out[lp.id] = Layout.from_dict(data, source=str(path))
             continue
@@ -568,7 +568,7 @@ def _run_task(task: _Task) -> list[dict[str, Any]]:
     """Train, solve and measure the cells of a task; each result file is written as soon as it is known."""
     from threadpoolctl import threadpool_limits
 
-    from .study.run import write_json
+    from .files import write_json
 
     results = []
     with threadpool_limits(1), warnings.catch_warnings():
@@ -710,7 +710,7 @@ def run_paper(inputs: Inputs, root: str | Path, settings: PaperSettings = PaperS
     progress : callable(stage, done, total), optional
         Called for the stages ``"layouts"`` and ``"cells"``.
     """
-    from .study.run import read_json, write_json
+    from .files import read_result, write_json
 
     t0 = time.perf_counter()
     settings = settings.checked()
@@ -718,7 +718,7 @@ def run_paper(inputs: Inputs, root: str | Path, settings: PaperSettings = PaperS
     check_actors(inputs, settings)
     prepare(root)
     plan = make_plan(inputs, settings)
-    manifest = _manifest(inputs, settings, plan, read_json(root / MANIFEST))
+    manifest = _manifest(inputs, settings, plan, read_result(root / MANIFEST))
     write_json(root / MANIFEST, manifest)
     layouts = build_layouts(plan, inputs, settings, root, progress)
 
@@ -729,7 +729,7 @@ def run_paper(inputs: Inputs, root: str | Path, settings: PaperSettings = PaperS
     for key, c in plan.cells.items():
         layout = layouts[c.layout.id]
         sig = cell_signature(c, layout, inputs, settings)
-        old = read_json(c.path(root))
+        old = read_result(c.path(root))
         kept = c.actor != heat or per_vertex_path(c.path(root)).is_file()
         if old is not None and old.get("signature") == sig and "error" not in old and kept:
             done[key] = old

@@ -76,7 +76,7 @@ def test_buffer_file_inside_the_folder_is_read_up_to_byte_length(tmp_path, glb):
     gltf = tmp_path / "ext.gltf"
     gltf.write_text(json.dumps(d))
     assert read_rig(gltf).n_vertices == 9
-    from mocaptools.io.untrusted import read_uri
+    from mocaptools.untrusted import read_uri
 
     assert len(read_uri(gltf, "bin/data.bin", 16, "buffer 0")) == 16
     with pytest.raises(ReadError, match="too short"):
@@ -115,7 +115,7 @@ def test_index_accessor_without_view_is_bounded(tmp_path, glb):
 # -- 10. bounded JSON / TOML --------------------------------------------------------------------------------
 
 def test_json_depth_ignores_brackets_in_strings():
-    from mocaptools.io.untrusted import json_depth
+    from mocaptools.untrusted import json_depth
 
     assert json_depth(b'{"a": "[[[[", "b": [[1], {"c": "\\"]]"}]}') == 3
     assert json_depth(b"[" * 5000 + b"]" * 5000) == 5000
@@ -127,7 +127,7 @@ def test_json_depth_ignores_brackets_in_strings():
     ('{"vertex": -1e400}', "out of the range of a float"),
 ])
 def test_bounded_json(text, message):
-    from mocaptools.io.untrusted import loads_json
+    from mocaptools.untrusted import loads_json
 
     with pytest.raises(ReadError, match=message):
         loads_json(text, "x.json", "a layout")
@@ -167,7 +167,7 @@ def _curves(tmp_path: Path) -> Path:
     ("[study]\nseeds = [99999999999999999999]", r"study\.seeds\[0\] is an integer out of range"),
 ])
 def test_bounded_toml(text, message):
-    from mocaptools.io.untrusted import loads_toml
+    from mocaptools.untrusted import loads_toml
 
     with pytest.raises(ReadError, match=message):
         loads_toml(text, "s.toml")

@@ -26,13 +26,11 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ..errors import ConfigError
+from ..layout.geometry import DEFAULT_REGION_SCALE, region_scales
 from .pose import RigidMotion, euler_to_matrix
 
 SKIN, RIGID, SENSOR, VISIBILITY, LABELLING = 0, 1, 2, 3, 4
 
-#: Misplacement scale per rig region (a marker in several regions takes the smallest).
-DEFAULT_REGION_SCALE = {"eyes": 0.5, "eyelid_margin": 0.5, "inner_lips": 0.6, "mouth": 0.6, "nose": 0.8,
-                        "brows": 1.0, "cheeks": 1.5, "jaw": 1.5}
 
 
 @dataclass
@@ -158,12 +156,8 @@ class Misplacement(NoiseModel):
         A marker in several regions takes the smallest scale (an eye or mouth
         corner is easy to find again even on the cheek's edge); in none, 1.
         """
-        out = np.full(len(layout), np.inf)
         corner = rig.triangles[layout.triangles, np.argmax(layout.barycentric, axis=1)]
-        for region, s in self.region_scale.items():
-            if region in rig.regions:
-                out = np.where(np.isin(corner, rig.regions[region]), np.minimum(out, s), out)
-        return np.where(np.isfinite(out), out, 1.0)
+        return region_scales(rig, corner, self.region_scale)
 
     def apply(self, positions: np.ndarray, rng: np.random.Generator, context: Context) -> np.ndarray:
         rig, layout, W = context.rig, context.layout, context.weights

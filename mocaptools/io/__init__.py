@@ -2,23 +2,24 @@
 
 Each format module exposes a :class:`Format` and registers it as an entry
 point in ``mocaptools.formats``; third-party formats do the same. Writers go
-through :func:`atomic_path` so a failed write never leaves a partial file and
-never replaces an input.
+through :func:`~mocaptools.files.atomic_path` so a failed write never leaves a
+partial file and never replaces an input (the file helpers live in
+:mod:`mocaptools.files`, below every data module; they are re-exported here).
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
-import shutil
-import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from .. import registry
 from ..errors import ReadError, WriteError
+from ..files import atomic_path, check_not_input, discard_pending, json_default, read_json, staged
+
+__all__ = ["Format", "atomic_path", "check_not_input", "discard_pending", "find", "formats", "json_default",
+           "read_curves", "read_json", "read_rig", "staged", "write_curves", "write_rig"]
 
 
 @dataclass(frozen=True)
@@ -97,151 +98,8 @@ def write_curves(curves, path: str | Path, **options: Any) -> Path:
     return find("curves", path, write=True)(curves, path, **options)
 
 
-def read_json(path: str | Path, what: str) -> Any:
-    """Parse a JSON file, or raise one :class:`ReadError` line naming the file and ``what`` it should be."""
-    import json
-
-    from .untrusted import parse_json, read_file
-
-    path = Path(path)
-    try:
-        return parse_json(read_file(path, f"a JSON {what}"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ReadError(f"{path}: not a JSON {what} ({type(exc).__name__}: {exc})") from None
-    except ValueError as exc:
-        raise ReadError(f"{path}: not a JSON {what} ({exc})") from None
-
-
-def json_default(obj: Any) -> Any:
-    """``json.dumps(default=...)`` for the values the project writes: numpy arrays and
-    scalars, paths, tuples and sets (sorted, so the same data gives the same bytes)."""
-    import numpy as np
-
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, tuple):
-        return list(obj)
-    if isinstance(obj, (set, frozenset)):
-        return sorted(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
-
-
 def _exists(path: Path) -> None:
     if not path.exists():
         raise ReadError(f"{path}: no such file")
     if path.is_dir():
         raise ReadError(f"{path}: is a folder, expected a file")
-
-
-def check_not_input(target: str | Path, *inputs: str | Path | None) -> None:
-    """Raise :class:`WriteError` if ``target`` is one of the ``inputs`` (never overwrite an input)."""
-    target = Path(target)
-    for src in inputs:
-        if src is None:
-            continue
-        with contextlib.suppress(OSError):
-            if target.exists() and os.path.samefile(src, target):
-                raise WriteError(f"{target}: refusing to overwrite an input file")
-
-
-#: Temporary files of writes in progress in this process (removed by :func:`discard_pending`).
-_PENDING: set[Path] = set()
-_CLOSING: list[bool] = []
-
-
-def discard_pending(rounds: int = 3, pause: float = 0.02) -> None:
-    """Remove the temporary files of writes in progress and refuse new ones: what a process does before it dies on purpose.
-
-    Called from another thread than the writer's: a writer that reopens its
-    temporary file by name just after it was removed recreates it, so the
-    removal is repeated ``rounds`` times ``pause`` seconds apart.
-    """
-    import time
-
-    _CLOSING.append(True)
-    for k in range(rounds):
-        for tmp in list(_PENDING):
-            with contextlib.suppress(OSError):
-                tmp.unlink()
-        if k + 1 < rounds:
-            time.sleep(pause)
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | Path, *, inputs: tuple[str | Path, ...] = ()) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; rename it over ``path`` on success.
-
-    Refuses to overwrite any of ``inputs``. On any exception the temporary file
-    is removed and ``path`` is left as it was.
-    """
-    path = Path(path)
-    check_not_input(path, *inputs)
-    if _CLOSING:
-        raise WriteError(f"{path}: not written, the process is exiting")
-    if path.parent and not path.parent.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix + ".part", dir=path.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; outputs get the usual permissions
-    tmp_path = Path(tmp)
-    _PENDING.add(tmp_path)
-    try:
-        yield tmp_path
-        os.replace(tmp_path, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp_path.unlink()
-        raise
-    finally:
-        _PENDING.discard(tmp_path)
-
-
-def _remove_orphans(folder: Path) -> None:
-    """Remove the staging folders of :func:`staged` that a killed process (kill -9: no cleanup ran) left in ``folder``."""
-    for d in folder.glob(".mocaptools-*-*.part"):
-        pid = d.name.split("-")[1]
-        if not pid.isdigit() or d.is_symlink() or not d.is_dir():
-            continue
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
-            shutil.rmtree(d, ignore_errors=True)
-        except (PermissionError, OverflowError):
-            pass  # alive under another user, or not a pid: not ours to remove
-
-
-@contextlib.contextmanager
-def staged(paths: list[Path], inputs: tuple[str | Path, ...] = ()) -> Iterator[dict[Path, Path]]:
-    """Temporary paths (same file names, in hidden folders next to each target) renamed over the targets at the end.
-
-    Several outputs of one command appear together or not at all: on any
-    exception (Ctrl-C included) the temporaries are removed and the targets
-    are left as they were. Never overwrites one of ``inputs``.
-    """
-    for p in paths:
-        check_not_input(p, *inputs)
-    dirs: dict[Path, Path] = {}
-    out: dict[Path, Path] = {}
-    try:
-        for p in paths:
-            parent = p.parent if str(p.parent) else Path(".")
-            parent.mkdir(parents=True, exist_ok=True)
-            if parent not in dirs:
-                _remove_orphans(parent)
-                dirs[parent] = Path(tempfile.mkdtemp(prefix=f".mocaptools-{os.getpid()}-", suffix=".part", dir=parent))
-            out[p] = dirs[parent] / p.name
-        yield out
-        for p, tmp in out.items():
-            if not tmp.exists():
-                raise WriteError(f"{p}: the output was not written")
-        for p, tmp in out.items():
-            os.replace(tmp, p)
-    finally:
-        for d in dirs.values():
-            shutil.rmtree(d, ignore_errors=True)

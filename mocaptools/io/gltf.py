@@ -34,7 +34,7 @@ from ..curves import Curves
 from ..errors import ReadError, WriteError
 from ..rig import Rig
 from . import Format, atomic_path
-from .untrusted import parse_json, read_file, read_uri
+from ..untrusted import parse_json, read_file, read_uri
 
 #: componentType → (little-endian numpy dtype, divisor of the normalized form).
 COMPONENTS: dict[int, tuple[str, float]] = {

@@ -26,7 +26,7 @@ import numpy as np
 from ..curves import Curves
 from ..errors import MocapError, ReadError, WriteError
 from . import Format, atomic_path, json_default
-from .untrusted import loads_json, read_file
+from ..untrusted import loads_json, read_file
 
 FORMAT_NAME = "mocaptools.curves"
 VERSION = 1

@@ -1,8 +1,8 @@
 """Marker layouts: where to glue the markers (paper §5–6 and beyond).
 
 ``Layout``/``Marker`` (core) load without heavy imports; the methods load on
-first use: ``KMeansLayout`` (paper §6.1), ``GreedyLayout`` and ``QRLayout``
-(error-driven), ``place_empirical`` (STAR/MAN sets from the 68 landmarks) and
+first use: ``KMeansLayout`` (paper §6.1), ``GreedyLayout``, ``QRLayout`` and
+``RobustLayout`` (error-driven), ``place_empirical`` (STAR/MAN sets from the 68 landmarks) and
 ``write_template`` (placement sheets).
 """
 
@@ -15,6 +15,7 @@ _LAZY = {
     "KMeansLayout": ("kmeans", "KMeansLayout"),
     "GreedyLayout": ("greedy", "GreedyLayout"),
     "QRLayout": ("greedy", "QRLayout"),
+    "RobustLayout": ("robust", "RobustLayout"),
     "place_empirical": ("empirical", "place"),
     "empirical_names": ("empirical", "names"),
     "write_template": ("template", "write_template"),

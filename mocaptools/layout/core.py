@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import LayoutError, ReadError
-from ..io import atomic_path, json_default, read_json
+from ..files import atomic_path, json_default, read_json
 
 EXPRESSION = "expression"
 STABILISATION = "stabilisation"

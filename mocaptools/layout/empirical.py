@@ -33,7 +33,7 @@ import numpy as np
 from scipy.spatial.distance import pdist, squareform
 
 from ..errors import LayoutError, ReadError
-from ..io.untrusted import loads_toml
+from ..untrusted import loads_toml
 from .constraints import STABILISATION_SITES
 from .core import EXPRESSION, STABILISATION, Layout, Marker
 from .geometry import SiteRule, face_frame, landmark_ids, snap

@@ -23,6 +23,11 @@ from ..errors import LayoutError
 
 LANDMARKS = "multipie68"
 
+#: How far a marker strays when glued again, per rig region (1 = the default gluing error;
+#: a marker in several regions takes the smallest): eye and mouth corners are easy to find again.
+DEFAULT_REGION_SCALE = {"eyes": 0.5, "eyelid_margin": 0.5, "inner_lips": 0.6, "mouth": 0.6, "nose": 0.8,
+                        "brows": 1.0, "cheeks": 1.5, "jaw": 1.5}
+
 #: Multi-PIE 68: index of each landmark's mirror partner (the subject's right ↔ left).
 MIRROR68 = np.array(
     list(range(16, -1, -1))
@@ -294,3 +299,12 @@ def inside_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         xint = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
     return (crosses & (x < xint)).sum(1) % 2 == 1
+
+
+def region_scales(rig, vertices: np.ndarray, table: Mapping[str, float]) -> np.ndarray:
+    """Misplacement scale per vertex: the smallest scale of its regions in ``table`` (1 in none)."""
+    out = np.full(len(vertices), np.inf)
+    for region, s in table.items():
+        if region in rig.regions:
+            out = np.where(np.isin(vertices, rig.regions[region]), np.minimum(out, s), out)
+    return np.where(np.isfinite(out), out, 1.0)

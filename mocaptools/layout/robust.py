@@ -13,7 +13,8 @@ The model (all lengths in mm). A marker at skin point ``p`` reads
 
 where the second term is misplacement: the marker sits at ``p + T_p δ``
 (δ ~ N(0, I₂) along the skin, ``T_p`` the 3 × 2 tangent frame, ``s_p`` the
-region scale of :class:`~mocaptools.capture.noise.Misplacement`), so its
+region scale of :data:`~mocaptools.layout.geometry.DEFAULT_REGION_SCALE`,
+shared with :class:`~mocaptools.capture.noise.Misplacement`), so its
 neutral moves by ``T_p δ`` and its motion by ``J_p(w) δ = Σ_l w_l ∂D_l/∂t δ``
 — a Jacobian-weighted term that is large where the deltas change quickly
 along the skin (lip and eyelid edges) and small on smooth regions. The
@@ -51,6 +52,7 @@ import numpy as np
 from ..errors import LayoutError
 from .constraints import DEFAULT_EXCLUDE, DEFAULT_SPACING_MM, LayoutParameterError, check_number
 from .core import Layout
+from .geometry import DEFAULT_REGION_SCALE, region_scales
 from .greedy import _Base
 from .kmeans import as_rig_list, gram_root, rom_weights
 
@@ -58,8 +60,6 @@ Progress = Callable[[str, int, int], None]
 
 
 def _default_scales() -> dict[str, float]:
-    from ..capture.noise import DEFAULT_REGION_SCALE
-
     return dict(DEFAULT_REGION_SCALE)
 
 
@@ -119,15 +119,6 @@ def point_gradients(rig, triangles: np.ndarray, bary: np.ndarray) -> tuple[np.nd
     nrm = np.einsum("mk,mkc->mc", np.asarray(bary, dtype=np.float64), vertex_normals(rig)[corners])
     frames = _tangent_frames(nrm / np.linalg.norm(nrm, axis=1, keepdims=True))
     return frames, np.einsum("mlca,mab->mlcb", full, frames)
-
-
-def region_scales(rig, vertices: np.ndarray, table: Mapping[str, float]) -> np.ndarray:
-    """Misplacement scale per vertex: the smallest scale of its regions in ``table`` (1 in none)."""
-    out = np.full(len(vertices), np.inf)
-    for region, s in table.items():
-        if region in rig.regions:
-            out = np.where(np.isin(vertices, rig.regions[region]), np.minimum(out, s), out)
-    return np.where(np.isfinite(out), out, 1.0)
 
 
 ESTIMATORS = ("isotropic", "bayes")
@@ -249,7 +240,7 @@ class RobustLayout(_Base):
         Low-frequency sensor drift σ per axis (counted as extra white noise).
     region_scale : dict or None, default=None
         Misplacement scale per rig region; None: the
-        :class:`~mocaptools.capture.noise.Misplacement` defaults (eyes 0.5 ... jaw 1.5).
+        :data:`~mocaptools.layout.geometry.DEFAULT_REGION_SCALE` (eyes 0.5 ... jaw 1.5).
     prior : {"rom", "identity"}, default="rom"
         Weight prior and moments: the ROM's, or unit variance per shape around 0.
     estimator : {"isotropic", "bayes"}, default="isotropic"
@@ -315,19 +306,22 @@ class RobustLayout(_Base):
 
     @classmethod
     def from_noise(cls, noise: Sequence[Any], n_markers: int = 30, **params: Any) -> "RobustLayout":
-        """A layout for the noise models a simulation uses (jitter, drift, misplacement; others ignored)."""
-        from ..capture.noise import Drift, Jitter, Misplacement, from_settings
+        """A layout for the noise models a simulation uses (jitter, drift, misplacement; others ignored).
 
-        models = [from_settings(dict(m)) if isinstance(m, Mapping) else m for m in noise]
+        ``noise`` holds noise models or their settings (``{"name": "jitter", "sigma_mm": 0.3}``);
+        settings are built through the ``mocaptools.noise`` registry (defaults filled, values checked),
+        so the layout floor does not import the capture floor.
+        """
         kw: dict[str, Any] = {"jitter_mm": 0.0, "misplacement_mm": 0.0, "drift_mm": 0.0}
-        for m in models:
-            if isinstance(m, Jitter):
-                kw["jitter_mm"] = float(np.hypot(kw["jitter_mm"], m.sigma_mm))
-            elif isinstance(m, Drift):
-                kw["drift_mm"] = float(np.hypot(kw["drift_mm"], m.sigma_mm))
-            elif isinstance(m, Misplacement):
-                kw["misplacement_mm"] = float(m.sigma_mm)
-                kw["region_scale"] = dict(m.region_scale)
+        for m in noise:
+            s = _noise_settings(m)
+            if s["name"] == "jitter":
+                kw["jitter_mm"] = float(np.hypot(kw["jitter_mm"], s["sigma_mm"]))
+            elif s["name"] == "drift":
+                kw["drift_mm"] = float(np.hypot(kw["drift_mm"], s["sigma_mm"]))
+            elif s["name"] == "misplacement":
+                kw["misplacement_mm"] = float(s["sigma_mm"])
+                kw["region_scale"] = dict(s["region_scale"])
         return cls(n_markers, **(kw | params))
 
     def _validate(self) -> None:
@@ -409,6 +403,23 @@ class RobustLayout(_Base):
         return self
 
 
+def _noise_settings(model: Any) -> dict[str, Any]:
+    """The recorded settings of a noise model, or of the model its settings dict names (defaults filled)."""
+    if not isinstance(model, Mapping):
+        return model.settings()
+    from .. import registry
+    from ..errors import ConfigError
+
+    params = dict(model)
+    name = params.pop("name", None)
+    if not name:
+        raise ConfigError(f"noise settings {dict(model)!r} have no 'name'")
+    try:
+        return registry.get("mocaptools.noise", name)(**params).settings()
+    except TypeError as exc:
+        raise ConfigError(f"noise {name!r}: {exc}") from None
+
+
 def assumed_variance(jitter_mm: float, drift_mm: float, misplacement_mm: float, assumed_noise_mm: float | None) -> float:
     """Noise variance (mm² per axis) an isotropic estimator assumes: given, or the per-axis variance of the noise
     model's white part plus a tangent offset of ``misplacement_mm`` per tangent axis (2/3 of it per axis)."""
@@ -419,10 +430,8 @@ def assumed_variance(jitter_mm: float, drift_mm: float, misplacement_mm: float, 
 
 def _observe_points(em: _ErrorModel, rig, layout: Layout, white: float, misplacement_mm: float,
                     table: Mapping[str, float]) -> None:
-    from ..capture.noise import Misplacement
-
     frames, grads = point_gradients(rig, layout.triangles, layout.barycentric)
-    scales = Misplacement(sigma_mm=1.0, region_scale=dict(table)).scales(rig, layout)
+    scales = region_scales(rig, rig.triangles[layout.triangles, np.argmax(layout.barycentric, axis=1)], table)
     _, D = layout.point_rig(rig)
     U = (D.astype(np.float64) * 1e3).transpose(1, 2, 0)
     em.observe(U, em.noise(frames, grads, white, (misplacement_mm * scales) ** 2))

@@ -355,7 +355,7 @@ def check_arrays(path: Path, files: dict[str, np.ndarray], n_markers: int, n_sha
 
 def _header(path: Path, files: dict[str, np.ndarray]) -> dict[str, Any]:
     """The JSON header, its fields of the right types."""
-    from ..io.untrusted import parse_json
+    from ..untrusted import parse_json
 
     if "header" not in files:
         raise ReadError(f"{path}: not a mocaptools model file (no header)")

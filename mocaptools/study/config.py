@@ -54,7 +54,7 @@ from typing import Any
 
 from ..errors import ConfigError, MocapError
 from ..io import json_default
-from ..io.untrusted import loads_toml
+from ..untrusted import loads_toml
 
 if sys.version_info >= (3, 11):
     import tomllib

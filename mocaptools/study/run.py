@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, MocapError
-from ..io import atomic_path, discard_pending, json_default
+from ..files import discard_pending, read_result, write_json
 from .config import Cell, LayoutSpec, SolverSpec, Source, StudyConfig
 
 Progress = Callable[[str, int, int], None]
@@ -140,28 +140,6 @@ def load_take(cfg: StudyConfig, take: Source, rig) -> Any:
     return _MEMO[key]
 
 
-# -- atomic, durable writes ----------------------------------------------------------------------
-
-def write_json(path: Path, data: dict[str, Any]) -> None:
-    """Write JSON atomically and durably: temporary file, fsync, rename."""
-    with atomic_path(path) as tmp:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=1, sort_keys=True, default=json_default)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-
-
-
-
-def read_json(path: Path) -> dict[str, Any] | None:
-    """A finished result, or None when the file is missing or unreadable (then it is recomputed)."""
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-
-
 # -- the three kinds of work ----------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -214,7 +192,7 @@ def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: Solv
 
     lkey = cfg.layout_key(actor, layout_spec)
     key = cfg.model_key(actor, layout_spec, solver)
-    failed = read_json(paths.failure("layouts", lkey))
+    failed = read_result(paths.failure("layouts", lkey))
     if failed is not None:
         write_json(paths.failure("models", key), failed)
         return key
@@ -245,7 +223,7 @@ def run_cell(cfg: StudyConfig, cell: Cell, paths: Paths) -> dict[str, Any]:
     result: dict[str, Any] = {"format": "mocaptools.study.cell", "key": key, "layout_key": lkey, "model_key": mkey,
                               **cell.describe(), "noise_settings": cell.noise.settings}
     t0 = time.perf_counter()
-    failed = read_json(paths.failure("models", mkey))
+    failed = read_result(paths.failure("models", mkey))
     if failed is not None:
         result["error"] = failed.get("error", "model failed")
     else:
@@ -462,7 +440,7 @@ def run_study(cfg: StudyConfig, root: str | Path, *, jobs: int = 2, fresh: bool 
         prepare(root, fresh=fresh, retry_failed=retry_failed)
         paths = Paths(root)
         write_json(root / MANIFEST, _manifest(cfg, root, len(cells)))
-        done = {k: r for k in keys if (r := read_json(paths.cell(k))) is not None and r.get("key") == k
+        done = {k: r for k in keys if (r := read_result(paths.cell(k))) is not None and r.get("key") == k
                 and not (retry_failed and "error" in r)}
         todo = [c for c, k in zip(cells, keys) if k not in done]
         layout_jobs: dict[str, tuple[Source, LayoutSpec]] = {}

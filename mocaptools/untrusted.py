@@ -22,7 +22,7 @@ from urllib.parse import unquote, unquote_to_bytes, urlsplit
 
 import numpy as np
 
-from ..errors import ReadError
+from .errors import ReadError
 
 #: Deepest nesting of arrays/objects any mocaptools file needs is < 10; real exports' extras stay far below this.
 MAX_DEPTH = 100
