@@ -71,13 +71,13 @@ def kmeans_timing(rig, rom) -> None:
 
     from mocaptools.layout.kmeans import KMeansLayout, trajectory_matrix
 
-    KMeansLayout(30, seed=0).fit(rig, rom)  # warm-up (imports, BLAS threads)
+    KMeansLayout(30, random_state=0).fit(rig, rom)  # warm-up (imports, BLAS threads)
     for threads in (None, 1):
         with threadpool_limits(threads):
             times = []
             for _ in range(3):
                 t = time.perf_counter()
-                est = KMeansLayout(30, seed=0).fit(rig, rom)
+                est = KMeansLayout(30, random_state=0).fit(rig, rom)
                 times.append(time.perf_counter() - t)
             ours = min(times)
             t = time.perf_counter()
@@ -124,7 +124,7 @@ def main() -> None:
         f"{f'{s:g} mm jitter':>13} {'vs kmeans':>9}" for s in JITTER_MM)
     print(header)
     methods = {
-        "kmeans": lambda k: KMeansLayout(k, seed=0).fit(rig, rom),
+        "kmeans": lambda k: KMeansLayout(k, random_state=0).fit(rig, rom),
         "greedy": lambda k: GreedyLayout(k).fit(rig, rom),
         "qr": lambda k: QRLayout(k).fit(rig, rom),
         "qr-free": lambda k: QRLayout(k, min_spacing_mm=None, exclude=()).fit(rig, rom),

@@ -516,7 +516,7 @@ def build_layouts(plan: Plan, inputs: Inputs, settings: PaperSettings, root: Pat
             actors = [by[a] for a in lp.trained_on]
             rigs = [load_rig(a.rig, settings) for a in actors]
             roms = [load_rom(a, r, settings) for a, r in zip(actors, rigs)]
-            layout = KMeansLayout(lp.n_markers, seed=settings.seed).fit(rigs, roms).layout_
+            layout = KMeansLayout(lp.n_markers, random_state=settings.seed).fit(rigs, roms).layout_
             layout.name = lp.label
         else:
             rig = load_rig(by[lp.placed_on].rig, settings)

@@ -41,7 +41,7 @@ def run_demo(out: Path, *, n_markers: int = 20, rom_seconds: float = 60.0, take_
     echo(f"[2/8] curves    rom.json ({rom.n_frames} frames), take_truth.glb ({take.n_frames} frames at {take.fps:g} fps)")
 
     layouts = {
-        "kmeans": KMeansLayout(n_markers, seed=seed).fit(rig, rom).layout_,
+        "kmeans": KMeansLayout(n_markers, random_state=seed).fit(rig, rom).layout_,
         "greedy": GreedyLayout(n_markers, min_spacing_mm=10.0).fit(rig, rom).layout_,
         "facerobot35-like": place("facerobot35-like", rig),
     }

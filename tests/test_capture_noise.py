@@ -182,7 +182,7 @@ def test_label_swap_trades_nearby_markers():
 
 
 @pytest.mark.parametrize("make, needle", [
-    (lambda: Jitter(-1), "sigma_mm"), (lambda: Drift(0.1, 0), "cutoff_hz"), (lambda: Gaps(2.5), "whole number"),
+    (lambda: Jitter(-1), "sigma_mm"), (lambda: Drift(0.1, 0), "cutoff_hz"), (lambda: Gaps(2.5), "'count' parameter of Gaps must be an int"),
     (lambda: HeadMotion(pivot=(1, 2)), "pivot"), (lambda: Misplacement(1, {"jaw": float("nan")}), "region_scale"),
     (lambda: from_settings({"name": "nope"}), "unknown noise"), (lambda: from_settings({"name": "jitter", "x": 1}), "jitter"),
 ])

@@ -82,7 +82,7 @@ def _solve_error_mm(rig, layout, W, sigma_mm, seed=0, alpha=1e-6):
 def test_greedy_recovers_the_face_better_than_kmeans_at_equal_k(sample_rig):
     train = rom(sample_rig.shape_names, seconds=30, fps=30, seed=0)
     test = performance(sample_rig.shape_names, seconds=4, fps=30, seed=1).weights[::2]
-    km = KMeansLayout(12, seed=0).fit(sample_rig, train).layout_
+    km = KMeansLayout(12, random_state=0).fit(sample_rig, train).layout_
     gr = GreedyLayout(12).fit(sample_rig, train).layout_
     e_km = _solve_error_mm(sample_rig, km, test, 0.2)
     e_gr = _solve_error_mm(sample_rig, gr, test, 0.2)

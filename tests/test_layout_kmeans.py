@@ -64,7 +64,7 @@ def test_reduced_rows_have_the_distances_of_the_raw_eq6_rows(seed, n_frames, L):
 def test_same_clusters_as_sklearn_kmeans_on_raw_rows(seed):
     rig = tiny_rig(seed)
     rom = tiny_rom(rig, seed=seed + 5)
-    est = KMeansLayout(12, seed=seed, move_threshold_mm=0.5).fit(rig, rom)
+    est = KMeansLayout(12, random_state=seed, move_threshold_mm=0.5).fit(rig, rom)
     X = trajectory_matrix(rig, rom, est.candidates_)
     assert X.shape[1] == 3 * rom.n_frames and est.features_.shape[1] <= 3 * rig.n_shapes
     km = KMeans(12, init=X[est.init_indices_], n_init=1, algorithm="lloyd", max_iter=300, tol=1e-4).fit(X)
@@ -75,7 +75,7 @@ def test_same_clusters_as_sklearn_kmeans_on_raw_rows(seed):
 
 def test_one_marker_per_cluster_on_the_vertex_nearest_its_centroid():
     rig = tiny_rig(3)
-    est = KMeansLayout(10, seed=4, move_threshold_mm=0.5).fit(rig, tiny_rom(rig))
+    est = KMeansLayout(10, random_state=4, move_threshold_mm=0.5).fit(rig, tiny_rom(rig))
     assert len(est.layout_) == 10 and len(set(est.marker_vertices_)) == 10
     F, c = est.features_, est.cluster_centers_
     for v in est.marker_vertices_:
@@ -91,9 +91,9 @@ def test_one_marker_per_cluster_on_the_vertex_nearest_its_centroid():
 def test_seed_gives_same_layout_and_other_seeds_differ():
     rig = tiny_rig(5)
     rom = tiny_rom(rig)
-    a = KMeansLayout(8, seed=1, move_threshold_mm=0.5).fit(rig, rom).layout_
-    b = KMeansLayout(8, seed=1, move_threshold_mm=0.5).fit(rig, rom).layout_
-    c = KMeansLayout(8, seed=2, move_threshold_mm=0.5).fit(rig, rom).layout_
+    a = KMeansLayout(8, random_state=1, move_threshold_mm=0.5).fit(rig, rom).layout_
+    b = KMeansLayout(8, random_state=1, move_threshold_mm=0.5).fit(rig, rom).layout_
+    c = KMeansLayout(8, random_state=2, move_threshold_mm=0.5).fit(rig, rom).layout_
     assert a.to_dict() == b.to_dict()
     assert [m.vertex for m in a.markers] != [m.vertex for m in c.markers]
 
@@ -102,7 +102,7 @@ def test_several_actors_concatenate_their_normalised_roms():
     a, b = tiny_rig(6, name="A"), tiny_rig(7, name="B")
     b = Rig(a.neutral * 1.1, a.triangles, b.deltas, b.shape_names, {}, a.regions, "B")
     ra, rb = tiny_rom(a, seed=2), tiny_rom(b, n_frames=90, seed=3)
-    est = KMeansLayout(9, seed=0, move_threshold_mm=0.5).fit([a, b], [ra, rb])
+    est = KMeansLayout(9, random_state=0, move_threshold_mm=0.5).fit([a, b], [ra, rb])
     X = np.hstack([trajectory_matrix(a, ra, est.candidates_), trajectory_matrix(b, rb, est.candidates_)])
     np.testing.assert_allclose(pdist(est.features_), pdist(X), rtol=1e-7, atol=1e-6)
     km = KMeans(9, init=X[est.init_indices_], n_init=1, algorithm="lloyd").fit(X)
@@ -113,9 +113,9 @@ def test_several_actors_concatenate_their_normalised_roms():
 def test_fit_tracks_uses_svd_and_matches_the_rig_route():
     rig = tiny_rig(8)
     rom = tiny_rom(rig)
-    by_rig = KMeansLayout(10, seed=3, move_threshold_mm=0.5).fit(rig, rom)
+    by_rig = KMeansLayout(10, random_state=3, move_threshold_mm=0.5).fit(rig, rom)
     tracks = rig.evaluate(rom.weights, dtype=np.float64)
-    by_tracks = KMeansLayout(10, seed=3, move_threshold_mm=0.5).fit_tracks(rig, tracks)
+    by_tracks = KMeansLayout(10, random_state=3, move_threshold_mm=0.5).fit_tracks(rig, tracks)
     np.testing.assert_allclose(pdist(track_features(tracks[:, by_rig.candidates_])), pdist(by_rig.features_),
                                rtol=1e-6, atol=1e-6)
     np.testing.assert_array_equal(by_tracks.labels_, by_rig.labels_)
@@ -127,7 +127,7 @@ def test_min_spacing_and_stabilisation_on_the_sample_rig(sample_rig):
     from mocaptools.synth import rom
 
     r = rom(sample_rig.shape_names, seconds=20, fps=30, seed=0)
-    est = KMeansLayout(20, seed=0, min_spacing_mm=12.0, stabilisation=("forehead", "temple_R", "temple_L"),
+    est = KMeansLayout(20, random_state=0, min_spacing_mm=12.0, stabilisation=("forehead", "temple_R", "temple_L"),
                        exclude=("eyelid_margin", "inner_lips")).fit(sample_rig, r)
     lay = est.layout_
     assert len(lay) == 20 and int(lay.stabilisation.sum()) == 3 and est.n_clusters_ == 17
@@ -140,7 +140,7 @@ def test_symmetric_kmeans_places_mirror_pairs(sample_rig):
     from mocaptools.synth import rom
 
     r = rom(sample_rig.shape_names, seconds=20, fps=30, seed=1)
-    lay = KMeansLayout(15, seed=0, symmetric=True, min_spacing_mm=8.0).fit(sample_rig, r).layout_
+    lay = KMeansLayout(15, random_state=0, symmetric=True, min_spacing_mm=8.0).fit(sample_rig, r).layout_
     assert len(lay) == 15
     mirror = mirror_vertices(sample_rig)
     by = {m.name: m for m in lay.markers}
@@ -176,7 +176,7 @@ def test_bad_input_says_what_is_wrong():
 def test_sklearn_estimator_contract():
     from sklearn.base import clone
 
-    est = KMeansLayout(7, seed=3, exclude=("hairline",))
+    est = KMeansLayout(7, random_state=3, exclude=("hairline",))
     assert clone(est).get_params() == est.get_params()
     assert est.get_params()["exclude"] == ("hairline",)
     assert not hasattr(est, "layout_")
@@ -188,7 +188,7 @@ def test_ict_actor_a_30_markers_on_the_face_equal_to_sklearn(ict_rig):
 
     full = rom(ict_rig.shape_names, seconds=36, fps=30, seed=0)
     r = Curves(full.weights[::4], full.shape_names, 7.5, meta={"source": "rom 36 s, every 4th frame"})
-    est = KMeansLayout(30, seed=0).fit(ict_rig, r)
+    est = KMeansLayout(30, random_state=0).fit(ict_rig, r)
     lay = est.layout_
     assert len(lay) == 30 and est.candidates_.size == 8891
     assert np.isin(est.marker_vertices_, ict_rig.regions["face"]).all()

@@ -133,7 +133,7 @@ def test_linear_part_makes_it_never_worse_than_linear():
 
 def test_hyperparameter_rules_and_overrides():
     X, Y = toy(300)
-    m = SOGPRegressor(capacity=30, seed=4).fit(X, Y)
+    m = SOGPRegressor(capacity=30, random_state=4).fit(X, Y)
     assert m.length_scale_ == pytest.approx(median_length_scale(X, seed=4))
     d = np.sqrt(((X[:, None] - X[None]) ** 2).sum(-1))[np.triu_indices(len(X), 1)]
     assert median_length_scale(X, n_subsample=10_000) == pytest.approx(np.median(d))

@@ -238,7 +238,7 @@ def test_ridge_and_exact_gp_match_scikit_learn(pairs):
     Xt = tracks.reshape(len(Wt), -1)
     ours = RidgeSolver(alpha=1e-6).fit(X, Y).predict(Xt)
     np.testing.assert_allclose(ours, Ridge(alpha=1e-6).fit(X, Y).predict(Xt), atol=1e-8)
-    gp = ExactGPSolver(n_subsample=80, optimize=False, linear=False, length_scale=0.05, noise=1e-2, seed=1).fit(X, Y)
+    gp = ExactGPSolver(n_subsample=80, optimize=False, linear=False, length_scale=0.05, noise=1e-2, random_state=1).fit(X, Y)
     idx = np.sort(np.random.default_rng(1).choice(len(X), 80, replace=False))
     T = (Y - gp.y_mean_) / gp.y_scale_
     ref = GaussianProcessRegressor(ConstantKernel(1.0, "fixed") * RBF(0.05, "fixed"), alpha=1e-2, optimizer=None).fit(X[idx], T[idx])

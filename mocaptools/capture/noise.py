@@ -18,7 +18,6 @@ then visibility (gaps, dropouts), then labelling (swaps).
 
 from __future__ import annotations
 
-import numbers
 from abc import ABC, abstractmethod
 from dataclasses import asdict, dataclass, field
 from typing import Any, ClassVar
@@ -26,6 +25,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ..errors import ConfigError
+from ..params import NON_NEGATIVE, NON_NEGATIVE_INT, POSITIVE, InvalidParameterError, validate
 from ..layout.geometry import DEFAULT_REGION_SCALE, region_scales
 from .pose import RigidMotion, euler_to_matrix
 
@@ -45,6 +45,10 @@ class Context:
     truth: dict[str, Any] = field(default_factory=dict)
 
 
+class NoiseParameterError(ConfigError, InvalidParameterError):
+    """A noise model's parameter is out of range: a :class:`ConfigError` and scikit-learn's ``InvalidParameterError``."""
+
+
 class NoiseModel(ABC):
     """Base of the built-in models: settings for the record, parameter checks, stage."""
 
@@ -55,10 +59,15 @@ class NoiseModel(ABC):
         """The model as recorded in a take's ``meta["simulation"]`` (rebuild with :func:`from_settings`)."""
         return {"name": self.name, **asdict(self)}
 
-    def _positive(self, **values: float) -> None:
-        for key, v in values.items():
-            if not isinstance(v, numbers.Real) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
-                raise ConfigError(f"The {key!r} parameter of {type(self).__name__} must be a number >= 0. Got {v!r} instead.")
+    #: scikit-learn's ``Interval``/``StrOptions`` per field, checked when the model is made.
+    _parameter_constraints: ClassVar[dict[str, list]] = {}
+
+    def __post_init__(self) -> None:
+        validate(self, NoiseParameterError)
+        self._check()
+
+    def _check(self) -> None:
+        """Checks beyond the constraints table (a model overrides it)."""
 
     @abstractmethod
     def apply(self, positions: np.ndarray, rng: np.random.Generator, context: Context) -> np.ndarray:
@@ -105,9 +114,8 @@ class Jitter(NoiseModel):
     sigma_mm: float = 0.1
     name: ClassVar[str] = "jitter"
     stage: ClassVar[int] = SENSOR
+    _parameter_constraints: ClassVar[dict[str, list]] = {"sigma_mm": [NON_NEGATIVE]}
 
-    def __post_init__(self) -> None:
-        self._positive(sigma_mm=self.sigma_mm)
 
     def apply(self, positions: np.ndarray, rng: np.random.Generator, context: Context) -> np.ndarray:
         return positions + rng.standard_normal(positions.shape) * (self.sigma_mm * 1e-3)
@@ -121,11 +129,7 @@ class Drift(NoiseModel):
     cutoff_hz: float = 0.5
     name: ClassVar[str] = "drift"
     stage: ClassVar[int] = SENSOR
-
-    def __post_init__(self) -> None:
-        self._positive(sigma_mm=self.sigma_mm, cutoff_hz=self.cutoff_hz)
-        if self.cutoff_hz == 0:
-            raise ConfigError("The 'cutoff_hz' parameter of Drift must be > 0. Got 0 instead.")
+    _parameter_constraints: ClassVar[dict[str, list]] = {"sigma_mm": [NON_NEGATIVE], "cutoff_hz": [POSITIVE]}
 
     def apply(self, positions: np.ndarray, rng: np.random.Generator, context: Context) -> np.ndarray:
         n = positions.shape[0]
@@ -146,9 +150,13 @@ class Misplacement(NoiseModel):
     region_scale: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_REGION_SCALE))
     name: ClassVar[str] = "misplacement"
     stage: ClassVar[int] = SKIN
+    _parameter_constraints: ClassVar[dict[str, list]] = {"sigma_mm": [NON_NEGATIVE], "region_scale": [dict]}
 
-    def __post_init__(self) -> None:
-        self._positive(sigma_mm=self.sigma_mm, **{f"region_scale[{k!r}]": v for k, v in self.region_scale.items()})
+    def _check(self) -> None:
+        for k, v in self.region_scale.items():
+            if not NON_NEGATIVE.is_satisfied_by(v):
+                raise NoiseParameterError(f"The 'region_scale[{k!r}]' parameter of Misplacement must be {NON_NEGATIVE}. "
+                                          f"Got {v!r} instead.")
 
     def scales(self, rig: Any, layout: Any) -> np.ndarray:
         """Per-marker offset scale from the regions of its nearest triangle corner.
@@ -201,11 +209,11 @@ class HeadMotion(NoiseModel):
     pivot: tuple[float, float, float] | None = None
     name: ClassVar[str] = "head"
     stage: ClassVar[int] = RIGID
+    _parameter_constraints: ClassVar[dict[str, list]] = {
+        "rotation_deg": [NON_NEGATIVE], "translation_mm": [NON_NEGATIVE], "cutoff_hz": [POSITIVE],
+        "pivot": [tuple, list, np.ndarray, None]}
 
-    def __post_init__(self) -> None:
-        self._positive(rotation_deg=self.rotation_deg, translation_mm=self.translation_mm, cutoff_hz=self.cutoff_hz)
-        if self.cutoff_hz == 0:
-            raise ConfigError("The 'cutoff_hz' parameter of HeadMotion must be > 0. Got 0 instead.")
+    def _check(self) -> None:
         if self.pivot is not None:
             self.pivot = tuple(float(v) for v in self.pivot)  # type: ignore[assignment]
             if len(self.pivot) != 3:
@@ -251,10 +259,7 @@ class Gaps(NoiseModel):
     name: ClassVar[str] = "gaps"
     stage: ClassVar[int] = VISIBILITY
 
-    def __post_init__(self) -> None:
-        self._positive(count=self.count, mean_length_frames=self.mean_length_frames)
-        if int(self.count) != self.count:
-            raise ConfigError(f"The 'count' parameter of Gaps must be a whole number. Got {self.count!r} instead.")
+    _parameter_constraints: ClassVar[dict[str, list]] = {"count": [NON_NEGATIVE_INT], "mean_length_frames": [NON_NEGATIVE]}
 
     def apply(self, positions: np.ndarray, rng: np.random.Generator, context: Context) -> np.ndarray:
         n, K, _ = positions.shape
@@ -278,10 +283,7 @@ class Dropout(NoiseModel):
     name: ClassVar[str] = "dropout"
     stage: ClassVar[int] = VISIBILITY
 
-    def __post_init__(self) -> None:
-        self._positive(count=self.count)
-        if int(self.count) != self.count:
-            raise ConfigError(f"The 'count' parameter of Dropout must be a whole number. Got {self.count!r} instead.")
+    _parameter_constraints: ClassVar[dict[str, list]] = {"count": [NON_NEGATIVE_INT]}
 
     def apply(self, positions: np.ndarray, rng: np.random.Generator, context: Context) -> np.ndarray:
         K = positions.shape[1]
@@ -309,10 +311,8 @@ class LabelSwap(NoiseModel):
     name: ClassVar[str] = "swap"
     stage: ClassVar[int] = LABELLING
 
-    def __post_init__(self) -> None:
-        self._positive(count=self.count, mean_length_frames=self.mean_length_frames, max_distance_mm=self.max_distance_mm)
-        if int(self.count) != self.count:
-            raise ConfigError(f"The 'count' parameter of LabelSwap must be a whole number. Got {self.count!r} instead.")
+    _parameter_constraints: ClassVar[dict[str, list]] = {
+        "count": [NON_NEGATIVE_INT], "mean_length_frames": [NON_NEGATIVE], "max_distance_mm": [NON_NEGATIVE]}
 
     def apply(self, positions: np.ndarray, rng: np.random.Generator, context: Context) -> np.ndarray:
         n, K, _ = positions.shape

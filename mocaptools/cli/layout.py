@@ -92,7 +92,7 @@ def kmeans(rig_paths, rom_paths, n_markers, seed, output, n_init, min_spacing_mm
     roms = _read_roms(rom_paths, rigs, mapping)
     cls = registry.get(GROUP, "kmeans")
     zones = _exclude(exclude)
-    est = cls(n_markers, seed=seed, move_threshold_mm=move_threshold_mm, region=region,
+    est = cls(n_markers, random_state=seed, move_threshold_mm=move_threshold_mm, region=region,
               min_spacing_mm=min_spacing_mm, symmetric=symmetric, exclude=zones or (),
               stabilisation=tuple(stabilisation), n_init=n_init)
     with options.Progress("K-means") as progress:

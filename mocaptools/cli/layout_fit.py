@@ -52,8 +52,8 @@ def fit_method(method: str, rig_paths: tuple[str, ...], rom_paths: tuple[str, ..
     if unknown:
         raise ConfigError(f"layout method {method!r} has no parameter {unknown[0]!r} "
                           f"(it takes: {', '.join(p for p in sig.parameters if p != 'n_markers')})")
-    if seed is not None and "seed" in accepted:
-        params = {"seed": seed, **params}
+    if seed is not None and "random_state" in accepted:
+        params = {"random_state": seed, **params}
     try:
         est = cls(n_markers=n_markers, **params)
     except (TypeError, ValueError) as exc:

@@ -46,12 +46,24 @@ MIDLINE_TOL_MM = 2.0
 DEFAULT_EXCLUDE = ("eyelid_margin", "inner_lips", "nostrils", "hairline")
 
 
-class LayoutParameterError(LayoutError, ValueError):
-    """A layout hyperparameter is out of range: a :class:`LayoutError` and a ``ValueError``."""
+class LayoutParameterError(LayoutError, _params.InvalidParameterError):
+    """A layout hyperparameter is out of range: a :class:`LayoutError` and scikit-learn's ``InvalidParameterError``."""
 
 
 check_number = partial(_params.check_number, error=LayoutParameterError)
 check_choice = partial(_params.check_choice, error=LayoutParameterError)
+validate = partial(_params.validate, error=LayoutParameterError)
+
+#: ``_parameter_constraints`` every layout method shares (a name list is a list or tuple: a string is refused).
+COMMON_CONSTRAINTS: dict[str, list] = {
+    "n_markers": [_params.COUNT],
+    "min_spacing_mm": [_params.NON_NEGATIVE, None],
+    "move_threshold_mm": [_params.NON_NEGATIVE, None],
+    "symmetric": ["boolean"],
+    "exclude": [list, tuple],
+    "stabilisation": [list, tuple],
+    "region": [str, None],
+}
 
 
 # -- exclusion zones -------------------------------------------------------------
@@ -382,6 +394,6 @@ def marker_names(picks: Sequence[Sequence[int]], positions: np.ndarray, frame: F
 
 __all__ = [
     "DEFAULT_EXCLUDE", "DEFAULT_SPACING_MM", "LANDMARK_ZONES", "MIDLINE_TOL_MM", "STABILISATION3",
-    "STABILISATION_SITES", "LayoutParameterError", "Picker", "candidate_vertices",
-    "check_choice", "check_number", "describe_candidates", "marker_names", "stabilisation_markers", "zone_vertices",
+    "STABILISATION_SITES", "COMMON_CONSTRAINTS", "LayoutParameterError", "Picker", "candidate_vertices",
+    "check_choice", "check_number", "validate", "describe_candidates", "marker_names", "stabilisation_markers", "zone_vertices",
 ]

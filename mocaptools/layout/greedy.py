@@ -34,13 +34,13 @@ from sklearn.base import BaseEstimator
 
 from ..errors import LayoutError
 from ..linalg import thin_svd
+from ..params import POSITIVE, StrOptions
 from .constraints import (
     DEFAULT_EXCLUDE,
     DEFAULT_SPACING_MM,
-    LayoutParameterError,
     Picker,
-    check_choice,
-    check_number,
+    COMMON_CONSTRAINTS,
+    validate,
     marker_names,
 )
 from .core import Layout
@@ -90,13 +90,10 @@ class _Base(BaseEstimator):
     _method = ""
     _prefix = "G"
 
-    def _validate_common(self) -> None:
-        check_number(self, "n_markers", self.n_markers, low=1, integer=True)
-        check_number(self, "min_spacing_mm", self.min_spacing_mm, low=0, allow_none=True)
-        check_number(self, "move_threshold_mm", self.move_threshold_mm, low=0, allow_none=True)
-        check_choice(self, "prior", self.prior, ("identity", "rom"))
-        if isinstance(self.exclude, str) or isinstance(self.stabilisation, str):
-            raise LayoutParameterError(f"{type(self).__name__}: 'exclude' and 'stabilisation' take a list of names, not a string")
+    _parameter_constraints: dict = {**COMMON_CONSTRAINTS, "prior": [StrOptions({"identity", "rom"})]}
+
+    def _validate(self) -> None:
+        validate(self)
 
     def _setup(self, rigs: Any, roms: Any) -> tuple[list[Any], list[np.ndarray | None]]:
         self._validate()
@@ -161,6 +158,7 @@ class GreedyLayout(_Base):
 
     _method = "greedy"
     _prefix = "G"
+    _parameter_constraints: dict = {**_Base._parameter_constraints, "alpha": [POSITIVE]}
 
     def __init__(self, n_markers: int = 30, *, alpha: float = 0.1, prior: str = "identity",
                  min_spacing_mm: float | None = DEFAULT_SPACING_MM, symmetric: bool = False,
@@ -176,9 +174,6 @@ class GreedyLayout(_Base):
         self.region = region
         self.move_threshold_mm = move_threshold_mm
 
-    def _validate(self) -> None:
-        self._validate_common()
-        check_number(self, "alpha", self.alpha, low=0, low_open=True)
 
     def fit(self, rigs: Any, roms: Any = None, *, progress: Progress | None = None) -> "GreedyLayout":
         """Choose the markers on one rig (or several actors: the sum of their log dets).
@@ -287,9 +282,6 @@ class QRLayout(_Base):
         self.stabilisation = stabilisation
         self.region = region
         self.move_threshold_mm = move_threshold_mm
-
-    def _validate(self) -> None:
-        self._validate_common()
 
     def fit(self, rigs: Any, roms: Any = None, *, progress: Progress | None = None) -> "QRLayout":
         """Pivot over the candidate vertices of one rig (several rigs: their columns stacked)."""

@@ -31,15 +31,15 @@ from threadpoolctl import threadpool_limits
 
 from ..errors import LayoutError
 from ..linalg import thin_svd
+from ..params import COUNT, NON_NEGATIVE, RANDOM_STATE, StrOptions
 from .constraints import (
-    LayoutParameterError,
     Picker,
     candidate_vertices,
-    check_choice,
-    check_number,
+    COMMON_CONSTRAINTS,
     describe_candidates,
     marker_names,
     stabilisation_markers,
+    validate,
 )
 from .core import Layout, Marker, vertex_triangles
 from .geometry import mirror_frame
@@ -165,7 +165,7 @@ class KMeansLayout(BaseEstimator):
     ----------
     n_markers : int, default=30
         Markers in the layout (stabilisation markers included).
-    seed : int, default=0
+    random_state : int, default=0
         Seeds the random choice of the initial centres (rows of the data).
     move_threshold_mm : float or None, default=1.0
         Only vertices some shape moves by more than this are observations.
@@ -217,12 +217,18 @@ class KMeansLayout(BaseEstimator):
     n_iter_ : int
     """
 
-    def __init__(self, n_markers: int = 30, *, seed: int = 0, move_threshold_mm: float | None = 1.0,
+    _parameter_constraints: dict = {
+        **COMMON_CONSTRAINTS,
+        "random_state": [RANDOM_STATE], "n_init": [COUNT], "max_iter": [COUNT], "tol": [NON_NEGATIVE],
+        "init": [StrOptions({"random", "k-means++"})], "n_threads": [COUNT, None],
+    }
+
+    def __init__(self, n_markers: int = 30, *, random_state: int = 0, move_threshold_mm: float | None = 1.0,
                  region: str | None = "face", min_spacing_mm: float | None = None, symmetric: bool = False,
                  exclude: Sequence[str] = (), stabilisation: Sequence[str] = (), n_init: int = 1,
                  max_iter: int = 300, tol: float = 1e-4, init: str = "random", n_threads: int | None = 1) -> None:
         self.n_markers = n_markers
-        self.seed = seed
+        self.random_state = random_state
         self.move_threshold_mm = move_threshold_mm
         self.region = region
         self.min_spacing_mm = min_spacing_mm
@@ -236,17 +242,7 @@ class KMeansLayout(BaseEstimator):
         self.n_threads = n_threads
 
     def _validate(self) -> None:
-        check_number(self, "n_markers", self.n_markers, low=1, integer=True)
-        check_number(self, "seed", self.seed, low=0, integer=True)
-        check_number(self, "move_threshold_mm", self.move_threshold_mm, low=0, allow_none=True)
-        check_number(self, "min_spacing_mm", self.min_spacing_mm, low=0, allow_none=True)
-        check_number(self, "n_init", self.n_init, low=1, integer=True)
-        check_number(self, "max_iter", self.max_iter, low=1, integer=True)
-        check_number(self, "tol", self.tol, low=0)
-        check_choice(self, "init", self.init, ("random", "k-means++"))
-        check_number(self, "n_threads", self.n_threads, low=1, integer=True, allow_none=True)
-        if isinstance(self.exclude, str) or isinstance(self.stabilisation, str):
-            raise LayoutParameterError(f"{type(self).__name__}: 'exclude' and 'stabilisation' take a list of names, not a string")
+        validate(self)
 
     def fit(self, rigs: Any, roms: Any, *, progress: Progress | None = None) -> "KMeansLayout":
         """Cluster the ROM trajectories of one rig, or of several actors concatenated.
@@ -295,7 +291,7 @@ class KMeansLayout(BaseEstimator):
         self.n_clusters_ = start_candidates(self, rigs)
 
     def _cluster(self, F: np.ndarray, raw_dim: int, progress: Progress | None) -> None:
-        rng = np.random.default_rng(self.seed)
+        rng = np.random.default_rng(self.random_state)
         k = self.n_clusters_
         tol = self.tol * F.shape[1] / max(raw_dim, 1)
         best = None
@@ -412,7 +408,7 @@ def _provenance(est: BaseEstimator, method: str, rigs: list[Any]) -> dict[str, A
     return {
         "method": method,
         "n_markers": est.n_markers,
-        "seed": params.get("seed"),
+        "seed": params.get("random_state"),  # the file format's name for it
         "params": params,
         "rigs": [r.name for r in rigs],
         "rig_files": [str(r.meta.get("source", "")) for r in rigs],

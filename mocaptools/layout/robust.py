@@ -50,7 +50,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import LayoutError
-from .constraints import DEFAULT_EXCLUDE, DEFAULT_SPACING_MM, LayoutParameterError, check_number
+from ..params import NON_NEGATIVE, POSITIVE, StrOptions
+from .constraints import DEFAULT_EXCLUDE, DEFAULT_SPACING_MM, LayoutParameterError, validate
 from .core import Layout
 from .geometry import DEFAULT_REGION_SCALE, region_scales
 from .greedy import _Base
@@ -279,6 +280,12 @@ class RobustLayout(_Base):
 
     _method = "robust"
     _prefix = "R"
+    _parameter_constraints: dict = {
+        **_Base._parameter_constraints,
+        "jitter_mm": [NON_NEGATIVE], "misplacement_mm": [NON_NEGATIVE], "drift_mm": [NON_NEGATIVE],
+        "region_scale": [Mapping, None], "estimator": [StrOptions(set(ESTIMATORS))],
+        "assumed_noise_mm": [POSITIVE, None], "evaluate_region": [str, None], "prior_floor": [POSITIVE],
+    }
 
     def __init__(self, n_markers: int = 30, *, jitter_mm: float = 0.5, misplacement_mm: float = 2.0,
                  drift_mm: float = 0.0, region_scale: Mapping[str, float] | None = None, prior: str = "rom",
@@ -325,24 +332,14 @@ class RobustLayout(_Base):
         return cls(n_markers, **(kw | params))
 
     def _validate(self) -> None:
-        self._validate_common()
-        check_number(self, "jitter_mm", self.jitter_mm, low=0)
-        check_number(self, "misplacement_mm", self.misplacement_mm, low=0)
-        check_number(self, "drift_mm", self.drift_mm, low=0)
-        check_number(self, "prior_floor", self.prior_floor, low=0, low_open=True)
-        check_number(self, "assumed_noise_mm", self.assumed_noise_mm, low=0, low_open=True, allow_none=True)
-        if self.estimator not in ESTIMATORS:
-            raise LayoutParameterError(f"The 'estimator' parameter of RobustLayout must be one of {list(ESTIMATORS)}. "
-                                       f"Got {self.estimator!r} instead.")
+        validate(self)
         if self.jitter_mm == 0 and self.drift_mm == 0 and self.misplacement_mm == 0:
             raise LayoutParameterError("RobustLayout: with no noise at all (jitter, drift and misplacement 0) every "
                                        "marker is exact; give some noise, or use GreedyLayout")
-        if self.region_scale is not None:
-            if not isinstance(self.region_scale, Mapping):
-                raise LayoutParameterError(f"The 'region_scale' parameter of RobustLayout must be a mapping of region "
-                                           f"to scale. Got {self.region_scale!r} instead.")
-            for k, v in self.region_scale.items():
-                check_number(self, f"region_scale[{k!r}]", v, low=0)
+        for k, v in (self.region_scale or {}).items():
+            if not NON_NEGATIVE.is_satisfied_by(v):
+                raise LayoutParameterError(f"The 'region_scale[{k!r}]' parameter of RobustLayout must be {NON_NEGATIVE}. "
+                                           f"Got {v!r} instead.")
 
     def fit(self, rigs: Any, roms: Any = None, *, progress: Progress | None = None) -> "RobustLayout":
         """Choose the markers on one rig, or on several actors (their expected errors summed).

@@ -38,7 +38,8 @@ from ..errors import SolveError
 from ..linalg import thin_svd
 from .linear import LinearMap, fit_ridge
 from .prior import rom_prior
-from .params import TYPICAL_NOISE_MM, check_choice, check_number
+from ..params import COUNT, NON_NEGATIVE, NON_NEGATIVE_INT, POSITIVE, RANDOM_STATE, Integral, Interval, Real, StrOptions
+from .params import TYPICAL_NOISE_MM, saved_params, validate
 from .qp import box_qp, single_blas, smooth_box_qp
 from .sogp import KERNELS, NOISE_FRACTION, kernel_matrix, lbfgs_capped, median_length_scale
 
@@ -81,7 +82,7 @@ class _StateMixin:
 
     @classmethod
     def from_state(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]):
-        est = cls(**meta["params"])
+        est = cls(**saved_params(meta["params"]))
         for k in cls._json_state:
             if k in meta:  # a state added in a later version is absent from older files
                 setattr(est, k, meta[k])
@@ -122,6 +123,7 @@ class RidgeSolver(_StateMixin, RegressorMixin, BaseEstimator):
     _json_state = ("n_features_in_", "n_outputs_", "y_1d_")
     _array_state = ()
     _has_linear = True
+    _parameter_constraints: dict = {"alpha": [NON_NEGATIVE, None]}
 
     def __init__(self, *, alpha: float | None = None) -> None:
         self.alpha = alpha
@@ -130,7 +132,7 @@ class RidgeSolver(_StateMixin, RegressorMixin, BaseEstimator):
         return _tags(self, super().__sklearn_tags__())
 
     def fit(self, X: np.ndarray, Y: np.ndarray) -> "RidgeSolver":
-        check_number(self, "alpha", self.alpha, low=0, allow_none=True)
+        validate(self)
         X, Y = check_X_y(X, Y, dtype=np.float64, multi_output=True, y_numeric=True)
         Y, self.y_1d_ = _as_2d_y(Y)
         self.n_features_in_, self.n_outputs_ = X.shape[1], Y.shape[1]
@@ -169,18 +171,29 @@ class ExactGPSolver(_StateMixin, RegressorMixin, BaseEstimator):
         Fit length scale, signal variance and noise by marginal likelihood
         (L-BFGS-B, at most 50 iterations).
     linear : bool, default=True
-    seed : int, default=0
+    random_state : int, default=0
+        Seed of the subsample.
     """
 
     input_space = "normalised"
     _json_state = ("n_features_in_", "n_outputs_", "y_1d_", "length_scale_", "signal_variance_", "noise_", "y_scale_")
     _array_state = ("X_train_", "dual_coef_", "chol_", "y_mean_")
     _has_linear = True
+    _parameter_constraints: dict = {
+        "n_subsample": [COUNT],
+        "n_hyper": [Interval(Integral, 2, None, closed="left"), None],
+        "kernel": [StrOptions(set(KERNELS))],
+        "length_scale": [POSITIVE, None],
+        "noise": [POSITIVE, None],
+        "optimize": ["boolean"],
+        "linear": ["boolean"],
+        "random_state": [RANDOM_STATE],
+    }
 
     def __init__(
         self, *, n_subsample: int = 500, n_hyper: int | None = 200, kernel: str = "rbf",
         length_scale: float | None = None, noise: float | None = None, optimize: bool = True, linear: bool = True,
-        seed: int = 0,
+        random_state: int = 0,
     ) -> None:
         self.n_subsample = n_subsample
         self.n_hyper = n_hyper
@@ -189,7 +202,7 @@ class ExactGPSolver(_StateMixin, RegressorMixin, BaseEstimator):
         self.noise = noise
         self.optimize = optimize
         self.linear = linear
-        self.seed = seed
+        self.random_state = random_state
 
     def __sklearn_tags__(self):
         return _tags(self, super().__sklearn_tags__())
@@ -199,12 +212,7 @@ class ExactGPSolver(_StateMixin, RegressorMixin, BaseEstimator):
         from sklearn.gaussian_process import GaussianProcessRegressor
         from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
 
-        check_number(self, "n_subsample", self.n_subsample, low=1, integer=True)
-        check_number(self, "n_hyper", self.n_hyper, low=2, integer=True, allow_none=True)
-        check_choice(self, "kernel", self.kernel, KERNELS)
-        check_number(self, "length_scale", self.length_scale, low=0, low_open=True, allow_none=True)
-        check_number(self, "noise", self.noise, low=0, low_open=True, allow_none=True)
-        check_number(self, "seed", self.seed, low=0, integer=True)
+        validate(self)
         X, Y = check_X_y(X, Y, dtype=np.float64, multi_output=True, y_numeric=True)
         Y, self.y_1d_ = _as_2d_y(Y)
         self.n_features_in_, self.n_outputs_ = X.shape[1], Y.shape[1]
@@ -214,18 +222,18 @@ class ExactGPSolver(_StateMixin, RegressorMixin, BaseEstimator):
         rms = float(np.sqrt((R * R).mean()))
         self.y_scale_ = rms if rms > 0 else 1.0
         T = R / self.y_scale_
-        rng = np.random.default_rng(self.seed)
+        rng = np.random.default_rng(self.random_state)
         order = rng.choice(X.shape[0], min(self.n_subsample, X.shape[0]), replace=False)
         idx = np.sort(order)
         Xs, Ts = X[idx], T[idx]
         hyper = np.sort(order[: self.n_hyper]) if self.optimize and self.n_hyper is not None else idx
-        ls0 = float(self.length_scale) if self.length_scale is not None else median_length_scale(Xs, seed=self.seed)
+        ls0 = float(self.length_scale) if self.length_scale is not None else median_length_scale(Xs, seed=self.random_state)
         s0 = float(self.noise) if self.noise is not None else NOISE_FRACTION
         fixed = not self.optimize
         ls_b = "fixed" if fixed else (ls0 * 1e-2, ls0 * 1e2)
         shape = RBF(ls0, ls_b) if self.kernel == "rbf" else Matern(ls0, ls_b, nu=2.5)
         kern = ConstantKernel(1.0, "fixed" if fixed else (1e-3, 1e3)) * shape + WhiteKernel(s0, "fixed" if fixed else (1e-8, 1e1))
-        gp = GaussianProcessRegressor(kern, optimizer=lbfgs_capped if self.optimize else None, random_state=self.seed)
+        gp = GaussianProcessRegressor(kern, optimizer=lbfgs_capped if self.optimize else None, random_state=self.random_state)
         gp.fit(X[hyper], T[hyper])
         p = gp.kernel_.get_params()
         self.length_scale_ = float(p["k1__k2__length_scale"])
@@ -478,6 +486,8 @@ class BoundedLSQSolver(_RigAwareSolver):
     banded problem (:func:`~mocaptools.solve.qp.smooth_box_qp`).
     """
 
+    _parameter_constraints: dict = {"alpha": [NON_NEGATIVE], "bounds": [tuple, list, None], "smooth": [NON_NEGATIVE]}
+
     def __init__(self, *, alpha: float = 0.0, bounds: tuple[float, float] | None = (0.0, 1.0), smooth: float = 0.0) -> None:
         self.alpha = alpha
         self.bounds = bounds
@@ -490,8 +500,7 @@ class BoundedLSQSolver(_RigAwareSolver):
         return self
 
     def _validate(self) -> None:
-        check_number(self, "alpha", self.alpha, low=0)
-        check_number(self, "smooth", self.smooth, low=0)
+        validate(self)
         self._check_bounds()
 
     @single_blas
@@ -560,6 +569,13 @@ class PriorLSQSolver(_RigAwareSolver):
 
     _json_state = ("n_features_in_", "n_outputs_", "y_1d_", "prior_strength_")
     _array_state = ("x0_", "A_", "prior_mean_", "prior_cov_")
+    _parameter_constraints: dict = {
+        "noise": [POSITIVE, None],
+        "prior_strength": [Interval(Real, 0, None, closed="both"), StrOptions({"auto"})],  # inf: the ROM prior unchanged
+        "smooth": [NON_NEGATIVE, StrOptions({"auto"})],
+        "bounds": [tuple, list, None],
+        "em_iter": [NON_NEGATIVE_INT],
+    }
 
     def __init__(
         self, *, noise: float | None = None, prior_strength: float | str = "auto", smooth: float | str = "auto",
@@ -572,10 +588,7 @@ class PriorLSQSolver(_RigAwareSolver):
         self.em_iter = em_iter
 
     def _validate(self) -> None:
-        check_number(self, "noise", self.noise, low=0, low_open=True, allow_none=True)
-        check_number(self, "prior_strength", self.prior_strength, low=0, choices=("auto",))
-        check_number(self, "smooth", self.smooth, low=0, choices=("auto",))
-        check_number(self, "em_iter", self.em_iter, low=0, integer=True)
+        validate(self)
         self._check_bounds()
 
     def fit(self, X: np.ndarray, Y: np.ndarray) -> "PriorLSQSolver":

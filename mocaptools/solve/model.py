@@ -30,7 +30,7 @@ import numpy as np
 
 from .. import __version__, registry
 from ..curves import Curves
-from ..errors import ConfigError, ReadError, SolveError, WriteError
+from ..errors import ConfigError, MocapError, ReadError, SolveError, WriteError
 from ..io import atomic_path, json_default
 from ..io.npzfmt import load_arrays
 from ..layout import Layout
@@ -265,6 +265,8 @@ def train_model(
             est = cls.from_basis(x0, deltas, **extra, **params)
         else:
             est = cls(**params).fit(norm.transform(X), W)
+    except MocapError:
+        raise  # a parameter out of range: scikit-learn's message names it
     except TypeError as exc:
         raise SolveError(f"solver {solver!r}: bad parameters {sorted(params)} ({exc})") from None
     provenance = {

@@ -49,7 +49,8 @@ from sklearn.utils.validation import check_array, check_is_fitted, check_X_y
 
 from ..errors import SolveError
 from .linear import fit_ridge
-from .params import check_choice, check_number
+from ..params import COUNT, NON_NEGATIVE_INT, POSITIVE, RANDOM_STATE, Interval, Real, StrOptions
+from .params import saved_params, validate
 
 KERNELS = ("rbf", "matern52")
 #: Default noise variance, relative to the GP target variance.
@@ -134,7 +135,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         Passes over the training data in :meth:`fit` (in the given order).
     refresh_every : int, default=200
         Recompute Q from K_B every this many training steps; 0 = never.
-    seed : int, default=0
+    random_state : int, default=0
         Seed of the subsamples used to choose hyperparameters.
 
     Attributes
@@ -159,6 +160,19 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
     (2, 2)
     """
 
+    _parameter_constraints: dict = {
+        "kernel": [StrOptions(set(KERNELS))],
+        "length_scale": [POSITIVE, StrOptions({"ml"}), None],
+        "signal_variance": [POSITIVE],
+        "noise": [POSITIVE, None],
+        "capacity": [COUNT, None],
+        "novelty": [Interval(Real, 0, 1, closed="both")],
+        "linear": ["boolean"],
+        "n_passes": [COUNT],
+        "refresh_every": [NON_NEGATIVE_INT],
+        "random_state": [RANDOM_STATE],
+    }
+
     def __init__(
         self,
         *,
@@ -171,7 +185,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         linear: bool = True,
         n_passes: int = 1,
         refresh_every: int = 200,
-        seed: int = 0,
+        random_state: int = 0,
     ) -> None:
         self.kernel = kernel
         self.length_scale = length_scale
@@ -182,7 +196,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         self.linear = linear
         self.n_passes = n_passes
         self.refresh_every = refresh_every
-        self.seed = seed
+        self.random_state = random_state
 
     # -- scikit-learn plumbing --------------------------------------------------
     def __sklearn_tags__(self):
@@ -191,21 +205,10 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         tags.target_tags.single_output = True
         return tags
 
-    def _validate_params(self) -> None:
-        check_choice(self, "kernel", self.kernel, KERNELS)
-        check_number(self, "length_scale", self.length_scale, low=0, low_open=True, allow_none=True, choices=("ml",))
-        check_number(self, "signal_variance", self.signal_variance, low=0, low_open=True)
-        check_number(self, "noise", self.noise, low=0, low_open=True, allow_none=True)
-        check_number(self, "capacity", self.capacity, low=1, integer=True, allow_none=True)
-        check_number(self, "novelty", self.novelty, low=0, high=1)
-        check_number(self, "n_passes", self.n_passes, low=1, integer=True)
-        check_number(self, "refresh_every", self.refresh_every, low=0, integer=True)
-        check_number(self, "seed", self.seed, low=0, integer=True)
-
     # -- public API -------------------------------------------------------------
     def fit(self, X: np.ndarray, Y: np.ndarray) -> "SOGPRegressor":
         """Learn from pairs in the given (temporal) order, ``n_passes`` times."""
-        self._validate_params()
+        validate(self)
         X, Y = self._check_xy(X, Y, reset=True)
         self._initialise(X, Y)
         T = self._targets(X, Y)
@@ -222,7 +225,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         """
         first = not hasattr(self, "alpha_buffer_")
         if first:
-            self._validate_params()
+            validate(self)
         X, Y = self._check_xy(X, Y, reset=first)
         if first:
             self._initialise(X, Y)
@@ -331,7 +334,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         ls = self.length_scale
         self.noise_ = float(self.noise) if self.noise is not None else NOISE_FRACTION * float((T * T).mean() or 1.0)
         if ls is None:
-            self.length_scale_ = median_length_scale(X, seed=self.seed)
+            self.length_scale_ = median_length_scale(X, seed=self.random_state)
         elif ls == "ml":
             self.length_scale_, self.noise_ = self._marginal_likelihood(X, T)
         else:
@@ -353,13 +356,13 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         from sklearn.gaussian_process import GaussianProcessRegressor
         from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
 
-        rng = np.random.default_rng(self.seed)
+        rng = np.random.default_rng(self.random_state)
         idx = np.sort(rng.choice(X.shape[0], min(ML_SUBSAMPLE, X.shape[0]), replace=False))
-        ls0 = median_length_scale(X[idx], seed=self.seed)
+        ls0 = median_length_scale(X[idx], seed=self.random_state)
         shape = RBF(ls0, (ls0 * 1e-2, ls0 * 1e2)) if self.kernel == "rbf" else Matern(ls0, (ls0 * 1e-2, ls0 * 1e2), nu=2.5)
         white = WhiteKernel(self.noise_, "fixed" if self.noise is not None else (1e-8, 1e1))
         kern = ConstantKernel(self.signal_variance_, "fixed") * shape + white
-        gp = GaussianProcessRegressor(kern, optimizer=lbfgs_capped, normalize_y=False, random_state=self.seed).fit(X[idx], T[idx])
+        gp = GaussianProcessRegressor(kern, optimizer=lbfgs_capped, normalize_y=False, random_state=self.random_state).fit(X[idx], T[idx])
         params = gp.kernel_.get_params()
         return float(params["k1__k2__length_scale"]), float(params["k2__noise_level"])
 
@@ -561,7 +564,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
     def from_state(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> "SOGPRegressor":
         from .linear import LinearMap
 
-        est = cls(**meta["params"])
+        est = cls(**saved_params(meta["params"]))
         for key in ("length_scale_", "noise_", "signal_variance_", "y_scale_", "n_features_in_", "n_outputs_",
                     "n_seen_", "n_full_updates_", "n_deletions_", "q_drift_"):
             setattr(est, key, meta[key])

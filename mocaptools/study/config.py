@@ -665,12 +665,9 @@ def _solvers(ck: _Checker, data: dict[str, Any]) -> tuple[list[SolverSpec], floa
         params = sv.get(n, {})
         cls = _load(ck, "mocaptools.solvers", n, "solvers", "names")
         est = _construct(ck, cls, f"solvers.{n}", params)
-        check = getattr(est, "_validate_params", None)
-        if callable(check):
+        if hasattr(est, "_parameter_constraints"):  # scikit-learn's check (a plugin without the table is checked at fit)
             try:
-                check()
-            except AttributeError:
-                pass
+                est._validate_params()
             except (ValueError, TypeError, MocapError) as exc:
                 key = _quoted_key(str(exc), params)
                 raise ck.fail(f"solver {n!r}: {exc}", f"solvers.{n}", key) from None

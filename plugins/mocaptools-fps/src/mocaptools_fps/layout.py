@@ -7,8 +7,10 @@ skin (shortest paths over the mesh edges between candidates, ``metric=
 candidate's distance is multiplied by its relative motion to that power, so
 markers gather where the face moves and thin out on still skin.
 
-Only public mocaptools API is used: :func:`mocaptools.layout.constraints.candidate_vertices`,
-:func:`mocaptools.layout.vertex_markers` and :class:`mocaptools.errors.LayoutError`.
+Only public mocaptools API is used: :func:`mocaptools.layout.constraints.candidate_vertices`
+and :func:`~mocaptools.layout.constraints.validate` (scikit-learn's ``_parameter_constraints``, with
+the constraints of :mod:`mocaptools.params`), :func:`mocaptools.layout.vertex_markers` and
+:class:`mocaptools.errors.LayoutError`.
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ from sklearn.base import BaseEstimator
 
 from mocaptools.errors import LayoutError
 from mocaptools.layout import vertex_markers
-from mocaptools.layout.constraints import DEFAULT_EXCLUDE, candidate_vertices
+from mocaptools.layout.constraints import DEFAULT_EXCLUDE, candidate_vertices, validate
+from mocaptools.params import COUNT, NON_NEGATIVE, StrOptions
 
 METRICS = ("geodesic", "euclidean")
 
@@ -52,6 +55,12 @@ class FPSLayout(BaseEstimator):
         Distance (mm, in the chosen metric, unscaled) of each new marker to the previous ones.
     """
 
+    _parameter_constraints: dict = {
+        "n_markers": [COUNT], "metric": [StrOptions(set(METRICS))], "motion_power": [NON_NEGATIVE],
+        "min_spacing_mm": [NON_NEGATIVE, None], "exclude": [list, tuple], "region": [str, None],
+        "move_threshold_mm": [NON_NEGATIVE, None],
+    }
+
     def __init__(self, n_markers: int = 30, *, metric: str = "geodesic", motion_power: float = 0.5,
                  min_spacing_mm: float | None = 10.0, exclude: Sequence[str] = DEFAULT_EXCLUDE,
                  region: str | None = "face", move_threshold_mm: float | None = 1.0) -> None:
@@ -64,16 +73,7 @@ class FPSLayout(BaseEstimator):
         self.move_threshold_mm = move_threshold_mm
 
     def _validate(self) -> None:
-        if isinstance(self.n_markers, bool) or not isinstance(self.n_markers, (int, np.integer)) or self.n_markers < 1:
-            raise LayoutError(f"The 'n_markers' parameter of FPSLayout must be an int >= 1. Got {self.n_markers!r} instead.")
-        if self.metric not in METRICS:
-            raise LayoutError(f"The 'metric' parameter of FPSLayout must be one of {list(METRICS)}. Got {self.metric!r} instead.")
-        if not isinstance(self.motion_power, (int, float)) or not np.isfinite(self.motion_power) or self.motion_power < 0:
-            raise LayoutError(f"The 'motion_power' parameter of FPSLayout must be a number >= 0. Got {self.motion_power!r} instead.")
-        if self.min_spacing_mm is not None and not self.min_spacing_mm >= 0:
-            raise LayoutError(f"The 'min_spacing_mm' parameter of FPSLayout must be >= 0 or None. Got {self.min_spacing_mm!r} instead.")
-        if isinstance(self.exclude, str):
-            raise LayoutError("FPSLayout: 'exclude' takes a list of zone names, not a string")
+        validate(self)
 
     def fit(self, rigs: Any, roms: Any = None, *, progress: Callable[[str, int, int], None] | None = None) -> "FPSLayout":
         """Sample the markers on one rig (several rigs of one topology: geometry of the first, motion of all).
