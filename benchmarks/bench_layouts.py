@@ -41,7 +41,7 @@ EMPIRICAL = ("mpeg4-53", "facerobot35-like", "signcom41-like", "sign3d60-like",
 
 def solver_for(x0: np.ndarray, deltas: np.ndarray):
     """Bounded LSQ + a Tikhonov term of :data:`ALPHA_M2` (absolute; the solver's alpha is relative)."""
-    from mocaptools.solve.baselines import BoundedLSQSolver
+    from mocaptools.solve.rigaware import BoundedLSQSolver
 
     A = deltas.reshape(deltas.shape[0], -1).T
     scale = float(np.mean((A * A).sum(0))) or 1.0

@@ -2,8 +2,9 @@
 
 Estimators (solvers, layout methods, noise models) declare a
 ``_parameter_constraints`` table of :class:`Interval` / :class:`StrOptions`
-and check it with :func:`validate`. :func:`check_number` is for the few plain
-functions that take a hyperparameter.
+and check it with :func:`validate`; plain functions use scikit-learn's
+:func:`validate_params` decorator. :func:`check_number` remains for the few
+values that are not parameters (entries of a mapping, TOML fields).
 
 "The 'alpha' parameter of X must be a float in the range [0, inf). Got -1
 instead." Each package passes its own error class (a ``MocapError`` subclass
@@ -17,7 +18,8 @@ from collections.abc import Sequence
 from numbers import Integral, Real
 from typing import Any
 
-from sklearn.utils._param_validation import Interval, InvalidParameterError, StrOptions, validate_parameter_constraints
+from sklearn.utils._param_validation import (Interval, InvalidParameterError, StrOptions, validate_parameter_constraints,
+                                            validate_params)
 
 
 def check_number(owner: object, name: str, value: Any, *, error: type[Exception], low: float = float("-inf"),
@@ -79,4 +81,4 @@ def validate(owner: Any, error: type[Exception], params: dict[str, Any] | None =
 
 
 __all__ = ["COUNT", "Integral", "Interval", "InvalidParameterError", "NON_NEGATIVE", "NON_NEGATIVE_INT", "POSITIVE",
-           "RANDOM_STATE", "Real", "StrOptions", "check_choice", "check_number", "validate"]
+           "RANDOM_STATE", "Real", "StrOptions", "check_choice", "check_number", "validate", "validate_params"]

@@ -69,7 +69,7 @@ def test_sogp_uses_scikit_learns_validate_params():
 def test_random_state_replaces_seed_and_old_models_still_load():
     import numpy as np
 
-    from mocaptools.solve.baselines import ExactGPSolver
+    from mocaptools.solve.learned import ExactGPSolver
     from mocaptools.solve.sogp import SOGPRegressor
 
     rng = np.random.default_rng(0)
@@ -89,3 +89,12 @@ def test_robust_layout_is_in_the_lazy_map():
     from mocaptools.layout.robust import RobustLayout
 
     assert layout.RobustLayout is RobustLayout and "RobustLayout" in layout.__all__
+
+
+def test_fit_ridge_checks_its_penalty_the_same_way():
+    import numpy as np
+
+    from mocaptools.solve.linear import fit_ridge
+
+    with pytest.raises(InvalidParameterError, match="'alpha' parameter of fit_ridge must be a float in the range"):
+        fit_ridge(np.zeros((4, 2)), np.zeros((4, 1)), alpha=-1.0)

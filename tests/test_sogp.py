@@ -10,7 +10,7 @@ from sklearn.utils.estimator_checks import parametrize_with_checks
 
 from mocaptools.errors import SolveError
 from mocaptools.solve import Normaliser, SOGPRegressor, SolverParameterError, training_pairs
-from mocaptools.solve.sogp import kernel_matrix, median_length_scale
+from mocaptools.solve.kernels import kernel_matrix, median_length_scale
 from solve_helpers import per_shape_layout, rom
 
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mocaptools.solve import PriorLSQSolver
-from mocaptools.solve.baselines import STRENGTH_GRID
+from mocaptools.solve.rigaware import STRENGTH_GRID
 from mocaptools.solve.prior import diagnose_rom, rom_prior
 
 

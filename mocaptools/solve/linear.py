@@ -13,6 +13,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from ..linalg import thin_svd
+from ..params import NON_NEGATIVE, validate_params
 
 #: Penalty grid, relative to the mean squared singular value of the centred inputs.
 RELATIVE_ALPHAS = np.logspace(-10, 1, 23)
@@ -31,6 +32,7 @@ class LinearMap:
         return (X - self.x_mean) @ self.coef + self.y_mean
 
 
+@validate_params({"X": ["array-like"], "Y": ["array-like"], "alpha": [NON_NEGATIVE, None]}, prefer_skip_nested_validation=True)
 def fit_ridge(X: np.ndarray, Y: np.ndarray, alpha: float | None = None) -> LinearMap:
     """Ridge regression of ``Y`` (N, D) on ``X`` (N, d) with an intercept.
 

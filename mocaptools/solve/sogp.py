@@ -48,66 +48,17 @@ from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_array, check_is_fitted, check_X_y
 
 from ..errors import SolveError
+from .kernels import KERNELS, NOISE_FRACTION, kernel_from_sq, lbfgs_capped, median_length_scale, squared_distances
 from .linear import fit_ridge
 from ..params import COUNT, NON_NEGATIVE_INT, POSITIVE, RANDOM_STATE, Interval, Real, StrOptions
 from .params import saved_params, validate
 
-KERNELS = ("rbf", "matern52")
-#: Default noise variance, relative to the GP target variance.
-NOISE_FRACTION = 1e-2
 #: Below ``GAMMA_FLOOR · k0(x, x)`` a point is never added as a BV, whatever ``novelty`` says.
 GAMMA_FLOOR = 1e-10
 #: Jitter (relative to the signal variance) added to K_B when Q is recomputed.
 REFRESH_JITTER = 1e-12
-MEDIAN_SUBSAMPLE = 1000
 ML_SUBSAMPLE = 500
 PREDICT_CHUNK = 2048
-
-
-def squared_distances(A: np.ndarray, B: np.ndarray, *, b_sq: np.ndarray | None = None) -> np.ndarray:
-    """Pairwise squared Euclidean distances (n_a, n_b), clamped at 0 (``b_sq``: precomputed ``|b|²``)."""
-    d2 = A @ B.T
-    d2 *= -2.0
-    d2 += np.einsum("ij,ij->i", A, A)[:, None]
-    d2 += np.einsum("ij,ij->i", B, B)[None, :] if b_sq is None else b_sq[None, :]
-    np.maximum(d2, 0.0, out=d2)
-    return d2
-
-
-def kernel_from_sq(d2: np.ndarray, kind: str, length_scale: float, signal_variance: float) -> np.ndarray:
-    """Stationary kernel values from squared distances (``d2`` is overwritten when it is 2-D)."""
-    if kind == "rbf":
-        out = d2 if d2.ndim == 2 else d2.copy()
-        out *= -0.5 / length_scale**2
-        np.exp(out, out=out)
-        out *= signal_variance
-        return out
-    r = np.sqrt(5.0 * d2) / length_scale
-    return signal_variance * (1.0 + r + r * r / 3.0) * np.exp(-r)
-
-
-def kernel_matrix(A: np.ndarray, B: np.ndarray, *, kind: str, length_scale: float, signal_variance: float) -> np.ndarray:
-    """``k0(a_i, b_j)`` for all pairs: RBF ``σ² exp(−d²/2ℓ²)`` or Matérn 5/2."""
-    return kernel_from_sq(squared_distances(A, B), kind, length_scale, signal_variance)
-
-
-def median_length_scale(X: np.ndarray, *, n_subsample: int = MEDIAN_SUBSAMPLE, seed: int = 0) -> float:
-    """Median pairwise distance of a seeded subsample of rows of ``X`` (1.0 if all rows coincide)."""
-    rng = np.random.default_rng(seed)
-    if X.shape[0] > n_subsample:
-        X = X[np.sort(rng.choice(X.shape[0], n_subsample, replace=False))]
-    d2 = squared_distances(X, X)
-    iu = np.triu_indices(X.shape[0], 1)
-    med = float(np.sqrt(np.median(d2[iu]))) if iu[0].size else 0.0
-    return med if med > 0 else 1.0
-
-
-def lbfgs_capped(obj_func, initial_theta, bounds, maxiter: int = 50):
-    """Marginal-likelihood optimiser for scikit-learn's GP: L-BFGS-B capped at ``maxiter`` iterations."""
-    from scipy.optimize import minimize
-
-    res = minimize(obj_func, initial_theta, method="L-BFGS-B", jac=True, bounds=bounds, options={"maxiter": maxiter})
-    return res.x, res.fun
 
 
 class SOGPRegressor(RegressorMixin, BaseEstimator):
