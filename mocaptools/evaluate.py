@@ -31,6 +31,7 @@ import numpy as np
 
 from .curves import Curves
 from .errors import SolveError
+from .markers import jitter
 from .io import atomic_path
 
 REGION_NAMES = ("brows", "eyes", "nose", "cheeks", "mouth", "jaw")
@@ -366,7 +367,7 @@ def marker_sweep(
             Wt = take.conform(rig.shape_names, source=str(take.meta.get("source", "test"))).weights
             P = layout.tracks(rig, Wt)
             if jitter_mm > 0:
-                P = P + rng.normal(scale=jitter_mm / 1000.0, size=P.shape)
+                P = jitter(P, jitter_mm, rng)
             dW = Wt - model.predict(P)
             sums += vertex_error_sums(rig, dW)
             n_frames += dW.shape[0]

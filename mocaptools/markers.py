@@ -69,3 +69,14 @@ class MarkerTake:
             raise MocapError(f"markers: no marker labelled {missing}")
         cols = [idx[l] for l in labels]
         return MarkerTake(self.positions[:, cols], list(labels), self.rate, dict(self.meta))
+
+
+def jitter(positions: np.ndarray, sigma_mm: float, rng: np.random.Generator) -> np.ndarray:
+    """``positions`` (metres) plus white Gaussian noise of σ ``sigma_mm`` per axis.
+
+    The one virtual-marker jitter of the suite: training pairs, simulated
+    captures (the ``jitter`` noise model), evaluation and the paper's cells
+    draw it here, so the same generator state gives the same noise everywhere.
+    """
+    positions = np.asarray(positions)
+    return positions + rng.normal(scale=float(sigma_mm) / 1000.0, size=positions.shape)

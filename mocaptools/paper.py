@@ -80,6 +80,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError, LayoutError, MocapError, ReadError
+from .markers import jitter as add_jitter
 
 FORMAT_TAG = "mocaptools.paper"
 CELL_FORMAT = "mocaptools.paper.cell"
@@ -613,7 +614,7 @@ def _run_cell(task: _Task, jitter: float, signature: str, shared_model: Any) -> 
             P = task.layout.tracks(rig, Wt)
             if jitter > 0:
                 rng = np.random.default_rng(derive_seed(s.seed, "test", task.actor.label, lp.id, jitter, i))
-                P = P + rng.normal(scale=jitter / 1000.0, size=P.shape)
+                P = add_jitter(P, jitter, rng)
             W = model.predict(P, source=src.name)
             dW = Wt - W
             sq = frame_errors(rig, dW) ** 2 * rig.n_vertices * 1e6  # Σ_p ‖e_np‖² per frame, mm²

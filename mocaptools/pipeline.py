@@ -91,8 +91,9 @@ def _solve_and_evaluate(out, rig, rig_path, layouts, rom, take, truth, jitter_mm
 
 
 def _noisy(tracks: np.ndarray, jitter_mm: float, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    return tracks + rng.normal(scale=jitter_mm / 1000.0, size=tracks.shape)
+    from .markers import jitter
+
+    return jitter(tracks, jitter_mm, np.random.default_rng(seed))
 
 
 def _report(out: Path, summary: dict[str, Any]) -> None:

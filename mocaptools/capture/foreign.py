@@ -34,7 +34,7 @@ import numpy as np
 
 from ..curves import Curves
 from ..errors import ConfigError
-from ..markers import MarkerTake
+from ..markers import MarkerTake, jitter
 from .noise import HeadMotion, Misplacement
 from .pose import RigidMotion
 from .simulate import model_rng, simulate
@@ -190,7 +190,7 @@ def foreign_capture(actor, curves: Curves, *, variant: str = "labelled", setting
     P = head.apply(P)
     origin = np.asarray(s.origin_mm) * 1e-3
     P = P @ Y_UP_TO_Z_UP.T + origin
-    P = P + model_rng(seed, "foreign-jitter", 0).normal(0.0, s.jitter_mm * 1e-3, P.shape)
+    P = jitter(P, s.jitter_mm, model_rng(seed, "foreign-jitter", 0))
     K = face.shape[1] + len(cap)
     seen = _visibility(n, K, face.shape[1], s, model_rng(seed, "foreign-gaps", 0))
     P[:, :K][~seen] = np.nan

@@ -27,6 +27,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..params import NON_NEGATIVE, NON_NEGATIVE_INT, POSITIVE, InvalidParameterError, validate
 from ..layout.geometry import DEFAULT_REGION_SCALE, region_scales
+from ..markers import jitter
 from .pose import RigidMotion, euler_to_matrix
 
 SKIN, RIGID, SENSOR, VISIBILITY, LABELLING = 0, 1, 2, 3, 4
@@ -118,7 +119,7 @@ class Jitter(NoiseModel):
 
 
     def apply(self, positions: np.ndarray, rng: np.random.Generator, context: Context) -> np.ndarray:
-        return positions + rng.standard_normal(positions.shape) * (self.sigma_mm * 1e-3)
+        return jitter(positions, self.sigma_mm, rng)
 
 
 @dataclass

@@ -26,7 +26,7 @@ exclusion zones; symmetry; stabilisation markers).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -43,11 +43,11 @@ from .constraints import (
     validate,
     marker_names,
 )
+from .base import Progress, per_marker, select
 from .core import Layout
 from .geometry import mirror_frame
 from .kmeans import _provenance, _source, _vertex_layout, as_rig_list, gram_root, rom_weights, start_candidates
 
-Progress = Callable[[str, int, int], None]
 
 
 def marker_basis(rig, candidates: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
@@ -192,37 +192,28 @@ class GreedyLayout(_Base):
                 U = point_basis(rig, Layout(self.stabilisation_markers_), w).reshape(-1, r)
                 M = M + U.T @ U
             minv.append(np.linalg.inv(M))
-        partner = picker.partner
-        picks: list[list[int]] = []
-        gains: list[float] = []
-        placed = 0
-        while placed < self._n_free:
-            if progress:
-                progress(self._method, placed, self._n_free)
-            ok = picker.feasible(self._n_free - placed)
-            idx = np.flatnonzero(ok)
-            if not idx.size:
-                raise picker.fail(self._n_free, placed)
-            score = np.zeros(idx.size)
-            for A, Mi in zip(bases, minv):
-                score += _gain(A, Mi, idx, partner[idx])
-            units_count = np.where(partner[idx] != idx, 2, 1)
-            per_marker = score / units_count
-            best = int(idx[np.argmax(per_marker)])
-            gains.append(float(per_marker.max()))
-            units = picker.take(best)
-            for a, (A, Mi) in enumerate(zip(bases, minv)):
-                U = A[units].reshape(-1, A.shape[-1])
-                MU = Mi @ U.T
-                minv[a] = Mi - MU @ np.linalg.solve(np.eye(U.shape[0]) + U @ MU, MU.T)
-            picks.append(units)
-            placed += len(units)
-        if progress:
-            progress(self._method, placed, self._n_free)
+        crit = _LogDet(bases, minv)
+        picks, gains = select(picker, self._n_free, crit, method=self._method, progress=progress)
         self.gains_ = np.array(gains)
-        self.log_det_ = float(sum(-np.linalg.slogdet(Mi)[1] for Mi in minv))
+        self.log_det_ = float(sum(-np.linalg.slogdet(Mi)[1] for Mi in crit.minv))
         self._finish(rigs, picker, picks, roms, {"alpha": self.alpha, "log_det": self.log_det_})
         return self
+
+
+class _LogDet:
+    """Greedy D-optimal criterion: gain in log det of the information, summed over rigs (``minv``: their inverses)."""
+
+    def __init__(self, bases: list[np.ndarray], minv: list[np.ndarray]) -> None:
+        self.bases, self.minv = bases, minv
+
+    def score(self, idx: np.ndarray, partner: np.ndarray) -> np.ndarray:
+        return per_marker(sum(_gain(A, Mi, idx, partner) for A, Mi in zip(self.bases, self.minv)), idx, partner)
+
+    def update(self, units: list[int]) -> None:
+        for a, (A, Mi) in enumerate(zip(self.bases, self.minv)):
+            U = A[units].reshape(-1, A.shape[-1])
+            MU = Mi @ U.T
+            self.minv[a] = Mi - MU @ np.linalg.solve(np.eye(U.shape[0]) + U @ MU, MU.T)
 
 
 def _gain(A: np.ndarray, Minv: np.ndarray, idx: np.ndarray, partner: np.ndarray) -> np.ndarray:
@@ -297,41 +288,41 @@ class QRLayout(_Base):
                                 for g, w in zip(rigs, weights)], axis=2)
             basis = _extend(basis, S.transpose(0, 2, 1).transpose(1, 0, 2).reshape(r, -1))
             res = _project_out(full, basis)
-        scale = float((full**2).sum((1, 2)).max()) or 1.0
-        partner = picker.partner
-        picks: list[list[int]] = []
-        residuals: list[float] = []
-        passes = 1
-        placed = 0
-        while placed < self._n_free:
-            if progress:
-                progress(self._method, placed, self._n_free)
-            ok = picker.feasible(self._n_free - placed)
-            idx = np.flatnonzero(ok)
-            if not idx.size:
-                raise picker.fail(self._n_free, placed)
-            norm = (res[idx] ** 2).sum((1, 2))
-            pair = partner[idx] != idx
-            norm[pair] = 0.5 * (norm[pair] + (res[partner[idx][pair]] ** 2).sum((1, 2)))
-            if norm.max() <= 1e-10 * scale:
-                basis = np.zeros((r, 0))
-                res = full.copy()
-                passes += 1
-                continue
-            best = int(idx[np.argmax(norm)])
-            residuals.append(float(norm.max()))
-            units = picker.take(best)
-            k = basis.shape[1]
-            basis = _extend(basis, res[units].transpose(1, 0, 2).reshape(r, -1))
-            res = _project_out(res, basis[:, k:])
-            picks.append(units)
-            placed += len(units)
-        if progress:
-            progress(self._method, placed, self._n_free)
+        crit = _Pivots(full, res, basis)
+        picks, residuals = select(picker, self._n_free, crit, method=self._method, progress=progress)
         self.residuals_ = np.array(residuals)
-        self.n_passes_ = passes
-        self._finish(rigs, picker, picks, roms, {"passes": passes})
+        self.n_passes_ = crit.passes
+        self._finish(rigs, picker, picks, roms, {"passes": crit.passes})
         return self
+
+
+class _Pivots:
+    """QR criterion: squared residual norm of each candidate's 3 columns (per marker for a pair).
+
+    When the weight space is spanned (every residual ~0) a new pass starts
+    from the full columns: no pick that round.
+    """
+
+    def __init__(self, full: np.ndarray, res: np.ndarray, basis: np.ndarray) -> None:
+        self.full, self.res, self.basis = full, res, basis
+        self.scale = float((full**2).sum((1, 2)).max()) or 1.0
+        self.passes = 1
+
+    def score(self, idx: np.ndarray, partner: np.ndarray) -> np.ndarray | None:
+        norm = (self.res[idx] ** 2).sum((1, 2))
+        pair = partner != idx
+        norm[pair] = 0.5 * (norm[pair] + (self.res[partner[pair]] ** 2).sum((1, 2)))
+        if norm.max() <= 1e-10 * self.scale:
+            self.basis = np.zeros((self.full.shape[1], 0))
+            self.res = self.full.copy()
+            self.passes += 1
+            return None
+        return norm
+
+    def update(self, units: list[int]) -> None:
+        r, k = self.full.shape[1], self.basis.shape[1]
+        self.basis = _extend(self.basis, self.res[units].transpose(1, 0, 2).reshape(r, -1))
+        self.res = _project_out(self.res, self.basis[:, k:])
 
 
 def _extend(basis: np.ndarray, columns: np.ndarray) -> np.ndarray:

@@ -44,7 +44,7 @@ layouts carries over to a full capture simulation is what a study measures.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -52,12 +52,12 @@ import numpy as np
 from ..errors import LayoutError
 from ..params import NON_NEGATIVE, POSITIVE, StrOptions
 from .constraints import DEFAULT_EXCLUDE, DEFAULT_SPACING_MM, LayoutParameterError, validate
+from .base import Progress, per_marker, select
 from .core import Layout
 from .geometry import DEFAULT_REGION_SCALE, region_scales
 from .greedy import _Base
 from .kmeans import as_rig_list, gram_root, rom_weights
 
-Progress = Callable[[str, int, int], None]
 
 
 def _default_scales() -> dict[str, float]:
@@ -367,37 +367,32 @@ class RobustLayout(_Base):
             blocks.append(U)
             noises.append(em.noise(frames, grads, white, mis))
         self.prior_rms_mm_ = float(np.sqrt(np.mean([m.mse for m in models])))
-        partner = picker.partner
-        picks: list[list[int]] = []
-        gains: list[float] = []
-        path: list[float] = []
-        placed = 0
-        while placed < self._n_free:
-            if progress:
-                progress(self._method, placed, self._n_free)
-            idx = np.flatnonzero(picker.feasible(self._n_free - placed))
-            if not idx.size:
-                raise picker.fail(self._n_free, placed)
-            score = np.zeros(idx.size)
-            for em, U, N in zip(models, blocks, noises):
-                score += em.gains(U, N, idx, partner[idx])
-            per_marker = score / np.where(partner[idx] != idx, 2, 1) / len(models)
-            best = int(idx[np.argmax(per_marker)])
-            gains.append(float(per_marker.max()))
-            units = picker.take(best)
-            for em, U, N in zip(models, blocks, noises):
-                em.observe(U[units], N[units])
-            path.append(float(np.sqrt(np.mean([m.mse for m in models]))))
-            picks.append(units)
-            placed += len(units)
-        if progress:
-            progress(self._method, placed, self._n_free)
+        crit = _ExpectedError(models, blocks, noises)
+        picks, gains = select(picker, self._n_free, crit, method=self._method, progress=progress)
+        path = crit.path
         self.gains_ = np.array(gains)
         self.expected_rms_path_ = np.array(path)
         self.expected_rms_mm_ = path[-1] if path else self.prior_rms_mm_
         self._finish(rigs, picker, picks, roms, {"jitter_mm": self.jitter_mm, "misplacement_mm": self.misplacement_mm,
                                                  "drift_mm": self.drift_mm, "expected_rms_mm": self.expected_rms_mm_})
         return self
+
+
+class _ExpectedError:
+    """Robust criterion: decrease of the expected mean squared vertex error, averaged over rigs."""
+
+    def __init__(self, models: list[_ErrorModel], blocks: list[np.ndarray], noises: list[np.ndarray]) -> None:
+        self.models, self.blocks, self.noises = models, blocks, noises
+        self.path: list[float] = []
+
+    def score(self, idx: np.ndarray, partner: np.ndarray) -> np.ndarray:
+        total = sum(em.gains(U, N, idx, partner) for em, U, N in zip(self.models, self.blocks, self.noises))
+        return per_marker(total, idx, partner) / len(self.models)
+
+    def update(self, units: list[int]) -> None:
+        for em, U, N in zip(self.models, self.blocks, self.noises):
+            em.observe(U[units], N[units])
+        self.path.append(float(np.sqrt(np.mean([m.mse for m in self.models]))))
 
 
 def _noise_settings(model: Any) -> dict[str, Any]:

@@ -34,7 +34,7 @@ from ..errors import ConfigError, MocapError, ReadError, SolveError, WriteError
 from ..io import atomic_path, json_default
 from ..io.npzfmt import load_arrays
 from ..layout import Layout
-from ..markers import MarkerTake
+from ..markers import MarkerTake, jitter
 from .pairs import Normaliser, flatten_markers
 from .params import TYPICAL_NOISE_MM
 
@@ -256,7 +256,7 @@ def train_model(
     if jitter_mm < 0 or not np.isfinite(jitter_mm):
         raise SolveError(f"jitter must be a number of millimetres >= 0, got {jitter_mm}")
     if jitter_mm > 0:
-        X = X + np.random.default_rng(seed).normal(scale=jitter_mm / 1000.0, size=X.shape)
+        X = jitter(X, jitter_mm, np.random.default_rng(seed))
     norm = Normaliser.fit(X)
     params = dict(params or {})
     try:

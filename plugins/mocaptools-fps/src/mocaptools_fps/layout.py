@@ -7,8 +7,11 @@ skin (shortest paths over the mesh edges between candidates, ``metric=
 candidate's distance is multiplied by its relative motion to that power, so
 markers gather where the face moves and thin out on still skin.
 
-Only public mocaptools API is used: :func:`mocaptools.layout.constraints.candidate_vertices`
-and :func:`~mocaptools.layout.constraints.validate` (scikit-learn's ``_parameter_constraints``, with
+The picks run through the suite's one selection loop
+(:func:`mocaptools.layout.base.select`, with an unconstrained
+:class:`~mocaptools.layout.constraints.Picker`): the plugin only says how to
+score the candidates. Only public mocaptools API is used:
+:func:`mocaptools.layout.constraints.candidate_vertices` and :func:`~mocaptools.layout.constraints.validate` (scikit-learn's ``_parameter_constraints``, with
 the constraints of :mod:`mocaptools.params`), :func:`mocaptools.layout.vertex_markers` and
 :class:`mocaptools.errors.LayoutError`.
 """
@@ -23,7 +26,8 @@ from sklearn.base import BaseEstimator
 
 from mocaptools.errors import LayoutError
 from mocaptools.layout import vertex_markers
-from mocaptools.layout.constraints import DEFAULT_EXCLUDE, candidate_vertices, validate
+from mocaptools.layout.base import select
+from mocaptools.layout.constraints import DEFAULT_EXCLUDE, Picker, candidate_vertices, validate
 from mocaptools.params import COUNT, NON_NEGATIVE, StrOptions
 
 METRICS = ("geodesic", "euclidean")
@@ -94,21 +98,10 @@ class FPSLayout(BaseEstimator):
         for r in rigs:
             motion = np.maximum(motion, np.linalg.norm(r.deltas[:, cand].astype(np.float64), axis=2).max(0))
         scale = (motion / motion.max()) ** float(self.motion_power) if motion.max() > 0 else np.ones(cand.size)
-        distance = self._distances(rig, cand)
-        chosen = [int(np.argmax(motion))]
-        d = distance(chosen[0])
-        spacing = []
-        while len(chosen) < self.n_markers:
-            if progress:
-                progress("fps", len(chosen), self.n_markers)
-            score = np.where(np.isfinite(d), d, 0.0) * scale
-            score[chosen] = -1.0
-            nxt = int(np.argmax(score))
-            spacing.append(float(d[nxt]) * 1e3)
-            chosen.append(nxt)
-            d = np.minimum(d, distance(nxt))
-        if progress:
-            progress("fps", len(chosen), self.n_markers)
+        crit = _Farthest(self._distances(rig, cand), motion, scale)
+        picks, _ = select(Picker(rig, cand, None), self.n_markers, crit, method="fps", progress=progress)
+        chosen = [units[0] for units in picks]
+        spacing = crit.spacing_mm
         P = rig.neutral[cand[chosen]]
         closest = np.inf
         if len(chosen) > 1:
@@ -150,3 +143,26 @@ class FPSLayout(BaseEstimator):
             return np.where(np.isfinite(g), g, euclid(i))
 
         return distance
+
+
+class _Farthest:
+    """Farthest-point criterion for :func:`~mocaptools.layout.base.select`: the first pick moves most, then the farthest."""
+
+    def __init__(self, distance: Callable[[int], np.ndarray], motion: np.ndarray, scale: np.ndarray) -> None:
+        self.distance, self.motion, self.scale = distance, motion, scale
+        self.d: np.ndarray | None = None
+        self.spacing_mm: list[float] = []
+
+    def score(self, idx: np.ndarray, partner: np.ndarray) -> np.ndarray:
+        if self.d is None:
+            return self.motion[idx]
+        return np.where(np.isfinite(self.d[idx]), self.d[idx], 0.0) * self.scale[idx]
+
+    def update(self, units: list[int]) -> None:
+        i = units[0]
+        if self.d is None:
+            self.d = self.distance(i)
+        else:
+            self.spacing_mm.append(float(self.d[i]) * 1e3)
+            self.d = np.minimum(self.d, self.distance(i))
+
