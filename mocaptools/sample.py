@@ -621,7 +621,7 @@ def write_sample_avatar(path) -> "Path":
     """
     from pathlib import Path
 
-    from .io.gltf import _Blob, _write_document  # the glTF container writer
+    from .io.gltf.write import _Blob, _write_document  # the glTF container writer
 
     path = Path(path)
     rig = make_sample_rig()

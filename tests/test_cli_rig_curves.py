@@ -69,7 +69,7 @@ def test_live_link_rom_through_gltf_and_back(run, shared_data, tmp_path):
     assert b.fps == a.fps == 30 and b.n_frames == a.n_frames == 4030
     keep = [i for i, n in enumerate(a.shape_names) if n != "TongueOut"]  # no such shape on the ICT rig
     np.testing.assert_allclose(b.weights[:, keep], a.weights[:, keep], atol=1e-6)
-    from mocaptools.io.gltf import validate
+    from gltf_validator import validate
 
     assert validate(glb) == []
 

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 from mocaptools.cli.main import cli
 from mocaptools.io import read_curves
 from mocaptools.io.c3d import read_markers
-from mocaptools.io.gltf import validate
+from gltf_validator import validate
 
 
 def _run(out):

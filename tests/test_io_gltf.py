@@ -15,6 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from gltf_helpers import FACE_NAMES, Builder, avatar, grid_rig, patch_glb, read_glb, static_mesh
+from gltf_validator import validate
 from mocaptools import io
 from mocaptools.curves import Curves
 from mocaptools.errors import ReadError, WriteError
@@ -56,7 +57,7 @@ def test_ict_actor_reads_with_its_annotations(shared_data):
     # the README's fact: jawOpen moves the chin about 42 mm
     jaw = rig.deltas[rig.shape_index(["jawOpen"])[0]]
     assert 0.040 < np.linalg.norm(jaw, axis=1).max() < 0.045
-    assert gltf.validate(path) == []
+    assert validate(path) == []
 
 
 def test_ict_rig_round_trips_exactly(ict_rig, tmp_path):
@@ -64,7 +65,7 @@ def test_ict_rig_round_trips_exactly(ict_rig, tmp_path):
     back = gltf.read_rig(out)
     assert_same_rig(back, ict_rig)
     assert back.meta["extras"]["identity_seed"] == ict_rig.meta["extras"]["identity_seed"]
-    assert gltf.validate(out) == []
+    assert validate(out) == []
 
 
 def test_registry_dispatches_glb_and_gltf(tmp_path):
@@ -83,7 +84,7 @@ def test_write_read_round_trip(tmp_path, suffix):
     out = gltf.write_rig(rig, tmp_path / f"tiny{suffix}")
     assert out.exists() and not list(tmp_path.glob("*.part"))
     assert_same_rig(gltf.read_rig(out), rig)
-    assert gltf.validate(out) == []
+    assert validate(out) == []
 
 
 def test_written_structure_follows_the_conventions(tmp_path):
@@ -145,7 +146,7 @@ def test_multi_mesh_face_in_world_coordinates(tmp_path, quantized, suffix):
     assert rig.name == "avatar_test" and rig.meta["node"] == "face_node"
     np.testing.assert_array_equal(rig.landmarks["corners"], [0, 4, 7])
     np.testing.assert_array_equal(rig.regions["face"], np.arange(5))
-    assert gltf.validate(tmp_path / f"avatar{suffix}") == []
+    assert validate(tmp_path / f"avatar{suffix}") == []
 
 
 def test_mesh_option_picks_another_mesh(tmp_path):
@@ -209,7 +210,7 @@ def test_sparse_over_a_base_view_with_byte_offset(tmp_path):
     expected = base.copy()
     expected[[1, 3]] = values
     np.testing.assert_array_equal(gltf.read_rig(path).deltas[0], expected)
-    assert gltf.validate(path) == []
+    assert validate(path) == []
 
 
 def test_shared_vertex_buffer_primitives_are_not_duplicated(tmp_path):
@@ -276,7 +277,7 @@ def test_curves_round_trip_through_animation(tmp_path, suffix):
     for k, v in curves.channels.items():
         np.testing.assert_array_equal(back.channels[k], v)
     assert back.meta["derived_from"] == "take.csv"
-    assert gltf.validate(out) == []
+    assert validate(out) == []
     assert_same_rig(gltf.read_rig(out), rig)  # the file is also the rig
 
 
@@ -375,7 +376,7 @@ def test_curves_errors(tmp_path):
     short = _keyed_animation(tmp_path / "short.glb", [0, 0.1, 0.2], np.zeros(5), "LINEAR")
     with pytest.raises(ReadError, match=r"short\.glb: animation 1 has 5 weight values for 3 keys × 2 targets"):
         gltf.read_curves(short)
-    assert any("output has 5 values, expected 3 keys × 2 targets = 6" in p for p in gltf.validate(short))
+    assert any("output has 5 values, expected 3 keys × 2 targets = 6" in p for p in validate(short))
 
 
 def test_live_link_csv_through_gltf_keeps_everything(shared_data, ict_rig, tmp_path):
@@ -396,7 +397,7 @@ def test_live_link_csv_through_gltf_keeps_everything(shared_data, ict_rig, tmp_p
 
 def test_validate_finds_deliberate_breakage(tmp_path):
     good = gltf.write_curves(_curves(), tmp_path / "good.glb", rig=grid_rig())
-    assert gltf.validate(good) == []
+    assert validate(good) == []
 
     def misalign(doc):
         doc["accessors"][0]["byteOffset"] = 2
@@ -416,7 +417,7 @@ def test_validate_finds_deliberate_breakage(tmp_path):
         doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]["count"] = 2
         doc["asset"]["version"] = "2.1"
 
-    found = {f.__name__: gltf.validate(patch_glb(good, f, tmp_path / f"{f.__name__}.glb"))
+    found = {f.__name__: validate(patch_glb(good, f, tmp_path / f"{f.__name__}.glb"))
              for f in (misalign, drop_bounds, shrink_bounds, bad_indices)}
     assert any("accessors[0] byteOffset 2 (+ bufferView 0) is not a multiple of its component size 4" in p
                for p in found["misalign"])
@@ -430,7 +431,7 @@ def test_validate_finds_deliberate_breakage(tmp_path):
 
 def test_validate_reports_unreadable_files(tmp_path):
     (tmp_path / "x.glb").write_text("hello")
-    (problem,) = gltf.validate(tmp_path / "x.glb")
+    (problem,) = validate(tmp_path / "x.glb")
     assert "x.glb: not a binary glTF" in problem
 
 
@@ -563,4 +564,21 @@ def test_malformed_structure_is_one_line(tmp_path):
                      lambda d: d["accessors"][0].update(sparse=5), tmp_path / "x.glb")
     with pytest.raises(ReadError, match=r"x\.glb: malformed glTF \(AttributeError"):
         gltf.read_rig(path)
-    assert any("malformed structure" in p for p in gltf.validate(path))
+    assert any("malformed structure" in p for p in validate(path))
+
+
+def test_images_of_a_rig_source_decode_data_uris_and_confined_files(tmp_path):
+    """The image copy of ``write_curves(rig=...)`` (a latent NameError before the glTF package split: no imports)."""
+    from types import SimpleNamespace
+
+    from mocaptools.io.gltf.write import _image_bytes
+
+    src = SimpleNamespace(path=tmp_path / "face.gltf", error=lambda m: ReadError(f"face.gltf: {m}"))
+    assert _image_bytes(src, 0, "data:image/png;base64,iVBORw==") == (b"\x89PNG", "image/png")
+    assert _image_bytes(src, 0, "data:image/webp,a%20b") == (b"a b", "image/webp")
+    with pytest.raises(ReadError, match="image 3 has a bad data URI"):
+        _image_bytes(src, 3, "data:image/png;base64,!!")
+    (tmp_path / "skin tex.jpg").write_bytes(b"jpg")
+    assert _image_bytes(src, 1, "skin%20tex.jpg") == (b"jpg", "image/jpeg")
+    with pytest.raises(ReadError, match="points outside the glTF's folder"):
+        _image_bytes(src, 2, "../x.png")

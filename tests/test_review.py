@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from gltf_validator import validate
 from mocaptools import io
 from mocaptools.errors import ReadError
 from mocaptools.layout import Layout
@@ -164,7 +165,7 @@ def test_page_is_self_contained(page, session, loaded, tmp_path):
     glb = "".join(re.findall(r'<script type="application/octet-stream" class="review-glb">(.*?)</script>', text, re.S))
     embedded = tmp_path / "embedded.glb"
     embedded.write_bytes(base64.b64decode(glb))
-    assert not io.gltf.validate(embedded)
+    assert not validate(embedded)
     # the solved glb, lighter: the same rig, the weights to 1/65535, no head channels (the viewer does not read them)
     rig, solved = io.read_rig(session["solved"]), io.read_curves(session["solved"])
     rig2, curves = io.read_rig(embedded), io.read_curves(embedded)

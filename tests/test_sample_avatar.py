@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from gltf_helpers import patch_glb, read_glb
+from gltf_validator import validate
 from optional import missing, required
 from scipy.spatial.transform import Rotation
 
 from mocaptools.cli.main import cli
-from mocaptools.io import gltf, read_curves, read_rig
+from mocaptools.io import read_curves, read_rig
 from mocaptools.sample import AVATAR_VISEME, make_sample_rig, write_sample_avatar
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -126,7 +127,7 @@ def test_the_avatar_comes_back_whole_and_animated(session, kind, tmp_path):
     anim = doc["animations"][0]
     driven = {doc["nodes"][c["target"]["node"]]["mesh"] for c in anim["channels"] if c["target"]["path"] == "weights"}
     assert driven == {0, 1, 2}
-    assert gltf.validate(path) == []
+    assert validate(path) == []
     curves = read_curves(path)
     assert curves.shape_names == read_rig(AVATAR).shape_names and curves.meta["mesh"] == "Head"
     if kind == "solved":
