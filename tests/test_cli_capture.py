@@ -77,7 +77,7 @@ def test_calibrate_writes_a_layout_that_trains_a_model(run, files, tmp_path, sam
               "--misplacement-mm", 1.5, "--head-deg", 10, "--head-mm", 15, "--jitter-mm", 0.03, "--seed", 2)
     assert res.exit_code == 0, res.output
     out = tmp_path / "calibrated.json"
-    res = run("calibrate", take, files["rig"], "-o", out)
+    res = run("calibrate", files["rig"], take, "-o", out)
     assert res.exit_code == 0, res.output
     assert "calibrated 35 markers from the neutral frames" in res.output and "head markers:" in res.output
     lay = Layout.load(out)
@@ -95,7 +95,7 @@ def test_calibrate_writes_a_layout_that_trains_a_model(run, files, tmp_path, sam
         assert res.exit_code == 0, res.output
         errors[name] = vertex_rms(sample_rig, io.read_curves(truth).weights, io.read_curves(solved).weights)
     assert errors["calibrated"] < 0.5 * errors["designed"]
-    res = run("calibrate", take, files["rig"], "-o", tmp_path / "bad.json", "--neutral-frame", 100000)
+    res = run("calibrate", files["rig"], take, "-o", tmp_path / "bad.json", "--neutral-frame", 100000)
     assert res.exit_code == 1 and "outside the take's" in res.output and not (tmp_path / "bad.json").exists()
 
 
@@ -164,7 +164,7 @@ def test_solve_matches_labels_through_a_mapping(run, files, session, tmp_path):
     mapping = tmp_path / "map.json"
     mapping.write_text(json.dumps({f"m{i:02d}": lab for i, lab in enumerate(take.labels[:-1])}))
     rep = tmp_path / "rep.json"
-    res = run("solve", path, "--model", session["model"], "-o", tmp_path / "x.json", "--mapping", mapping, "--report", rep)
+    res = run("solve", path, "--model", session["model"], "-o", tmp_path / "x.json", "--labels", mapping, "--report", rep)
     assert res.exit_code == 0, res.output
     assert f"missing from the capture: {take.labels[-1]}" in res.output and "junk" in res.output
     labels = json.loads(rep.read_text())["labels"]

@@ -74,14 +74,14 @@ def test_optimisers_with_symmetry_and_stabilisation(files, method):
 
 def test_empirical_and_template_commands(files):
     out = files / "fr.json"
-    res = run("layout", "empirical", "facerobot35-like", files / "sample.glb", "-o", out)
+    res = run("layout", "empirical", files / "sample.glb", "facerobot35-like", "-o", out)
     assert res.exit_code == 0 and "35 markers (3 stabilisation)" in res.output
     tdir = files / "tpl"
-    res = run("template", out, files / "sample.glb", "-o", tdir)
+    res = run("template", files / "sample.glb", out, "-o", tdir)
     assert res.exit_code == 0, res.output
     for suffix in (".json", ".glb", "_front.png", "_side.png", ".c3d"):
         assert (tdir / f"facerobot35-like{suffix}").exists()
-    res = run("template", "man15-like", files / "sample.glb", "-o", files / "tpl15")
+    res = run("template", files / "sample.glb", "man15-like", "-o", files / "tpl15")
     assert res.exit_code == 0 and (files / "tpl15" / "man15-like_front.png").exists()
 
 
@@ -94,7 +94,7 @@ def test_empirical_and_template_commands(files):
      "Error: constraints cannot be met: only"),
     (("layout", "qr", "{d}/sample.glb", "-k", "10", "--exclude", "scalp", "-o", "{d}/x.json"),
      "Error: unknown exclusion zone 'scalp'"),
-    (("layout", "empirical", "nope", "{d}/sample.glb", "-o", "{d}/x.json"),
+    (("layout", "empirical", "{d}/sample.glb", "nope", "-o", "{d}/x.json"),
      "Error: unknown empirical layout 'nope'"),
     (("layout", "kmeans", "{d}/sample.glb", "--rom", "{d}/rom.csv", "-k", "10", "-o", "{d}/rom.csv"),
      "refusing to overwrite an input file"),

@@ -38,7 +38,7 @@ def test_train_predict_evaluate(files, solver, sample_rig):
     assert r.exit_code == 0, r.output
     assert f"{solver} model, {len(layout)} markers" in r.output
     est = d / f"{solver}_est.json"
-    r = run("predict", model, d / "take.npz", "-o", est)
+    r = run("predict", d / "take.npz", "--model", model, "-o", est)
     assert r.exit_code == 0, r.output
     solved = io.read_curves(est)
     assert solved.n_frames == truth.n_frames and solved.shape_names == sample_rig.shape_names
@@ -61,7 +61,7 @@ def test_default_train_on_a_live_link_csv_rom(files, sample_rig):
     assert "prior model" in r.output
     warning = [line for line in r.output.splitlines() if line.startswith("warning:")]
     assert len(warning) == 1 and "browInnerUp_L=browInnerUp_R" in warning[0] and "cheekPuff_L=cheekPuff_R" in warning[0]
-    r = run("predict", d / "csv.npz", d / "take.npz", "-o", d / "csv_est.json")
+    r = run("predict", d / "take.npz", "--model", d / "csv.npz", "-o", d / "csv_est.json")
     assert r.exit_code == 0, r.output
     from mocaptools.evaluate import vertex_rms_mm
 
@@ -82,13 +82,13 @@ def test_predict_from_c3d_and_to_gltf(files, tmp_path):
     run("train", d / "rig.glb", d / "layout.json", "--rom", d / "rom.json", "-o", tmp_path / "m.npz", "--solver", "lsq")
     c3d = tmp_path / "take.c3d"
     io.find("markers", c3d, write=True)(MarkerTake(P, layout.labels, 30.0), c3d)
-    r = run("predict", tmp_path / "m.npz", c3d, "-o", tmp_path / "out.csv")
+    r = run("predict", c3d, "--model", tmp_path / "m.npz", "-o", tmp_path / "out.csv")
     assert r.exit_code == 0, r.output
-    from_npz = run("predict", tmp_path / "m.npz", d / "take.npz", "-o", tmp_path / "npz.csv")
+    from_npz = run("predict", d / "take.npz", "--model", tmp_path / "m.npz", "-o", tmp_path / "npz.csv")
     assert from_npz.exit_code == 0
     a, b = io.read_curves(tmp_path / "out.csv"), io.read_curves(tmp_path / "npz.csv")
     np.testing.assert_allclose(a.weights, b.weights, atol=2e-3)  # C3D stores float32 millimetres
-    r = run("predict", tmp_path / "m.npz", d / "take.npz", "-o", tmp_path / "out.glb")  # rig found via the model
+    r = run("predict", d / "take.npz", "--model", tmp_path / "m.npz", "-o", tmp_path / "out.glb")  # rig found via the model
     assert r.exit_code == 0, r.output
     assert io.read_curves(tmp_path / "out.glb").n_frames == truth.n_frames
 
@@ -103,18 +103,18 @@ def test_user_mistakes_exit_2_with_one_line(files, tmp_path, sample_rig):
     assert r.exit_code == 1 and "written as .npz" in r.output
     run("train", d / "rig.glb", d / "layout.json", "--rom", d / "rom.json", "-o", tmp_path / "m.npz", "--solver", "ridge")
     np.savez(tmp_path / "other.npz", positions=P, labels=np.array([f"X{i}" for i in range(P.shape[1])]), rate=30.0)
-    r = run("predict", tmp_path / "m.npz", tmp_path / "other.npz", "-o", tmp_path / "o.json")
+    r = run("predict", tmp_path / "other.npz", "--model", tmp_path / "m.npz", "-o", tmp_path / "o.json")
     assert r.exit_code == 1 and "another layout" in r.output and not (tmp_path / "o.json").exists()
     holed = P.copy()
     holed[5, 0] = np.nan
     np.savez(tmp_path / "holed.npz", positions=holed, labels=np.array(layout.labels), rate=30.0)
-    r = run("predict", tmp_path / "m.npz", tmp_path / "holed.npz", "-o", tmp_path / "h.json")
+    r = run("predict", tmp_path / "holed.npz", "--model", tmp_path / "m.npz", "-o", tmp_path / "h.json")
     assert r.exit_code == 1 and "needs every marker" in r.output
-    assert run("predict", tmp_path / "m.npz", tmp_path / "holed.npz", "-o", tmp_path / "h.json", "--missing", "neutral").exit_code == 0
+    assert run("predict", tmp_path / "holed.npz", "--model", tmp_path / "m.npz", "-o", tmp_path / "h.json", "--missing", "neutral").exit_code == 0
     (tmp_path / "junk.npz").write_bytes(b"junk")
-    r = run("predict", tmp_path / "junk.npz", d / "take.npz", "-o", tmp_path / "j.json")
+    r = run("predict", d / "take.npz", "--model", tmp_path / "junk.npz", "-o", tmp_path / "j.json")
     assert r.exit_code == 1 and "junk.npz: not a mocaptools model" in r.output
-    r = run("predict", tmp_path / "m.npz", d / "take.npz", "-o", d / "take.npz")
+    r = run("predict", d / "take.npz", "--model", tmp_path / "m.npz", "-o", d / "take.npz")
     assert r.exit_code == 1 and "refusing to overwrite an input" in r.output
     short = tmp_path / "short.json"
     io.write_curves(truth.slice(0, 10), short)

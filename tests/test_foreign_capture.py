@@ -62,7 +62,7 @@ def default_path(session, variant: str) -> dict:
     curves, bvh, report = d / f"{variant}.json", d / f"{variant}.bvh", d / f"{variant}-report.json"
     if report.exists():
         return json.loads((d / f"{variant}-summary.json").read_text())
-    res = run("calibrate", take, session["rig"], "-o", lay)
+    res = run("calibrate", session["rig"], take, "-o", lay)
     assert res.exit_code == 0, res.output
     res = run("train", session["rig"], lay, "--rom", session["rom"], "--solver", "lsq", "-o", model)
     assert res.exit_code == 0, res.output
@@ -174,17 +174,17 @@ def test_swapped_and_displaced_samples_do_not_drag_the_face(session, sample_rig)
 
 def test_head_and_ignore_globs(session, tmp_path):
     out = tmp_path / "lay.json"
-    res = run("calibrate", session["labelled"], session["rig"], "-o", out, "--head", "cap*", "--ignore", "Unlabeled*")
+    res = run("calibrate", session["rig"], session["labelled"], "-o", out, "--head", "cap*", "--ignore", "Unlabeled*")
     assert res.exit_code == 0, res.output
     lay = Layout.load(out)
     assert lay.provenance["head"]["markers"] == [f"Cap{i}" for i in range(1, 7)]
     assert "given by --head cap*" in lay.provenance["head"]["why"] and GHOST_LABEL not in lay.labels
-    res = run("calibrate", session["labelled"], session["rig"], "-o", tmp_path / "bad.json", "--head", "nose*")
+    res = run("calibrate", session["rig"], session["labelled"], "-o", tmp_path / "bad.json", "--head", "nose*")
     assert res.exit_code == 1 and "matches 0 markers" in res.output and len(res.output.strip().splitlines()) == 1
     assert not (tmp_path / "bad.json").exists()
-    res = run("calibrate", session["labelled"], session["rig"], "-o", tmp_path / "n.json", "--neutral", "300:330")
+    res = run("calibrate", session["rig"], session["labelled"], "-o", tmp_path / "n.json", "--neutral", "300:330")
     assert res.exit_code == 0 and Layout.load(tmp_path / "n.json").provenance["neutral"] == [300, 330]
-    res = run("calibrate", session["labelled"], session["rig"], "-o", tmp_path / "bad.json", "--neutral", "30:10")
+    res = run("calibrate", session["rig"], session["labelled"], "-o", tmp_path / "bad.json", "--neutral", "30:10")
     assert res.exit_code == 2 and "--neutral" in res.output
 
 
@@ -230,9 +230,9 @@ def test_vendor_body_captures_are_refused(session, tmp_path, shared_data, name):
     corr = tmp_path / "corr.json"
     corr.write_text(json.dumps(dict(zip(labels[:4], [8, 30, 36, 45]))))
     for args in ((), ("--correspondences", corr)):
-        res = run("calibrate", path, session["rig"], "-o", tmp_path / "l.json", *args)
+        res = run("calibrate", session["rig"], path, "-o", tmp_path / "l.json", *args)
         assert res.exit_code != 0 and len(res.output.strip().splitlines()) == 1, res.output
-    for args in ((), ("--mapping", mapping)):
+    for args in ((), ("--labels", mapping)):
         res = run("solve", path, "--model", model, "-o", tmp_path / "c.json", *args)
         assert res.exit_code != 0 and len(res.output.strip().splitlines()) == 1, res.output
     assert not (tmp_path / "l.json").exists() and not (tmp_path / "c.json").exists()

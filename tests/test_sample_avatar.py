@@ -101,7 +101,7 @@ def session(tmp_path_factory) -> dict[str, Path]:
         "--head-deg", 5, "--head-mm", 5, "--truth", f["truth"])
     run("capture", "simulate", AVATAR, f["layout"], f["take"], "-o", f["still"], "--jitter-mm", 0.1)
     run("solve", f["c3d"], "--model", f["model"], "-o", f["solved"])
-    run("predict", f["model"], f["still"], "-o", f["predicted"])
+    run("predict", f["still"], "--model", f["model"], "-o", f["predicted"])
     run("curves", "convert", f["solved"], f["csv"])
     run("curves", "convert", f["take"], f["converted"], "--rig", AVATAR)
     return f
@@ -169,7 +169,7 @@ def test_the_head_joint_turns_with_the_solved_head(session):
 def test_kmeans_and_empirical_layouts_work_on_the_avatar_as_it_is(session, tmp_path):
     out = run("layout", "kmeans", AVATAR, "--rom", session["rom"], "-k", 20, "-o", tmp_path / "km.json")
     assert "20 markers" in out
-    out = run("layout", "empirical", "facerobot35-like", AVATAR, "-o", tmp_path / "fr.json")
+    out = run("layout", "empirical", AVATAR, "facerobot35-like", "-o", tmp_path / "fr.json")
     assert "35 markers (3 stabilisation)" in out
 
 
@@ -184,5 +184,5 @@ def test_a_model_trained_on_another_mesh_is_solved_on_it(session, tmp_path):
     run("capture", "simulate", AVATAR, layout, session["take"], "-o", tmp_path / "t.c3d", "--mesh", "Teeth")
     out = run("solve", tmp_path / "t.c3d", "--model", model, "-o", tmp_path / "t.json")  # the model names the mesh
     assert "25 shapes" in out
-    run("predict", model, tmp_path / "t.c3d", "-o", tmp_path / "t.glb")
+    run("predict", tmp_path / "t.c3d", "--model", model, "-o", tmp_path / "t.glb")
     assert read_curves(tmp_path / "t.glb").meta["mesh"] == "Teeth"

@@ -141,7 +141,7 @@ def test_deep_and_overflowing_json_through_the_cli(tmp_path, kind, name):
         bad = tmp_path / f"{i}{name}"
         bad.write_text(text)
         if kind == "layout":
-            args = ("template", bad, rig, "-o", tmp_path / "tpl")
+            args = ("template", rig, bad, "-o", tmp_path / "tpl")
         elif kind == "curves":
             args = ("curves", "convert", bad, tmp_path / "o.csv")
         else:
@@ -237,7 +237,7 @@ def test_damaged_model_is_one_line(tmp_path, model_file, change, message):
         load_model(bad)
     markers = tmp_path / "m.npz"
     np.savez(markers, positions=np.zeros((3, 8, 3)), rate=30.0)
-    res = run("predict", bad, markers, "-o", tmp_path / "o.json")
+    res = run("predict", markers, "--model", bad, "-o", tmp_path / "o.json")
     assert res.exit_code == 1 and res.output.startswith(f"Error: {bad}: ") and len(res.output.splitlines()) == 1
 
 
@@ -476,7 +476,7 @@ def test_duplicated_c3d_label_is_refused_with_one_line(tmp_path, session):
     mapping = tmp_path / "labels.json"
     mapping.write_text(json.dumps({"M01_2": "M02"}))
     res = run("solve", path, "--model", folder / "model.npz", "--rig", folder / "rig.glb", "-o", tmp_path / "o.json",
-              "--mapping", mapping)
+              "--labels", mapping)
     assert res.exit_code == 0, res.output
 
 
@@ -503,11 +503,11 @@ def test_template_is_all_or_nothing(tmp_path, session):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(doc))
     out = tmp_path / "tpl"
-    res = run("template", bad, folder / "rig.glb", "-o", out)
+    res = run("template", folder / "rig.glb", bad, "-o", out)
     assert res.exit_code == 1 and "Traceback" not in res.output
     assert not out.exists() or list(out.rglob("*")) == []
     assert not list(tmp_path.rglob("*.part"))
-    res = run("template", session["layout"], folder / "rig.glb", "-o", out)
+    res = run("template", folder / "rig.glb", session["layout"], "-o", out)
     assert res.exit_code == 0 and len(list(out.iterdir())) == 5
 
 
@@ -520,7 +520,7 @@ def test_predict_checks_units_like_solve(tmp_path, session, scale, expect):
     take.positions[:] = take.positions * scale
     path = tmp_path / "take.npz"
     write_markers(take, path)
-    res = run("predict", session["model"], path, "-o", tmp_path / "o.json", "--missing", "neutral")
+    res = run("predict", path, "--model", session["model"], "-o", tmp_path / "o.json", "--missing", "neutral")
     assert res.exit_code == 1 and expect in res.output and "wrong units" in res.output
     assert not (tmp_path / "o.json").exists()
 
@@ -583,6 +583,6 @@ def test_a_killed_templates_staging_folder_is_removed_by_the_next_run(tmp_path, 
     (orphan / "template.json").write_text("{}")
     alive = out / f".mocaptools-{os.getpid()}-def.part"  # a run still going (this process): left alone
     alive.mkdir()
-    res = run("template", session["layout"], folder / "rig.glb", "-o", out)
+    res = run("template", folder / "rig.glb", session["layout"], "-o", out)
     assert res.exit_code == 0 and not orphan.exists() and alive.exists()
     assert len([p for p in out.iterdir() if not p.name.startswith(".")]) == 5

@@ -150,8 +150,8 @@ ignore_option = click.option("--ignore", "ignore", multiple=True, metavar="GLOB"
 
 
 @click.command("calibrate")
-@click.argument("take_path", metavar="TAKE.c3d", type=click.Path())
 @click.argument("rig_path", metavar="RIG", type=click.Path())
+@click.argument("take_path", metavar="TAKE.c3d", type=click.Path())
 @options.output
 @neutral_option
 @click.option("--neutral-frame", type=click.IntRange(min=0), default=None, help="Same as --neutral FRAME.")
@@ -163,7 +163,7 @@ ignore_option = click.option("--ignore", "ignore", multiple=True, metavar="GLOB"
               help="Markers farther from the skin that are not head markers are left out (a ghost, a stray marker).")
 @click.option("--name", default=None, help="Layout name (default: the take's name + '-calibrated').")
 @options.mesh
-def calibrate(take_path, rig_path, output, neutral, neutral_frame, head, ignore, correspondences, off_skin_mm, name,
+def calibrate(rig_path, take_path, output, neutral, neutral_frame, head, ignore, correspondences, off_skin_mm, name,
               mesh) -> None:
     """Fit RIG to the markers of TAKE.c3d and write the session's layout (train a model on it).
 
@@ -171,8 +171,10 @@ def calibrate(take_path, rig_path, output, neutral, neutral_frame, head, ignore,
     the take (or --head); the rig is aligned (rotation, translation, scale)
     to the neutral stretch, each marker is placed at its closest point on
     the skin, head markers keep their rigid offset, and the similarity is
-    stored in the layout for solve to apply.
+    stored in the layout for solve to apply. The old order TAKE.c3d RIG
+    still works this release (with a notice).
     """
+    rig_path, take_path = options.rig_first("calibrate", rig_path, take_path, "TAKE.c3d")
     from ..capture.calibrate import calibrate as run, calibration_frames, read_correspondences
 
     out = Path(output)
@@ -203,8 +205,9 @@ def calibrate(take_path, rig_path, output, neutral, neutral_frame, head, ignore,
               help="The rig the model was trained on, for the marker fit and glTF output (default: the rig file "
                    "recorded in the model).")
 @click.option("--bvh", "bvh_path", type=click.Path(dir_okay=False), default=None, help="Also write the head motion as a one-joint BVH.")
-@click.option("--mapping", "mapping_path", type=click.Path(dir_okay=False), default=None,
-              help="JSON label mapping {capture label: layout label}.")
+@options.labels
+@click.option("--mapping", "old_labels_path", type=click.Path(dir_okay=False), default=None, hidden=True,
+              help="Deprecated spelling of --labels.")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False), default=None, help="Write a JSON report.")
 @click.option("--filter-hz", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Zero-phase Butterworth low-pass of the weights at this cut-off.")
@@ -232,13 +235,17 @@ def calibrate(take_path, rig_path, output, neutral, neutral_frame, head, ignore,
 @click.option("--chunk-frames", type=click.IntRange(min=16), default=8192, show_default=True,
               help="Frames read and solved at a time (memory bound for long sessions).")
 @options.mesh
-def solve(take_path, model_path, output, rig_path, bvh_path, mapping_path, report_path, filter_hz, neutral_frames,
-          neutral, force, keep_labels, head, ignore, fps, start_timecode, max_spline_frames, flag_mm, units,
+def solve(take_path, model_path, output, rig_path, bvh_path, labels_path, old_labels_path, report_path, filter_hz,
+          neutral_frames, neutral, force, keep_labels, head, ignore, fps, start_timecode, max_spline_frames, flag_mm, units,
           chunk_frames, mesh) -> None:
     """Convert a C3D session into weight curves (.glb, .csv Live Link Face, .json) with a trained model."""
     from ..capture.labels import read_label_mapping
     from ..capture.session import SessionOptions, convert, load_session_model
 
+    if old_labels_path is not None:
+        options.deprecated("solve --mapping LABELS.json", "solve --labels LABELS.json")
+        labels_path = labels_path or old_labels_path
+    mapping_path = labels_path
     out = Path(output)
     if out.suffix.lower() not in CURVE_EXTENSIONS:
         raise WriteError(f"{out}: curves are written as {', '.join(CURVE_EXTENSIONS)}")

@@ -147,13 +147,15 @@ qr = _optimiser("qr")
 
 
 @layout.command("empirical")
-@click.argument("name")
 @click.argument("rig_path", metavar="RIG", type=click.Path())
+@click.argument("name")
 @options.output
 @options.mesh
-def empirical(name, rig_path, output, mesh) -> None:
-    """Place an empirical layout (mpeg4-53, facerobot35-like, ..., man15-like) from the rig's 68 landmarks."""
+def empirical(rig_path, name, output, mesh) -> None:
+    """Place an empirical layout NAME (mpeg4-53, facerobot35-like, ..., man15-like) from RIG's 68 landmarks."""
     from ..layout.empirical import place
+
+    rig_path, name = options.rig_first("layout empirical", rig_path, name, "NAME")
 
     rig = _read_rigs((rig_path,), mesh)[0]
     out = place(name, rig)

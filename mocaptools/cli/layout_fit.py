@@ -17,7 +17,6 @@ at ``mocaptools.cli.layout_fit:layout`` instead of ``mocaptools.cli.layout:layou
 from __future__ import annotations
 
 import inspect
-import json
 from typing import Any
 
 import click
@@ -28,18 +27,6 @@ from . import layout as base
 from . import options
 
 GROUP = base.GROUP
-
-
-def parse_param(text: str) -> tuple[str, Any]:
-    """``KEY=VALUE`` → (key, value); the value is read as JSON when it parses (numbers, lists, true), else a string."""
-    key, sep, value = text.partition("=")
-    key = key.strip().replace("-", "_")
-    if not sep or not key.isidentifier():
-        raise click.BadParameter(f"{text!r} is not KEY=VALUE", param_hint="-p/--param")
-    try:
-        return key, json.loads(value)
-    except ValueError:
-        return key, value
 
 
 def fit_method(method: str, rig_paths: tuple[str, ...], rom_paths: tuple[str, ...], n_markers: int, output: str,
@@ -78,10 +65,8 @@ def fit_method(method: str, rig_paths: tuple[str, ...], rom_paths: tuple[str, ..
 def _common(f: Any) -> Any:
     f = options.mapping(f)
     f = options.mesh(f)
-    f = click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE",
-                     help="Estimator parameter (repeat); VALUE is JSON when it parses: -p min_spacing_mm=8 "
-                          "-p 'exclude=[\"hairline\"]'.")(f)
-    f = click.option("--seed", type=int, default=None, help="Random seed (for methods that take one).")(f)
+    f = options.params(f)
+    f = options.seed(f)
     f = options.output(f)
     f = click.option("-k", "--n-markers", type=click.IntRange(min=1), default=30, show_default=True,
                      help="Number of markers.")(f)
@@ -95,7 +80,7 @@ def method_command(method: str) -> click.Command:
     """A generic subcommand for one registered method."""
 
     def run(rig_paths, rom_paths, n_markers, output, seed, params, mesh, mapping) -> None:
-        fit_method(method, rig_paths, rom_paths, n_markers, output, dict(parse_param(p) for p in params), seed,
+        fit_method(method, rig_paths, rom_paths, n_markers, output, params, seed,
                    mesh, mapping)
 
     try:
@@ -111,7 +96,7 @@ def method_command(method: str) -> click.Command:
 @_common
 def fit(method, rig_paths, rom_paths, n_markers, output, seed, params, mesh, mapping) -> None:
     """Fit any registered layout METHOD (see `mocaptools layout list`), plugins included."""
-    fit_method(method, rig_paths, rom_paths, n_markers, output, dict(parse_param(p) for p in params), seed, mesh,
+    fit_method(method, rig_paths, rom_paths, n_markers, output, params, seed, mesh,
                mapping)
 
 
@@ -130,4 +115,4 @@ class MethodGroup(click.Group):
 
 layout = MethodGroup(name="layout", commands={**base.layout.commands, "fit": fit}, help=base.layout.help)
 
-__all__ = ["MethodGroup", "fit", "fit_method", "layout", "method_command", "parse_param"]
+__all__ = ["MethodGroup", "fit", "fit_method", "layout", "method_command"]

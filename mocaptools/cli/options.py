@@ -21,6 +21,63 @@ def registry_choice(group: str) -> click.Choice:
 
 
 mapping = click.option("--mapping", type=click.Path(dir_okay=False), default=None, help="JSON shape-name mapping file for other rigs.")
+#: ``--labels`` is a label map (capture label → layout label); ``--mapping`` always a shape map.
+labels = click.option("--labels", "labels_path", type=click.Path(dir_okay=False), default=None,
+                      help="JSON label mapping {capture label: layout label}.")
+
+
+# -- one language: deprecated spellings keep working for one release ---------------------------
+
+def deprecated(old: str, new: str) -> None:
+    """The one-line notice (stderr) of an old spelling that still works this release."""
+    click.echo(f"Warning: `{old}` is deprecated, write `{new}` (the old spelling goes in the next release).", err=True)
+
+
+def parse_params(values: tuple[str, ...] | list[str]) -> dict[str, Any]:
+    """``-p KEY=VALUE`` pairs → dict; VALUE is read as JSON when it parses (numbers, lists, true, null), else a string.
+
+    KEY is an identifier (dashes read as underscores); a later pair overrides an earlier one.
+    """
+    import json
+
+    out: dict[str, Any] = {}
+    for text in values:
+        key, sep, value = text.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or not key.isidentifier():
+            raise click.BadParameter(f"{text!r} is not KEY=VALUE", param_hint="'-p/--param'")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out
+
+
+params = click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE",
+                      callback=lambda ctx, param, value: parse_params(value),
+                      help="Estimator parameter (repeat); VALUE is JSON when it parses: -p alpha=0.5 "
+                           "-p 'exclude=[\"hairline\"]'.")
+
+
+def is_rig_path(value: str) -> bool:
+    """A rig file (an extension some format reads rigs from) or an OBJ folder."""
+    from pathlib import Path
+
+    from .. import io
+
+    path = Path(value)
+    if path.is_dir():
+        return True
+    exts = {e for f in io.formats().values() if "rig" in f.readers for e in f.extensions}
+    return path.suffix.lower() in exts
+
+
+def rig_first(command: str, first: str, second: str, other: str) -> tuple[str, str]:
+    """(RIG, OTHER) from two positionals given RIG first; the old order (OTHER RIG) still works, with a notice."""
+    if not is_rig_path(first) and is_rig_path(second):
+        deprecated(f"{command} {other} RIG", f"{command} RIG {other}")
+        return second, first
+    return first, second
 
 
 class Progress:

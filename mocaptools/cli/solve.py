@@ -6,7 +6,6 @@ or an ``.npz`` of plain arrays (:mod:`mocaptools.io.npzfmt`).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -27,20 +26,6 @@ GLTF = (".glb", ".gltf")
 
 def _read_rig(path: str, mesh: str | None):
     return io.read_rig(path, **({"mesh": mesh} if mesh else {}))
-
-
-def _parse_params(values: tuple[str, ...]) -> dict[str, Any]:
-    """``-p key=value`` pairs; values are JSON (numbers, true/false, null, lists) or else strings."""
-    out: dict[str, Any] = {}
-    for item in values:
-        key, sep, raw = item.partition("=")
-        if not sep or not key.strip():
-            raise click.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint="'-p/--param'")
-        try:
-            out[key.strip()] = json.loads(raw)
-        except json.JSONDecodeError:
-            out[key.strip()] = raw
-    return out
 
 
 def _refuse_overwrite(out: Path, inputs) -> None:
@@ -66,8 +51,7 @@ def read_markers(path: str | Path) -> MarkerTake:
 @click.option("--solver", type=options.registry_choice("mocaptools.solvers"), default=DEFAULT_SOLVER, show_default=True,
               help="prior (MAP: rig fit, ROM prior, smoothness; the most accurate), lsq (bounded least squares), "
                    "sogp (the paper's), gp (exact, subsample), ridge, or a plugin's.")
-@click.option("-p", "--param", "params", multiple=True, metavar="KEY=VALUE",
-              help="Solver setting, e.g. -p prior_strength=10, -p capacity=500 for sogp (repeat).")
+@options.params
 @click.option("--jitter-mm", type=click.FloatRange(min=0), default=None,
               help=f"Gaussian noise (mm per axis) added to the training markers of learned solvers (sogp, gp, ridge), "
                    f"which otherwise amplify capture noise; default {TYPICAL_NOISE_MM:g} mm, typical of optical "
@@ -94,7 +78,7 @@ def train(rig_path, layout_path, rom_paths, output, solver, params, jitter_mm, s
     warning = diagnose_rom(np.vstack([c.weights for c in roms]), rig.shape_names).message(", ".join(map(str, rom_paths)))
     if warning:
         click.echo(f"warning: {warning}", err=True)
-    model = train_model(rig, layout, roms, solver=solver, params=_parse_params(params), jitter_mm=jitter_mm,
+    model = train_model(rig, layout, roms, solver=solver, params=params, jitter_mm=jitter_mm,
                         seed=seed, rom_files=rom_paths, rig_path=str(rig_path))
     model.provenance["rig_mesh"] = rig.meta.get("mesh")
     save_model(model, out, inputs=(rig_path, layout_path, *rom_paths, mapping))
@@ -112,17 +96,28 @@ def _check_units(model, take: MarkerTake, source: str) -> None:
 
 
 @click.command("predict")
-@click.argument("model_path", metavar="MODEL", type=click.Path())
-@click.argument("markers_path", metavar="MARKERS", type=click.Path())
+@click.argument("paths", metavar="MARKERS", nargs=-1, required=True, type=click.Path())
+@click.option("--model", "model_path", type=click.Path(dir_okay=False), default=None, help="Trained model file (required).")
 @options.output
 @click.option("--missing", type=click.Choice(["error", "neutral"]), default="error", show_default=True,
               help="Learned solvers only: refuse missing markers, or read them at their neutral position.")
 @click.option("--rig", "rig_path", type=click.Path(), default=None,
               help="Rig for glTF output (default: the rig file recorded in the model).")
 @options.mesh
-def predict(model_path, markers_path, output, missing, rig_path, mesh) -> None:
-    """Solve the weight curves of MARKERS (.c3d or .npz arrays, rig coordinates) with MODEL."""
+def predict(paths, model_path, output, missing, rig_path, mesh) -> None:
+    """Solve the weight curves of MARKERS (.c3d or .npz arrays, rig coordinates) with the --model.
+
+    The old spelling ``predict MODEL MARKERS`` still works this release (with a notice).
+    """
     from ..solve.model import load_model
+
+    if len(paths) == 2 and model_path is None:
+        options.deprecated("predict MODEL MARKERS", "predict MARKERS --model MODEL")
+        model_path, markers_path = paths
+    elif len(paths) == 1 and model_path is not None:
+        (markers_path,) = paths
+    else:
+        raise click.UsageError("expected MARKERS --model MODEL")
 
     out = Path(output)
     model = load_model(model_path)

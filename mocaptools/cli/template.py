@@ -11,18 +11,20 @@ from . import options
 
 
 @click.command()
-@click.argument("layout_arg", metavar="LAYOUT")
 @click.argument("rig_path", metavar="RIG", type=click.Path())
+@click.argument("layout_arg", metavar="LAYOUT")
 @options.output_dir
 @options.mesh
-def template(layout_arg: str, rig_path: str, output: str, mesh: str | None) -> None:
+def template(rig_path: str, layout_arg: str, output: str, mesh: str | None) -> None:
     """Write LAYOUT's placement template for RIG into a folder.
 
     LAYOUT is a layout JSON file or the name of an empirical set. The folder
     gets the layout JSON with positions (mm) and distances to the nearest
     landmarks, a glTF with a sphere per marker, front and side PNG sheets and
-    a static C3D of the neutral pose (one second at 100 Hz).
+    a static C3D of the neutral pose (one second at 100 Hz). The old order
+    LAYOUT RIG still works this release (with a notice).
     """
+    rig_path, layout_arg = options.rig_first("template", rig_path, layout_arg, "LAYOUT")
     from ..layout import Layout
     from ..layout.empirical import names, place
     from ..layout.template import write_template

@@ -208,7 +208,7 @@ TARGETS: dict[str, Target] = {
         lambda f, c, d: ["curves", "convert", str(f), _out(d, "o.json")],
     )),
     "c3d": Target("c3d", ".c3d", (
-        lambda f, c, d: ["predict", str(c / "model.npz"), str(f), "-o", _out(d, "o.json"), "--missing", "neutral"],
+        lambda f, c, d: ["predict", str(f), "--model", str(c / "model.npz"), "-o", _out(d, "o.json"), "--missing", "neutral"],
         lambda f, c, d: ["solve", str(f), "--model", str(c / "model.npz"), "--rig", str(c / "rig.glb"),
                          "-o", _out(d, "o.json")],
     )),
@@ -223,7 +223,7 @@ TARGETS: dict[str, Target] = {
                          "--mapping", str(f)],
     )),
     "model": Target("model", ".npz", (
-        lambda f, c, d: ["predict", str(f), str(c / "take.c3d"), "-o", _out(d, "o.json"), "--missing", "neutral"],
+        lambda f, c, d: ["predict", str(c / "take.c3d"), "--model", str(f), "-o", _out(d, "o.json"), "--missing", "neutral"],
     )),
     "toml": Target("toml", ".toml", (lambda f, c, d: ["study", str(f), "-o", _out(d, "study"), "--check"],)),
 }

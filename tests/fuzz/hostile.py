@@ -132,7 +132,7 @@ def cases(work: Path) -> list[tuple[str, list[str], Path]]:
         _bomb(folder / "m.npz")
         return folder / "m.npz"
 
-    case("model npz 2.5 GB bomb", bomb, lambda f, d: ["predict", str(f), str(c / "take.c3d"),
+    case("model npz 2.5 GB bomb", bomb, lambda f, d: ["predict", str(c / "take.c3d"), "--model", str(f),
                                                        "-o", str(d / "out" / "o.json")])
 
     def dup_label(folder: Path) -> Path:

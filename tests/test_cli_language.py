@@ -1,0 +1,146 @@
+"""One CLI language: RIG first, --model an option, --labels vs --mapping, --mesh with every rig, one -p parser, one --seed.
+
+Old spellings keep working for one release with a one-line notice on stderr; each is tested both ways.
+"""
+
+from __future__ import annotations
+
+import click
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cli_helpers import run
+from mocaptools import io
+from mocaptools.cli.main import cli
+from mocaptools.cli.options import parse_params
+from mocaptools.layout.empirical import place
+from solve_helpers import per_shape_layout, rom, take
+
+
+def _commands(group: click.Group = cli, prefix: str = ""):
+    ctx = click.Context(group)
+    for name in group.list_commands(ctx):
+        cmd = group.get_command(ctx, name)
+        if isinstance(cmd, click.Group):
+            yield from _commands(cmd, f"{prefix}{name} ")
+        elif cmd is not None:
+            yield f"{prefix}{name}", cmd
+
+
+COMMANDS = dict(_commands())
+#: Commands whose rigs come from a config or the bundled sample (issue 17 owns paper/study), or an OBJ folder.
+NO_RIG_OPTION = {"paper", "study", "demo", "rig import-obj"}
+
+
+def _stderr(res) -> list[str]:
+    return [line for line in res.stderr.splitlines() if line.strip()]
+
+
+def test_rig_comes_first_wherever_it_is_a_positional():
+    for name, cmd in COMMANDS.items():
+        args = [p for p in cmd.params if isinstance(p, click.Argument)]
+        if name == "layout fit":  # `layout fit METHOD RIG...` is `layout METHOD RIG...`: METHOD names the command
+            args = args[1:]
+        rigs = [i for i, p in enumerate(args) if (p.metavar or "").startswith("RIG")]
+        assert rigs in ([], [0]), f"{name}: RIG is argument {rigs}"
+
+
+def test_every_command_that_reads_a_rig_takes_mesh():
+    for name, cmd in COMMANDS.items():
+        names = {p.name for p in cmd.params}
+        reads_rig = any("rig" in (p.name or "") for p in cmd.params) or any(
+            (p.metavar or "").startswith("RIG") for p in cmd.params if isinstance(p, click.Argument))
+        if reads_rig and name not in NO_RIG_OPTION:
+            assert "mesh" in names, f"{name} reads a rig but has no --mesh"
+
+
+def test_model_is_an_option_and_seed_defaults_alike():
+    for name, cmd in COMMANDS.items():
+        for p in cmd.params:
+            if p.name == "model_path":
+                assert isinstance(p, click.Option) and "--model" in p.opts, name
+            if p.name == "seed":
+                assert p.default == 0, f"{name} --seed defaults to {p.default}"
+
+
+def test_mapping_means_shape_names_and_labels_means_labels():
+    for name, cmd in COMMANDS.items():
+        for p in cmd.params:
+            if isinstance(p, click.Option) and "--mapping" in p.opts and not p.hidden:
+                assert "shape" in (p.help or ""), f"{name}: --mapping is not a shape map"
+            if isinstance(p, click.Option) and "--labels" in p.opts:
+                assert "label" in (p.help or ""), name
+
+
+def test_one_param_parser():
+    assert parse_params(["alpha=0.5", "exclude=[\"hairline\"]", "min-spacing-mm=8", "init=k-means++"]) == {
+        "alpha": 0.5, "exclude": ["hairline"], "min_spacing_mm": 8, "init": "k-means++"}
+    with pytest.raises(click.BadParameter, match="'novalue' is not KEY=VALUE"):
+        parse_params(["novalue"])
+    a = CliRunner().invoke(cli, ["train", "r.glb", "l.json", "--rom", "x.json", "-o", "m.npz", "-p", "novalue"])
+    b = CliRunner().invoke(cli, ["layout", "fit", "greedy", "r.glb", "-o", "l.json", "-p", "novalue"])
+    assert a.exit_code == b.exit_code == 2
+    assert "'novalue' is not KEY=VALUE" in a.output and "'novalue' is not KEY=VALUE" in b.output
+
+
+@pytest.fixture(scope="module")
+def files(sample_rig, tmp_path_factory):
+    d = tmp_path_factory.mktemp("language")
+    io.write_rig(sample_rig, d / "rig.glb")
+    place("man15-like", sample_rig).save(d / "man15.json")
+    layout = per_shape_layout(sample_rig)
+    layout.save(d / "layout.json")
+    io.write_curves(rom(sample_rig, 20.0), d / "rom.json")
+    P = layout.tracks(sample_rig, take(sample_rig, 2.0).weights)
+    np.savez(d / "take.npz", positions=P, labels=np.array(layout.labels), rate=30.0)
+    return d
+
+
+def test_template_rig_first_and_the_old_order_with_a_notice(files):
+    new = run("template", files / "rig.glb", files / "man15.json", "-o", files / "new")
+    assert new.exit_code == 0 and not _stderr(new), new.output
+    old = run("template", files / "man15.json", files / "rig.glb", "-o", files / "old")
+    assert old.exit_code == 0, old.output
+    assert _stderr(old) == ["Warning: `template LAYOUT RIG` is deprecated, write `template RIG LAYOUT` "
+                            "(the old spelling goes in the next release)."]
+    assert (files / "old" / "man15-like.c3d").read_bytes() == (files / "new" / "man15-like.c3d").read_bytes()
+
+
+def test_layout_empirical_rig_first_and_the_old_order(files):
+    new = run("layout", "empirical", files / "rig.glb", "man15-like", "-o", files / "e_new.json")
+    old = run("layout", "empirical", "man15-like", files / "rig.glb", "-o", files / "e_old.json")
+    assert new.exit_code == old.exit_code == 0 and not _stderr(new)
+    assert len(_stderr(old)) == 1 and "`layout empirical NAME RIG` is deprecated" in old.stderr
+    assert (files / "e_old.json").read_text() == (files / "e_new.json").read_text()
+
+
+def test_predict_model_option_and_the_old_positional(files):
+    model = files / "m.npz"
+    assert run("train", files / "rig.glb", files / "layout.json", "--rom", files / "rom.json", "-o", model,
+               "--solver", "lsq").exit_code == 0
+    new = run("predict", files / "take.npz", "--model", model, "-o", files / "p_new.json")
+    old = run("predict", model, files / "take.npz", "-o", files / "p_old.json")
+    assert new.exit_code == old.exit_code == 0 and not _stderr(new)
+    assert _stderr(old) == ["Warning: `predict MODEL MARKERS` is deprecated, write `predict MARKERS --model MODEL` "
+                            "(the old spelling goes in the next release)."]
+    assert (files / "p_old.json").read_bytes() == (files / "p_new.json").read_bytes()
+    bad = run("predict", files / "take.npz", "-o", files / "p_none.json")
+    assert bad.exit_code == 2 and "expected MARKERS --model MODEL" in bad.output
+
+
+def test_calibrate_rig_first_and_solve_labels_with_their_old_spellings(files, tmp_path):
+    """The old spellings are recognised before any file is read (a missing take: the same error, plus the notice)."""
+    take = tmp_path / "none.c3d"
+    new = run("calibrate", files / "rig.glb", take, "-o", tmp_path / "l.json")
+    old = run("calibrate", take, files / "rig.glb", "-o", tmp_path / "l.json")
+    assert new.exit_code == old.exit_code == 1 and not _stderr(new)[:-1]
+    assert "`calibrate TAKE.c3d RIG` is deprecated, write `calibrate RIG TAKE.c3d`" in old.stderr
+    assert new.stderr.splitlines()[-1] == old.stderr.splitlines()[-1]
+    labels = tmp_path / "labels.json"
+    labels.write_text("{}")
+    new = run("solve", take, "--model", files / "m.npz", "--labels", labels, "-o", tmp_path / "o.json")
+    old = run("solve", take, "--model", files / "m.npz", "--mapping", labels, "-o", tmp_path / "o.json")
+    assert new.exit_code == old.exit_code == 1
+    assert "`solve --mapping LABELS.json` is deprecated, write `solve --labels LABELS.json`" in old.stderr
+    assert "deprecated" not in new.stderr and new.stderr.splitlines()[-1] == old.stderr.splitlines()[-1]
