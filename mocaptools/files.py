@@ -50,6 +50,23 @@ def json_default(obj: Any) -> Any:
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
+def check_format(data: Any, tag: str, newest: int, source: str | Path, what: str) -> int:
+    """The format version of a mocaptools file's header ``data`` (``{"format": tag, "version": N}``), or one ReadError line.
+
+    Refuses another format, a version that is no whole number, and one newer
+    than ``newest`` (written by a later mocaptools).
+    """
+    found = data.get("format") if isinstance(data, dict) else None
+    if found != tag:
+        raise ReadError(f"{source}: not a mocaptools {what} file (format is {found!r}, expected {tag!r})")
+    version = data.get("version", 0)
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise ReadError(f"{source}: damaged {what} file (version {version!r} is not a whole number)")
+    if version > newest:
+        raise ReadError(f"{source}: {what} format version {version} is newer than this mocaptools reads ({newest})")
+    return version
+
+
 def read_result(path: Path) -> dict[str, Any] | None:
     """A finished result written by :func:`write_json`, or None when it is missing or unreadable (then it is recomputed).
 

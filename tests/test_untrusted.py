@@ -534,8 +534,8 @@ def test_c3d_fifo_is_refused_without_blocking(tmp_path):
 
 
 @pytest.mark.parametrize("change, message", [
-    ({"version": {}}, "'version' must be a whole number, got {}"),
-    ({"version": None}, "'version' must be a whole number, got None"),
+    ({"version": {}}, "damaged layout file (version {} is not a whole number)"),
+    ({"version": None}, "damaged layout file (version None is not a whole number)"),
     ({"provenance": [1]}, "'provenance' must be an object"),
     ({"markers": []}, "'markers' must be a non-empty list"),
     ({"markers": 3}, "'markers' must be a non-empty list"),

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import LayoutError, ReadError
-from ..files import atomic_path, json_default, read_json
+from ..files import atomic_path, check_format, json_default, read_json
 
 EXPRESSION = "expression"
 STABILISATION = "stabilisation"
@@ -133,13 +133,7 @@ class Layout:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], *, source: str = "layout") -> "Layout":
-        if not isinstance(data, dict) or data.get("format") != FORMAT_TAG:
-            raise ReadError(f"{source}: not a mocaptools layout file (no \"format\": \"{FORMAT_TAG}\")")
-        version = data.get("version", 0)
-        if not isinstance(version, int) or isinstance(version, bool):
-            raise ReadError(f"{source}: layout 'version' must be a whole number, got {version!r}")
-        if version > FORMAT_VERSION:
-            raise ReadError(f"{source}: layout format version {version} is newer than this mocaptools reads ({FORMAT_VERSION})")
+        check_format(data, FORMAT_TAG, FORMAT_VERSION, source, "layout")
         entries, provenance = data.get("markers"), data.get("provenance", {})
         if not isinstance(entries, list) or not entries or not all(isinstance(m, dict) for m in entries):
             raise ReadError(f"{source}: 'markers' must be a non-empty list of marker objects")

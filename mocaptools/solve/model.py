@@ -31,6 +31,7 @@ import numpy as np
 from .. import __version__, registry
 from ..curves import Curves
 from ..errors import ConfigError, MocapError, ReadError, SolveError, WriteError
+from ..files import check_format
 from ..io import atomic_path, json_default
 from ..io.npzfmt import load_arrays
 from ..layout import Layout
@@ -365,13 +366,7 @@ def _header(path: Path, files: dict[str, np.ndarray]) -> dict[str, Any]:
         header = parse_json(files["header"].tobytes())
     except ValueError as exc:  # not UTF-8, not JSON, too deep, numbers out of range
         raise ReadError(f"{path}: model header is not valid JSON ({exc})") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT_TAG:
-        raise ReadError(f"{path}: not a mocaptools model file (format is {header.get('format') if isinstance(header, dict) else None!r})")
-    version = header.get("version", 0)
-    if not isinstance(version, int) or isinstance(version, bool):
-        raise ReadError(f"{path}: damaged model file (version {version!r} is not a whole number)")
-    if version > FORMAT_VERSION:
-        raise ReadError(f"{path}: model format version {version} is newer than this mocaptools reads ({FORMAT_VERSION})")
+    check_format(header, FORMAT_TAG, FORMAT_VERSION, path, "model")
     kinds = {"layout": dict, "solver": str, "solver_meta": dict, "rig_name": str, "shape_names": list}
     for key, kind in kinds.items():
         if not isinstance(header.get(key), kind):
