@@ -41,7 +41,7 @@ def run_demo(out: Path, *, n_markers: int = 20, rom_seconds: float = 60.0, take_
     echo(f"[2/8] curves    rom.json ({rom.n_frames} frames), take_truth.glb ({take.n_frames} frames at {take.fps:g} fps)")
 
     layouts = {
-        "kmeans": KMeansLayout(n_markers, seed=seed).fit(rig, rom).layout_,
+        "kmeans": KMeansLayout(n_markers, random_state=seed).fit(rig, rom).layout_,
         "greedy": GreedyLayout(n_markers, min_spacing_mm=10.0).fit(rig, rom).layout_,
         "facerobot35-like": place("facerobot35-like", rig),
     }
@@ -91,8 +91,9 @@ def _solve_and_evaluate(out, rig, rig_path, layouts, rom, take, truth, jitter_mm
 
 
 def _noisy(tracks: np.ndarray, jitter_mm: float, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    return tracks + rng.normal(scale=jitter_mm / 1000.0, size=tracks.shape)
+    from .markers import jitter
+
+    return jitter(tracks, jitter_mm, np.random.default_rng(seed))
 
 
 def _report(out: Path, summary: dict[str, Any]) -> None:

@@ -10,7 +10,7 @@ from sklearn.utils.estimator_checks import parametrize_with_checks
 
 from mocaptools.errors import SolveError
 from mocaptools.solve import Normaliser, SOGPRegressor, SolverParameterError, training_pairs
-from mocaptools.solve.sogp import kernel_matrix, median_length_scale
+from mocaptools.solve.kernels import kernel_matrix, median_length_scale
 from solve_helpers import per_shape_layout, rom
 
 
@@ -133,7 +133,7 @@ def test_linear_part_makes_it_never_worse_than_linear():
 
 def test_hyperparameter_rules_and_overrides():
     X, Y = toy(300)
-    m = SOGPRegressor(capacity=30, seed=4).fit(X, Y)
+    m = SOGPRegressor(capacity=30, random_state=4).fit(X, Y)
     assert m.length_scale_ == pytest.approx(median_length_scale(X, seed=4))
     d = np.sqrt(((X[:, None] - X[None]) ** 2).sum(-1))[np.triu_indices(len(X), 1)]
     assert median_length_scale(X, n_subsample=10_000) == pytest.approx(np.median(d))

@@ -76,7 +76,7 @@ def test_buffer_file_inside_the_folder_is_read_up_to_byte_length(tmp_path, glb):
     gltf = tmp_path / "ext.gltf"
     gltf.write_text(json.dumps(d))
     assert read_rig(gltf).n_vertices == 9
-    from mocaptools.io.untrusted import read_uri
+    from mocaptools.untrusted import read_uri
 
     assert len(read_uri(gltf, "bin/data.bin", 16, "buffer 0")) == 16
     with pytest.raises(ReadError, match="too short"):
@@ -115,7 +115,7 @@ def test_index_accessor_without_view_is_bounded(tmp_path, glb):
 # -- 10. bounded JSON / TOML --------------------------------------------------------------------------------
 
 def test_json_depth_ignores_brackets_in_strings():
-    from mocaptools.io.untrusted import json_depth
+    from mocaptools.untrusted import json_depth
 
     assert json_depth(b'{"a": "[[[[", "b": [[1], {"c": "\\"]]"}]}') == 3
     assert json_depth(b"[" * 5000 + b"]" * 5000) == 5000
@@ -127,7 +127,7 @@ def test_json_depth_ignores_brackets_in_strings():
     ('{"vertex": -1e400}', "out of the range of a float"),
 ])
 def test_bounded_json(text, message):
-    from mocaptools.io.untrusted import loads_json
+    from mocaptools.untrusted import loads_json
 
     with pytest.raises(ReadError, match=message):
         loads_json(text, "x.json", "a layout")
@@ -141,7 +141,7 @@ def test_deep_and_overflowing_json_through_the_cli(tmp_path, kind, name):
         bad = tmp_path / f"{i}{name}"
         bad.write_text(text)
         if kind == "layout":
-            args = ("template", bad, rig, "-o", tmp_path / "tpl")
+            args = ("template", rig, bad, "-o", tmp_path / "tpl")
         elif kind == "curves":
             args = ("curves", "convert", bad, tmp_path / "o.csv")
         else:
@@ -167,7 +167,7 @@ def _curves(tmp_path: Path) -> Path:
     ("[study]\nseeds = [99999999999999999999]", r"study\.seeds\[0\] is an integer out of range"),
 ])
 def test_bounded_toml(text, message):
-    from mocaptools.io.untrusted import loads_toml
+    from mocaptools.untrusted import loads_toml
 
     with pytest.raises(ReadError, match=message):
         loads_toml(text, "s.toml")
@@ -237,7 +237,7 @@ def test_damaged_model_is_one_line(tmp_path, model_file, change, message):
         load_model(bad)
     markers = tmp_path / "m.npz"
     np.savez(markers, positions=np.zeros((3, 8, 3)), rate=30.0)
-    res = run("predict", bad, markers, "-o", tmp_path / "o.json")
+    res = run("predict", markers, "--model", bad, "-o", tmp_path / "o.json")
     assert res.exit_code == 1 and res.output.startswith(f"Error: {bad}: ") and len(res.output.splitlines()) == 1
 
 
@@ -476,7 +476,7 @@ def test_duplicated_c3d_label_is_refused_with_one_line(tmp_path, session):
     mapping = tmp_path / "labels.json"
     mapping.write_text(json.dumps({"M01_2": "M02"}))
     res = run("solve", path, "--model", folder / "model.npz", "--rig", folder / "rig.glb", "-o", tmp_path / "o.json",
-              "--mapping", mapping)
+              "--labels", mapping)
     assert res.exit_code == 0, res.output
 
 
@@ -503,11 +503,11 @@ def test_template_is_all_or_nothing(tmp_path, session):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(doc))
     out = tmp_path / "tpl"
-    res = run("template", bad, folder / "rig.glb", "-o", out)
+    res = run("template", folder / "rig.glb", bad, "-o", out)
     assert res.exit_code == 1 and "Traceback" not in res.output
     assert not out.exists() or list(out.rglob("*")) == []
     assert not list(tmp_path.rglob("*.part"))
-    res = run("template", session["layout"], folder / "rig.glb", "-o", out)
+    res = run("template", folder / "rig.glb", session["layout"], "-o", out)
     assert res.exit_code == 0 and len(list(out.iterdir())) == 5
 
 
@@ -520,7 +520,7 @@ def test_predict_checks_units_like_solve(tmp_path, session, scale, expect):
     take.positions[:] = take.positions * scale
     path = tmp_path / "take.npz"
     write_markers(take, path)
-    res = run("predict", session["model"], path, "-o", tmp_path / "o.json", "--missing", "neutral")
+    res = run("predict", path, "--model", session["model"], "-o", tmp_path / "o.json", "--missing", "neutral")
     assert res.exit_code == 1 and expect in res.output and "wrong units" in res.output
     assert not (tmp_path / "o.json").exists()
 
@@ -534,8 +534,8 @@ def test_c3d_fifo_is_refused_without_blocking(tmp_path):
 
 
 @pytest.mark.parametrize("change, message", [
-    ({"version": {}}, "'version' must be a whole number, got {}"),
-    ({"version": None}, "'version' must be a whole number, got None"),
+    ({"version": {}}, "damaged layout file (version {} is not a whole number)"),
+    ({"version": None}, "damaged layout file (version None is not a whole number)"),
     ({"provenance": [1]}, "'provenance' must be an object"),
     ({"markers": []}, "'markers' must be a non-empty list"),
     ({"markers": 3}, "'markers' must be a non-empty list"),
@@ -583,6 +583,6 @@ def test_a_killed_templates_staging_folder_is_removed_by_the_next_run(tmp_path, 
     (orphan / "template.json").write_text("{}")
     alive = out / f".mocaptools-{os.getpid()}-def.part"  # a run still going (this process): left alone
     alive.mkdir()
-    res = run("template", session["layout"], folder / "rig.glb", "-o", out)
+    res = run("template", folder / "rig.glb", session["layout"], "-o", out)
     assert res.exit_code == 0 and not orphan.exists() and alive.exists()
     assert len([p for p in out.iterdir() if not p.name.startswith(".")]) == 5

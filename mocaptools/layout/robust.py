@@ -13,7 +13,8 @@ The model (all lengths in mm). A marker at skin point ``p`` reads
 
 where the second term is misplacement: the marker sits at ``p + T_p δ``
 (δ ~ N(0, I₂) along the skin, ``T_p`` the 3 × 2 tangent frame, ``s_p`` the
-region scale of :class:`~mocaptools.capture.noise.Misplacement`), so its
+region scale of :data:`~mocaptools.layout.geometry.DEFAULT_REGION_SCALE`,
+shared with :class:`~mocaptools.capture.noise.Misplacement`), so its
 neutral moves by ``T_p δ`` and its motion by ``J_p(w) δ = Σ_l w_l ∂D_l/∂t δ``
 — a Jacobian-weighted term that is large where the deltas change quickly
 along the skin (lip and eyelid edges) and small on smooth regions. The
@@ -43,23 +44,23 @@ layouts carries over to a full capture simulation is what a study measures.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from ..errors import LayoutError
-from .constraints import DEFAULT_EXCLUDE, DEFAULT_SPACING_MM, LayoutParameterError, check_number
+from ..params import NON_NEGATIVE, POSITIVE, StrOptions
+from .constraints import DEFAULT_EXCLUDE, DEFAULT_SPACING_MM, LayoutParameterError, validate
+from .base import Progress, per_marker, select
 from .core import Layout
+from .geometry import DEFAULT_REGION_SCALE, region_scales
 from .greedy import _Base
 from .kmeans import as_rig_list, gram_root, rom_weights
 
-Progress = Callable[[str, int, int], None]
 
 
 def _default_scales() -> dict[str, float]:
-    from ..capture.noise import DEFAULT_REGION_SCALE
-
     return dict(DEFAULT_REGION_SCALE)
 
 
@@ -119,15 +120,6 @@ def point_gradients(rig, triangles: np.ndarray, bary: np.ndarray) -> tuple[np.nd
     nrm = np.einsum("mk,mkc->mc", np.asarray(bary, dtype=np.float64), vertex_normals(rig)[corners])
     frames = _tangent_frames(nrm / np.linalg.norm(nrm, axis=1, keepdims=True))
     return frames, np.einsum("mlca,mab->mlcb", full, frames)
-
-
-def region_scales(rig, vertices: np.ndarray, table: Mapping[str, float]) -> np.ndarray:
-    """Misplacement scale per vertex: the smallest scale of its regions in ``table`` (1 in none)."""
-    out = np.full(len(vertices), np.inf)
-    for region, s in table.items():
-        if region in rig.regions:
-            out = np.where(np.isin(vertices, rig.regions[region]), np.minimum(out, s), out)
-    return np.where(np.isfinite(out), out, 1.0)
 
 
 ESTIMATORS = ("isotropic", "bayes")
@@ -249,7 +241,7 @@ class RobustLayout(_Base):
         Low-frequency sensor drift σ per axis (counted as extra white noise).
     region_scale : dict or None, default=None
         Misplacement scale per rig region; None: the
-        :class:`~mocaptools.capture.noise.Misplacement` defaults (eyes 0.5 ... jaw 1.5).
+        :data:`~mocaptools.layout.geometry.DEFAULT_REGION_SCALE` (eyes 0.5 ... jaw 1.5).
     prior : {"rom", "identity"}, default="rom"
         Weight prior and moments: the ROM's, or unit variance per shape around 0.
     estimator : {"isotropic", "bayes"}, default="isotropic"
@@ -288,6 +280,12 @@ class RobustLayout(_Base):
 
     _method = "robust"
     _prefix = "R"
+    _parameter_constraints: dict = {
+        **_Base._parameter_constraints,
+        "jitter_mm": [NON_NEGATIVE], "misplacement_mm": [NON_NEGATIVE], "drift_mm": [NON_NEGATIVE],
+        "region_scale": [Mapping, None], "estimator": [StrOptions(set(ESTIMATORS))],
+        "assumed_noise_mm": [POSITIVE, None], "evaluate_region": [str, None], "prior_floor": [POSITIVE],
+    }
 
     def __init__(self, n_markers: int = 30, *, jitter_mm: float = 0.5, misplacement_mm: float = 2.0,
                  drift_mm: float = 0.0, region_scale: Mapping[str, float] | None = None, prior: str = "rom",
@@ -315,40 +313,33 @@ class RobustLayout(_Base):
 
     @classmethod
     def from_noise(cls, noise: Sequence[Any], n_markers: int = 30, **params: Any) -> "RobustLayout":
-        """A layout for the noise models a simulation uses (jitter, drift, misplacement; others ignored)."""
-        from ..capture.noise import Drift, Jitter, Misplacement, from_settings
+        """A layout for the noise models a simulation uses (jitter, drift, misplacement; others ignored).
 
-        models = [from_settings(dict(m)) if isinstance(m, Mapping) else m for m in noise]
+        ``noise`` holds noise models or their settings (``{"name": "jitter", "sigma_mm": 0.3}``);
+        settings are built through the ``mocaptools.noise`` registry (defaults filled, values checked),
+        so the layout floor does not import the capture floor.
+        """
         kw: dict[str, Any] = {"jitter_mm": 0.0, "misplacement_mm": 0.0, "drift_mm": 0.0}
-        for m in models:
-            if isinstance(m, Jitter):
-                kw["jitter_mm"] = float(np.hypot(kw["jitter_mm"], m.sigma_mm))
-            elif isinstance(m, Drift):
-                kw["drift_mm"] = float(np.hypot(kw["drift_mm"], m.sigma_mm))
-            elif isinstance(m, Misplacement):
-                kw["misplacement_mm"] = float(m.sigma_mm)
-                kw["region_scale"] = dict(m.region_scale)
+        for m in noise:
+            s = _noise_settings(m)
+            if s["name"] == "jitter":
+                kw["jitter_mm"] = float(np.hypot(kw["jitter_mm"], s["sigma_mm"]))
+            elif s["name"] == "drift":
+                kw["drift_mm"] = float(np.hypot(kw["drift_mm"], s["sigma_mm"]))
+            elif s["name"] == "misplacement":
+                kw["misplacement_mm"] = float(s["sigma_mm"])
+                kw["region_scale"] = dict(s["region_scale"])
         return cls(n_markers, **(kw | params))
 
     def _validate(self) -> None:
-        self._validate_common()
-        check_number(self, "jitter_mm", self.jitter_mm, low=0)
-        check_number(self, "misplacement_mm", self.misplacement_mm, low=0)
-        check_number(self, "drift_mm", self.drift_mm, low=0)
-        check_number(self, "prior_floor", self.prior_floor, low=0, low_open=True)
-        check_number(self, "assumed_noise_mm", self.assumed_noise_mm, low=0, low_open=True, allow_none=True)
-        if self.estimator not in ESTIMATORS:
-            raise LayoutParameterError(f"The 'estimator' parameter of RobustLayout must be one of {list(ESTIMATORS)}. "
-                                       f"Got {self.estimator!r} instead.")
+        validate(self)
         if self.jitter_mm == 0 and self.drift_mm == 0 and self.misplacement_mm == 0:
             raise LayoutParameterError("RobustLayout: with no noise at all (jitter, drift and misplacement 0) every "
                                        "marker is exact; give some noise, or use GreedyLayout")
-        if self.region_scale is not None:
-            if not isinstance(self.region_scale, Mapping):
-                raise LayoutParameterError(f"The 'region_scale' parameter of RobustLayout must be a mapping of region "
-                                           f"to scale. Got {self.region_scale!r} instead.")
-            for k, v in self.region_scale.items():
-                check_number(self, f"region_scale[{k!r}]", v, low=0)
+        for k, v in (self.region_scale or {}).items():
+            if not NON_NEGATIVE.is_satisfied_by(v):
+                raise LayoutParameterError(f"The 'region_scale[{k!r}]' parameter of RobustLayout must be {NON_NEGATIVE}. "
+                                           f"Got {v!r} instead.")
 
     def fit(self, rigs: Any, roms: Any = None, *, progress: Progress | None = None) -> "RobustLayout":
         """Choose the markers on one rig, or on several actors (their expected errors summed).
@@ -376,37 +367,49 @@ class RobustLayout(_Base):
             blocks.append(U)
             noises.append(em.noise(frames, grads, white, mis))
         self.prior_rms_mm_ = float(np.sqrt(np.mean([m.mse for m in models])))
-        partner = picker.partner
-        picks: list[list[int]] = []
-        gains: list[float] = []
-        path: list[float] = []
-        placed = 0
-        while placed < self._n_free:
-            if progress:
-                progress(self._method, placed, self._n_free)
-            idx = np.flatnonzero(picker.feasible(self._n_free - placed))
-            if not idx.size:
-                raise picker.fail(self._n_free, placed)
-            score = np.zeros(idx.size)
-            for em, U, N in zip(models, blocks, noises):
-                score += em.gains(U, N, idx, partner[idx])
-            per_marker = score / np.where(partner[idx] != idx, 2, 1) / len(models)
-            best = int(idx[np.argmax(per_marker)])
-            gains.append(float(per_marker.max()))
-            units = picker.take(best)
-            for em, U, N in zip(models, blocks, noises):
-                em.observe(U[units], N[units])
-            path.append(float(np.sqrt(np.mean([m.mse for m in models]))))
-            picks.append(units)
-            placed += len(units)
-        if progress:
-            progress(self._method, placed, self._n_free)
+        crit = _ExpectedError(models, blocks, noises)
+        picks, gains = select(picker, self._n_free, crit, method=self._method, progress=progress)
+        path = crit.path
         self.gains_ = np.array(gains)
         self.expected_rms_path_ = np.array(path)
         self.expected_rms_mm_ = path[-1] if path else self.prior_rms_mm_
         self._finish(rigs, picker, picks, roms, {"jitter_mm": self.jitter_mm, "misplacement_mm": self.misplacement_mm,
                                                  "drift_mm": self.drift_mm, "expected_rms_mm": self.expected_rms_mm_})
         return self
+
+
+class _ExpectedError:
+    """Robust criterion: decrease of the expected mean squared vertex error, averaged over rigs."""
+
+    def __init__(self, models: list[_ErrorModel], blocks: list[np.ndarray], noises: list[np.ndarray]) -> None:
+        self.models, self.blocks, self.noises = models, blocks, noises
+        self.path: list[float] = []
+
+    def score(self, idx: np.ndarray, partner: np.ndarray) -> np.ndarray:
+        total = sum(em.gains(U, N, idx, partner) for em, U, N in zip(self.models, self.blocks, self.noises))
+        return per_marker(total, idx, partner) / len(self.models)
+
+    def update(self, units: list[int]) -> None:
+        for em, U, N in zip(self.models, self.blocks, self.noises):
+            em.observe(U[units], N[units])
+        self.path.append(float(np.sqrt(np.mean([m.mse for m in self.models]))))
+
+
+def _noise_settings(model: Any) -> dict[str, Any]:
+    """The recorded settings of a noise model, or of the model its settings dict names (defaults filled)."""
+    if not isinstance(model, Mapping):
+        return model.settings()
+    from .. import registry
+    from ..errors import ConfigError
+
+    params = dict(model)
+    name = params.pop("name", None)
+    if not name:
+        raise ConfigError(f"noise settings {dict(model)!r} have no 'name'")
+    try:
+        return registry.get("mocaptools.noise", name)(**params).settings()
+    except TypeError as exc:
+        raise ConfigError(f"noise {name!r}: {exc}") from None
 
 
 def assumed_variance(jitter_mm: float, drift_mm: float, misplacement_mm: float, assumed_noise_mm: float | None) -> float:
@@ -419,10 +422,8 @@ def assumed_variance(jitter_mm: float, drift_mm: float, misplacement_mm: float, 
 
 def _observe_points(em: _ErrorModel, rig, layout: Layout, white: float, misplacement_mm: float,
                     table: Mapping[str, float]) -> None:
-    from ..capture.noise import Misplacement
-
     frames, grads = point_gradients(rig, layout.triangles, layout.barycentric)
-    scales = Misplacement(sigma_mm=1.0, region_scale=dict(table)).scales(rig, layout)
+    scales = region_scales(rig, rig.triangles[layout.triangles, np.argmax(layout.barycentric, axis=1)], table)
     _, D = layout.point_rig(rig)
     U = (D.astype(np.float64) * 1e3).transpose(1, 2, 0)
     em.observe(U, em.noise(frames, grads, white, (misplacement_mm * scales) ** 2))

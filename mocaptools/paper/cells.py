@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import MocapError
+from ..markers import jitter as add_jitter
 from .inputs import (
     Actor, BLOCK_SECONDS, CELL_FORMAT, FORMAT_VERSION, Inputs, PaperSettings, _hash, derive_seed, load_rig,
     load_rom, load_takes,
@@ -49,7 +50,7 @@ def _run_task(task: _Task) -> list[dict[str, Any]]:
     """Train, solve and measure the cells of a task; each result file is written as soon as it is known."""
     from threadpoolctl import threadpool_limits
 
-    from ..study.run import write_json
+    from ..files import write_json
 
     results = []
     with threadpool_limits(1), warnings.catch_warnings():
@@ -94,7 +95,7 @@ def _run_cell(task: _Task, jitter: float, signature: str, shared_model: Any) -> 
             P = task.layout.tracks(rig, Wt)
             if jitter > 0:
                 rng = np.random.default_rng(derive_seed(s.seed, "test", task.actor.label, lp.id, jitter, i))
-                P = P + rng.normal(scale=jitter / 1000.0, size=P.shape)
+                P = add_jitter(P, jitter, rng)
             W = model.predict(P, source=src.name)
             dW = Wt - W
             sq = frame_errors(rig, dW) ** 2 * rig.n_vertices * 1e6  # Σ_p ‖e_np‖² per frame, mm²

@@ -141,7 +141,7 @@ def build_layouts(plan: Plan, inputs: Inputs, settings: PaperSettings, root: Pat
     from ..layout import empirical
     from ..layout.core import Layout
     from ..layout.kmeans import KMeansLayout
-    from ..study.run import read_json
+    from ..files import read_result
 
     by = {a.label: a for a in inputs.actors}
     out: dict[str, Any] = {}
@@ -151,7 +151,7 @@ def build_layouts(plan: Plan, inputs: Inputs, settings: PaperSettings, root: Pat
             progress("layouts", i, len(todo))
         path = root / "layouts" / f"{lp.id}.json"
         sig = layout_signature(lp, inputs, settings)
-        data = read_json(path)
+        data = read_result(path)
         if data is not None and data.get("paper", {}).get("signature") == sig:
             out[lp.id] = Layout.from_dict(data, source=str(path))
             continue
@@ -159,7 +159,7 @@ def build_layouts(plan: Plan, inputs: Inputs, settings: PaperSettings, root: Pat
             actors = [by[a] for a in lp.trained_on]
             rigs = [load_rig(a.rig, settings) for a in actors]
             roms = [load_rom(a, r, settings) for a, r in zip(actors, rigs)]
-            layout = KMeansLayout(lp.n_markers, seed=settings.seed).fit(rigs, roms).layout_
+            layout = KMeansLayout(lp.n_markers, random_state=settings.seed).fit(rigs, roms).layout_
             layout.name = lp.label
         else:
             rig = load_rig(by[lp.placed_on].rig, settings)

@@ -62,7 +62,7 @@ def run_paper(inputs: Inputs, root: str | Path, settings: PaperSettings = PaperS
     progress : callable(stage, done, total), optional
         Called for the stages ``"layouts"`` and ``"cells"``.
     """
-    from ..study.run import read_json, write_json
+    from ..files import read_result, write_json
 
     t0 = time.perf_counter()
     settings = settings.checked()
@@ -70,7 +70,7 @@ def run_paper(inputs: Inputs, root: str | Path, settings: PaperSettings = PaperS
     check_actors(inputs, settings)
     prepare(root)
     plan = make_plan(inputs, settings)
-    manifest = _manifest(inputs, settings, plan, read_json(root / MANIFEST))
+    manifest = _manifest(inputs, settings, plan, read_result(root / MANIFEST))
     write_json(root / MANIFEST, manifest)
     layouts = build_layouts(plan, inputs, settings, root, progress)
 
@@ -81,7 +81,7 @@ def run_paper(inputs: Inputs, root: str | Path, settings: PaperSettings = PaperS
     for key, c in plan.cells.items():
         layout = layouts[c.layout.id]
         sig = cell_signature(c, layout, inputs, settings)
-        old = read_json(c.path(root))
+        old = read_result(c.path(root))
         kept = c.actor != heat or per_vertex_path(c.path(root)).is_file()
         if old is not None and old.get("signature") == sig and "error" not in old and kept:
             done[key] = old

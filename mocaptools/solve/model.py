@@ -30,11 +30,12 @@ import numpy as np
 
 from .. import __version__, registry
 from ..curves import Curves
-from ..errors import ConfigError, ReadError, SolveError, WriteError
+from ..errors import ConfigError, MocapError, ReadError, SolveError, WriteError
+from ..files import check_format
 from ..io import atomic_path, json_default
 from ..io.npzfmt import load_arrays
 from ..layout import Layout
-from ..markers import MarkerTake
+from ..markers import MarkerTake, jitter
 from .pairs import Normaliser, flatten_markers
 from .params import TYPICAL_NOISE_MM
 
@@ -256,7 +257,7 @@ def train_model(
     if jitter_mm < 0 or not np.isfinite(jitter_mm):
         raise SolveError(f"jitter must be a number of millimetres >= 0, got {jitter_mm}")
     if jitter_mm > 0:
-        X = X + np.random.default_rng(seed).normal(scale=jitter_mm / 1000.0, size=X.shape)
+        X = jitter(X, jitter_mm, np.random.default_rng(seed))
     norm = Normaliser.fit(X)
     params = dict(params or {})
     try:
@@ -265,6 +266,8 @@ def train_model(
             est = cls.from_basis(x0, deltas, **extra, **params)
         else:
             est = cls(**params).fit(norm.transform(X), W)
+    except MocapError:
+        raise  # a parameter out of range: scikit-learn's message names it
     except TypeError as exc:
         raise SolveError(f"solver {solver!r}: bad parameters {sorted(params)} ({exc})") from None
     provenance = {
@@ -355,7 +358,7 @@ def check_arrays(path: Path, files: dict[str, np.ndarray], n_markers: int, n_sha
 
 def _header(path: Path, files: dict[str, np.ndarray]) -> dict[str, Any]:
     """The JSON header, its fields of the right types."""
-    from ..io.untrusted import parse_json
+    from ..untrusted import parse_json
 
     if "header" not in files:
         raise ReadError(f"{path}: not a mocaptools model file (no header)")
@@ -363,13 +366,7 @@ def _header(path: Path, files: dict[str, np.ndarray]) -> dict[str, Any]:
         header = parse_json(files["header"].tobytes())
     except ValueError as exc:  # not UTF-8, not JSON, too deep, numbers out of range
         raise ReadError(f"{path}: model header is not valid JSON ({exc})") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT_TAG:
-        raise ReadError(f"{path}: not a mocaptools model file (format is {header.get('format') if isinstance(header, dict) else None!r})")
-    version = header.get("version", 0)
-    if not isinstance(version, int) or isinstance(version, bool):
-        raise ReadError(f"{path}: damaged model file (version {version!r} is not a whole number)")
-    if version > FORMAT_VERSION:
-        raise ReadError(f"{path}: model format version {version} is newer than this mocaptools reads ({FORMAT_VERSION})")
+    check_format(header, FORMAT_TAG, FORMAT_VERSION, path, "model")
     kinds = {"layout": dict, "solver": str, "solver_meta": dict, "rig_name": str, "shape_names": list}
     for key, kind in kinds.items():
         if not isinstance(header.get(key), kind):

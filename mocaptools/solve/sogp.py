@@ -48,65 +48,17 @@ from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_array, check_is_fitted, check_X_y
 
 from ..errors import SolveError
+from .kernels import KERNELS, NOISE_FRACTION, kernel_from_sq, lbfgs_capped, median_length_scale, squared_distances
 from .linear import fit_ridge
-from .params import check_choice, check_number
+from ..params import COUNT, NON_NEGATIVE_INT, POSITIVE, RANDOM_STATE, Interval, Real, StrOptions
+from .params import saved_params, validate
 
-KERNELS = ("rbf", "matern52")
-#: Default noise variance, relative to the GP target variance.
-NOISE_FRACTION = 1e-2
 #: Below ``GAMMA_FLOOR · k0(x, x)`` a point is never added as a BV, whatever ``novelty`` says.
 GAMMA_FLOOR = 1e-10
 #: Jitter (relative to the signal variance) added to K_B when Q is recomputed.
 REFRESH_JITTER = 1e-12
-MEDIAN_SUBSAMPLE = 1000
 ML_SUBSAMPLE = 500
 PREDICT_CHUNK = 2048
-
-
-def squared_distances(A: np.ndarray, B: np.ndarray, *, b_sq: np.ndarray | None = None) -> np.ndarray:
-    """Pairwise squared Euclidean distances (n_a, n_b), clamped at 0 (``b_sq``: precomputed ``|b|²``)."""
-    d2 = A @ B.T
-    d2 *= -2.0
-    d2 += np.einsum("ij,ij->i", A, A)[:, None]
-    d2 += np.einsum("ij,ij->i", B, B)[None, :] if b_sq is None else b_sq[None, :]
-    np.maximum(d2, 0.0, out=d2)
-    return d2
-
-
-def kernel_from_sq(d2: np.ndarray, kind: str, length_scale: float, signal_variance: float) -> np.ndarray:
-    """Stationary kernel values from squared distances (``d2`` is overwritten when it is 2-D)."""
-    if kind == "rbf":
-        out = d2 if d2.ndim == 2 else d2.copy()
-        out *= -0.5 / length_scale**2
-        np.exp(out, out=out)
-        out *= signal_variance
-        return out
-    r = np.sqrt(5.0 * d2) / length_scale
-    return signal_variance * (1.0 + r + r * r / 3.0) * np.exp(-r)
-
-
-def kernel_matrix(A: np.ndarray, B: np.ndarray, *, kind: str, length_scale: float, signal_variance: float) -> np.ndarray:
-    """``k0(a_i, b_j)`` for all pairs: RBF ``σ² exp(−d²/2ℓ²)`` or Matérn 5/2."""
-    return kernel_from_sq(squared_distances(A, B), kind, length_scale, signal_variance)
-
-
-def median_length_scale(X: np.ndarray, *, n_subsample: int = MEDIAN_SUBSAMPLE, seed: int = 0) -> float:
-    """Median pairwise distance of a seeded subsample of rows of ``X`` (1.0 if all rows coincide)."""
-    rng = np.random.default_rng(seed)
-    if X.shape[0] > n_subsample:
-        X = X[np.sort(rng.choice(X.shape[0], n_subsample, replace=False))]
-    d2 = squared_distances(X, X)
-    iu = np.triu_indices(X.shape[0], 1)
-    med = float(np.sqrt(np.median(d2[iu]))) if iu[0].size else 0.0
-    return med if med > 0 else 1.0
-
-
-def lbfgs_capped(obj_func, initial_theta, bounds, maxiter: int = 50):
-    """Marginal-likelihood optimiser for scikit-learn's GP: L-BFGS-B capped at ``maxiter`` iterations."""
-    from scipy.optimize import minimize
-
-    res = minimize(obj_func, initial_theta, method="L-BFGS-B", jac=True, bounds=bounds, options={"maxiter": maxiter})
-    return res.x, res.fun
 
 
 class SOGPRegressor(RegressorMixin, BaseEstimator):
@@ -134,7 +86,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         Passes over the training data in :meth:`fit` (in the given order).
     refresh_every : int, default=200
         Recompute Q from K_B every this many training steps; 0 = never.
-    seed : int, default=0
+    random_state : int, default=0
         Seed of the subsamples used to choose hyperparameters.
 
     Attributes
@@ -159,6 +111,19 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
     (2, 2)
     """
 
+    _parameter_constraints: dict = {
+        "kernel": [StrOptions(set(KERNELS))],
+        "length_scale": [POSITIVE, StrOptions({"ml"}), None],
+        "signal_variance": [POSITIVE],
+        "noise": [POSITIVE, None],
+        "capacity": [COUNT, None],
+        "novelty": [Interval(Real, 0, 1, closed="both")],
+        "linear": ["boolean"],
+        "n_passes": [COUNT],
+        "refresh_every": [NON_NEGATIVE_INT],
+        "random_state": [RANDOM_STATE],
+    }
+
     def __init__(
         self,
         *,
@@ -171,7 +136,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         linear: bool = True,
         n_passes: int = 1,
         refresh_every: int = 200,
-        seed: int = 0,
+        random_state: int = 0,
     ) -> None:
         self.kernel = kernel
         self.length_scale = length_scale
@@ -182,7 +147,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         self.linear = linear
         self.n_passes = n_passes
         self.refresh_every = refresh_every
-        self.seed = seed
+        self.random_state = random_state
 
     # -- scikit-learn plumbing --------------------------------------------------
     def __sklearn_tags__(self):
@@ -191,21 +156,10 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         tags.target_tags.single_output = True
         return tags
 
-    def _validate_params(self) -> None:
-        check_choice(self, "kernel", self.kernel, KERNELS)
-        check_number(self, "length_scale", self.length_scale, low=0, low_open=True, allow_none=True, choices=("ml",))
-        check_number(self, "signal_variance", self.signal_variance, low=0, low_open=True)
-        check_number(self, "noise", self.noise, low=0, low_open=True, allow_none=True)
-        check_number(self, "capacity", self.capacity, low=1, integer=True, allow_none=True)
-        check_number(self, "novelty", self.novelty, low=0, high=1)
-        check_number(self, "n_passes", self.n_passes, low=1, integer=True)
-        check_number(self, "refresh_every", self.refresh_every, low=0, integer=True)
-        check_number(self, "seed", self.seed, low=0, integer=True)
-
     # -- public API -------------------------------------------------------------
     def fit(self, X: np.ndarray, Y: np.ndarray) -> "SOGPRegressor":
         """Learn from pairs in the given (temporal) order, ``n_passes`` times."""
-        self._validate_params()
+        validate(self)
         X, Y = self._check_xy(X, Y, reset=True)
         self._initialise(X, Y)
         T = self._targets(X, Y)
@@ -222,7 +176,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         """
         first = not hasattr(self, "alpha_buffer_")
         if first:
-            self._validate_params()
+            validate(self)
         X, Y = self._check_xy(X, Y, reset=first)
         if first:
             self._initialise(X, Y)
@@ -331,7 +285,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         ls = self.length_scale
         self.noise_ = float(self.noise) if self.noise is not None else NOISE_FRACTION * float((T * T).mean() or 1.0)
         if ls is None:
-            self.length_scale_ = median_length_scale(X, seed=self.seed)
+            self.length_scale_ = median_length_scale(X, seed=self.random_state)
         elif ls == "ml":
             self.length_scale_, self.noise_ = self._marginal_likelihood(X, T)
         else:
@@ -353,13 +307,13 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         from sklearn.gaussian_process import GaussianProcessRegressor
         from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
 
-        rng = np.random.default_rng(self.seed)
+        rng = np.random.default_rng(self.random_state)
         idx = np.sort(rng.choice(X.shape[0], min(ML_SUBSAMPLE, X.shape[0]), replace=False))
-        ls0 = median_length_scale(X[idx], seed=self.seed)
+        ls0 = median_length_scale(X[idx], seed=self.random_state)
         shape = RBF(ls0, (ls0 * 1e-2, ls0 * 1e2)) if self.kernel == "rbf" else Matern(ls0, (ls0 * 1e-2, ls0 * 1e2), nu=2.5)
         white = WhiteKernel(self.noise_, "fixed" if self.noise is not None else (1e-8, 1e1))
         kern = ConstantKernel(self.signal_variance_, "fixed") * shape + white
-        gp = GaussianProcessRegressor(kern, optimizer=lbfgs_capped, normalize_y=False, random_state=self.seed).fit(X[idx], T[idx])
+        gp = GaussianProcessRegressor(kern, optimizer=lbfgs_capped, normalize_y=False, random_state=self.random_state).fit(X[idx], T[idx])
         params = gp.kernel_.get_params()
         return float(params["k1__k2__length_scale"]), float(params["k2__noise_level"])
 
@@ -561,7 +515,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
     def from_state(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> "SOGPRegressor":
         from .linear import LinearMap
 
-        est = cls(**meta["params"])
+        est = cls(**saved_params(meta["params"]))
         for key in ("length_scale_", "noise_", "signal_variance_", "y_scale_", "n_features_in_", "n_outputs_",
                     "n_seen_", "n_full_updates_", "n_deletions_", "q_drift_"):
             setattr(est, key, meta[key])

@@ -7,8 +7,13 @@ skin (shortest paths over the mesh edges between candidates, ``metric=
 candidate's distance is multiplied by its relative motion to that power, so
 markers gather where the face moves and thin out on still skin.
 
-Only public mocaptools API is used: :func:`mocaptools.layout.constraints.candidate_vertices`,
-:func:`mocaptools.layout.vertex_markers` and :class:`mocaptools.errors.LayoutError`.
+The picks run through the suite's one selection loop
+(:func:`mocaptools.layout.base.select`, with an unconstrained
+:class:`~mocaptools.layout.constraints.Picker`): the plugin only says how to
+score the candidates. Only public mocaptools API is used:
+:func:`mocaptools.layout.constraints.candidate_vertices` and :func:`~mocaptools.layout.constraints.validate` (scikit-learn's ``_parameter_constraints``, with
+the constraints of :mod:`mocaptools.params`), :func:`mocaptools.layout.vertex_markers` and
+:class:`mocaptools.errors.LayoutError`.
 """
 
 from __future__ import annotations
@@ -21,7 +26,9 @@ from sklearn.base import BaseEstimator
 
 from mocaptools.errors import LayoutError
 from mocaptools.layout import vertex_markers
-from mocaptools.layout.constraints import DEFAULT_EXCLUDE, candidate_vertices
+from mocaptools.layout.base import select
+from mocaptools.layout.constraints import DEFAULT_EXCLUDE, Picker, candidate_vertices, validate
+from mocaptools.params import COUNT, NON_NEGATIVE, StrOptions
 
 METRICS = ("geodesic", "euclidean")
 
@@ -52,6 +59,12 @@ class FPSLayout(BaseEstimator):
         Distance (mm, in the chosen metric, unscaled) of each new marker to the previous ones.
     """
 
+    _parameter_constraints: dict = {
+        "n_markers": [COUNT], "metric": [StrOptions(set(METRICS))], "motion_power": [NON_NEGATIVE],
+        "min_spacing_mm": [NON_NEGATIVE, None], "exclude": [list, tuple], "region": [str, None],
+        "move_threshold_mm": [NON_NEGATIVE, None],
+    }
+
     def __init__(self, n_markers: int = 30, *, metric: str = "geodesic", motion_power: float = 0.5,
                  min_spacing_mm: float | None = 10.0, exclude: Sequence[str] = DEFAULT_EXCLUDE,
                  region: str | None = "face", move_threshold_mm: float | None = 1.0) -> None:
@@ -64,16 +77,7 @@ class FPSLayout(BaseEstimator):
         self.move_threshold_mm = move_threshold_mm
 
     def _validate(self) -> None:
-        if isinstance(self.n_markers, bool) or not isinstance(self.n_markers, (int, np.integer)) or self.n_markers < 1:
-            raise LayoutError(f"The 'n_markers' parameter of FPSLayout must be an int >= 1. Got {self.n_markers!r} instead.")
-        if self.metric not in METRICS:
-            raise LayoutError(f"The 'metric' parameter of FPSLayout must be one of {list(METRICS)}. Got {self.metric!r} instead.")
-        if not isinstance(self.motion_power, (int, float)) or not np.isfinite(self.motion_power) or self.motion_power < 0:
-            raise LayoutError(f"The 'motion_power' parameter of FPSLayout must be a number >= 0. Got {self.motion_power!r} instead.")
-        if self.min_spacing_mm is not None and not self.min_spacing_mm >= 0:
-            raise LayoutError(f"The 'min_spacing_mm' parameter of FPSLayout must be >= 0 or None. Got {self.min_spacing_mm!r} instead.")
-        if isinstance(self.exclude, str):
-            raise LayoutError("FPSLayout: 'exclude' takes a list of zone names, not a string")
+        validate(self)
 
     def fit(self, rigs: Any, roms: Any = None, *, progress: Callable[[str, int, int], None] | None = None) -> "FPSLayout":
         """Sample the markers on one rig (several rigs of one topology: geometry of the first, motion of all).
@@ -94,21 +98,10 @@ class FPSLayout(BaseEstimator):
         for r in rigs:
             motion = np.maximum(motion, np.linalg.norm(r.deltas[:, cand].astype(np.float64), axis=2).max(0))
         scale = (motion / motion.max()) ** float(self.motion_power) if motion.max() > 0 else np.ones(cand.size)
-        distance = self._distances(rig, cand)
-        chosen = [int(np.argmax(motion))]
-        d = distance(chosen[0])
-        spacing = []
-        while len(chosen) < self.n_markers:
-            if progress:
-                progress("fps", len(chosen), self.n_markers)
-            score = np.where(np.isfinite(d), d, 0.0) * scale
-            score[chosen] = -1.0
-            nxt = int(np.argmax(score))
-            spacing.append(float(d[nxt]) * 1e3)
-            chosen.append(nxt)
-            d = np.minimum(d, distance(nxt))
-        if progress:
-            progress("fps", len(chosen), self.n_markers)
+        crit = _Farthest(self._distances(rig, cand), motion, scale)
+        picks, _ = select(Picker(rig, cand, None), self.n_markers, crit, method="fps", progress=progress)
+        chosen = [units[0] for units in picks]
+        spacing = crit.spacing_mm
         P = rig.neutral[cand[chosen]]
         closest = np.inf
         if len(chosen) > 1:
@@ -150,3 +143,26 @@ class FPSLayout(BaseEstimator):
             return np.where(np.isfinite(g), g, euclid(i))
 
         return distance
+
+
+class _Farthest:
+    """Farthest-point criterion for :func:`~mocaptools.layout.base.select`: the first pick moves most, then the farthest."""
+
+    def __init__(self, distance: Callable[[int], np.ndarray], motion: np.ndarray, scale: np.ndarray) -> None:
+        self.distance, self.motion, self.scale = distance, motion, scale
+        self.d: np.ndarray | None = None
+        self.spacing_mm: list[float] = []
+
+    def score(self, idx: np.ndarray, partner: np.ndarray) -> np.ndarray:
+        if self.d is None:
+            return self.motion[idx]
+        return np.where(np.isfinite(self.d[idx]), self.d[idx], 0.0) * self.scale[idx]
+
+    def update(self, units: list[int]) -> None:
+        i = units[0]
+        if self.d is None:
+            self.d = self.distance(i)
+        else:
+            self.spacing_mm.append(float(self.d[i]) * 1e3)
+            self.d = np.minimum(self.d, self.distance(i))
+
