@@ -37,9 +37,6 @@ KNOWN_UPWARD: dict[tuple[str, str], str] = {
     ("mocaptools.io.bvh", "mocaptools.capture"): "issue 13, step 2: pose.py below io",
 }
 KNOWN_CYCLES: dict[frozenset[str], str] = {
-    # step 2 (issue 17): study split into schema, inputs, config, run, report without a circle.
-    frozenset({"mocaptools.study.config", "mocaptools.study.run", "mocaptools.study.report"}):
-        "issue 17, step 2: the study/ split",
     # step 4 (issue 13): the session slimmed; calibrate and session import each other.
     frozenset({"mocaptools.capture.session", "mocaptools.capture.calibrate"}): "issue 13, step 4: the session step",
 }
