@@ -304,6 +304,12 @@ def _ratio_text(a: float, b: float) -> str:
     return f"×{a / b:.2f}" if b > 0 and np.isfinite(a) and np.isfinite(b) else "—"
 
 
+def _pair(stats: dict[tuple[Any, ...], Stat], key: tuple[Any, ...], test: str, base: str) -> tuple[float, float] | None:
+    """Mean errors of the ``test`` and ``base`` variants of one group (``key`` + variant), or None if either is missing."""
+    a, b = stats.get((*key, test)), stats.get((*key, base))
+    return None if a is None or b is None else (a.mean, b.mean)
+
+
 def _transfer_section(cfg: Any, rows: Sequence[dict[str, Any]], conditions: Sequence[str]) -> list[str]:
     """Leave one actor out: the error on each actor of a layout chosen on the others vs on itself."""
     if "others" not in getattr(cfg, "trained_on", ["self"]) or "self" not in cfg.trained_on:
@@ -322,13 +328,12 @@ def _transfer_section(cfg: Any, rows: Sequence[dict[str, Any]], conditions: Sequ
                 for k in cfg.marker_counts:
                     cells, ratios = [], []
                     for a in actors:
-                        o = stats.get((solver, m, k, cond, a, "others"))
-                        s_ = stats.get((solver, m, k, cond, a, "self"))
-                        if o is None or s_ is None:
+                        got = _pair(stats, (solver, m, k, cond, a), "others", "self")
+                        if got is None:
                             cells.append("—")
                             continue
-                        cells.append(f"{o.mean:.3f} / {s_.mean:.3f} ({_ratio_text(o.mean, s_.mean)})")
-                        ratios.append(o.mean / s_.mean if s_.mean > 0 else np.nan)
+                        cells.append(f"{got[0]:.3f} / {got[1]:.3f} ({_ratio_text(*got)})")
+                        ratios.append(got[0] / got[1] if got[1] > 0 else np.nan)
                     mean = f"×{np.nanmean(ratios):.2f}" if ratios else "—"
                     body.append([m, str(k), *cells, mean])
             lines += [f"Solver `{solver}`, noise {cond}:", ""]
@@ -358,13 +363,12 @@ def _rig_section(cfg: Any, rows: Sequence[dict[str, Any]], conditions: Sequence[
                     for k in cfg.marker_counts:
                         row = [a, m, str(k)]
                         for cond in conditions:
-                            o = stats.get((solver, m, k, cond, a, rig))
-                            s_ = stats.get((solver, m, k, cond, a, "self"))
-                            if o is None or s_ is None:
+                            got = _pair(stats, (solver, m, k, cond, a), rig, "self")
+                            if got is None:
                                 row.append("—")
                                 continue
-                            share = 1 - (s_.mean / o.mean) ** 2 if o.mean > 0 else np.nan
-                            row.append(f"{o.mean:.3f} / {s_.mean:.3f} ({100 * share:.0f} %)")
+                            share = 1 - (got[1] / got[0]) ** 2 if got[0] > 0 else np.nan
+                            row.append(f"{got[0]:.3f} / {got[1]:.3f} ({100 * share:.0f} %)")
                         body.append(row)
             lines += [f"Solver `{solver}`: model of `{rig}` / the actor's own model (rig share):", ""]
             lines += _md_table(["actor", "method", "K", *conditions], body) + [""]
