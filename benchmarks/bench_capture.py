@@ -1,93 +1,124 @@
-"""End-to-end ``solve`` throughput and the memory of a 1-hour session.
+"""End-to-end ``solve`` through the CLI, as a user runs it, for every rig-aware and learned solver (issue 13).
 
-1. Throughput: a 2-minute simulated take at 120 Hz (60 markers of the
-   sign3d60-like layout on ICT actor_A, 53 shapes; jitter 0.1 mm, gaps, head
-   motion) is converted as ``mocaptools solve`` does it — read the C3D,
-   match labels, stabilise, fill gaps, solve, write the glTF animation and
-   the head BVH. Target: ≥ 12,000 frames/s (100× real time). Loading the
-   model and the rig is a fixed cost, printed apart. Baselines
-   measured in the same run: the bare model prediction on the same frames
-   (complete, noise-free markers), and reading the C3D alone (the chunked
-   memory-mapped reader ``solve`` uses).
-2. Memory: a 1-hour session (432,000 frames × 60 markers, made by tiling the
-   simulated take forwards and backwards into a C3D file in a temporary
-   folder) is solved to a glTF file in a subprocess; its peak resident
-   memory (``VmHWM``, the high-water mark of its own address space; ``ru_maxrss``
-   would include the parent's, as it survives ``exec``) must stay ≤ 1 GB. Baseline: the peak of a
-   subprocess that only loads the model and the rig.
+The take: a 10-minute 120 Hz performance (72,000 frames) of ICT actor_C
+(``synth.performance``, seed 1), 60 K-means markers from ``layout kmeans``
+(no stabilisation markers: the usual case; ``--stable`` adds the forehead,
+temples and nose bridge, counted in the 60), 0.1 mm seeded jitter, 53
+shapes. Every step is the command a user types::
 
-Uses ICT actor_A from ../shared when present, else the bundled sample rig.
+    mocaptools curves rom RIG -o rom.json
+    mocaptools layout kmeans RIG --rom rom.json -k 60 -o layout.json
+    mocaptools train RIG layout.json --rom rom.json --solver S -o S.npz
+    /usr/bin/time mocaptools solve take.c3d --model S.npz -o S.glb
+
+and ``solve`` is timed as a process (CLI start-up, reading, writing
+included), with its peak RSS. The baseline measured in the same run is
+scipy's ``lsq_linear`` (BVLS) per frame on the same markers and the lsq
+model's rig: the targets are ≥ 15,000 frames/s and ≥ 100× that rate for
+sogp, lsq and prior, peak RSS ≤ 1 GB for the 10-minute take and for a
+1-hour take (the 10-minute take tiled forwards and backwards, ``--hour``).
+The vertex RMS (mm, every vertex and frame) of each solve against the
+simulation's truth is printed so that a speed change can be checked for
+accuracy.
+
+    python benchmarks/bench_capture.py -o /tmp/bc13                 # 10-minute take
+    python benchmarks/bench_capture.py -o /tmp/bc13 --hour          # and the 1-hour take
+    python benchmarks/bench_capture.py -o /tmp/bc13s --stable       # with stabilisation markers
+
+The work folder keeps the rig's files, models and takes (resumable); the
+timings are measured again on every run.
 """
 
 from __future__ import annotations
 
-import json
+import argparse
 import os
+import shutil
 import struct
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from _common import ROOT, best_time, ict_rig
+from _common import SHARED
 
 RATE = 120.0
-TAKE_SECONDS = 120.0
+TAKE_SECONDS = 600.0
 HOUR_FRAMES = int(3600 * RATE)
-TARGET_FPS = 12_000
+TARGET_FPS = 15_000
+TARGET_RATIO = 100.0
 TARGET_MB = 1000.0
 EZC3D_LIMIT = 65_536  # the base file is longer than 65,535 frames, so the writer adds POINT:LONG_FRAMES
+SOLVERS = ("sogp", "lsq", "prior")
+STABLE_SITES = ("forehead", "temple_R", "temple_L", "nose_bridge")
+ANCHOR_FRAMES = 300
 
 
-def _setup(tmp: Path):
-    from mocaptools import io, synth
-    from mocaptools.capture import Gaps, HeadMotion, Jitter, simulate
+def mocaptools(*args) -> None:
+    exe = Path(sys.executable).with_name("mocaptools")
+    subprocess.run([str(exe), *map(str, args)], check=True, stdout=subprocess.DEVNULL)
+
+
+def timed_cli(*args) -> tuple[float, float]:
+    """Wall seconds and peak RSS (MB) of ``mocaptools ARGS`` as a process, from ``/usr/bin/time``."""
+    exe = Path(sys.executable).with_name("mocaptools")
+    res = subprocess.run(["/usr/bin/time", "-f", "TIME %e %M", str(exe), *map(str, args)], capture_output=True,
+                         text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"mocaptools {' '.join(map(str, args))}: {res.stderr.strip().splitlines()[-3:]}")
+    line = [l for l in res.stderr.splitlines() if l.startswith("TIME ")][-1].split()
+    return float(line[1]), float(line[2]) / 1024
+
+
+def prepare(out: Path, rig_path: Path, stable: bool) -> None:
+    """ROM, layout, models and the 10-minute take (each made once)."""
+    from mocaptools import synth
+    from mocaptools.capture import Jitter, simulate
+    from mocaptools.io import read_rig
     from mocaptools.io.c3d import write_markers
-    from mocaptools.layout.empirical import place
-    from mocaptools.sample import make_sample_rig
-    from mocaptools.solve.model import save_model, train_model
+    from mocaptools.layout import Layout
 
-    rig = ict_rig() or make_sample_rig()
-    rig_path = io.write_rig(rig, tmp / "rig.glb")
-    layout = place("sign3d60-like", rig)
-    rom = synth.rom(rig.shape_names, seconds=100, fps=30, seed=0)
-    model = train_model(rig, layout, rom, solver="sogp", rig_path=str(rig_path))
-    model_path = save_model(model, tmp / "model.npz")
-    perf = synth.performance(rig.shape_names, seconds=TAKE_SECONDS, fps=30, seed=1)
-    take, truth = simulate(rig, layout, perf, noise=[Jitter(0.1), Gaps(200, 20), HeadMotion(5, 10)], rate=RATE, seed=0)
-    take_path = write_markers(take, tmp / "take.c3d")
-    return rig, rig_path, layout, model, model_path, take, truth, take_path
-
-
-def _timed(fn, repeat: int = 3) -> tuple[float, float]:
-    """Best wall time and best CPU time (seconds, this process) of ``repeat`` calls."""
-    wall, cpu = float("inf"), float("inf")
-    for _ in range(repeat):
-        w, c = time.perf_counter(), time.process_time()
-        fn()
-        wall, cpu = min(wall, time.perf_counter() - w), min(cpu, time.process_time() - c)
-    return wall, cpu
+    out.mkdir(parents=True, exist_ok=True)
+    if not (out / "rom.json").exists():
+        mocaptools("curves", "rom", rig_path, "-o", out / "rom.json")
+    if not (out / "layout.json").exists():
+        extra = [a for s in STABLE_SITES for a in ("--stabilisation", s)] if stable else []
+        mocaptools("layout", "kmeans", rig_path, "--rom", out / "rom.json", "-k", 60, "-o", out / "layout.json", *extra)
+    for s in SOLVERS:
+        if not (out / f"{s}.npz").exists():
+            mocaptools("train", rig_path, out / "layout.json", "--rom", out / "rom.json", "--solver", s, "-o",
+                       out / f"{s}.npz")
+    if not (out / "take.c3d").exists():
+        rig = read_rig(rig_path)
+        layout = Layout.load(out / "layout.json")
+        perf = synth.performance(rig.shape_names, seconds=TAKE_SECONDS, fps=30, seed=1)
+        take, truth = simulate(rig, layout, perf, noise=[Jitter(0.1)], rate=RATE, seed=0)
+        np.savez(out / "truth.npz", weights=truth.curves.weights.astype(np.float32), clean=truth.clean.astype(np.float32))
+        write_markers(take, out / "take.c3d")
 
 
-def _solve_once(take_path: Path, model, rig, out_dir: Path) -> int:
-    """What ``mocaptools solve TAKE --model M -o OUT.glb --bvh HEAD.bvh`` runs after loading the model."""
-    from mocaptools import io
-    from mocaptools.capture.session import convert
-    from mocaptools.io.bvh import write_head_bvh
-
-    session = convert(take_path, model)
-    io.write_curves(session.curves, out_dir / "curves.glb", rig=rig)
-    write_head_bvh(session.head, out_dir / "head.bvh")
-    return session.curves.n_frames
+def vertex_rms_mm(rig, W: np.ndarray, truth: np.ndarray) -> float:
+    D = rig.deltas.reshape(rig.n_shapes, -1).astype(np.float64)
+    dW = np.asarray(W, dtype=np.float64) - truth
+    return 1000 * float(np.sqrt(np.einsum("nl,lm,nm->", dW, D @ D.T, dW) / (dW.shape[0] * rig.n_vertices)))
 
 
-def _load(model_path: Path, rig_path: Path):
-    from mocaptools.capture.session import load_session_model
+def anchor_fps(out: Path) -> float:
+    """Frames/s of scipy's ``lsq_linear`` (BVLS) per frame on the lsq model's rig and the take's markers."""
+    from scipy.optimize import lsq_linear
 
-    return load_session_model(model_path, rig_path, need_rig=True)
+    from mocaptools.solve.model import load_model
+
+    model = load_model(out / "lsq.npz")
+    A, x0 = model.solver.A_, model.solver.x0_
+    clean = np.load(out / "truth.npz")["clean"][:ANCHOR_FRAMES].astype(np.float64)
+    b = clean.reshape(len(clean), -1) + np.random.default_rng(0).normal(scale=1e-4, size=(len(clean), A.shape[0])) - x0
+    t = time.perf_counter()
+    for row in b:
+        lsq_linear(A, row, bounds=(0, 1), method="bvls", tol=1e-12)
+    return len(b) / (time.perf_counter() - t)
 
 
 # -- a 1-hour C3D without holding it in memory ---------------------------------------
@@ -157,68 +188,59 @@ def _hour_c3d(take, path: Path) -> int:
     return HOUR_FRAMES
 
 
-_CHILD = """
-import sys, json, time
-sys.path.insert(0, {bench!r})
-from pathlib import Path
-t = time.perf_counter()
-from bench_capture import _load, _solve_once
-model, rig = _load(Path({model!r}), Path({rig!r}))
-n = _solve_once(Path({take!r}), model, rig, Path({out!r})) if {solve} else 0
-hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")][0].split()[1]
-print(json.dumps({{"peak_mb": int(hwm) / 1024, "frames": n, "seconds": time.perf_counter() - t}}))
-"""
 
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("-o", "--out", type=Path, required=True, help="work folder (models and takes are kept)")
+    ap.add_argument("--solvers", nargs="+", default=list(SOLVERS), choices=SOLVERS)
+    ap.add_argument("--stable", action="store_true", help="a layout with 4 stabilisation markers (of the 60)")
+    ap.add_argument("--hour", action="store_true", help="also the 1-hour take's time and peak RSS")
+    ap.add_argument("--actor", default="actor_C")
+    args = ap.parse_args()
+    from mocaptools.io import read_curves, read_rig
 
-def _child(solve: bool, take: Path, model: Path, rig: Path, out: Path) -> dict:
-    code = _CHILD.format(bench=str(Path(__file__).parent), solve=solve, take=str(take), model=str(model),
-                         rig=str(rig), out=str(out))
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    rig_path = SHARED / "ict-facekit" / f"{args.actor}.glb"
+    if not rig_path.exists():
+        print(f"{rig_path} is absent: this benchmark needs the ICT rigs in ../shared/data")
+        return 1
+    out = args.out
+    prepare(out, rig_path, args.stable)
+    rig = read_rig(rig_path)
+    truth = np.load(out / "truth.npz")["weights"]
+    n = truth.shape[0]
+    print(f"{args.actor}: {rig.n_shapes} shapes; K-means 60{' with ' + str(len(STABLE_SITES)) + ' stabilisation markers' if args.stable else ', no stabilisation markers'}; "
+          f"take {n:,} frames at {RATE:g} Hz, 0.1 mm jitter; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    ref = anchor_fps(out)
+    print(f"baseline: scipy lsq_linear (bvls) per frame   {ref:10,.0f} frames/s")
+    ok = True
+    for s in args.solvers:
+        glb = out / f"{s}.glb"
+        glb.unlink(missing_ok=True)
+        wall, mb = timed_cli("solve", out / "take.c3d", "--model", out / f"{s}.npz", "-o", glb)
+        W = read_curves(glb).conform(rig.shape_names).weights
+        fps = n / wall
+        good = fps >= TARGET_FPS and fps / ref >= TARGET_RATIO and mb <= TARGET_MB
+        ok &= good
+        print(f"solve --solver {s:6s} {wall:7.2f} s {fps:10,.0f} frames/s  {fps / ref:6.0f}x scipy  peak RSS {mb:6.0f} MB  "
+              f"vertex RMS {vertex_rms_mm(rig, W, truth):.4f} mm  {'PASS' if good else 'FAIL'}")
+    if args.hour:
+        from mocaptools.io.c3d import read_markers
 
-
-def main() -> None:
-    from mocaptools.capture.session import convert
-    from mocaptools.io.c3d import iter_markers
-
-    with tempfile.TemporaryDirectory() as d:
-        tmp = Path(d)
-        rig, rig_path, layout, model, model_path, take, truth, take_path = _setup(tmp)
-        n = take.n_frames
-        print(f"rig {rig.name}: {rig.n_shapes} shapes; layout {layout.name}: {len(layout)} markers; "
-              f"take {n:,} frames at {RATE:g} Hz ({TAKE_SECONDS:g} s)")
-        t_load, (sm, rig_read) = best_time(lambda: _load(model_path, rig_path))
-        clean = truth.clean
-        t_pred, _ = best_time(lambda: sm.predict(clean))
-        t_read, _ = best_time(lambda: [c.n_frames for c in iter_markers(take_path)])
-        t_conv, _ = best_time(lambda: convert(take_path, sm))
-        out = tmp / "out"
-        out.mkdir()
-        t_e2e, cpu_e2e = _timed(lambda: _solve_once(take_path, sm, rig_read, out))
-        fps = n / t_e2e
-        print(f"bare model predict (baseline)   {n / t_pred:12,.0f} frames/s")
-        print(f"read C3D alone (chunked)        {n / t_read:12,.0f} frames/s")
-        print(f"convert (read..solve, no write) {n / t_conv:12,.0f} frames/s")
-        print(f"end-to-end solve + glb + bvh    {fps:12,.0f} frames/s   = {fps / RATE:,.0f}x real time   "
-              f"{fps / (n / t_pred):.2f}x the bare predict   target >= {TARGET_FPS:,}: {'PASS' if fps >= TARGET_FPS else 'FAIL'}")
-        print(f"  the same per CPU second          {n / cpu_e2e:12,.0f} frames/s   (wall time counts other processes "
-              f"on a shared machine; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
-        print(f"  plus a fixed {t_load:.2f} s to load the model and the rig")
-
-        hour = tmp / "hour.c3d"
-        t = time.perf_counter()
-        _hour_c3d(take, hour)
-        print(f"1-hour C3D: {HOUR_FRAMES:,} frames x {take.n_markers} markers, {hour.stat().st_size / 1e6:,.0f} MB "
-              f"(written in {time.perf_counter() - t:.1f} s)")
-        base = _child(False, hour, model_path, rig_path, out)
-        run = _child(True, hour, model_path, rig_path, out)
-        assert run["frames"] == HOUR_FRAMES, run
-        mb = run["peak_mb"]
-        print(f"peak RSS, load model + rig only (baseline) {base['peak_mb']:8.0f} MB")
-        print(f"peak RSS, solve 1 hour to glb + bvh        {mb:8.0f} MB   (+{mb - base['peak_mb']:.0f} MB; "
-              f"{run['seconds']:.1f} s = {HOUR_FRAMES / run['seconds']:,.0f} frames/s)   "
-              f"target <= {TARGET_MB:,.0f} MB: {'PASS' if mb <= TARGET_MB else 'FAIL'}")
+        hour = out / "hour.c3d"
+        if not hour.exists():
+            _hour_c3d(read_markers(out / "take.c3d"), hour)
+        for s in args.solvers:
+            glb = out / f"{s}-hour.glb"
+            glb.unlink(missing_ok=True)
+            wall, mb = timed_cli("solve", hour, "--model", out / f"{s}.npz", "-o", glb)
+            glb.unlink(missing_ok=True)
+            good = mb <= TARGET_MB
+            ok &= good
+            print(f"1-hour take ({HOUR_FRAMES:,} frames), {s:6s} {wall:7.1f} s {HOUR_FRAMES / wall:10,.0f} frames/s  "
+                  f"peak RSS {mb:6.0f} MB  (target <= {TARGET_MB:,.0f} MB) {'PASS' if good else 'FAIL'}")
+    shutil.rmtree(out / "tmp", ignore_errors=True)
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -92,6 +92,8 @@ POSE_ALPHA = 1e-5
 POSE_STEPS = 1
 #: Share of the skin markers (and the least number) that stand in for missing stabilisation markers.
 QUIET_FRACTION, QUIET_MIN = 1 / 3, 4
+#: Robust reweightings of the fit on those stand-ins (the expression-aware refinement follows).
+QUIET_TUKEY_STEPS = 3
 #: Marker motion (m, RMS over the shapes) at which a marker counts half in the pose refit.
 RIGID_SCALE_M = 1e-3
 #: Pose/expression alternations after the first solve (:func:`_pose_from_fit`).
@@ -110,6 +112,8 @@ UNIT_FACTORS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 
 
 Predict = Callable[[np.ndarray], np.ndarray]
+#: ``fast(P, W0, coupled)``: weights of markers ``P`` started from the guess ``W0``, with or without the smoothing over time.
+FastPredict = Callable[[np.ndarray, "np.ndarray | None", bool], np.ndarray]
 Progress = Callable[[int, int], None]
 
 
@@ -137,6 +141,10 @@ class SessionModel:
     name : str
     rig_path : str or None
         The rig file the model was trained on (for glTF output).
+    fast : callable or None
+        For solvers that take them (the rig-aware ones): ``fast(P, W0, coupled)``,
+        the prediction started from a guess and, with ``coupled=False``,
+        without the smoothing over time (the pose refits' cheap solves).
     """
 
     layout: Any
@@ -153,6 +161,7 @@ class SessionModel:
     rig_path: str | None = None
     meta: dict[str, Any] = field(default_factory=dict)
     relocate: Callable[[np.ndarray], "SessionModel"] | None = None
+    fast: "FastPredict | None" = None
 
     @functools.cached_property
     def similarity(self):
@@ -238,6 +247,8 @@ class SessionModel:
         name = f"{model.solver_name} ({model.layout.name or 'layout'}, {model.rig_name or 'rig'})"
         session_model = cls.from_rig(rig, model.layout, predict, name=name, rig_path=rig_path, solver=model.solver_name,
                                      rig_aware=metric)
+        session_model.fast = _fast_predict(model.solver)
+        session_model.meta["coupled"] = getattr(model.solver, "smooth", 0) != 0  # smoothing over time ("auto" too)
         if metric and hasattr(model.solver, "A_"):
             session_model.relocate = functools.partial(_relocated, session_model, model.solver, rig)
         return session_model
@@ -245,6 +256,23 @@ class SessionModel:
     def relocated(self, offsets: np.ndarray) -> "SessionModel":
         """This model solving with each skin marker where the neutral stretch found it (rig-aware solvers only)."""
         return self if self.relocate is None else self.relocate(offsets)
+
+
+def _fast_predict(solver: Any) -> "FastPredict | None":
+    """``fast(P, W0, coupled)`` of a solver whose ``solve`` takes a guess (rig-aware solvers), else None."""
+    import inspect
+
+    solve = getattr(solver, "solve", None)
+    if solve is None or "W0" not in inspect.signature(solve).parameters:
+        return None
+    from ..solve.pairs import flatten_markers
+
+    def fast(P: np.ndarray, W0: np.ndarray | None = None, coupled: bool = False) -> np.ndarray:
+        X = flatten_markers(P)
+        W = np.asarray(solver.solve(X, W0=W0, coupled=coupled).weights, dtype=np.float64)
+        return np.clip(W.reshape(X.shape[0], -1), 0.0, 1.0)
+
+    return fast
 
 
 #: Offsets (m) below which a marker is left where the layout put it.
@@ -285,7 +313,7 @@ def _relocated(base: SessionModel, solver: Any, rig, offsets: np.ndarray) -> Ses
     deltas = base.deltas.copy()
     deltas[:, move] = Di[:, move]
     return dataclasses.replace(base, predict=predict, deltas=deltas, input_deltas=Di, relocate=None,
-                               meta=base.meta | {"relocated": int(move.sum())})
+                               fast=_fast_predict(solver), meta=base.meta | {"relocated": int(move.sum())})
 
 
 #: Largest distance (m) between the model's neutral markers and the layout on the given rig.
@@ -574,7 +602,7 @@ def neutral_offsets(X: np.ndarray, model: SessionModel, stable: np.ndarray | Non
     these offsets from every frame makes the model see the markers where it
     was trained to (a neutral-frame calibration). Markers not seen get 0.
     """
-    R, t, _, valid, _ = _head_poses(X, model.neutral, stable, opts.min_stable, rate)
+    R, t, _, valid, _ = _head_poses(X, model.neutral, stable, opts.min_stable, rate, _stand_ins(model, stable))
     S = np.matmul(X - t[:, None], R)
     if opts.refine_pose:
         rows = np.flatnonzero(valid & np.isfinite(S).all((1, 2)))
@@ -669,13 +697,21 @@ class _Accumulator:
         self.n = n
 
 
+def _stand_ins(model: SessionModel, stable: np.ndarray | None) -> bool:
+    """True when the head is fitted on the quiet stand-ins (fewer than 3 stabilisation markers among them)."""
+    return stable is not None and not (stable & ~model.quiet).any() and int((stable & model.stable).sum()) < 3
+
+
 def _head_poses(X: np.ndarray, ref: np.ndarray, stable: np.ndarray | None, min_stable: int,
-                rate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                rate: float, quiet: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per-frame head poses: R, t (NaN without a fit), stabilisation residual (mm), valid, fallback.
 
     The robust fit runs on the stabilisation markers' columns only (the
     other markers would only be carried along); frames that see fewer than
-    ``min_stable`` of them are fitted on every visible marker.
+    ``min_stable`` of them are fitted on every visible marker. ``quiet``:
+    the markers are the rig's quietest stand-ins (:attr:`SessionModel.quiet`),
+    which barely move, so the fit starts from a plain one (O(K) per frame,
+    not the O(K²) distance check) and reweights :data:`QUIET_TUKEY_STEPS` times.
     """
     n = X.shape[0]
     if stable is None:
@@ -691,7 +727,8 @@ def _head_poses(X: np.ndarray, ref: np.ndarray, stable: np.ndarray | None, min_s
         R[~valid], t[~valid] = np.nan, np.nan
         res = np.full(n, np.nan)
     else:
-        st = stabilise(X[:, cols], ref[cols], None, rate=rate, min_markers=3)
+        fit = {"init": "plain", "tukey_steps": QUIET_TUKEY_STEPS} if quiet else {}
+        st = stabilise(X[:, cols], ref[cols], None, rate=rate, min_markers=3, **fit)
         R, t = st.motion.rotations.copy(), st.motion.translations.copy()
         res, valid = st.residual_mm.copy(), st.valid.copy()
     few = np.isfinite(X[:, cols, 0]).sum(1) < min_stable
@@ -816,7 +853,8 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     ``offsets`` (K, 3): where the markers sit from the layout (head frame,
     :func:`neutral_offsets`), removed before anything reads the markers.
     """
-    R, t, _, valid, fallback = _head_poses(X, model.neutral + offsets, stable_mask, opts.min_stable, rate)
+    R, t, _, valid, fallback = _head_poses(X, model.neutral + offsets, stable_mask, opts.min_stable, rate,
+                                           _stand_ins(model, stable_mask))
     S = np.matmul(X - t[:, None], R) - offsets  # x_head = R.T (x - t), row-vector form; NaN where missing or no pose
     filled = fill_gaps(S, max_spline_frames=opts.max_spline_frames, max_rigid_frames=opts.max_rigid_frames)
     F = filled.positions
@@ -844,19 +882,11 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     W = np.zeros((X.shape[0], len(model.shape_names)))
     if ok.any():
         robust_seen = seen & skin[None]
-        W[ok] = _robust_predict(model, inputs[ok], robust_seen[ok])
-        if opts.refine_pose and skin.all() and model.meta.get("rig_aware"):  # no cap: alternate pose and expression
-            for _ in range(POSE_REFITS):
-                use = ok & valid
-                if not use.any():
-                    break
-                rows = np.flatnonzero(use)
-                E, d = _pose_from_fit(inputs[rows], W[rows], model)
-                S[rows] = np.matmul(S[rows] - d[:, None], E)
-                inputs[rows] = np.matmul(inputs[rows] - d[:, None], E)
-                t[rows] = t[rows] + np.einsum("nij,nj->ni", R[rows], d)
-                R[rows] = R[rows] @ E
-                W[rows] = _robust_predict(model, inputs[rows], robust_seen[rows])
+        refits = opts.refine_pose and skin.all() and model.meta.get("rig_aware")  # no cap: alternate pose and expression
+        quick = bool(refits) and model.fast is not None
+        W[ok], cur = _robust_predict(model, inputs[ok], robust_seen[ok], quick=quick)
+        if refits:
+            W, cur = _pose_refits(model, X.shape[0], ok & valid, ok, W, cur, inputs, S, R, t, robust_seen, quick)
     if not np.isfinite(W).all():
         raise SolveError("the model predicted non-finite weights")
     W = np.clip(W, model.lo, model.hi)
@@ -914,7 +944,46 @@ def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tu
     return E, d
 
 
-def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, steps: int = ROBUST_STEPS) -> np.ndarray:
+#: Pose refits re-solve only the frames whose correction moves a marker by more than this (metres).
+REFIT_TOL_M = 1e-6
+
+
+def _pose_refits(model: SessionModel, n: int, use: np.ndarray, ok: np.ndarray, W: np.ndarray, cur: np.ndarray,
+                 inputs: np.ndarray, S: np.ndarray, R: np.ndarray, t: np.ndarray, seen: np.ndarray,
+                 quick: bool) -> tuple[np.ndarray, np.ndarray]:
+    """:data:`POSE_REFITS` alternations of pose (:func:`_pose_from_fit`) and expression, in place on ``inputs, S, R, t``.
+
+    Each refit moves every frame's pose; only frames that moved a marker by
+    more than :data:`REFIT_TOL_M` are solved again (started from their
+    weights), the others are where the last solve put them. With ``quick``
+    the refits' solves are per frame (``model.fast``) and one final solve
+    with the model's smoothing over time gives the weights.
+    """
+    winsor = np.full_like(inputs, np.nan)
+    winsor[ok] = cur
+    for _ in range(POSE_REFITS):
+        rows = np.flatnonzero(use)
+        if not rows.size:
+            break
+        E, d = _pose_from_fit(inputs[rows], W[rows], model)
+        new = np.matmul(inputs[rows] - d[:, None], E)
+        moved = np.abs(new - inputs[rows]).max((1, 2)) > REFIT_TOL_M
+        S[rows] = np.matmul(S[rows] - d[:, None], E)
+        winsor[rows] = np.matmul(winsor[rows] - d[:, None], E)
+        inputs[rows] = new
+        t[rows] = t[rows] + np.einsum("nij,nj->ni", R[rows], d)
+        R[rows] = R[rows] @ E
+        mv = rows[moved]
+        if not mv.size:
+            break
+        W[mv], winsor[mv] = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv])
+    if quick and model.meta.get("coupled", True):
+        W[ok] = model.fast(winsor[ok], W[ok], True)
+    return W, winsor[ok]
+
+
+def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, steps: int = ROBUST_STEPS, *,
+                    quick: bool = False, W0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Weights of complete ``inputs`` (n, K, 3), markers that stray from the solved rig pulled in (Huber IRLS).
 
     The model is a black box, so each step winsorises the observed markers
@@ -922,11 +991,18 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
     scales from the rig at the current weights is moved onto that distance
     (Huber's pseudo-observations), and the weights are predicted again. A
     displaced or mislabelled marker then pulls like a marker at the
-    threshold, not like one 10 mm away.
+    threshold, not like one 10 mm away. Returns the weights and the
+    winsorised inputs they were predicted from. ``quick``: solved per frame
+    with ``model.fast``, started from ``W0`` (then from the last step's weights).
     """
-    W = np.asarray(model.predict(inputs), dtype=np.float64)
+    fast = model.fast if quick else None
+
+    def predict(P: np.ndarray, guess: np.ndarray | None) -> np.ndarray:
+        return np.asarray(model.predict(P) if fast is None else fast(P, guess, False), dtype=np.float64)
+
+    W = predict(inputs, W0)
     if steps <= 0 or not seen.any() or not model.meta.get("rig_aware", True):
-        return W  # a learned map's solved face is too rough to tell a stray marker (SOGP: 0.33 -> 0.72 mm with it)
+        return W, inputs  # a learned map's solved face is too rough to tell a stray marker (SOGP: 0.33 -> 0.72 mm with it)
     D = model.input_deltas.reshape(model.input_deltas.shape[0], -1)
     cur = inputs
     for _ in range(steps):
@@ -941,8 +1017,8 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
             break
         cur = fit + f[..., None] * (inputs - fit)
         rows = np.flatnonzero((f < 1.0).any(1))
-        W[rows] = np.asarray(model.predict(cur[rows]), dtype=np.float64)
-    return W
+        W[rows] = predict(cur[rows], W[rows])
+    return W, cur
 
 
 def _needs_assignment(X: np.ndarray, C: np.ndarray, pred: np.ndarray, base: np.ndarray, gate_m: float) -> np.ndarray:

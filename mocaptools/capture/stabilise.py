@@ -132,8 +132,14 @@ def _initial_weights(reference: np.ndarray, observed: np.ndarray, used: np.ndarr
 
 
 def robust_rigid_fit(reference: np.ndarray, observed: np.ndarray, mask: np.ndarray, *, huber_steps: int = 0,
-                     tukey_steps: int = 8, noise_floor: float = 1e-5, tol: float = 1e-2) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                     tukey_steps: int = 8, noise_floor: float = 1e-5, tol: float = 1e-2,
+                     init: str = "distances") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """IRLS rigid fit of ``reference`` (K, 3) onto ``observed`` (n, K, 3) over markers in ``mask`` (n, K).
+
+    ``init="distances"`` starts from :func:`distance_consistency` (O(K²) per
+    frame: safe when up to half the markers move); ``"plain"`` from one
+    unweighted fit (O(K): for markers chosen to barely move, such as the
+    rig's quietest ones).
 
     Returns R (n, 3, 3), t (n, 3), final weights (n, K) and ok (n,).
     ``noise_floor`` (metres) bounds the robust scale from below, so a noise-free
@@ -143,7 +149,7 @@ def robust_rigid_fit(reference: np.ndarray, observed: np.ndarray, mask: np.ndarr
     """
     used = mask & np.isfinite(observed).all(-1)
     X = np.where(used[..., None], observed, 0.0)
-    W = _initial_weights(reference, X, used, noise_floor)
+    W = _initial_weights(reference, X, used, noise_floor) if init == "distances" else used.astype(np.float64)
     R, t, ok = weighted_kabsch(reference, X, W)
     active = np.arange(X.shape[0])
     for step in range(huber_steps + tukey_steps):
@@ -176,7 +182,7 @@ def _fit_columns(ref: np.ndarray, X: np.ndarray, use: np.ndarray, cols: np.ndarr
 
 def stabilise(take: MarkerTake | np.ndarray, reference: np.ndarray, stable: np.ndarray | list[str] | None = None, *,
               min_markers: int = 3, rate: float | None = None, noise_floor_mm: float = 0.01,
-              huber_steps: int = 0, tukey_steps: int = 8) -> Stabilised:
+              huber_steps: int = 0, tukey_steps: int = 8, init: str = "distances") -> Stabilised:
     """Remove the rigid head motion from marker trajectories.
 
     Parameters
@@ -193,6 +199,8 @@ def stabilise(take: MarkerTake | np.ndarray, reference: np.ndarray, stable: np.n
         on all visible markers (``fallback``).
     noise_floor_mm : float, default=0.01
         Smallest robust scale: residuals below a few times this are never rejected.
+    init : {"distances", "plain"}
+        Start of the reweighting (:func:`robust_rigid_fit`).
     """
     if isinstance(take, MarkerTake):
         X, labels, rate = take.positions, take.labels, take.rate
@@ -226,7 +234,9 @@ def stabilise(take: MarkerTake | np.ndarray, reference: np.ndarray, stable: np.n
     n = X.shape[0]
     R, t = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3))
     W, ok = np.zeros((n, K)), np.zeros(n, dtype=bool)
-    fit = {"huber_steps": huber_steps, "tukey_steps": tukey_steps, "noise_floor": noise_floor_mm * 1e-3}
+    if init not in ("distances", "plain"):
+        raise MocapError(f"stabilise: init must be 'distances' or 'plain', got {init!r}")
+    fit = {"huber_steps": huber_steps, "tukey_steps": tukey_steps, "noise_floor": noise_floor_mm * 1e-3, "init": init}
     # most frames see their stabilisation markers: fit those on the stable columns only
     _fit_columns(ref, X, seen, np.flatnonzero(mask), np.flatnonzero(~fallback), R, t, W, ok, **fit)
     _fit_columns(ref, X, seen, np.arange(K), np.flatnonzero(fallback), R, t, W, ok, **fit)

@@ -52,6 +52,8 @@ MISSING_ITERATIONS = 4
 STRENGTH_GRID = (1.0, 3.0, 10.0, 30.0, 100.0, 1000.0, float("inf"))
 #: Prior strength without a ROM to choose it on (or a ROM too short to hold out blocks).
 FALLBACK_STRENGTH = 10.0
+#: Frames the prior's EM steps look at (an even subsample of a longer take; the last E-step sees every frame).
+EM_FRAMES = 2048
 #: Held-out ROM parts, frames per held-out block, and the shortest block worth scoring.
 CV_FOLDS, CV_BLOCK, CV_MIN_BLOCK = 4, 300, 10
 
@@ -434,21 +436,25 @@ class _RigAwareSolver(_StateMixin, RegressorMixin, BaseEstimator):
         return W[:, 0] if self.y_1d_ else W
 
     def _per_frame(self, Hc: np.ndarray, B: np.ndarray, obs: np.ndarray, prior_h: np.ndarray, prior_r: np.ndarray,
-                   inv_s2: float, lo, hi) -> np.ndarray:
-        """Per-frame bounded solve; frames with missing coordinates get their own normal matrix."""
+                   inv_s2: float, lo, hi, W0: np.ndarray | None = None) -> np.ndarray:
+        """Per-frame bounded solve; frames with missing coordinates get their own normal matrix.
+
+        ``W0`` (N, L): a guess whose bound set starts the pivoting (:func:`box_qp`).
+        """
         N = B.shape[0]
         W = np.empty((N, self.A_.shape[1]))
         full = obs.all(1)
         Bz = np.where(obs, B, 0.0)
         R = (Bz @ self.A_) * inv_s2 + prior_r
+        guess = (lambda rows: None) if W0 is None else (lambda rows: W0[rows])
         if full.any():
-            W[full] = box_qp(Hc, R[full], lo, hi)
+            W[full] = box_qp(Hc, R[full], lo, hi, W0=guess(full))
         part = np.flatnonzero(~full)
         for s in range(0, part.size, 256):
             rows = part[s : s + 256]
             Am = obs[rows][:, :, None] * self.A_[None]
             Hn = np.einsum("nmi,mj->nij", Am, self.A_) * inv_s2 + prior_h
-            W[rows] = box_qp(Hn, R[rows], lo, hi)
+            W[rows] = box_qp(Hn, R[rows], lo, hi, W0=guess(rows))
         return W
 
     def _smoothed(self, Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W) -> np.ndarray:
@@ -495,17 +501,22 @@ class BoundedLSQSolver(_RigAwareSolver):
         self._check_bounds()
 
     @single_blas
-    def solve(self, X: np.ndarray) -> RigSolveResult:
-        """Weights of every frame (and the smoothing used)."""
+    def solve(self, X: np.ndarray, *, W0: np.ndarray | None = None, coupled: bool = True) -> RigSolveResult:
+        """Weights of every frame (and the smoothing used).
+
+        ``W0``: a guess (N, L) that starts the bounded solve (the previous
+        refit of the same frames); ``coupled=False`` leaves out the smoothing
+        over time (a quick per-frame answer, e.g. for the session's pose refits).
+        """
         B, obs, lo, hi = self._inputs(X)
         L = self.A_.shape[1]
         scale = self._scale()
         reg = (self.alpha + 1e-12) * scale * np.eye(L)
         Hc = self._gram() + reg
         zero = np.zeros(L)
-        W = self._per_frame(Hc, B, obs, reg, zero, 1.0, lo, hi)
+        W = self._per_frame(Hc, B, obs, reg, zero, 1.0, lo, hi, W0)
         lam = np.full(L, self.smooth * scale)
-        if self.smooth > 0 and B.shape[0] >= 3:
+        if coupled and self.smooth > 0 and B.shape[0] >= 3:
             W = self._smoothed(Hc, B, obs, zero, 1.0, lam, lo, hi, W)
         return RigSolveResult(W, float("nan"), lam)
 
@@ -651,8 +662,9 @@ class PriorLSQSolver(_RigAwareSolver):
         return float(STRENGTH_GRID[int(np.argmin(rms))]), {float(nu): float(r) for nu, r in zip(STRENGTH_GRID, rms)}
 
     @single_blas
-    def solve(self, X: np.ndarray) -> RigSolveResult:
-        """Weights and the noise, prior and smoothness the solve used."""
+    def solve(self, X: np.ndarray, *, W0: np.ndarray | None = None, coupled: bool = True) -> RigSolveResult:
+        """Weights and the noise, prior and smoothness the solve used (``W0``, ``coupled``: as in
+        :meth:`BoundedLSQSolver.solve`)."""
         B, obs, lo, hi = self._inputs(X)
         N, L = B.shape[0], self.A_.shape[1]
         if self.noise is not None:
@@ -673,9 +685,9 @@ class PriorLSQSolver(_RigAwareSolver):
         prec = _inv_spd(cov)
         Hc = AtA + prec
         prior_r = prec @ mu
-        W = self._per_frame(Hc, B, obs, prec, prior_r, inv_s2, lo, hi)
+        W = self._per_frame(Hc, B, obs, prec, prior_r, inv_s2, lo, hi, W0)
         lam = self._smoothness(M, Pc, AtA)
-        if lam.any() and N >= 3:
+        if coupled and lam.any() and N >= 3:
             W = self._smoothed(Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W)
         return RigSolveResult(W, sigma, lam, mu, cov)
 
@@ -691,31 +703,35 @@ class PriorLSQSolver(_RigAwareSolver):
             cov = cov + np.diag(np.where(np.isfinite(span), span, 1.0) ** 2 / 12.0)
         N, L = B.shape[0], self.A_.shape[1]
         nu = self._strength()
-        full = obs.all(1)
-        Bz = np.where(obs, B, 0.0)
-        AtB = (Bz @ self.A_) * inv_s2
-        part = np.flatnonzero(~full)
-        Hpart = None
-        if part.size:
-            Am = obs[part][:, :, None] * self.A_[None]
-            Hpart = np.einsum("nmi,mj->nij", Am, self.A_) * inv_s2
         iters = self.em_iter if np.isfinite(nu) else 0
-        for _ in range(iters + 1):
+        # the EM steps on an even subsample (sums scaled up to the take), the last E-step on every frame
+        sub = np.arange(N) if N <= EM_FRAMES else np.unique(np.linspace(0, N - 1, EM_FRAMES).round().astype(np.intp))
+        scale = N / sub.size
+        AtB = (np.where(obs, B, 0.0) @ self.A_) * inv_s2
+
+        def e_step(rows: np.ndarray, prec: np.ndarray, Pc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            full = obs[rows].all(1)
+            M = (AtB[rows] + prec @ mu) @ Pc
+            P_sum = Pc * int(full.sum())
+            part = rows[~full]
+            if part.size:
+                Am = obs[part][:, :, None] * self.A_[None]
+                Pn = np.linalg.inv(np.einsum("nmi,mj->nij", Am, self.A_) * inv_s2 + prec)
+                M[~full] = np.einsum("nij,nj->ni", Pn, AtB[part] + prec @ mu)
+                P_sum = P_sum + Pn.sum(0)
+            return M, P_sum
+
+        for it in range(iters + 1):
             prec = _inv_spd(cov)
             Pc = _inv_spd(AtA + prec)
-            M = np.empty((N, L))
-            M[full] = (AtB[full] + prec @ mu) @ Pc
-            P_sum = Pc * int(full.sum())
-            if part.size:
-                Pn = np.linalg.inv(Hpart + prec)
-                M[part] = np.einsum("nij,nj->ni", Pn, AtB[part] + prec @ mu)
-                P_sum = P_sum + Pn.sum(0)
-            if _ == iters:
+            if it == iters:
+                M, _ = e_step(np.arange(N), prec, Pc)
                 break
-            mu = (nu * mu0 + M.sum(0)) / (nu + N)
+            M, P_sum = e_step(sub, prec, Pc)
+            mu = (nu * mu0 + scale * M.sum(0)) / (nu + N)
             dM = M - mu
             d0 = mu - mu0
-            cov = (nu * (cov0 + np.outer(d0, d0)) + dM.T @ dM + P_sum) / (nu + N)
+            cov = (nu * (cov0 + np.outer(d0, d0)) + scale * (dM.T @ dM + P_sum)) / (nu + N)
             cov = (cov + cov.T) / 2.0
         return mu, cov, M, Pc
 

@@ -117,6 +117,8 @@ def _tolerances(H: np.ndarray, R: np.ndarray, lo: np.ndarray, hi: np.ndarray) ->
 
 def _solve_free_dense(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Minimiser over the free variables with the others at their bounds, frames batched."""
+    if H.ndim == 2:
+        return _solve_free_shared(H, R, state, lo, hi)
     n, L = R.shape
     out = np.empty((n, L))
     eye = np.eye(L)
@@ -133,13 +135,44 @@ def _solve_free_dense(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.nd
     return out
 
 
+def _solve_free_shared(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """:func:`_solve_free_dense` for one ``H`` shared by every frame: the free block only, frames grouped by its size.
+
+    A frame with m free weights needs an m × m system, not the L × L one
+    with the bound rows masked out; a face take has about half its shapes at
+    zero, so each factorisation costs a fifth to an eighth. (Grouping frames
+    by their free set instead finds nothing to share on a face take: with
+    53 shapes nearly every frame has its own.)
+    """
+    n, L = R.shape
+    f = state == FREE
+    Wb = _bound_values(state, lo, hi)
+    rhs = R - Wb @ H
+    m = f.sum(1)
+    order = np.argsort(~f, axis=1, kind="stable")  # the free indices first, in increasing order
+    out = Wb
+    for size in np.unique(m):
+        if size == 0:
+            continue
+        rows = np.flatnonzero(m == size)
+        if size == L:
+            out[rows] = linalg.cho_solve(linalg.cho_factor(H, check_finite=False), rhs[rows].T, check_finite=False).T
+            continue
+        for s in range(0, rows.size, CHUNK):
+            r = rows[s : s + CHUNK]
+            ii = order[r, :size]
+            x = np.linalg.solve(H[ii[:, :, None], ii[:, None, :]], np.take_along_axis(rhs[r], ii, axis=1)[..., None])
+            out[r[:, None], ii] = x[..., 0]
+    return out
+
+
 def _grad_dense(H: np.ndarray, W: np.ndarray, R: np.ndarray) -> np.ndarray:
     return (W @ H if H.ndim == 2 else np.einsum("nij,nj->ni", H, W)) - R
 
 
 @single_blas
 def box_qp(
-    H: np.ndarray, R: np.ndarray, lo=0.0, hi=1.0, *, max_iter: int | None = None
+    H: np.ndarray, R: np.ndarray, lo=0.0, hi=1.0, *, max_iter: int | None = None, W0: np.ndarray | None = None
 ) -> np.ndarray:
     """Solve ``min ½wᵀHw − rᵀw, lo ≤ w ≤ hi`` for every row r of ``R``.
 
@@ -154,6 +187,10 @@ def box_qp(
         Active-set steps allowed per frame after pivoting (default 10·L + 10);
         frames still unsettled then (degenerate ties) are solved one by one
         with scipy's bounded least squares.
+    W0 : array of shape (N, L), optional
+        A guess (the answer to nearby right-hand sides: the previous refit of
+        the same frames): its bound set starts the pivoting, which then
+        settles in one or two steps instead of five or six.
 
     Returns
     -------
@@ -174,7 +211,7 @@ def box_qp(
     if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
         return W
     tol_w, tol_g = _tolerances(H, R, lo, hi)
-    state = _initial_state(W, lo, hi)
+    state = _initial_state(W if W0 is None else np.asarray(W0, dtype=np.float64).reshape(N, L), lo, hi)
     best_state = state.copy()
     todo = np.arange(N)
     best = np.full(N, L + 1)
