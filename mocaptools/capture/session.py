@@ -112,8 +112,9 @@ UNIT_FACTORS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 
 
 Predict = Callable[[np.ndarray], np.ndarray]
-#: ``fast(P, W0, coupled)``: weights of markers ``P`` started from the guess ``W0``, with or without the smoothing over time.
-FastPredict = Callable[[np.ndarray, "np.ndarray | None", bool], np.ndarray]
+#: ``fast(P, W0, polish, like)`` → ``(W, info)``: weights of markers ``P`` started from the guess ``W0``, the smoothed
+#: solve exact or not, the per-take estimates (noise, prior, smoothing) those of the earlier solve ``like``.
+FastPredict = Callable[[np.ndarray, "np.ndarray | None", bool, Any], tuple[np.ndarray, Any]]
 Progress = Callable[[int, int], None]
 
 
@@ -142,9 +143,10 @@ class SessionModel:
     rig_path : str or None
         The rig file the model was trained on (for glTF output).
     fast : callable or None
-        For solvers that take them (the rig-aware ones): ``fast(P, W0, coupled)``,
-        the prediction started from a guess and, with ``coupled=False``,
-        without the smoothing over time (the pose refits' cheap solves).
+        For solvers that take them (the rig-aware ones): ``fast(P, W0, polish, like)``,
+        the prediction started from a guess, with ``polish=False`` the
+        smoothed solve left at its ADMM answer, with ``like`` (the ``info`` an
+        earlier call returned) its per-take estimates reused: the pose refits' cheap solves.
     """
 
     layout: Any
@@ -248,7 +250,6 @@ class SessionModel:
         session_model = cls.from_rig(rig, model.layout, predict, name=name, rig_path=rig_path, solver=model.solver_name,
                                      rig_aware=metric)
         session_model.fast = _fast_predict(model.solver)
-        session_model.meta["coupled"] = getattr(model.solver, "smooth", 0) != 0  # smoothing over time ("auto" too)
         if metric and hasattr(model.solver, "A_"):
             session_model.relocate = functools.partial(_relocated, session_model, model.solver, rig)
         return session_model
@@ -259,18 +260,18 @@ class SessionModel:
 
 
 def _fast_predict(solver: Any) -> "FastPredict | None":
-    """``fast(P, W0, coupled)`` of a solver whose ``solve`` takes a guess (rig-aware solvers), else None."""
+    """``fast(P, W0, polish, like)`` of a solver whose ``solve`` takes them (rig-aware solvers), else None."""
     import inspect
 
     solve = getattr(solver, "solve", None)
-    if solve is None or "W0" not in inspect.signature(solve).parameters:
+    if solve is None or not {"W0", "polish", "like"} <= set(inspect.signature(solve).parameters):
         return None
     from ..solve.pairs import flatten_markers
 
-    def fast(P: np.ndarray, W0: np.ndarray | None = None, coupled: bool = False) -> np.ndarray:
+    def fast(P: np.ndarray, W0: np.ndarray | None = None, polish: bool = False, like: Any = None) -> tuple[np.ndarray, Any]:
         X = flatten_markers(P)
-        W = np.asarray(solver.solve(X, W0=W0, coupled=coupled).weights, dtype=np.float64)
-        return np.clip(W.reshape(X.shape[0], -1), 0.0, 1.0)
+        info = solver.solve(X, W0=W0, polish=polish, like=like)
+        return np.clip(np.asarray(info.weights, dtype=np.float64).reshape(X.shape[0], -1), 0.0, 1.0), info
 
     return fast
 
@@ -884,9 +885,9 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
         robust_seen = seen & skin[None]
         refits = opts.refine_pose and skin.all() and model.meta.get("rig_aware")  # no cap: alternate pose and expression
         quick = bool(refits) and model.fast is not None
-        W[ok], cur = _robust_predict(model, inputs[ok], robust_seen[ok], quick=quick)
+        W[ok], cur, info = _robust_predict(model, inputs[ok], robust_seen[ok], quick=quick)
         if refits:
-            W, cur = _pose_refits(model, X.shape[0], ok & valid, ok, W, cur, inputs, S, R, t, robust_seen, quick)
+            W = _pose_refits(model, ok & valid, ok, W, cur, info, inputs, S, R, t, robust_seen, quick)
     if not np.isfinite(W).all():
         raise SolveError("the model predicted non-finite weights")
     W = np.clip(W, model.lo, model.hi)
@@ -948,16 +949,18 @@ def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tu
 REFIT_TOL_M = 1e-6
 
 
-def _pose_refits(model: SessionModel, n: int, use: np.ndarray, ok: np.ndarray, W: np.ndarray, cur: np.ndarray,
+def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.ndarray, cur: np.ndarray, info: Any,
                  inputs: np.ndarray, S: np.ndarray, R: np.ndarray, t: np.ndarray, seen: np.ndarray,
-                 quick: bool) -> tuple[np.ndarray, np.ndarray]:
+                 quick: bool) -> np.ndarray:
     """:data:`POSE_REFITS` alternations of pose (:func:`_pose_from_fit`) and expression, in place on ``inputs, S, R, t``.
 
     Each refit moves every frame's pose; only frames that moved a marker by
     more than :data:`REFIT_TOL_M` are solved again (started from their
     weights), the others are where the last solve put them. With ``quick``
-    the refits' solves are per frame (``model.fast``) and one final solve
-    with the model's smoothing over time gives the weights.
+    the refits' solves start from the last weights, reuse the first solve's
+    per-take estimates (noise, adapted prior, smoothing) and stop a smoothing
+    solver at its ADMM answer (``model.fast``); one exact solve of the last
+    winsorised markers gives the weights.
     """
     winsor = np.full_like(inputs, np.nan)
     winsor[ok] = cur
@@ -976,14 +979,15 @@ def _pose_refits(model: SessionModel, n: int, use: np.ndarray, ok: np.ndarray, W
         mv = rows[moved]
         if not mv.size:
             break
-        W[mv], winsor[mv] = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv])
-    if quick and model.meta.get("coupled", True):
-        W[ok] = model.fast(winsor[ok], W[ok], True)
-    return W, winsor[ok]
+        W[mv], winsor[mv], _ = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv], like=info)
+    if quick:
+        W[ok] = model.fast(winsor[ok], W[ok], True, None)[0]  # the take's prior again, from the refitted poses
+    return W
 
 
 def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, steps: int = ROBUST_STEPS, *,
-                    quick: bool = False, W0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    quick: bool = False, W0: np.ndarray | None = None,
+                    like: Any = None) -> tuple[np.ndarray, np.ndarray, Any]:
     """Weights of complete ``inputs`` (n, K, 3), markers that stray from the solved rig pulled in (Huber IRLS).
 
     The model is a black box, so each step winsorises the observed markers
@@ -991,18 +995,26 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
     scales from the rig at the current weights is moved onto that distance
     (Huber's pseudo-observations), and the weights are predicted again. A
     displaced or mislabelled marker then pulls like a marker at the
-    threshold, not like one 10 mm away. Returns the weights and the
-    winsorised inputs they were predicted from. ``quick``: solved per frame
-    with ``model.fast``, started from ``W0`` (then from the last step's weights).
+    threshold, not like one 10 mm away. Returns the weights, the
+    winsorised inputs they were predicted from and the first solve's
+    ``info`` (``quick`` only, else None). ``quick``: solved with
+    ``model.fast`` (not polished), started from ``W0``, then from the last
+    step's weights, the per-take estimates those of ``like`` (else of the first solve).
     """
     fast = model.fast if quick else None
+    info = like
 
     def predict(P: np.ndarray, guess: np.ndarray | None) -> np.ndarray:
-        return np.asarray(model.predict(P) if fast is None else fast(P, guess, False), dtype=np.float64)
+        nonlocal info
+        if fast is None:
+            return np.asarray(model.predict(P), dtype=np.float64)
+        out, got = fast(P, guess, False, info)
+        info = got if info is None else info
+        return out
 
     W = predict(inputs, W0)
     if steps <= 0 or not seen.any() or not model.meta.get("rig_aware", True):
-        return W, inputs  # a learned map's solved face is too rough to tell a stray marker (SOGP: 0.33 -> 0.72 mm with it)
+        return W, inputs, info  # a learned map's solved face is too rough to tell a stray marker (SOGP: 0.33 -> 0.72 mm with it)
     D = model.input_deltas.reshape(model.input_deltas.shape[0], -1)
     cur = inputs
     for _ in range(steps):
@@ -1018,7 +1030,7 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
         cur = fit + f[..., None] * (inputs - fit)
         rows = np.flatnonzero((f < 1.0).any(1))
         W[rows] = predict(cur[rows], W[rows])
-    return W, cur
+    return W, cur, info
 
 
 def _needs_assignment(X: np.ndarray, C: np.ndarray, pred: np.ndarray, base: np.ndarray, gate_m: float) -> np.ndarray:

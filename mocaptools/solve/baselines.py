@@ -52,8 +52,9 @@ MISSING_ITERATIONS = 4
 STRENGTH_GRID = (1.0, 3.0, 10.0, 30.0, 100.0, 1000.0, float("inf"))
 #: Prior strength without a ROM to choose it on (or a ROM too short to hold out blocks).
 FALLBACK_STRENGTH = 10.0
-#: Frames the prior's EM steps look at (an even subsample of a longer take; the last E-step sees every frame).
-EM_FRAMES = 2048
+#: Frames the prior's EM steps look at (an even subsample of a longer take, e.g. a whole take passed at once; the
+#: last E-step sees every frame). A session's chunks are this long.
+EM_FRAMES = 8192
 #: Held-out ROM parts, frames per held-out block, and the shortest block worth scoring.
 CV_FOLDS, CV_BLOCK, CV_MIN_BLOCK = 4, 300, 10
 
@@ -457,13 +458,13 @@ class _RigAwareSolver(_StateMixin, RegressorMixin, BaseEstimator):
             W[rows] = box_qp(Hn, R[rows], lo, hi, W0=guess(rows))
         return W
 
-    def _smoothed(self, Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W) -> np.ndarray:
+    def _smoothed(self, Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish: bool = True) -> np.ndarray:
         """Frames coupled by smoothing; missing coordinates re-filled from the current fit (a majorise-minimise step)."""
         missing = ~obs
         for _ in range(MISSING_ITERATIONS if missing.any() else 1):
             Bf = np.where(missing, W @ self.A_.T, B)
             R = (Bf @ self.A_) * inv_s2 + prior_r
-            W = smooth_box_qp(Hc, R, lam, lo, hi, W0=W)
+            W = smooth_box_qp(Hc, R, lam, lo, hi, W0=W, polish=int(polish))
         return W
 
 
@@ -501,12 +502,15 @@ class BoundedLSQSolver(_RigAwareSolver):
         self._check_bounds()
 
     @single_blas
-    def solve(self, X: np.ndarray, *, W0: np.ndarray | None = None, coupled: bool = True) -> RigSolveResult:
+    def solve(self, X: np.ndarray, *, W0: np.ndarray | None = None, polish: bool = True,
+              like: RigSolveResult | None = None) -> RigSolveResult:
         """Weights of every frame (and the smoothing used).
 
         ``W0``: a guess (N, L) that starts the bounded solve (the previous
-        refit of the same frames); ``coupled=False`` leaves out the smoothing
-        over time (a quick per-frame answer, e.g. for the session's pose refits).
+        refit of the same frames); ``polish=False`` keeps the smoothed
+        solve's ADMM answer (weights within about 1e-5) without the exact
+        banded pivoting step (:func:`smooth_box_qp`), a third of the cost;
+        ``like``, an earlier solve, has nothing this solver estimates per take.
         """
         B, obs, lo, hi = self._inputs(X)
         L = self.A_.shape[1]
@@ -516,8 +520,8 @@ class BoundedLSQSolver(_RigAwareSolver):
         zero = np.zeros(L)
         W = self._per_frame(Hc, B, obs, reg, zero, 1.0, lo, hi, W0)
         lam = np.full(L, self.smooth * scale)
-        if coupled and self.smooth > 0 and B.shape[0] >= 3:
-            W = self._smoothed(Hc, B, obs, zero, 1.0, lam, lo, hi, W)
+        if self.smooth > 0 and B.shape[0] >= 3:
+            W = self._smoothed(Hc, B, obs, zero, 1.0, lam, lo, hi, W, polish)
         return RigSolveResult(W, float("nan"), lam)
 
 
@@ -662,34 +666,49 @@ class PriorLSQSolver(_RigAwareSolver):
         return float(STRENGTH_GRID[int(np.argmin(rms))]), {float(nu): float(r) for nu, r in zip(STRENGTH_GRID, rms)}
 
     @single_blas
-    def solve(self, X: np.ndarray, *, W0: np.ndarray | None = None, coupled: bool = True) -> RigSolveResult:
-        """Weights and the noise, prior and smoothness the solve used (``W0``, ``coupled``: as in
-        :meth:`BoundedLSQSolver.solve`)."""
+    def solve(self, X: np.ndarray, *, W0: np.ndarray | None = None, polish: bool = True,
+              like: RigSolveResult | None = None) -> RigSolveResult:
+        """Weights and the noise, prior and smoothness the solve used (``W0``, ``polish``: as in
+        :meth:`BoundedLSQSolver.solve`).
+
+        ``like``: an earlier solve of (nearly) the same frames whose noise,
+        adapted prior and smoothing are used again, without the EM (the
+        session's pose refits move the markers by micrometres).
+        """
         B, obs, lo, hi = self._inputs(X)
         N, L = B.shape[0], self.A_.shape[1]
-        if self.noise is not None:
-            sigma = float(self.noise)
+        if like is not None:
+            sigma, mu, cov, lam = like.noise, like.prior_mean, like.prior_cov, like.smooth
+            inv_s2 = 1.0 / sigma**2
+            AtA = self._gram() * inv_s2
         else:
-            est = estimate_noise(self.A_, B)
-            if not np.isfinite(est):
-                est = estimate_noise_marginal(self.A_, B, self.prior_mean_, self.prior_cov_)
-            if not np.isfinite(est):
-                raise SolveError(
-                    f"cannot estimate the marker noise: no frame has more than {L} observed coordinates "
-                    "and none is complete; pass noise= in metres"
-                )
-            sigma = max(est, NOISE_FLOOR)
-        inv_s2 = 1.0 / sigma**2
-        AtA = self._gram() * inv_s2
-        mu, cov, M, Pc = self._adapt_prior(B, obs, AtA, inv_s2)
+            sigma = self._noise(B)
+            inv_s2 = 1.0 / sigma**2
+            AtA = self._gram() * inv_s2
+            mu, cov, M, Pc = self._adapt_prior(B, obs, AtA, inv_s2)
+            lam = self._smoothness(M, Pc, AtA)
         prec = _inv_spd(cov)
         Hc = AtA + prec
         prior_r = prec @ mu
         W = self._per_frame(Hc, B, obs, prec, prior_r, inv_s2, lo, hi, W0)
-        lam = self._smoothness(M, Pc, AtA)
-        if coupled and lam.any() and N >= 3:
-            W = self._smoothed(Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W)
+        if lam.any() and N >= 3:
+            W = self._smoothed(Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish)
         return RigSolveResult(W, sigma, lam, mu, cov)
+
+    def _noise(self, B: np.ndarray) -> float:
+        """σ (metres): the one given, else estimated from the take's displacements ``B``."""
+        L = self.A_.shape[1]
+        if self.noise is not None:
+            return float(self.noise)
+        est = estimate_noise(self.A_, B)
+        if not np.isfinite(est):
+            est = estimate_noise_marginal(self.A_, B, self.prior_mean_, self.prior_cov_)
+        if not np.isfinite(est):
+            raise SolveError(
+                f"cannot estimate the marker noise: no frame has more than {L} observed coordinates "
+                "and none is complete; pass noise= in metres"
+            )
+        return max(est, NOISE_FLOOR)
 
     def _adapt_prior(self, B, obs, AtA, inv_s2):
         """EM for the take's Gaussian weight prior, with the ROM prior as an inverse-Wishart hyperprior."""

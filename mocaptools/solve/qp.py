@@ -344,32 +344,45 @@ def _matvec(H: np.ndarray, lam: np.ndarray, W: np.ndarray) -> np.ndarray:
     return (W @ H if H.ndim == 2 else np.einsum("nij,nj->ni", H, W)) + _dtd_apply(W) * lam
 
 
+#: Frames whose entries of the banded matrix are built at a time (bounds the temporaries to tens of MB).
+BAND_BLOCK = 512
+
+
 def _banded_solver(H, lam, free, diags):
-    """Cholesky factor of the coupled system restricted to the ``free`` variables (banded, frame-major)."""
+    """Cholesky factor of the coupled system restricted to the ``free`` variables (banded, frame-major).
+
+    The band is filled block of frames by block, so the index temporaries
+    stay small whatever the take's length (a chunk of 8,192 frames × 53
+    shapes has 12 million within-frame pairs).
+    """
     N, L = free.shape
     nf = int(free.sum())
     pos = np.cumsum(free.ravel()).reshape(N, L) - 1  # rank of each free variable, frame-major
-    rows, cols, vals = [], [], []
-    # within a frame: H (shared or per frame) plus λ_l · (D₂ᵀD₂)_nn on the diagonal
-    ia, ib = np.triu_indices(L)
-    n_idx, pair = np.nonzero(free[:, ia] & free[:, ib])
-    a, b = ia[pair], ib[pair]
-    hv = H[a, b] if H.ndim == 2 else H[n_idx, a, b]
-    rows.append(pos[n_idx, a])
-    cols.append(pos[n_idx, b])
-    vals.append(hv + np.where(a == b, lam[a] * diags[0][n_idx], 0.0))
-    # across frames: the same shape at n and n+k, k = 1, 2
+    u = int(max(free.sum(1).max(initial=1) - 1, 0))
     for k in (1, 2):
-        n_idx, l_idx = np.nonzero(free[:-k] & free[k:])
-        rows.append(pos[n_idx, l_idx])
-        cols.append(pos[n_idx + k, l_idx])
-        vals.append(lam[l_idx] * diags[k][n_idx])
-    rows, cols, vals = (np.concatenate(x) for x in (rows, cols, vals))
-    keep = vals != 0.0
-    rows, cols, vals = rows[keep], cols[keep], vals[keep]
-    u = int((cols - rows).max(initial=0))
+        both = free[:-k] & free[k:]
+        if both.any():
+            u = max(u, int((pos[k:] - pos[:-k])[both].max()))
     ab = np.zeros((u + 1, nf))
-    ab[u + rows - cols, cols] = vals
+    ia, ib = np.triu_indices(L)
+    for s in range(0, N, BAND_BLOCK):
+        e = min(s + BAND_BLOCK, N)
+        # within a frame: H (shared or per frame) plus λ_l · (D₂ᵀD₂)_nn on the diagonal
+        n_idx, pair = np.nonzero(free[s:e, ia] & free[s:e, ib])
+        n_idx += s
+        a, b = ia[pair], ib[pair]
+        hv = H[a, b] if H.ndim == 2 else H[n_idx, a, b]
+        r, c = pos[n_idx, a], pos[n_idx, b]
+        ab[u + r - c, c] += hv + np.where(a == b, lam[a] * diags[0][n_idx], 0.0)
+        # across frames: the same shape at n and n+k, k = 1, 2
+        for k in (1, 2):
+            stop = min(e, N - k)
+            if stop <= s:
+                continue
+            n_idx, l_idx = np.nonzero(free[s:stop] & free[s + k : stop + k])
+            n_idx += s
+            r, c = pos[n_idx, l_idx], pos[n_idx + k, l_idx]
+            ab[u + r - c, c] += lam[l_idx] * diags[k][n_idx]
     try:
         cb = linalg.cholesky_banded(ab, lower=False, check_finite=False)
     except linalg.LinAlgError:
