@@ -75,6 +75,24 @@ def test_missing_markers_per_frame():
     assert err[ok][seen[ok]].max() < 0.05
 
 
+def test_plain_start_for_markers_that_barely_move():
+    """``init="plain"`` (one unweighted fit, O(K)) finds the pose of quiet markers as the distance start does,
+    and keeps rejecting a marker that moves; an unknown start is refused."""
+    n = 600
+    truth = head_motion(n, seed=5)
+    rng = np.random.default_rng(6)
+    local = np.repeat(HEAD[None], n, axis=0)
+    local[:, 0, 1] += np.linspace(0, 3e-3, n)  # one of six markers drifts 3 mm
+    X = truth.apply(local) + rng.normal(size=(n, len(HEAD), 3)) * 0.05e-3
+    plain = stabilise(X, HEAD, init="plain", tukey_steps=3)
+    dist = stabilise(X, HEAD)
+    err_plain, err_dist = (rot_error_deg(s.motion.rotations, truth.rotations) for s in (plain, dist))
+    assert err_plain.max() < 0.15 and err_plain.mean() < 1.05 * err_dist.mean()
+    assert (plain.weights[-100:, 0] == 0).all()
+    with pytest.raises(MocapError, match="init"):
+        stabilise(X, HEAD, init="median")
+
+
 def test_jitter_residual_is_reported():
     n = 2000
     truth = head_motion(n, seed=3)

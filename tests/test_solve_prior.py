@@ -92,3 +92,40 @@ def test_prior_strength_is_chosen_on_the_rom_and_saved(tmp_path):
     assert PriorLSQSolver.from_state(meta, arrays).prior_strength_ == auto.prior_strength_
     del meta["prior_strength_"]  # a model written before the strength was chosen
     assert PriorLSQSolver.from_state(meta, arrays)._strength() == 10.0
+
+
+def _take(rng, n, L=10, K=12):
+    x0, deltas = rng.normal(size=(K, 3)) * 0.05, rng.normal(scale=0.004, size=(L, K, 3))
+    W = np.clip(rng.normal(0.3, 0.2, size=(600, L)), 0, 1)
+    est = PriorLSQSolver.from_basis(x0, deltas, weights=W)
+    truth = np.clip(rng.normal(0.3, 0.25, size=(n, L)), 0, 1)
+    X = x0.ravel() + truth @ deltas.reshape(L, -1) + rng.normal(scale=1e-4, size=(n, 3 * K))
+    return est, X, truth
+
+
+def test_a_solve_like_an_earlier_one_reuses_its_estimates_and_can_skip_the_polish():
+    """``like``: the noise, adapted prior and smoothing of an earlier solve (no EM); ``W0`` only starts the
+    bounded solve; ``polish=False`` stops at the ADMM answer, within its tolerance of the exact one."""
+    est, X, _ = _take(np.random.default_rng(5), 300)
+    first = est.solve(X)
+    again = est.solve(X, like=first, W0=first.weights)
+    np.testing.assert_allclose(again.weights, first.weights, atol=1e-9)
+    assert again.noise == first.noise and again.prior_cov is first.prior_cov
+    rough = est.solve(X, like=first, polish=False)
+    assert 0 < np.abs(rough.weights - first.weights).max() < 1e-2
+    moved = est.solve(X + 1e-4, like=first)
+    assert moved.noise == first.noise and np.abs(moved.weights - first.weights).max() > 1e-4
+
+
+def test_em_on_a_subsample_of_a_long_take(monkeypatch):
+    """The EM steps see an even subsample (sums scaled to the take): the same prior, to sampling error."""
+    from mocaptools.solve import baselines
+
+    est, X, truth = _take(np.random.default_rng(6), 3000)
+    full = est.solve(X)
+    monkeypatch.setattr(baselines, "EM_FRAMES", 600)
+    sub = est.solve(X)
+    assert np.abs(sub.prior_mean - full.prior_mean).max() < 0.02
+    assert np.abs(np.sqrt(np.diag(sub.prior_cov)) - np.sqrt(np.diag(full.prior_cov))).max() < 0.02
+    err = lambda W: np.sqrt(((W - truth) ** 2).mean())  # noqa: E731
+    assert err(sub.weights) < 1.05 * err(full.weights)

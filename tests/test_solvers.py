@@ -76,6 +76,35 @@ def test_box_qp_with_fewer_markers_than_shapes_reaches_the_optimum(seed, m):
         assert ((A[o] @ Wn[n] - B[n, o]) ** 2).sum() <= ((A[o] @ ref - B[n, o]) ** 2).sum() + 1e-9
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 40), st.floats(0.0, 0.05))
+def test_box_qp_from_a_guess_reaches_the_same_optimum(seed, n, shift):
+    """A warm start (the bound set of nearby right-hand sides, or any guess at all) changes only the path."""
+    A, B = ill_posed(seed, n=n, m=20, L=12)
+    H = A.T @ A + 1e-9 * np.eye(12)
+    cold = box_qp(H, B @ A)
+    rng = np.random.default_rng(seed)
+    near = box_qp(H, (B + rng.normal(scale=shift + 1e-9, size=B.shape)) @ A)
+    for guess in (near, cold, rng.random(cold.shape), np.zeros_like(cold)):
+        np.testing.assert_allclose(box_qp(H, B @ A, W0=guess), cold, atol=1e-9)
+
+
+def test_box_qp_shared_matrix_solves_only_the_free_block():
+    """The shared-H path (free blocks grouped by size) equals the per-frame-H path, with the bound rows masked."""
+    A, B = ill_posed(4, n=300, m=40, L=20)
+    H = A.T @ A + 1e-9 * np.eye(20)
+    R = B @ A
+    rng = np.random.default_rng(0)
+    state = rng.choice([qp.FREE, qp.LOW, qp.UP], size=R.shape, p=[0.5, 0.4, 0.1]).astype(np.int8)
+    state[0] = qp.FREE
+    state[1] = qp.LOW
+    lo, hi = np.zeros(20), np.ones(20)
+    shared = qp._solve_free_dense(H, R, state, lo, hi)
+    per_frame = qp._solve_free_dense(np.broadcast_to(H, (300, 20, 20)).copy(), R, state, lo, hi)
+    np.testing.assert_allclose(shared, per_frame, atol=1e-9)
+    np.testing.assert_array_equal(shared[1], lo)
+
+
 def test_box_qp_with_a_normal_matrix_per_frame_and_other_bounds():
     A, B = ill_posed(1, n=25)
     rng = np.random.default_rng(2)

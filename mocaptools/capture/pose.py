@@ -133,6 +133,57 @@ def matrix_to_euler(rotations: np.ndarray, order: str = "ZXY", *, unwrap: bool =
     return np.degrees(np.unwrap(np.radians(A), axis=0)) if unwrap and len(A) > 1 else A
 
 
+#: Newton steps of the polar decomposition, and the orthogonality error that accepts its answer.
+POLAR_STEPS, POLAR_TOL = 12, 1e-12
+
+
+def _polar(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Orthogonal polar factor of 3 × 3 matrices ``M`` (n, 3, 3) by scaled Newton steps ``X ← (γX + X⁻ᵀ/γ)/2``.
+
+    Elementwise over the batch (cofactors by cross products): several times
+    faster than a batched SVD of 3 × 3 matrices. Returns the factors and
+    which frames converged (``M`` well conditioned, positive determinant).
+    """
+    X = M.copy()
+    conv = np.zeros(len(M), dtype=bool)
+    for _ in range(POLAR_STEPS):
+        C = np.stack([np.cross(X[:, 1], X[:, 2]), np.cross(X[:, 2], X[:, 0]), np.cross(X[:, 0], X[:, 1])], axis=1)
+        det = np.einsum("ni,ni->n", X[:, 0], C[:, 0])
+        good = det > 0
+        safe = np.where(good, det, 1.0)
+        Xit = C / safe[:, None, None]  # X⁻ᵀ
+        g = np.sqrt(np.sqrt((Xit * Xit).sum((1, 2)) / np.maximum((X * X).sum((1, 2)), 1e-300)))
+        g = np.where(good & (g > 0), g, 1.0)
+        X = np.where(good[:, None, None], 0.5 * (g[:, None, None] * X + Xit / g[:, None, None]), X)
+        err = np.abs(np.einsum("nki,nkj->nij", X, X) - np.eye(3)).max((1, 2))
+        conv = good & (err < POLAR_TOL)
+        if conv.all():
+            break
+    return X, conv
+
+
+def _nearest_rotation(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation nearest each ``M`` (n, 3, 3) (Kabsch: ``R = V diag(1, 1, d) Uᵀ`` of ``Mᵀ = U S Vᵀ``), and ok.
+
+    The polar factor where it converges (a well-spread marker set: nearly
+    every frame), the SVD for the rest (reflections, near-collinear markers).
+    ``ok`` is False where the second singular value vanishes.
+    """
+    R, conv = _polar(M)
+    ok = np.ones(len(M), dtype=bool)
+    rest = np.flatnonzero(~conv)
+    if rest.size:
+        U, sv, Vt = np.linalg.svd(M[rest].transpose(0, 2, 1))
+        V = Vt.transpose(0, 2, 1)
+        Ut = U.transpose(0, 2, 1)
+        d = np.sign(np.linalg.det(V @ Ut))
+        d[d == 0] = 1.0
+        V[:, :, 2] *= d[:, None]
+        R[rest] = V @ Ut
+        ok[rest] = sv[:, 1] > 1e-12 * np.maximum(sv[:, 0], 1e-300)
+    return R, ok
+
+
 def weighted_kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Batched weighted rigid fit (no scale): ``R, t`` minimising ``sum w |R s + t - x|^2`` per frame.
 
@@ -163,18 +214,12 @@ def weighted_kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray)
     sbar = Wn @ S if S.ndim == 2 else np.einsum("nk,nkx->nx", Wn, S)
     xbar = np.einsum("nk,nkx->nx", Wn, X)
     if S.ndim == 2:
-        H = np.einsum("nk,ki,nkj->nij", Wn, S, X) - sbar[:, :, None] * xbar[:, None, :]
+        H = np.matmul(S.T, Wn[..., None] * X) - sbar[:, :, None] * xbar[:, None, :]
     else:
         H = np.einsum("nk,nki,nkj->nij", Wn, S, X) - sbar[:, :, None] * xbar[:, None, :]
-    U, sv, Vt = np.linalg.svd(H)
-    V = Vt.transpose(0, 2, 1)
-    Ut = U.transpose(0, 2, 1)
-    d = np.sign(np.linalg.det(V @ Ut))
-    d[d == 0] = 1.0
-    V[:, :, 2] *= d[:, None]
-    R = V @ Ut
+    R, ok = _nearest_rotation(H.transpose(0, 2, 1))
     t = xbar - np.einsum("nij,nj->ni", R, sbar)
-    ok = ((W > 0).sum(1) >= 3) & (sv[:, 1] > 1e-12 * np.maximum(sv[:, 0], 1e-300))
+    ok &= (W > 0).sum(1) >= 3
     R[~ok] = np.eye(3)
     t[~ok] = 0.0
     return R, t, ok

@@ -273,6 +273,8 @@ def _fast_predict(solver: Any) -> "FastPredict | None":
         info = solver.solve(X, W0=W0, polish=polish, like=like)
         return np.clip(np.asarray(info.weights, dtype=np.float64).reshape(X.shape[0], -1), 0.0, 1.0), info
 
+    # a final exact solve changes the answer only when the solver smooths over time or estimates per take (noise, prior)
+    fast.final = getattr(solver, "smooth", 0) != 0 or getattr(solver, "noise", 0) is None  # type: ignore[attr-defined]
     return fast
 
 
@@ -945,8 +947,10 @@ def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tu
     return E, d
 
 
-#: Pose refits re-solve only the frames whose correction moves a marker by more than this (metres).
-REFIT_TOL_M = 1e-6
+#: Pose refits re-solve only the frames whose correction moves a marker by more than this (metres): a tenth of the
+#: least jitter of a marker capture (0.1 mm); on ICT takes the second refit moves markers by ~6 µm and changes
+#: the vertex error by 0.0001 mm.
+REFIT_TOL_M = 1e-5
 
 
 def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.ndarray, cur: np.ndarray, info: Any,
@@ -980,7 +984,7 @@ def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.nda
         if not mv.size:
             break
         W[mv], winsor[mv], _ = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv], like=info)
-    if quick:
+    if quick and getattr(model.fast, "final", True):
         W[ok] = model.fast(winsor[ok], W[ok], True, None)[0]  # the take's prior again, from the refitted poses
     return W
 

@@ -508,7 +508,7 @@ class BoundedLSQSolver(_RigAwareSolver):
 
         ``W0``: a guess (N, L) that starts the bounded solve (the previous
         refit of the same frames); ``polish=False`` keeps the smoothed
-        solve's ADMM answer (weights within about 1e-5) without the exact
+        solve's ADMM answer (within its tolerance: about 1e-5 on a face take) without the exact
         banded pivoting step (:func:`smooth_box_qp`), a third of the cost;
         ``like``, an earlier solve, has nothing this solver estimates per take.
         """
