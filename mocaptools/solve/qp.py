@@ -117,6 +117,8 @@ def _tolerances(H: np.ndarray, R: np.ndarray, lo: np.ndarray, hi: np.ndarray) ->
 
 def _solve_free_dense(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Minimiser over the free variables with the others at their bounds, frames batched."""
+    if H.ndim == 2:
+        return _solve_free_shared(H, R, state, lo, hi)
     n, L = R.shape
     out = np.empty((n, L))
     eye = np.eye(L)
@@ -133,13 +135,44 @@ def _solve_free_dense(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.nd
     return out
 
 
+def _solve_free_shared(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """:func:`_solve_free_dense` for one ``H`` shared by every frame: the free block only, frames grouped by its size.
+
+    A frame with m free weights needs an m × m system, not the L × L one
+    with the bound rows masked out; a face take has about half its shapes at
+    zero, so each factorisation costs a fifth to an eighth. (Grouping frames
+    by their free set instead finds nothing to share on a face take: with
+    53 shapes nearly every frame has its own.)
+    """
+    n, L = R.shape
+    f = state == FREE
+    Wb = _bound_values(state, lo, hi)
+    rhs = R - Wb @ H
+    m = f.sum(1)
+    order = np.argsort(~f, axis=1, kind="stable")  # the free indices first, in increasing order
+    out = Wb
+    for size in np.unique(m):
+        if size == 0:
+            continue
+        rows = np.flatnonzero(m == size)
+        if size == L:
+            out[rows] = linalg.cho_solve(linalg.cho_factor(H, check_finite=False), rhs[rows].T, check_finite=False).T
+            continue
+        for s in range(0, rows.size, CHUNK):
+            r = rows[s : s + CHUNK]
+            ii = order[r, :size]
+            x = np.linalg.solve(H[ii[:, :, None], ii[:, None, :]], np.take_along_axis(rhs[r], ii, axis=1)[..., None])
+            out[r[:, None], ii] = x[..., 0]
+    return out
+
+
 def _grad_dense(H: np.ndarray, W: np.ndarray, R: np.ndarray) -> np.ndarray:
     return (W @ H if H.ndim == 2 else np.einsum("nij,nj->ni", H, W)) - R
 
 
 @single_blas
 def box_qp(
-    H: np.ndarray, R: np.ndarray, lo=0.0, hi=1.0, *, max_iter: int | None = None
+    H: np.ndarray, R: np.ndarray, lo=0.0, hi=1.0, *, max_iter: int | None = None, W0: np.ndarray | None = None
 ) -> np.ndarray:
     """Solve ``min ½wᵀHw − rᵀw, lo ≤ w ≤ hi`` for every row r of ``R``.
 
@@ -154,6 +187,10 @@ def box_qp(
         Active-set steps allowed per frame after pivoting (default 10·L + 10);
         frames still unsettled then (degenerate ties) are solved one by one
         with scipy's bounded least squares.
+    W0 : array of shape (N, L), optional
+        A guess (the answer to nearby right-hand sides: the previous refit of
+        the same frames): its bound set starts the pivoting, which then
+        settles in one or two steps instead of five or six.
 
     Returns
     -------
@@ -174,7 +211,7 @@ def box_qp(
     if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
         return W
     tol_w, tol_g = _tolerances(H, R, lo, hi)
-    state = _initial_state(W, lo, hi)
+    state = _initial_state(W if W0 is None else np.asarray(W0, dtype=np.float64).reshape(N, L), lo, hi)
     best_state = state.copy()
     todo = np.arange(N)
     best = np.full(N, L + 1)
@@ -307,32 +344,45 @@ def _matvec(H: np.ndarray, lam: np.ndarray, W: np.ndarray) -> np.ndarray:
     return (W @ H if H.ndim == 2 else np.einsum("nij,nj->ni", H, W)) + _dtd_apply(W) * lam
 
 
+#: Frames whose entries of the banded matrix are built at a time (bounds the temporaries to tens of MB).
+BAND_BLOCK = 512
+
+
 def _banded_solver(H, lam, free, diags):
-    """Cholesky factor of the coupled system restricted to the ``free`` variables (banded, frame-major)."""
+    """Cholesky factor of the coupled system restricted to the ``free`` variables (banded, frame-major).
+
+    The band is filled block of frames by block, so the index temporaries
+    stay small whatever the take's length (a chunk of 8,192 frames × 53
+    shapes has 12 million within-frame pairs).
+    """
     N, L = free.shape
     nf = int(free.sum())
     pos = np.cumsum(free.ravel()).reshape(N, L) - 1  # rank of each free variable, frame-major
-    rows, cols, vals = [], [], []
-    # within a frame: H (shared or per frame) plus λ_l · (D₂ᵀD₂)_nn on the diagonal
-    ia, ib = np.triu_indices(L)
-    n_idx, pair = np.nonzero(free[:, ia] & free[:, ib])
-    a, b = ia[pair], ib[pair]
-    hv = H[a, b] if H.ndim == 2 else H[n_idx, a, b]
-    rows.append(pos[n_idx, a])
-    cols.append(pos[n_idx, b])
-    vals.append(hv + np.where(a == b, lam[a] * diags[0][n_idx], 0.0))
-    # across frames: the same shape at n and n+k, k = 1, 2
+    u = int(max(free.sum(1).max(initial=1) - 1, 0))
     for k in (1, 2):
-        n_idx, l_idx = np.nonzero(free[:-k] & free[k:])
-        rows.append(pos[n_idx, l_idx])
-        cols.append(pos[n_idx + k, l_idx])
-        vals.append(lam[l_idx] * diags[k][n_idx])
-    rows, cols, vals = (np.concatenate(x) for x in (rows, cols, vals))
-    keep = vals != 0.0
-    rows, cols, vals = rows[keep], cols[keep], vals[keep]
-    u = int((cols - rows).max(initial=0))
+        both = free[:-k] & free[k:]
+        if both.any():
+            u = max(u, int((pos[k:] - pos[:-k])[both].max()))
     ab = np.zeros((u + 1, nf))
-    ab[u + rows - cols, cols] = vals
+    ia, ib = np.triu_indices(L)
+    for s in range(0, N, BAND_BLOCK):
+        e = min(s + BAND_BLOCK, N)
+        # within a frame: H (shared or per frame) plus λ_l · (D₂ᵀD₂)_nn on the diagonal
+        n_idx, pair = np.nonzero(free[s:e, ia] & free[s:e, ib])
+        n_idx += s
+        a, b = ia[pair], ib[pair]
+        hv = H[a, b] if H.ndim == 2 else H[n_idx, a, b]
+        r, c = pos[n_idx, a], pos[n_idx, b]
+        ab[u + r - c, c] += hv + np.where(a == b, lam[a] * diags[0][n_idx], 0.0)
+        # across frames: the same shape at n and n+k, k = 1, 2
+        for k in (1, 2):
+            stop = min(e, N - k)
+            if stop <= s:
+                continue
+            n_idx, l_idx = np.nonzero(free[s:stop] & free[s + k : stop + k])
+            n_idx += s
+            r, c = pos[n_idx, l_idx], pos[n_idx + k, l_idx]
+            ab[u + r - c, c] += lam[l_idx] * diags[k][n_idx]
     try:
         cb = linalg.cholesky_banded(ab, lower=False, check_finite=False)
     except linalg.LinAlgError:
