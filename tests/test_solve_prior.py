@@ -119,11 +119,11 @@ def test_a_solve_like_an_earlier_one_reuses_its_estimates_and_can_skip_the_polis
 
 def test_em_on_a_subsample_of_a_long_take(monkeypatch):
     """The EM steps see an even subsample (sums scaled to the take): the same prior, to sampling error."""
-    from mocaptools.solve import baselines
+    from mocaptools.solve import rigaware
 
     est, X, truth = _take(np.random.default_rng(6), 3000)
     full = est.solve(X)
-    monkeypatch.setattr(baselines, "EM_FRAMES", 600)
+    monkeypatch.setattr(rigaware, "EM_FRAMES", 600)
     sub = est.solve(X)
     assert np.abs(sub.prior_mean - full.prior_mean).max() < 0.02
     assert np.abs(np.sqrt(np.diag(sub.prior_cov)) - np.sqrt(np.diag(full.prior_cov))).max() < 0.02
