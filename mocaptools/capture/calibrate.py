@@ -589,7 +589,7 @@ def track(take: MarkerTake, ref: np.ndarray, is_head: np.ndarray, start: int, *,
     and ghosts are so read as the markers they show.
     """
     from .pose import weighted_kabsch
-    from .session import assign_markers
+    from .labels import assign_markers
 
     X = take.positions
     n, K = X.shape[0], ref.shape[0]

@@ -216,3 +216,57 @@ def match_labels(capture_labels: Sequence[str], layout_labels: Sequence[str], *,
             f"at least {min_matched} are needed: pass a label mapping file"
         )
     return match
+
+
+# -- per-frame assignment of observed points to the solved rig's markers ------------------
+
+
+def _needs_assignment(X: np.ndarray, C: np.ndarray, pred: np.ndarray, base: np.ndarray, gate_m: float) -> np.ndarray:
+    """Frames whose labels the assignment could change: a labelled point beyond the gate of its marker's
+    prediction (a swap, a displaced sample), or a point of another column within the gate of a marker the
+    labels leave missing (an unlabelled fragment). The others keep their labels without an assignment."""
+    posed = np.isfinite(pred[..., 0]).all(1)
+    seen = np.isfinite(X[..., 0])
+    with np.errstate(invalid="ignore"):
+        far = (seen & ~(np.linalg.norm(X - pred, axis=-1) < gate_m)).any(1)
+    other = np.setdiff1d(np.arange(C.shape[1]), base[base >= 0])
+    near = np.zeros(X.shape[0], dtype=bool)
+    if other.size:
+        Co = C[:, other]
+        rows = np.flatnonzero(np.isfinite(Co[..., 0]).any(1) & (~seen).any(1) & posed)
+        for s in range(0, rows.size, 4096):
+            r = rows[s : s + 4096]
+            d = np.linalg.norm(Co[r][:, :, None] - pred[r][:, None], axis=-1)  # (n, M', K)
+            with np.errstate(invalid="ignore"):
+                near[r] = ((d < gate_m) & ~seen[r][:, None]).any((1, 2))
+    return posed & (far | near)
+
+
+def assign_markers(C: np.ndarray, pred: np.ndarray, gate_m: float) -> np.ndarray:
+    """Per frame, the capture column (or −1) of each predicted marker: ``linear_sum_assignment`` with a gate.
+
+    ``C`` (n, M, 3) are every capture column's points, ``pred`` (n, K, 3)
+    where the solved rig puts each marker; an assignment costs the squared
+    distance, and leaving a marker unassigned costs ``gate_m²``, so no point
+    farther than the gate is ever taken (a ghost, a displaced sample).
+    Frames without a prediction return −1 throughout.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    n, K, _ = pred.shape
+    out = np.full((n, K), -1, dtype=np.int64)
+    g2 = gate_m * gate_m
+    finite_c = np.isfinite(C[..., 0])
+    finite_p = np.isfinite(pred[..., 0])
+    for f in range(n):
+        cols = np.flatnonzero(finite_c[f])
+        ks = np.flatnonzero(finite_p[f])
+        if cols.size == 0 or ks.size == 0:
+            continue
+        d2 = ((pred[f, ks][:, None] - C[f, cols][None]) ** 2).sum(-1)
+        cost = np.hstack([d2, np.where(np.eye(ks.size, dtype=bool), g2, np.inf)])
+        cost = np.where(np.isfinite(cost), cost, 1e6 * g2 + d2.max(initial=0.0))
+        r, c = linear_sum_assignment(cost)
+        take = (c < cols.size) & (cost[r, np.minimum(c, cost.shape[1] - 1)] < g2)
+        out[f, ks[r[take]]] = cols[c[take]]
+    return out

@@ -375,3 +375,118 @@ def rigid_group(positions: np.ndarray, labels: list[str], *, rigid_mm: float = R
     why = (f"the largest rigid group ({len(members)} markers keep their distances within {rigid_mm:g} mm, "
            f"worst pair {np.nanmax(spread[np.ix_(members, members)]):.2f} mm)")
     return RigidGroup(members, spread, vis, why)
+
+
+# -- pose refinement: every marker, the rig's expression space projected out ------------------
+#: Ridge term of the expression space behind the pose refinement (relative to the mean diagonal of AᵀA).
+POSE_ALPHA = 1e-5
+#: Gauss-Newton steps of the pose refinement (one is usually enough: the problem is nearly linear).
+POSE_STEPS = 1
+#: Largest pose correction (degrees, millimetres) the refinement may make to the stabilisation fit.
+POSE_MAX_DEG, POSE_MAX_MM = 5.0, 10.0
+
+
+@dataclass(frozen=True)
+class PoseBasis:
+    """The layout's expression space, factored for :func:`refine_poses`.
+
+    ``Q = C⁻¹ Aᵀ`` with ``C Cᵀ = AᵀA + λI`` and ``A`` (3K, L) the marker deltas,
+    so ``QᵀQ`` projects marker offsets onto what the rig's shapes can explain.
+    ``Q`` is kept in float32: the products with it dominate the cost, and
+    their rounding (1e-7 relative) is far below marker noise.
+    """
+
+    neutral: np.ndarray
+    Q: np.ndarray
+    Q_by_axis: np.ndarray
+    Q_sums: np.ndarray
+
+    @classmethod
+    def of(cls, neutral: np.ndarray, deltas: np.ndarray, alpha: float = POSE_ALPHA) -> "PoseBasis":
+        from scipy import linalg
+
+        L = deltas.shape[0]
+        A = deltas.reshape(L, -1).T
+        G = A.T @ A
+        G += alpha * max(np.trace(G) / max(L, 1), 1e-30) * np.eye(L)
+        Q = linalg.solve_triangular(linalg.cholesky(G, lower=True), A.T, lower=True)
+        by_axis = np.concatenate([Q[:, c::3] for c in range(3)], axis=0)  # (3L, K): x, y, z blocks
+        sums = np.stack([Q[:, c::3].sum(1) for c in range(3)], axis=1)  # (L, 3)
+        return cls(np.asarray(neutral, dtype=np.float64), Q.astype(np.float32), by_axis.astype(np.float32), sums)
+
+
+def _pose_step(S: np.ndarray, basis: PoseBasis) -> np.ndarray:
+    """One Gauss-Newton step (n, 6): rotation vector and head-frame translation that best explain
+    complete head-frame markers ``S`` (n, K, 3) as the neutral plus any expression of the rig.
+
+    Minimises ``eᵀ M e`` over a rigid correction, ``e = s − x0`` and ``M = I − QᵀQ``
+    the residual after the best (ridge) blendshape fit: the expression is
+    projected out, so markers that move with the face (a forehead in a brow
+    raise) no longer pull the head pose. All frames at once, closed-form
+    Jacobian blocks, one batched 6 × 6 solve; products with ``Q`` in float32,
+    sums in float64.
+    """
+    n, K, _ = S.shape
+    Lq = basis.Q.shape[0]
+    St = np.ascontiguousarray(S.transpose(0, 2, 1))  # (n, 3, K)
+    x0 = basis.neutral
+    Qe = (S.reshape(n, -1).astype(np.float32) @ basis.Q.T).astype(np.float64) - x0.reshape(-1) @ basis.Q.T.astype(np.float64)
+    p = (St.reshape(n * 3, K).astype(np.float32) @ basis.Q_by_axis.T).reshape(n, 3, 3, Lq)  # p[:, c, d] = s_c Q_dᵀ
+    Qr = np.empty((n, 3, Lq), dtype=np.float32)  # rotation columns of Q·J; the translation ones are −Q_sums
+    Qr[:, 0] = p[:, 2, 1] - p[:, 1, 2]
+    Qr[:, 1] = p[:, 0, 2] - p[:, 2, 0]
+    Qr[:, 2] = p[:, 1, 0] - p[:, 0, 1]
+    SS = St @ S
+    H = np.zeros((n, 6, 6))
+    H[:, :3, :3] = np.trace(SS, axis1=1, axis2=2)[:, None, None] * np.eye(3) - SS
+    m = St.sum(2)
+    sk = np.zeros((n, 3, 3))
+    sk[:, 0, 1], sk[:, 0, 2], sk[:, 1, 2] = -m[:, 2], m[:, 1], -m[:, 0]
+    sk[:, 1, 0], sk[:, 2, 0], sk[:, 2, 1] = m[:, 2], -m[:, 1], m[:, 0]
+    rt = sk + (Qr.reshape(n * 3, Lq) @ basis.Q_sums.astype(np.float32)).reshape(n, 3, 3)
+    H[:, :3, 3:] = rt
+    H[:, 3:, :3] = rt.transpose(0, 2, 1)
+    H[:, 3:, 3:] = K * np.eye(3) - basis.Q_sums.T @ basis.Q_sums
+    for i in range(3):
+        for j in range(i, 3):
+            H[:, i, j] -= np.einsum("nl,nl->n", Qr[:, i], Qr[:, j], dtype=np.float64)
+            H[:, j, i] = H[:, i, j]
+    g = np.empty((n, 6))  # Jᵀe with e = s − x0: Σ e_k × s_k = Σ s_k × x0_k, and −Σ e_k
+    g[:, 0] = St[:, 1] @ x0[:, 2] - St[:, 2] @ x0[:, 1]
+    g[:, 1] = St[:, 2] @ x0[:, 0] - St[:, 0] @ x0[:, 2]
+    g[:, 2] = St[:, 0] @ x0[:, 1] - St[:, 1] @ x0[:, 0]
+    g[:, 3:] = x0.sum(0) - m + Qe @ basis.Q_sums
+    g[:, :3] -= np.einsum("nil,nl->ni", Qr, Qe.astype(np.float32), dtype=np.float64)
+    return -np.linalg.solve(H, g[..., None])[..., 0]
+
+
+def refine_poses(S: np.ndarray, basis: PoseBasis, *, steps: int = POSE_STEPS, max_deg: float = POSE_MAX_DEG,
+                 max_mm: float = POSE_MAX_MM) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Expression-aware correction of head poses from complete head-frame markers ``S`` (n, K, 3).
+
+    Returns ``E`` (n, 3, 3), ``d`` (n, 3) and ``ok`` (n,): the corrected
+    markers are ``(s − d) @ E`` and the corrected pose ``R' = R E``,
+    ``t' = t + R d``. A frame whose correction exceeds ``max_deg`` or
+    ``max_mm`` (an outlier the robust first fit handled better) keeps its pose.
+    """
+    from scipy.spatial.transform import Rotation
+
+    n = S.shape[0]
+    E = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    d = np.zeros((n, 3))
+    cur = S
+    for _ in range(steps):
+        step = _pose_step(cur, basis)
+        if not np.isfinite(step).all():
+            step = np.where(np.isfinite(step).all(1, keepdims=True), step, 0.0)
+        Ei = Rotation.from_rotvec(step[:, :3]).as_matrix()
+        d = d + np.einsum("nji,nj->ni", E, step[:, 3:])  # accumulated translation, first head frame
+        E = E @ Ei
+        cur = np.matmul(S - d[:, None], E)
+        if np.abs(step).max() < 1e-9:
+            break
+    ang = np.degrees(np.linalg.norm(Rotation.from_matrix(E).as_rotvec(), axis=1))
+    ok = (ang <= max_deg) & (np.linalg.norm(d, axis=1) <= max_mm * 1e-3)
+    E[~ok] = np.eye(3)
+    d[~ok] = 0.0
+    return E, d, ok

@@ -1,0 +1,303 @@
+"""The per-chunk steps of a session (:mod:`~mocaptools.capture.session`): head poses, the rig fill of
+missing markers, neutral offsets, the robust solve and its pose refits, interpolation of what has no data."""
+
+from __future__ import annotations
+
+import warnings
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .pose import weighted_kabsch
+from .session_model import SessionModel
+from .stabilise import refine_poses, stabilise
+
+if TYPE_CHECKING:
+    from .session import SessionOptions
+
+#: Tikhonov pull (relative to the mean diagonal) of the rig fit that predicts missing markers.
+RIG_FIT_ALPHA = 1e-4
+#: Frames that must share a pattern of seen markers for one shared normal matrix in the rig fill.
+SHARED_PATTERN_FRAMES = 8
+#: Robust reweightings of the fit on those stand-ins (the expression-aware refinement follows).
+QUIET_TUKEY_STEPS = 3
+#: Pose/expression alternations after the first solve (:func:`_pose_from_fit`).
+POSE_REFITS = 2
+#: Huber steps of the robust solve, threshold (robust scales) and smallest scale (metres).
+ROBUST_STEPS, ROBUST_K, ROBUST_FLOOR_M = 3, 1.345, 0.5e-3
+#: Pose refits re-solve only the frames whose correction moves a marker by more than this (metres): a tenth of the
+#: least jitter of a marker capture (0.1 mm); on ICT takes the second refit moves markers by ~6 µm and changes
+#: the vertex error by 0.0001 mm.
+REFIT_TOL_M = 1e-5
+
+
+def _rig_fill(inputs: np.ndarray, need: np.ndarray, seen: np.ndarray, model: SessionModel) -> tuple[np.ndarray, np.ndarray]:
+    """Predict the ``need`` samples of ``inputs`` (n, K, 3) from a bounded fit of the input point rig to the ``seen`` ones.
+
+    Frames that see the same markers share one normal matrix (a head band is
+    predicted in every frame, gaps are rare): one bounded solve per common
+    pattern, per-frame matrices for the rest. Returns the completed inputs
+    and a mask of frames where nothing was seen.
+    """
+    from ..solve.qp import box_qp
+
+    frames = np.flatnonzero(need.any(1))
+    bad = np.zeros(inputs.shape[0], dtype=bool)
+    if frames.size == 0:
+        return inputs, bad
+    D = model.input_deltas.reshape(model.input_deltas.shape[0], -1)  # (L, 3K)
+    x0 = model.input_neutral.ravel()
+    L = D.shape[0]
+    alpha = RIG_FIT_ALPHA * np.trace(D @ D.T) / L
+    Y = np.nan_to_num(inputs[frames].reshape(frames.size, -1) - x0) * np.repeat(seen[frames], 3, axis=1)
+    W = np.empty((frames.size, L))
+    patterns, which, counts = np.unique(seen[frames], axis=0, return_inverse=True, return_counts=True)
+    which = which.ravel()
+    rare = np.zeros(frames.size, dtype=bool)
+    for p, pattern in enumerate(patterns):
+        rows = np.flatnonzero(which == p)
+        if counts[p] < SHARED_PATTERN_FRAMES:
+            rare[rows] = True
+            continue
+        Dp = D * np.repeat(pattern, 3)
+        W[rows] = box_qp(Dp @ D.T + alpha * np.eye(L), Y[rows] @ D.T, model.lo, model.hi)
+    if rare.any():
+        S = np.repeat(seen[frames[rare]], 3, axis=1).astype(np.float64)
+        H = np.einsum("lj,fj,mj->flm", D, S, D) + alpha * np.eye(L)
+        W[rare] = box_qp(H, Y[rare] @ D.T, model.lo, model.hi)
+    pred = (W @ D + x0).reshape(frames.size, -1, 3)
+    sub = inputs[frames]
+    nf = need[frames]
+    sub[nf] = pred[nf]
+    inputs[frames] = sub
+    bad[frames[~seen[frames].any(1)]] = True
+    return inputs, bad
+
+
+def neutral_offsets(X: np.ndarray, model: SessionModel, stable: np.ndarray | None, opts: "SessionOptions",
+                    rate: float) -> np.ndarray:
+    """Per-marker offsets (K, 3), head frame, of where frames ``X`` (held neutral) see the markers from the layout.
+
+    Markers are never glued exactly where the layout puts them: subtracting
+    these offsets from every frame makes the model see the markers where it
+    was trained to (a neutral-frame calibration). Markers not seen get 0.
+    """
+    R, t, _, valid, _ = _head_poses(X, model.neutral, stable, opts.min_stable, rate, _stand_ins(model, stable))
+    S = np.matmul(X - t[:, None], R)
+    if opts.refine_pose:
+        rows = np.flatnonzero(valid & np.isfinite(S).all((1, 2)))
+        if rows.size:
+            E, d, _ = refine_poses(S[rows], model.pose_basis)
+            S[rows] = np.matmul(S[rows] - d[:, None], E)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # markers never seen: NaN, then 0
+        off = np.nanmedian(S - model.neutral, axis=0)
+    off = np.where(np.isfinite(off), off, 0.0)
+    return _without_rigid_part(off, model)
+
+
+def _without_rigid_part(off: np.ndarray, model: SessionModel) -> np.ndarray:
+    """Offsets less their best rigid fit over the skin markers.
+
+    The head pose of the neutral frames comes from a few markers, so their
+    misplacement tilts it and every offset carries that tilt. A rigid part is
+    a change of head frame, which the later poses absorb (their reference is
+    neutral + offsets); what is left is each marker's own offset, which is
+    what :meth:`SessionModel.relocated` needs.
+    """
+    use = model.skin & (np.abs(off).sum(1) > 0)
+    if use.sum() < 3:
+        return off
+    ref = model.neutral[use]
+    R, t, ok = weighted_kabsch(ref, (ref + off[use])[None], np.ones((1, int(use.sum()))))
+    if not ok[0]:
+        return off
+    placed = np.matmul(model.neutral + off - t[0], R[0])  # x ← Rᵀ(x − t), row-vector form
+    return placed - model.neutral
+
+
+def _lowpass(W: np.ndarray, rate: float, hz: float, order: int) -> np.ndarray:
+    from scipy.signal import butter, sosfiltfilt
+
+    sos = butter(order, hz, btype="low", fs=rate, output="sos")
+    n = W.shape[0]
+    padlen = min(3 * (2 * len(sos) + 1), n - 1)
+    if n < 2:
+        return W
+    return sosfiltfilt(sos, W, axis=0, padlen=max(padlen, 0))
+
+
+def _stand_ins(model: SessionModel, stable: np.ndarray | None) -> bool:
+    """True when the head is fitted on the quiet stand-ins (fewer than 3 stabilisation markers among them)."""
+    return stable is not None and not (stable & ~model.quiet).any() and int((stable & model.stable).sum()) < 3
+
+
+def _head_poses(X: np.ndarray, ref: np.ndarray, stable: np.ndarray | None, min_stable: int,
+                rate: float, quiet: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-frame head poses: R, t (NaN without a fit), stabilisation residual (mm), valid, fallback.
+
+    The robust fit runs on the stabilisation markers' columns only (the
+    other markers would only be carried along); frames that see fewer than
+    ``min_stable`` of them are fitted on every visible marker. ``quiet``:
+    the markers are the rig's quietest stand-ins (:attr:`SessionModel.quiet`),
+    which barely move, so the fit starts from a plain one (O(K) per frame,
+    not the O(K²) distance check) and reweights :data:`QUIET_TUKEY_STEPS` times.
+    """
+    n = X.shape[0]
+    if stable is None:
+        st = stabilise(X, ref, None, rate=rate, min_markers=min_stable)
+        R, t = st.motion.rotations, st.motion.translations
+        return R, t, st.residual_mm, st.valid, st.fallback & st.valid
+    cols = np.flatnonzero(stable)
+    if cols.size == 3:
+        # three markers leave a robust reweighting nothing to reject: one plain fit (the pose refinement follows)
+        Xs = X[:, cols]
+        seen = np.isfinite(Xs).all(-1)
+        R, t, valid = weighted_kabsch(ref[cols], np.where(seen[..., None], Xs, 0.0), seen.astype(np.float64))
+        R[~valid], t[~valid] = np.nan, np.nan
+        res = np.full(n, np.nan)
+    else:
+        fit = {"init": "plain", "tukey_steps": QUIET_TUKEY_STEPS} if quiet else {}
+        st = stabilise(X[:, cols], ref[cols], None, rate=rate, min_markers=3, **fit)
+        R, t = st.motion.rotations.copy(), st.motion.translations.copy()
+        res, valid = st.residual_mm.copy(), st.valid.copy()
+    few = np.isfinite(X[:, cols, 0]).sum(1) < min_stable
+    fallback = np.zeros(n, dtype=bool)
+    if few.any():
+        fb = stabilise(X[few], ref, None, rate=rate, min_markers=3)
+        R[few], t[few], res[few], valid[few] = fb.motion.rotations, fb.motion.translations, fb.residual_mm, fb.valid
+        fallback[few] = fb.valid
+    return R, t, res, valid, fallback
+
+
+def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tuple[np.ndarray, np.ndarray]:
+    """Head-pose correction ``(E, d)`` (row-vector form, ``x ← (x − d) E``) that moves the skin markers onto the solved face.
+
+    The stabilisation fit (and its expression-projected refinement) sees the
+    expression through unbounded, unregularised weights; the solved face
+    (bounded, with the solver's prior) explains it better, so the rigid fit of
+    the markers to it is a better pose: one step of alternating pose and
+    expression, as in ICP.
+    """
+    skin = model.skin
+    D = model.deltas[:, skin]
+    fit = (W @ D.reshape(D.shape[0], -1)).reshape(len(W), -1, 3) + model.neutral[skin]
+    r = np.linalg.norm(inputs[:, skin] - fit, axis=-1)
+    c = ROBUST_K * np.maximum(1.4826 * np.median(r, axis=1, keepdims=True), ROBUST_FLOOR_M)
+    weights = np.minimum(1.0, c / np.maximum(r, 1e-12)) * model.rigidity[skin]  # Huber: a stray marker counts less
+    Rk, tk, ok = weighted_kabsch(inputs[:, skin], fit, weights)
+    E = np.swapaxes(Rk, 1, 2)
+    d = -np.einsum("ni,nij->nj", tk, Rk)
+    E[~ok], d[~ok] = np.eye(3), 0.0
+    return E, d
+
+
+def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.ndarray, cur: np.ndarray, info: Any,
+                 inputs: np.ndarray, S: np.ndarray, R: np.ndarray, t: np.ndarray, seen: np.ndarray,
+                 quick: bool) -> np.ndarray:
+    """:data:`POSE_REFITS` alternations of pose (:func:`_pose_from_fit`) and expression, in place on ``inputs, S, R, t``.
+
+    Each refit moves every frame's pose; only frames that moved a marker by
+    more than :data:`REFIT_TOL_M` are solved again (started from their
+    weights), the others are where the last solve put them. With ``quick``
+    the refits' solves start from the last weights, reuse the first solve's
+    per-take estimates (noise, adapted prior, smoothing) and stop a smoothing
+    solver at its ADMM answer (``model.fast``); one exact solve of the last
+    winsorised markers gives the weights.
+    """
+    winsor = np.full_like(inputs, np.nan)
+    winsor[ok] = cur
+    for _ in range(POSE_REFITS):
+        rows = np.flatnonzero(use)
+        if not rows.size:
+            break
+        E, d = _pose_from_fit(inputs[rows], W[rows], model)
+        new = np.matmul(inputs[rows] - d[:, None], E)
+        moved = np.abs(new - inputs[rows]).max((1, 2)) > REFIT_TOL_M
+        S[rows] = np.matmul(S[rows] - d[:, None], E)
+        winsor[rows] = np.matmul(winsor[rows] - d[:, None], E)
+        inputs[rows] = new
+        t[rows] = t[rows] + np.einsum("nij,nj->ni", R[rows], d)
+        R[rows] = R[rows] @ E
+        mv = rows[moved]
+        if not mv.size:
+            break
+        W[mv], winsor[mv], _ = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv], like=info)
+    if quick and getattr(model.fast, "final", True):
+        W[ok] = model.fast(winsor[ok], W[ok], True, None)[0]  # the take's prior again, from the refitted poses
+    return W
+
+
+def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, steps: int = ROBUST_STEPS, *,
+                    quick: bool = False, W0: np.ndarray | None = None,
+                    like: Any = None) -> tuple[np.ndarray, np.ndarray, Any]:
+    """Weights of complete ``inputs`` (n, K, 3), markers that stray from the solved rig pulled in (Huber IRLS).
+
+    The model is a black box, so each step winsorises the observed markers
+    instead of weighting them: a marker farther than ``HUBER_K`` robust
+    scales from the rig at the current weights is moved onto that distance
+    (Huber's pseudo-observations), and the weights are predicted again. A
+    displaced or mislabelled marker then pulls like a marker at the
+    threshold, not like one 10 mm away. Returns the weights, the
+    winsorised inputs they were predicted from and the first solve's
+    ``info`` (``quick`` only, else None). ``quick``: solved with
+    ``model.fast`` (not polished), started from ``W0``, then from the last
+    step's weights, the per-take estimates those of ``like`` (else of the first solve).
+    """
+    fast = model.fast if quick else None
+    info = like
+
+    def predict(P: np.ndarray, guess: np.ndarray | None) -> np.ndarray:
+        nonlocal info
+        if fast is None:
+            return np.asarray(model.predict(P), dtype=np.float64)
+        out, got = fast(P, guess, False, info)
+        info = got if info is None else info
+        return out
+
+    W = predict(inputs, W0)
+    if steps <= 0 or not seen.any() or not model.meta.get("rig_aware", True):
+        return W, inputs, info  # a learned map's solved face is too rough to tell a stray marker (SOGP: 0.33 -> 0.72 mm with it)
+    D = model.input_deltas.reshape(model.input_deltas.shape[0], -1)
+    cur = inputs
+    for _ in range(steps):
+        fit = (np.clip(W, model.lo, model.hi) @ D).reshape(inputs.shape) + model.input_neutral
+        r = np.linalg.norm(inputs - fit, axis=-1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # frames that see no skin marker: no scale, no change
+            med = np.nanmedian(np.where(seen, r, np.nan), axis=1, keepdims=True)
+        c = ROBUST_K * np.maximum(1.4826 * np.nan_to_num(med, nan=0.0), ROBUST_FLOOR_M)
+        f = np.where(seen & (r > c), c / np.maximum(r, 1e-12), 1.0)
+        if (f == 1.0).all():
+            break
+        cur = fit + f[..., None] * (inputs - fit)
+        rows = np.flatnonzero((f < 1.0).any(1))
+        W[rows] = predict(cur[rows], W[rows])
+    return W, cur, info
+
+
+def _interpolate_poses(R: np.ndarray, t: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fill frames without a pose: slerp / linear between the nearest fitted frames, held at the ends."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    if valid.all():
+        return R, t
+    idx = np.flatnonzero(valid)
+    frames = np.arange(R.shape[0])
+    if idx.size == 1:
+        return np.broadcast_to(R[idx[0]], R.shape).copy(), np.broadcast_to(t[idx[0]], t.shape).copy()
+    q = np.clip(frames, idx[0], idx[-1]).astype(np.float64)
+    rots = Slerp(idx.astype(np.float64), Rotation.from_matrix(R[idx]))(q).as_matrix()
+    tt = np.stack([np.interp(frames, idx, t[idx, k]) for k in range(3)], axis=1)
+    return rots, tt
+
+
+def _interpolate_weights(W: np.ndarray, bad: np.ndarray) -> np.ndarray:
+    if not bad.any():
+        return W
+    good = np.flatnonzero(~bad)
+    frames = np.arange(W.shape[0])
+    out = W.copy()
+    for l in range(W.shape[1]):
+        out[bad, l] = np.interp(frames[bad], good, W[good, l])
+    return out
