@@ -334,9 +334,9 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
         robust_seen = seen & skin[None]
         refits = opts.refine_pose and skin.all() and model.meta.get("rig_aware")  # no cap: alternate pose and expression
         quick = bool(refits) and model.fast is not None
-        W[ok], cur, info = _robust_predict(model, inputs[ok], robust_seen[ok], quick=quick)
+        W[ok], cur = _robust_predict(model, inputs[ok], robust_seen[ok], quick=quick)
         if refits:
-            W = _pose_refits(model, ok & valid, ok, W, cur, info, inputs, S, R, t, robust_seen, quick)
+            W = _pose_refits(model, ok & valid, ok, W, cur, inputs, S, R, t, robust_seen, quick)
     if not np.isfinite(W).all():
         raise SolveError("the model predicted non-finite weights")
     W = np.clip(W, model.lo, model.hi)

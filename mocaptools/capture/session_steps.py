@@ -4,7 +4,7 @@ missing markers, neutral offsets, the robust solve and its pose refits, interpol
 from __future__ import annotations
 
 import warnings
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -192,7 +192,7 @@ def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tu
     return E, d
 
 
-def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.ndarray, cur: np.ndarray, info: Any,
+def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.ndarray, cur: np.ndarray,
                  inputs: np.ndarray, S: np.ndarray, R: np.ndarray, t: np.ndarray, seen: np.ndarray,
                  quick: bool) -> np.ndarray:
     """:data:`POSE_REFITS` alternations of pose (:func:`_pose_from_fit`) and expression, in place on ``inputs, S, R, t``.
@@ -200,10 +200,10 @@ def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.nda
     Each refit moves every frame's pose; only frames that moved a marker by
     more than :data:`REFIT_TOL_M` are solved again (started from their
     weights), the others are where the last solve put them. With ``quick``
-    the refits' solves start from the last weights, reuse the first solve's
-    per-take estimates (noise, adapted prior, smoothing) and stop a smoothing
+    the refits' solves start from the last weights and stop a smoothing
     solver at its ADMM answer (``model.fast``); one exact solve of the last
-    winsorised markers gives the weights.
+    winsorised markers gives the weights (for solvers that smooth or
+    estimate per take: ``fast.final``).
     """
     winsor = np.full_like(inputs, np.nan)
     winsor[ok] = cur
@@ -222,15 +222,14 @@ def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.nda
         mv = rows[moved]
         if not mv.size:
             break
-        W[mv], winsor[mv], _ = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv], like=info)
+        W[mv], winsor[mv] = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv])
     if quick and getattr(model.fast, "final", True):
         W[ok] = model.fast(winsor[ok], W[ok], True, None)[0]  # the take's prior again, from the refitted poses
     return W
 
 
 def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, steps: int = ROBUST_STEPS, *,
-                    quick: bool = False, W0: np.ndarray | None = None,
-                    like: Any = None) -> tuple[np.ndarray, np.ndarray, Any]:
+                    quick: bool = False, W0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Weights of complete ``inputs`` (n, K, 3), markers that stray from the solved rig pulled in (Huber IRLS).
 
     The model is a black box, so each step winsorises the observed markers
@@ -238,26 +237,22 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
     scales from the rig at the current weights is moved onto that distance
     (Huber's pseudo-observations), and the weights are predicted again. A
     displaced or mislabelled marker then pulls like a marker at the
-    threshold, not like one 10 mm away. Returns the weights, the
-    winsorised inputs they were predicted from and the first solve's
-    ``info`` (``quick`` only, else None). ``quick``: solved with
+    threshold, not like one 10 mm away. Returns the weights and the
+    winsorised inputs they were predicted from. ``quick``: solved with
     ``model.fast`` (not polished), started from ``W0``, then from the last
-    step's weights, the per-take estimates those of ``like`` (else of the first solve).
+    step's weights. (Each solve estimates the take's noise and prior again:
+    reusing the first solve's in the refits costs 0.003 mm on an ICT take.)
     """
     fast = model.fast if quick else None
-    info = like
 
     def predict(P: np.ndarray, guess: np.ndarray | None) -> np.ndarray:
-        nonlocal info
         if fast is None:
             return np.asarray(model.predict(P), dtype=np.float64)
-        out, got = fast(P, guess, False, info)
-        info = got if info is None else info
-        return out
+        return fast(P, guess, False, None)[0]
 
     W = predict(inputs, W0)
     if steps <= 0 or not seen.any() or not model.meta.get("rig_aware", True):
-        return W, inputs, info  # a learned map's solved face is too rough to tell a stray marker (SOGP: 0.33 -> 0.72 mm with it)
+        return W, inputs  # a learned map's solved face is too rough to tell a stray marker (SOGP: 0.33 -> 0.72 mm with it)
     D = model.input_deltas.reshape(model.input_deltas.shape[0], -1)
     cur = inputs
     for _ in range(steps):
@@ -273,7 +268,7 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
         cur = fit + f[..., None] * (inputs - fit)
         rows = np.flatnonzero((f < 1.0).any(1))
         W[rows] = predict(cur[rows], W[rows])
-    return W, cur, info
+    return W, cur
 
 
 def _interpolate_poses(R: np.ndarray, t: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
