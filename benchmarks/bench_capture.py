@@ -61,15 +61,19 @@ def mocaptools(*args) -> None:
     subprocess.run([str(exe), *map(str, args)], check=True, stdout=subprocess.DEVNULL)
 
 
-def timed_cli(*args) -> tuple[float, float]:
-    """Wall seconds and peak RSS (MB) of ``mocaptools ARGS`` as a process, from ``/usr/bin/time``."""
+def timed_cli(*args) -> tuple[float, float, float]:
+    """Wall seconds, CPU seconds (user + system) and peak RSS (MB) of ``mocaptools ARGS`` as a process (``/usr/bin/time``).
+
+    On a shared machine the wall time counts the other processes; the CPU
+    time is what the command itself spent.
+    """
     exe = Path(sys.executable).with_name("mocaptools")
-    res = subprocess.run(["/usr/bin/time", "-f", "TIME %e %M", str(exe), *map(str, args)], capture_output=True,
+    res = subprocess.run(["/usr/bin/time", "-f", "TIME %e %M %U %S", str(exe), *map(str, args)], capture_output=True,
                          text=True)
     if res.returncode != 0:
         raise RuntimeError(f"mocaptools {' '.join(map(str, args))}: {res.stderr.strip().splitlines()[-3:]}")
     line = [l for l in res.stderr.splitlines() if l.startswith("TIME ")][-1].split()
-    return float(line[1]), float(line[2]) / 1024
+    return float(line[1]), float(line[3]) + float(line[4]), float(line[2]) / 1024
 
 
 def prepare(out: Path, rig_path: Path, stable: bool) -> None:
@@ -210,18 +214,21 @@ def main() -> int:
     n = truth.shape[0]
     print(f"{args.actor}: {rig.n_shapes} shapes; K-means 60{' with ' + str(len(STABLE_SITES)) + ' stabilisation markers' if args.stable else ', no stabilisation markers'}; "
           f"take {n:,} frames at {RATE:g} Hz, 0.1 mm jitter; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    t = time.process_time()
     ref = anchor_fps(out)
-    print(f"baseline: scipy lsq_linear (bvls) per frame   {ref:10,.0f} frames/s")
+    print(f"baseline: scipy lsq_linear (bvls) per frame   {ref:10,.0f} frames/s "
+          f"({ANCHOR_FRAMES / (time.process_time() - t):,.0f} per CPU second)")
     ok = True
     for s in args.solvers:
         glb = out / f"{s}.glb"
         glb.unlink(missing_ok=True)
-        wall, mb = timed_cli("solve", out / "take.c3d", "--model", out / f"{s}.npz", "-o", glb)
+        wall, cpu, mb = timed_cli("solve", out / "take.c3d", "--model", out / f"{s}.npz", "-o", glb)
         W = read_curves(glb).conform(rig.shape_names).weights
         fps = n / wall
         good = fps >= TARGET_FPS and fps / ref >= TARGET_RATIO and mb <= TARGET_MB
         ok &= good
-        print(f"solve --solver {s:6s} {wall:7.2f} s {fps:10,.0f} frames/s  {fps / ref:6.0f}x scipy  peak RSS {mb:6.0f} MB  "
+        print(f"solve, {s:6s} model {wall:7.2f} s {fps:10,.0f} frames/s  {fps / ref:6.0f}x scipy  "
+              f"(CPU {cpu:6.2f} s: {n / cpu:8,.0f} frames per CPU second)  peak RSS {mb:6.0f} MB  "
               f"vertex RMS {vertex_rms_mm(rig, W, truth):.4f} mm  {'PASS' if good else 'FAIL'}")
     if args.hour:
         from mocaptools.io.c3d import read_markers
@@ -232,7 +239,7 @@ def main() -> int:
         for s in args.solvers:
             glb = out / f"{s}-hour.glb"
             glb.unlink(missing_ok=True)
-            wall, mb = timed_cli("solve", hour, "--model", out / f"{s}.npz", "-o", glb)
+            wall, _, mb = timed_cli("solve", hour, "--model", out / f"{s}.npz", "-o", glb)
             glb.unlink(missing_ok=True)
             good = mb <= TARGET_MB
             ok &= good
