@@ -384,7 +384,7 @@ def _banded_solver(H, lam, free, diags):
             r, c = pos[n_idx, l_idx], pos[n_idx + k, l_idx]
             ab[u + r - c, c] += lam[l_idx] * diags[k][n_idx]
     try:
-        cb = linalg.cholesky_banded(ab, lower=False, check_finite=False)
+        cb = linalg.cholesky_banded(ab, overwrite_ab=True, lower=False, check_finite=False)  # ab is not needed again
     except linalg.LinAlgError:
         raise SolveError("the smoothed solve's normal matrix is not positive definite; add a Tikhonov penalty (alpha > 0)") from None
     return lambda rhs: linalg.cho_solve_banded((cb, False), rhs, check_finite=False)
