@@ -146,3 +146,17 @@ def _other_mesh(tmp_path: Path) -> str:
     from mocaptools.sample import make_sample_rig
 
     return str(io.write_rig(make_sample_rig(seed=0, n_vertices_hint=900), tmp_path / "other.glb"))
+
+
+@pytest.mark.parametrize("name, cells, variants", [
+    ("study_ict.toml", 144, ["kmeans", "kmeans@others", "greedy", "greedy@others", "robust", "robust@others"]),
+    ("study_rig.toml", 54, ["kmeans", "kmeans/generic", "greedy", "greedy/generic", "robust", "robust/generic"]),
+])
+def test_the_ict_sample_studies_are_valid(name, cells, variants):
+    from optional import missing
+
+    root = Path(__file__).resolve().parents[1]
+    if not (root.parent / "shared" / "data" / "ict-facekit" / "actor_G.glb").is_file():
+        missing("shared", "ICT actors G, H, J not found in ../shared/data")
+    cfg = load_config(root / "samples" / name)
+    assert len(cfg.cells()) == cells and cfg.variants == variants
