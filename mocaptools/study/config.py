@@ -9,6 +9,7 @@ The file (see ``samples/study_sample.toml``)::
     actors = ["sample:0", "sample:1"]        # rig files, or sample actors "sample:SEED"
     takes = ["performance:7"]                # curve files, or synthetic "performance:SEED"
     seeds = [0, 1, 2]                        # noise draws (or a count: seeds = 3)
+    model_rigs = ["self", "generic.glb"]     # optional factor: models of the actor's rig, or of another rig
 
     [rom]                                    # training / layout ROM: synth.rom, or file = "rom.csv"
     seconds = 30.0
@@ -16,6 +17,7 @@ The file (see ``samples/study_sample.toml``)::
     [layouts]
     methods = ["kmeans", "greedy", "robust"] # mocaptools.layouts entry points (plugins too)
     n_markers = [12, 20, 28]
+    trained_on = ["self", "others"]          # optional factor: chosen on the actor, or on the other actors
     [layouts.greedy]                         # estimator keywords of one method
     prior = "rom"
     [layouts.robust_bayes]                   # a variant under a name of its own, listed in methods
