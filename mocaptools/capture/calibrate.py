@@ -50,6 +50,8 @@ from ..io import read_json
 from ..layout.core import EXPRESSION, STABILISATION, Layout, Marker
 from ..linalg import thin_svd
 from ..markers import MarkerTake
+from .labels import matching as _matching
+from .pose import Similarity, umeyama  # noqa: F401 (the calibration's API; capture → rig similarities live in pose)
 
 #: Key of the rigid offsets (metres, rig frame) of off-skin markers in a layout's provenance.
 OFFSETS_KEY = "offsets_m"
@@ -72,59 +74,6 @@ SCALE_RANGE = (0.67, 1.5)
 START_SCALES = (0.92, 1.0, 1.08)
 #: Extra start rotations about each axis (degrees), around each principal-axis assignment.
 START_TILTS_DEG = (30.0,)
-
-
-@dataclass(frozen=True)
-class Similarity:
-    """``y = scale * R @ x + t``: capture → rig coordinates."""
-
-    scale: float
-    rotation: np.ndarray
-    translation: np.ndarray
-
-    def apply(self, points: np.ndarray) -> np.ndarray:
-        P = np.asarray(points, dtype=np.float64)
-        return self.scale * P @ self.rotation.T + self.translation
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"scale": float(self.scale), "rotation": self.rotation.tolist(), "translation_m": self.translation.tolist()}
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "Similarity":
-        R = np.asarray(data["rotation"], dtype=np.float64)
-        t = np.asarray(data["translation_m"], dtype=np.float64)
-        s = float(data["scale"])
-        if R.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(t).all() and s > 0):
-            raise LayoutError("similarity: needs a scale > 0, a 3 x 3 rotation and 3 translation numbers")
-        return cls(s, R, t)
-
-    def inverse(self) -> "Similarity":
-        return Similarity(1.0 / self.scale, self.rotation.T, -self.rotation.T @ self.translation / self.scale)
-
-
-def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None, *,
-            scale: bool = True) -> Similarity:
-    """Weighted least-squares similarity (Umeyama 1991) taking ``source`` (n, 3) onto ``target`` (n, 3)."""
-    X = np.asarray(source, dtype=np.float64)
-    Y = np.asarray(target, dtype=np.float64)
-    w = np.ones(len(X)) if weights is None else np.asarray(weights, dtype=np.float64)
-    if X.shape != Y.shape or X.ndim != 2 or X.shape[1] != 3 or w.shape != (len(X),):
-        raise LayoutError(f"similarity fit: source {X.shape}, target {Y.shape} and weights {w.shape} do not match")
-    if (w > 0).sum() < 3:
-        raise LayoutError("similarity fit: needs at least 3 point pairs")
-    w = w / w.sum()
-    mx, my = w @ X, w @ Y
-    Xc, Yc = X - mx, Y - my
-    H = (Xc * w[:, None]).T @ Yc
-    U, sv, Vt = np.linalg.svd(H)
-    if sv[1] < 1e-9 * max(sv[0], 1e-300):
-        raise LayoutError("similarity fit: the points are collinear (give at least 3 points not on one line)")
-    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
-    S = np.diag([1.0, 1.0, d])
-    R = Vt.T @ S @ U.T
-    var = float((w * (Xc**2).sum(1)).sum())
-    s = float((sv * np.diag(S)).sum() / var) if scale and var > 0 else 1.0
-    return Similarity(s, R, my - s * R @ mx)
 
 
 # -- the neutral frame --------------------------------------------------------------
@@ -500,14 +449,6 @@ def calibrate(take: MarkerTake, rig, *, frame: int | None = None, neutral: Any =
     cal.neutral = (int(index[rows[0]]), int(index[rows[-1]]) + 1)
     cal.layout.provenance.update({"frame": cal.frame, "neutral": list(cal.neutral), "neutral_from": how})
     return cal
-
-
-def _matching(labels: Sequence[str], patterns: Sequence[str] | None) -> np.ndarray:
-    """Boolean mask of the labels that match any of the glob patterns (case-insensitive)."""
-    import fnmatch
-
-    pats = [p.casefold() for p in (patterns or ())]
-    return np.array([any(fnmatch.fnmatchcase(l.casefold(), p) for p in pats) for l in labels], dtype=bool)
 
 
 def _regular(take: MarkerTake, is_head: np.ndarray) -> MarkerTake:

@@ -270,3 +270,11 @@ def assign_markers(C: np.ndarray, pred: np.ndarray, gate_m: float) -> np.ndarray
         take = (c < cols.size) & (cost[r, np.minimum(c, cost.shape[1] - 1)] < g2)
         out[f, ks[r[take]]] = cols[c[take]]
     return out
+
+
+def matching(labels: Sequence[str], patterns: Sequence[str] | None) -> np.ndarray:
+    """Boolean mask of the labels that match any of the glob patterns (case-insensitive)."""
+    import fnmatch
+
+    pats = [p.casefold() for p in (patterns or ())]
+    return np.array([any(fnmatch.fnmatchcase(l.casefold(), p) for p in pats) for l in labels], dtype=bool)

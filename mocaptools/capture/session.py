@@ -78,7 +78,7 @@ from ..curves import Curves
 from ..errors import ConfigError, ReadError, SolveError
 from ..markers import MarkerTake
 from .gaps import METHODS, RIGID, SPLINE, UNFILLED, fill_gaps
-from .labels import LabelMatch, _needs_assignment, assign_markers, match_labels
+from .labels import LabelMatch, _needs_assignment, assign_markers, match_labels, matching
 from .pose import RigidMotion, matrix_to_euler
 from .session_model import FastPredict, Predict, SessionModel, load_session_model, model_rig_path
 from .session_report import Session, _assignment_line, _assignment_report, _quantiles, _rounded, _runs
@@ -407,12 +407,10 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
     match = match_labels(first.labels, model.layout.labels, mapping=mapping,
                          original_labels=first.meta.get("labels_original"), source=name)
     factor = _units_factor(first, opts.units)
-    from .calibrate import _matching
-
-    ignored = _matching(first.labels, opts.ignore)
+    ignored = matching(first.labels, opts.ignore)
     stable_all = model.stable
     if opts.head:
-        stable_all = _matching(model.layout.labels, opts.head)
+        stable_all = matching(model.layout.labels, opts.head)
         if stable_all.sum() < 3:
             raise ConfigError(f"{name}: --head {' '.join(opts.head)} matches {int(stable_all.sum())} layout markers, "
                               "at least 3 are needed")
