@@ -19,27 +19,21 @@ ROOT = Path(__file__).resolve().parents[1] / "mocaptools"
 FLOORS: dict[int, tuple[str, ...]] = {
     0: ("mocaptools.errors", "mocaptools.params", "mocaptools.linalg", "mocaptools.registry", "mocaptools.untrusted",
         "mocaptools.files"),
-    1: ("mocaptools", "mocaptools.rig", "mocaptools.curves", "mocaptools.markers", "mocaptools.names", "mocaptools.pose",
-        "mocaptools.capture.pose"),
+    1: ("mocaptools", "mocaptools.rig", "mocaptools.curves", "mocaptools.markers", "mocaptools.names", "mocaptools.pose"),
     2: ("mocaptools.io", "mocaptools.sample", "mocaptools.synth", "mocaptools.landmarks"),
     3: ("mocaptools.layout",),
     4: ("mocaptools.capture", "mocaptools.simulate"),
     5: ("mocaptools.solve",),
-    6: ("mocaptools.capture.session", "mocaptools.capture.calibrate", "mocaptools.session"),
+    6: ("mocaptools.capture.session", "mocaptools.capture.session_model", "mocaptools.capture.session_steps",
+        "mocaptools.capture.session_report", "mocaptools.capture.calibrate", "mocaptools.session"),
     7: ("mocaptools.evaluate", "mocaptools.review"),
     8: ("mocaptools.study", "mocaptools.paper", "mocaptools.pipeline"),
     9: ("mocaptools.cli", "mocaptools.__main__"),
 }
 
 #: Known arrows that other steps of issue 11 remove; the integrator deletes each entry with its fix.
-KNOWN_UPWARD: dict[tuple[str, str], str] = {
-    # step 2 (issue 13): capture/pose.py moves below io; until then io.bvh runs capture/__init__ (floor 4).
-    ("mocaptools.io.bvh", "mocaptools.capture"): "issue 13, step 2: pose.py below io",
-}
-KNOWN_CYCLES: dict[frozenset[str], str] = {
-    # step 4 (issue 13): the session slimmed; calibrate and session import each other.
-    frozenset({"mocaptools.capture.session", "mocaptools.capture.calibrate"}): "issue 13, step 4: the session step",
-}
+KNOWN_UPWARD: dict[tuple[str, str], str] = {}
+KNOWN_CYCLES: dict[frozenset[str], str] = {}
 
 
 def _modules() -> dict[str, tuple[Path, bool]]:
@@ -59,7 +53,10 @@ def imports(name: str) -> set[str]:
     path, is_pkg = MODULES[name]
     package = name.split(".") if is_pkg else name.split(".")[:-1]
     out: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    for block in [n for n in ast.walk(tree) if isinstance(n, ast.If) and _type_checking(n.test)]:
+        block.body = []  # imports for type checkers only: never run, so not an arrow
+    for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names if a.name.split(".")[0] == "mocaptools"}
         elif isinstance(node, ast.ImportFrom):
@@ -71,6 +68,11 @@ def imports(name: str) -> set[str]:
                 sub = f"{mod}.{a.name}"
                 out.add(sub if sub in MODULES else mod)
     return {m for m in out if m != name}
+
+
+def _type_checking(test: ast.expr) -> bool:
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
 
 
 GRAPH = {name: imports(name) for name in MODULES}
@@ -158,8 +160,8 @@ def test_the_parser_sees_relative_lazy_and_package_imports():
     assert "mocaptools.errors" in GRAPH["mocaptools.names"]
     assert "mocaptools.registry" in GRAPH["mocaptools.io"]  # from .. import registry
     assert "mocaptools.io.obj" in GRAPH["mocaptools.io"]  # a function-level import
-    assert _with_packages("mocaptools.io.bvh", "mocaptools.capture.pose") == ["mocaptools.capture", "mocaptools.capture.pose"]
-    assert _with_packages("mocaptools.capture.noise", "mocaptools.capture.pose") == ["mocaptools.capture.pose"]
+    assert _with_packages("mocaptools.io.bvh", "mocaptools.capture.noise") == ["mocaptools.capture", "mocaptools.capture.noise"]
+    assert _with_packages("mocaptools.capture.session", "mocaptools.capture.noise") == ["mocaptools.capture.noise"]
 
 
 def test_no_module_imports_a_higher_floor():
@@ -179,7 +181,8 @@ def test_no_import_cycle():
 
 
 @pytest.mark.parametrize("a,b", [("mocaptools.names", "mocaptools.io"), ("mocaptools.layout.robust", "mocaptools.capture.noise"),
-                                 ("mocaptools.capture.noise", "mocaptools.layout.robust")])
+                                 ("mocaptools.capture.noise", "mocaptools.layout.robust"),
+                                 ("mocaptools.io.bvh", "mocaptools.capture")])
 def test_the_arrows_fixed_in_step_2_stay_fixed(a, b):
     assert b not in GRAPH[a]
 

@@ -9,7 +9,7 @@ from mocaptools import registry, synth
 from mocaptools.capture.noise import (
     DEFAULT_REGION_SCALE, Context, Drift, Dropout, Gaps, HeadMotion, Jitter, LabelSwap, Misplacement, band_limited, from_settings,
 )
-from mocaptools.capture.pose import matrix_to_euler
+from mocaptools.pose import matrix_to_euler
 from mocaptools.errors import ConfigError
 from mocaptools.layout.constraints import STABILISATION_SITES, stabilisation_markers
 from mocaptools.layout.core import Layout, vertex_markers

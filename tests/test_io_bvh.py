@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from mocaptools.capture.pose import RigidMotion, euler_to_matrix
+from mocaptools.pose import RigidMotion, euler_to_matrix
 from mocaptools.errors import ReadError, WriteError
 from mocaptools.io import find
 from mocaptools.io.bvh import read_head_bvh, safe_order, write_head_bvh

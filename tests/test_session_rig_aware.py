@@ -84,7 +84,7 @@ def test_a_layout_without_head_markers_solves_as_well_as_predict(sample_rig):
 
 def test_neutral_offsets_are_each_markers_own(sample_rig, setup):
     """The neutral frames' head pose comes from misplaced markers too: the offsets must not carry its tilt."""
-    from mocaptools.capture.pose import weighted_kabsch
+    from mocaptools.pose import weighted_kabsch
     from mocaptools.capture.session import neutral_offsets
 
     layout, captured, truth = setup

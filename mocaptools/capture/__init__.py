@@ -9,7 +9,7 @@
 
 from .gaps import Filled, fill_gaps
 from .noise import Context, Drift, Dropout, Gaps, HeadMotion, Jitter, LabelSwap, Misplacement, NoiseModel, from_settings
-from .pose import RigidMotion, weighted_kabsch
+from ..pose import RigidMotion, weighted_kabsch
 from .simulate import Truth, simulate
 from .stabilise import Stabilised, stabilise
 

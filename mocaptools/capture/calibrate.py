@@ -51,7 +51,7 @@ from ..layout.core import EXPRESSION, STABILISATION, Layout, Marker
 from ..linalg import thin_svd
 from ..markers import MarkerTake
 from .labels import matching as _matching
-from .pose import Similarity, umeyama  # noqa: F401 (the calibration's API; capture → rig similarities live in pose)
+from ..pose import Similarity, umeyama  # noqa: F401 (the calibration's API; capture → rig similarities live in pose)
 
 #: Key of the rigid offsets (metres, rig frame) of off-skin markers in a layout's provenance.
 OFFSETS_KEY = "offsets_m"
@@ -529,7 +529,7 @@ def track(take: MarkerTake, ref: np.ndarray, is_head: np.ndarray, start: int, *,
     made again. Columns that change marker mid-take, unlabelled fragments
     and ghosts are so read as the markers they show.
     """
-    from .pose import weighted_kabsch
+    from ..pose import weighted_kabsch
     from .labels import assign_markers
 
     X = take.positions

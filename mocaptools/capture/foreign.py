@@ -36,7 +36,7 @@ from ..curves import Curves
 from ..errors import ConfigError
 from ..markers import MarkerTake, jitter
 from .noise import HeadMotion, Misplacement
-from .pose import RigidMotion
+from ..pose import RigidMotion
 from .simulate import model_rng, simulate
 
 VARIANTS = ("labelled", "stripped", "corrupted")

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import MocapError
 from ..markers import MarkerTake
-from .pose import weighted_kabsch
+from ..pose import weighted_kabsch
 
 OBSERVED, SPLINE, RIGID, UNFILLED = 0, 1, 2, 3
 METHODS = {OBSERVED: "observed", SPLINE: "spline", RIGID: "rigid", UNFILLED: "unfilled"}

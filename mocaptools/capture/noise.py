@@ -28,7 +28,7 @@ from ..errors import ConfigError
 from ..params import NON_NEGATIVE, NON_NEGATIVE_INT, POSITIVE, InvalidParameterError, validate
 from ..layout.geometry import DEFAULT_REGION_SCALE, region_scales
 from ..markers import jitter
-from .pose import RigidMotion, euler_to_matrix
+from ..pose import RigidMotion, euler_to_matrix
 
 SKIN, RIGID, SENSOR, VISIBILITY, LABELLING = 0, 1, 2, 3, 4
 

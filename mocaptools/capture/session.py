@@ -79,7 +79,7 @@ from ..errors import ConfigError, ReadError, SolveError
 from ..markers import MarkerTake
 from .gaps import METHODS, RIGID, SPLINE, UNFILLED, fill_gaps
 from .labels import LabelMatch, _needs_assignment, assign_markers, match_labels, matching
-from .pose import RigidMotion, matrix_to_euler
+from ..pose import RigidMotion, matrix_to_euler
 from .session_model import FastPredict, Predict, SessionModel, load_session_model, model_rig_path
 from .session_report import Session, _assignment_line, _assignment_report, _quantiles, _rounded, _runs
 from .session_steps import (_head_poses, _interpolate_poses, _interpolate_weights, _lowpass, _pose_refits, _rig_fill,

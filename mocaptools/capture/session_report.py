@@ -9,7 +9,7 @@ import numpy as np
 
 from ..curves import Curves
 from .labels import LabelMatch
-from .pose import RigidMotion
+from ..pose import RigidMotion
 
 
 

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .pose import weighted_kabsch
+from ..pose import weighted_kabsch
 from .session_model import SessionModel
 from .stabilise import refine_poses, stabilise
 

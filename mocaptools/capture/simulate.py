@@ -22,7 +22,7 @@ from ..curves import Curves
 from ..errors import ConfigError
 from ..markers import MarkerTake
 from .noise import Context, NoiseModel, from_settings
-from .pose import RigidMotion
+from ..pose import RigidMotion
 
 
 @dataclass(eq=False)

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..errors import MocapError
 from ..markers import MarkerTake
-from .pose import RigidMotion, weighted_kabsch
+from ..pose import RigidMotion, weighted_kabsch
 
 #: Tukey biweight and Huber tuning constants (95 % efficiency under Gaussian noise).
 TUKEY_C = 4.685

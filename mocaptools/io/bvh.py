@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..capture.pose import RigidMotion, euler_to_matrix, matrix_to_euler
+from ..pose import RigidMotion, euler_to_matrix, matrix_to_euler
 from ..errors import ReadError, WriteError
 from . import Format, atomic_path
 

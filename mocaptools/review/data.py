@@ -91,7 +91,7 @@ def fit_to_face(X: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Returns the stabilised markers and the frames that could be fitted (three
     markers seen). Markers far from the first fit are left out of the second.
     """
-    from ..capture.pose import weighted_kabsch
+    from ..pose import weighted_kabsch
 
     seen = np.isfinite(X).all(-1)
     w = seen.astype(np.float64)

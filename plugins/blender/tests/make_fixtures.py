@@ -100,7 +100,7 @@ def make(out: str | Path) -> Path:
     # head motion as solve writes it (a one-joint BVH, rotation order chosen away from gimbal lock), at 120 Hz
     from scipy.spatial.transform import Rotation
 
-    from mocaptools.capture.pose import RigidMotion
+    from mocaptools.pose import RigidMotion
     from mocaptools.io.bvh import write_head_bvh
 
     n = int(2.0 * 120)

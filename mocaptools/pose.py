@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import LayoutError, MocapError
+from .errors import LayoutError, MocapError
 
 #: Euler orders a BVH joint can carry (rotation channels, applied left to right).
 EULER_ORDERS = ("ZXY", "YXZ", "XYZ", "XZY", "YZX", "ZYX")
