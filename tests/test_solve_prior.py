@@ -103,18 +103,15 @@ def _take(rng, n, L=10, K=12):
     return est, X, truth
 
 
-def test_a_solve_like_an_earlier_one_reuses_its_estimates_and_can_skip_the_polish():
-    """``like``: the noise, adapted prior and smoothing of an earlier solve (no EM); ``W0`` only starts the
-    bounded solve; ``polish=False`` stops at the ADMM answer, within its tolerance of the exact one."""
+def test_a_warm_started_solve_finds_the_same_weights_and_can_skip_the_polish():
+    """``W0`` only starts the bounded solve; ``polish=False`` stops at the ADMM answer, within its tolerance of
+    the exact one."""
     est, X, _ = _take(np.random.default_rng(5), 300)
     first = est.solve(X)
-    again = est.solve(X, like=first, W0=first.weights)
+    again = est.solve(X, W0=first.weights)
     np.testing.assert_allclose(again.weights, first.weights, atol=1e-9)
-    assert again.noise == first.noise and again.prior_cov is first.prior_cov
-    rough = est.solve(X, like=first, polish=False)
+    rough = est.solve(X, polish=False)
     assert 0 < np.abs(rough.weights - first.weights).max() < 1e-2
-    moved = est.solve(X + 1e-4, like=first)
-    assert moved.noise == first.noise and np.abs(moved.weights - first.weights).max() > 1e-4
 
 
 def test_em_on_a_subsample_of_a_long_take(monkeypatch):

@@ -25,9 +25,9 @@ QUIET_FRACTION, QUIET_MIN = 1 / 3, 4
 #: Marker motion (m, RMS over the shapes) at which a marker counts half in the pose refit.
 RIGID_SCALE_M = 1e-3
 Predict = Callable[[np.ndarray], np.ndarray]
-#: ``fast(P, W0, polish, like)`` → ``(W, info)``: weights of markers ``P`` started from the guess ``W0``, the smoothed
-#: solve exact or not, the per-take estimates (noise, prior, smoothing) those of the earlier solve ``like``.
-FastPredict = Callable[[np.ndarray, "np.ndarray | None", bool, Any], tuple[np.ndarray, Any]]
+#: ``fast(P, W0, polish)`` → ``(W, info)``: weights of markers ``P`` started from the guess ``W0``, the smoothed
+#: solve exact or not.
+FastPredict = Callable[[np.ndarray, "np.ndarray | None", bool], tuple[np.ndarray, Any]]
 
 
 @dataclass(eq=False)
@@ -55,10 +55,9 @@ class SessionModel:
     rig_path : str or None
         The rig file the model was trained on (for glTF output).
     fast : callable or None
-        For solvers that take them (the rig-aware ones): ``fast(P, W0, polish, like)``,
+        For solvers that take them (the rig-aware ones): ``fast(P, W0, polish)``,
         the prediction started from a guess, with ``polish=False`` the
-        smoothed solve left at its ADMM answer, with ``like`` (the ``info`` an
-        earlier call returned) its per-take estimates reused: the pose refits' cheap solves.
+        smoothed solve left at its ADMM answer: the pose refits' cheap solves.
     """
 
     layout: Any
@@ -172,17 +171,17 @@ class SessionModel:
 
 
 def _fast_predict(solver: Any) -> "FastPredict | None":
-    """``fast(P, W0, polish, like)`` of a solver whose ``solve`` takes them (rig-aware solvers), else None."""
+    """``fast(P, W0, polish)`` of a solver whose ``solve`` takes them (rig-aware solvers), else None."""
     import inspect
 
     solve = getattr(solver, "solve", None)
-    if solve is None or not {"W0", "polish", "like"} <= set(inspect.signature(solve).parameters):
+    if solve is None or not {"W0", "polish"} <= set(inspect.signature(solve).parameters):
         return None
     from ..solve.pairs import flatten_markers
 
-    def fast(P: np.ndarray, W0: np.ndarray | None = None, polish: bool = False, like: Any = None) -> tuple[np.ndarray, Any]:
+    def fast(P: np.ndarray, W0: np.ndarray | None = None, polish: bool = False) -> tuple[np.ndarray, Any]:
         X = flatten_markers(P)
-        info = solver.solve(X, W0=W0, polish=polish, like=like)
+        info = solver.solve(X, W0=W0, polish=polish)
         return np.clip(np.asarray(info.weights, dtype=np.float64).reshape(X.shape[0], -1), 0.0, 1.0), info
 
     # a final exact solve changes the answer only when the solver smooths over time or estimates per take (noise, prior)

@@ -224,7 +224,7 @@ def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.nda
             break
         W[mv], winsor[mv] = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv])
     if quick and getattr(model.fast, "final", True):
-        W[ok] = model.fast(winsor[ok], W[ok], True, None)[0]  # the take's prior again, from the refitted poses
+        W[ok] = model.fast(winsor[ok], W[ok], True)[0]  # the take's prior again, from the refitted poses
     return W
 
 
@@ -248,7 +248,7 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
     def predict(P: np.ndarray, guess: np.ndarray | None) -> np.ndarray:
         if fast is None:
             return np.asarray(model.predict(P), dtype=np.float64)
-        return fast(P, guess, False, None)[0]
+        return fast(P, guess, False)[0]
 
     W = predict(inputs, W0)
     if steps <= 0 or not seen.any() or not model.meta.get("rig_aware", True):

@@ -277,15 +277,13 @@ class BoundedLSQSolver(_RigAwareSolver):
         self._check_bounds()
 
     @single_blas
-    def solve(self, X: np.ndarray, *, W0: np.ndarray | None = None, polish: bool = True,
-              like: RigSolveResult | None = None) -> RigSolveResult:
+    def solve(self, X: np.ndarray, *, W0: np.ndarray | None = None, polish: bool = True) -> RigSolveResult:
         """Weights of every frame (and the smoothing used).
 
         ``W0``: a guess (N, L) that starts the bounded solve (the previous
         refit of the same frames); ``polish=False`` keeps the smoothed
         solve's ADMM answer (within its tolerance: about 1e-5 on a face take) without the exact
-        banded pivoting step (:func:`smooth_box_qp`), a third of the cost;
-        ``like``, an earlier solve, has nothing this solver estimates per take.
+        banded pivoting step (:func:`smooth_box_qp`), a third of the cost.
         """
         B, obs, lo, hi = self._inputs(X)
         L = self.A_.shape[1]
@@ -445,27 +443,16 @@ class PriorLSQSolver(_RigAwareSolver):
         return float(STRENGTH_GRID[int(np.argmin(rms))]), {float(nu): float(r) for nu, r in zip(STRENGTH_GRID, rms)}
 
     @single_blas
-    def solve(self, X: np.ndarray, *, W0: np.ndarray | None = None, polish: bool = True,
-              like: RigSolveResult | None = None) -> RigSolveResult:
+    def solve(self, X: np.ndarray, *, W0: np.ndarray | None = None, polish: bool = True) -> RigSolveResult:
         """Weights and the noise, prior and smoothness the solve used (``W0``, ``polish``: as in
-        :meth:`BoundedLSQSolver.solve`).
-
-        ``like``: an earlier solve of (nearly) the same frames whose noise,
-        adapted prior and smoothing are used again, without the EM (the
-        session's pose refits move the markers by micrometres).
-        """
+        :meth:`BoundedLSQSolver.solve`)."""
         B, obs, lo, hi = self._inputs(X)
         N, L = B.shape[0], self.A_.shape[1]
-        if like is not None:
-            sigma, mu, cov, lam = like.noise, like.prior_mean, like.prior_cov, like.smooth
-            inv_s2 = 1.0 / sigma**2
-            AtA = self._gram() * inv_s2
-        else:
-            sigma = self._noise(B)
-            inv_s2 = 1.0 / sigma**2
-            AtA = self._gram() * inv_s2
-            mu, cov, M, Pc = self._adapt_prior(B, obs, AtA, inv_s2)
-            lam = self._smoothness(M, Pc, AtA)
+        sigma = self._noise(B)
+        inv_s2 = 1.0 / sigma**2
+        AtA = self._gram() * inv_s2
+        mu, cov, M, Pc = self._adapt_prior(B, obs, AtA, inv_s2)
+        lam = self._smoothness(M, Pc, AtA)
         prec = _inv_spd(cov)
         Hc = AtA + prec
         prior_r = prec @ mu
