@@ -153,7 +153,8 @@ def _param_value_offset(buf: bytes, group: str, name: str) -> int:
 
 
 def _hour_c3d(take, path: Path) -> int:
-    """Write a 1-hour C3D: the take tiled forwards and backwards (continuous motion), streamed to disk.
+    """Write a 1-hour C3D: the take (up to 32,768 frames of it) tiled forwards and backwards (continuous
+    motion), streamed to disk.
 
     The project's writer makes the first 65,536 frames (header, parameters,
     ``POINT:LONG_FRAMES``); the remaining frames are appended as raw records
@@ -162,7 +163,7 @@ def _hour_c3d(take, path: Path) -> int:
     from mocaptools.io.c3d import _plan, _read_head, write_markers
     from mocaptools.markers import MarkerTake
 
-    n0 = take.n_frames
+    n0 = min(take.n_frames, EZC3D_LIMIT // 2)  # one forward-backward period fits the base file's frames
     order = np.concatenate([np.arange(n0), np.arange(n0)[::-1]])
     idx = np.resize(order, EZC3D_LIMIT)
     base = MarkerTake(take.positions[idx], take.labels, take.rate, {"layout": take.meta.get("layout")})
@@ -234,8 +235,10 @@ def main() -> int:
         from mocaptools.io.c3d import read_markers
 
         hour = out / "hour.c3d"
-        if not hour.exists():
-            _hour_c3d(read_markers(out / "take.c3d"), hour)
+        if not hour.exists():  # written under another name and renamed when whole: an interrupted run leaves no part
+            part = out / "hour.part.c3d"
+            _hour_c3d(read_markers(out / "take.c3d"), part)
+            part.rename(hour)
         for s in args.solvers:
             glb = out / f"{s}-hour.glb"
             glb.unlink(missing_ok=True)
