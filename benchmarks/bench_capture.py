@@ -79,7 +79,7 @@ def timed_cli(*args) -> tuple[float, float, float]:
 def prepare(out: Path, rig_path: Path, stable: bool) -> None:
     """ROM, layout, models and the 10-minute take (each made once)."""
     from mocaptools import synth
-    from mocaptools.capture import Jitter, simulate
+    from mocaptools.simulate import Jitter, simulate
     from mocaptools.io import read_rig
     from mocaptools.io.c3d import write_markers
     from mocaptools.layout import Layout

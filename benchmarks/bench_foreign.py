@@ -1,6 +1,6 @@
 """A foreign capture through the default path: ``calibrate TAKE RIG``, ``train``, ``solve``, with no other option.
 
-The take is made by :mod:`mocaptools.capture.foreign` (another actor than
+The take is made by :mod:`mocaptools.simulate.foreign` (another actor than
 the solve rig, scaled 0.87, z up in mm facing −y, a rigid cap of 6 scalp
 markers 2 mm off the skin, one ghost marker, a 2-s neutral hold in the
 middle, 0.1 mm jitter, 1 mm misplacement). Each variant (labelled,
@@ -59,7 +59,7 @@ def rigs(sample: bool = False):
 def make_takes(folder: Path, seconds: float, seed: int = 0, sample: bool = False) -> dict[str, Path]:
     """Write the three variants' C3D files and truths; returns the paths."""
     from mocaptools import io, synth
-    from mocaptools.capture.foreign import ForeignSettings, foreign_capture
+    from mocaptools.simulate.foreign import ForeignSettings, foreign_capture
     from mocaptools.io.c3d import write_markers
     from mocaptools.sample import make_sample_rig
 

@@ -52,7 +52,7 @@ levels.sigma_mm = [0.0, 1.0, 2.0]
 
 
 def _imports() -> int:
-    import mocaptools.capture.simulate  # noqa: F401 - what a cell needs, imported once per worker
+    import mocaptools.simulate  # noqa: F401 - what a cell needs, imported once per worker
     import mocaptools.evaluate  # noqa: F401
     import mocaptools.solve.model  # noqa: F401
     import mocaptools.study.run  # noqa: F401

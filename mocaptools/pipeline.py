@@ -21,8 +21,8 @@ from .sample import make_sample_rig
 def run_demo(out: Path, *, n_markers: int = 20, rom_seconds: float = 60.0, take_seconds: float = 20.0,
              jitter_mm: float = 0.1, seed: int = 0, echo: Callable[[str], Any] = print) -> dict[str, Any]:
     """Run the demo into ``out``; returns the summary written to ``summary.json``."""
-    from .capture.noise import Gaps, HeadMotion, Jitter
-    from .capture.simulate import simulate
+    from .simulate.noise import Gaps, HeadMotion, Jitter
+    from .simulate import simulate
     from .io.c3d import write_markers
     from .layout.empirical import place
     from .layout.greedy import GreedyLayout
@@ -68,7 +68,7 @@ def run_demo(out: Path, *, n_markers: int = 20, rom_seconds: float = 60.0, take_
 
 
 def _solve_and_evaluate(out, rig, rig_path, layouts, rom, take, truth, jitter_mm, seed, echo) -> dict[str, Any]:
-    from .capture.session import solve_take
+    from .session import solve_take
     from .evaluate import vertex_rms_mm
     from .solve.model import save_model, train_model
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from mocaptools import io, synth
-from mocaptools.capture.noise import Gaps, HeadMotion, Jitter, LabelSwap
-from mocaptools.capture.simulate import simulate
+from mocaptools.simulate.noise import Gaps, HeadMotion, Jitter, LabelSwap
+from mocaptools.simulate import simulate
 from mocaptools.io.c3d import write_markers
 from mocaptools.layout.empirical import place
 from mocaptools.sample import make_sample_rig

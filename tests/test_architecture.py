@@ -24,8 +24,7 @@ FLOORS: dict[int, tuple[str, ...]] = {
     3: ("mocaptools.layout",),
     4: ("mocaptools.capture", "mocaptools.simulate"),
     5: ("mocaptools.solve",),
-    6: ("mocaptools.capture.session", "mocaptools.capture.session_model", "mocaptools.capture.session_steps",
-        "mocaptools.capture.session_report", "mocaptools.capture.calibrate", "mocaptools.session"),
+    6: ("mocaptools.session",),
     7: ("mocaptools.evaluate", "mocaptools.review"),
     8: ("mocaptools.study", "mocaptools.paper", "mocaptools.pipeline"),
     9: ("mocaptools.cli", "mocaptools.__main__"),
@@ -160,8 +159,8 @@ def test_the_parser_sees_relative_lazy_and_package_imports():
     assert "mocaptools.errors" in GRAPH["mocaptools.names"]
     assert "mocaptools.registry" in GRAPH["mocaptools.io"]  # from .. import registry
     assert "mocaptools.io.obj" in GRAPH["mocaptools.io"]  # a function-level import
-    assert _with_packages("mocaptools.io.bvh", "mocaptools.capture.noise") == ["mocaptools.capture", "mocaptools.capture.noise"]
-    assert _with_packages("mocaptools.capture.session", "mocaptools.capture.noise") == ["mocaptools.capture.noise"]
+    assert _with_packages("mocaptools.io.bvh", "mocaptools.simulate.noise") == ["mocaptools.simulate", "mocaptools.simulate.noise"]
+    assert _with_packages("mocaptools.simulate.take", "mocaptools.simulate.noise") == ["mocaptools.simulate.noise"]
 
 
 def test_no_module_imports_a_higher_floor():
@@ -180,11 +179,19 @@ def test_no_import_cycle():
     assert not stale, f"fixed: remove from KNOWN_CYCLES: {[sorted(c) for c in stale]}"
 
 
-@pytest.mark.parametrize("a,b", [("mocaptools.names", "mocaptools.io"), ("mocaptools.layout.robust", "mocaptools.capture.noise"),
-                                 ("mocaptools.capture.noise", "mocaptools.layout.robust"),
+@pytest.mark.parametrize("a,b", [("mocaptools.names", "mocaptools.io"), ("mocaptools.layout.robust", "mocaptools.simulate.noise"),
+                                 ("mocaptools.simulate.noise", "mocaptools.layout.robust"),
                                  ("mocaptools.io.bvh", "mocaptools.capture")])
 def test_the_arrows_fixed_in_step_2_stay_fixed(a, b):
     assert b not in GRAPH[a]
+
+
+def test_cleaning_tracks_neither_makes_takes_nor_converts_them():
+    """capture/ (labels, gaps, stabilisation) imports neither simulate/ (making takes) nor session/ (converting)."""
+    cleaning = [m for m in MODULES if m.startswith("mocaptools.capture")]
+    assert cleaning
+    for m in cleaning:
+        assert not {i for i in GRAPH[m] if i.startswith(("mocaptools.simulate", "mocaptools.session"))}, m
 
 
 def test_the_checks_catch_an_arrow_up_and_a_cycle(monkeypatch):

@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from mocaptools.capture import HeadMotion, Jitter, Misplacement, simulate
-from mocaptools.capture.calibrate import (
+from mocaptools.simulate import HeadMotion, Jitter, Misplacement, simulate
+from mocaptools.session.calibrate import (
     OFFSETS_KEY,
     Similarity,
     calibrate,
@@ -202,7 +202,7 @@ def test_umeyama_refuses_degenerate_points():
 
 
 def test_calibration_frames_read_a_subsample_in_chunks(tmp_path, sample_rig, layout):
-    from mocaptools.capture.calibrate import calibration_frames
+    from mocaptools.session.calibrate import calibration_frames
     from mocaptools.io.c3d import read_markers, write_markers
 
     take, _ = capture(sample_rig, layout)

@@ -8,7 +8,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from mocaptools import synth
-from mocaptools.capture import Gaps, RigidMotion, fill_gaps, simulate
+from mocaptools.capture import RigidMotion, fill_gaps
+from mocaptools.simulate import Gaps, simulate
 from mocaptools.capture.gaps import OBSERVED, RIGID, SPLINE, UNFILLED, runs
 from mocaptools.errors import MocapError
 from mocaptools.layout.core import vertex_markers

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mocaptools import registry, synth
-from mocaptools.capture.noise import (
+from mocaptools.simulate.noise import (
     DEFAULT_REGION_SCALE, Context, Drift, Dropout, Gaps, HeadMotion, Jitter, LabelSwap, Misplacement, band_limited, from_settings,
 )
 from mocaptools.pose import matrix_to_euler

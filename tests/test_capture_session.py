@@ -7,8 +7,8 @@ from scipy.spatial.transform import Rotation
 import pytest
 
 from mocaptools import synth
-from mocaptools.capture import Dropout, Gaps, HeadMotion, Jitter, Misplacement, simulate
-from mocaptools.capture.session import (
+from mocaptools.simulate import Dropout, Gaps, HeadMotion, Jitter, Misplacement, simulate
+from mocaptools.session import (
     FILLED_FROM_RIG,
     HIGH_RESIDUAL,
     NO_POSE,
@@ -196,7 +196,7 @@ def test_nothing_to_solve(sample_rig, layout, model):
 
 def test_a_calibrated_head_band_session_solves(sample_rig):
     """Foreign layout with a rigid head band: calibrate, train on it, solve; the band carries the head pose."""
-    from mocaptools.capture.calibrate import calibrate
+    from mocaptools.session.calibrate import calibrate
     from mocaptools.layout.geometry import vertex_normals
     from mocaptools.solve.model import train_model
 

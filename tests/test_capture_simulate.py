@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from mocaptools import synth
-from mocaptools.capture import Dropout, Gaps, HeadMotion, Jitter, LabelSwap, Misplacement, from_settings, simulate
-from mocaptools.capture.noise import Drift
+from mocaptools.simulate import Dropout, Gaps, HeadMotion, Jitter, LabelSwap, Misplacement, from_settings, simulate
+from mocaptools.simulate.noise import Drift
 from mocaptools.errors import ConfigError, ShapeNameError
 from mocaptools.io.c3d import read_markers, write_markers
 from mocaptools.layout.constraints import STABILISATION_SITES, stabilisation_markers

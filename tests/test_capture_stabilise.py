@@ -8,7 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mocaptools import synth
-from mocaptools.capture import HeadMotion, RigidMotion, simulate, stabilise, weighted_kabsch
+from mocaptools.capture import RigidMotion, stabilise, weighted_kabsch
+from mocaptools.simulate import HeadMotion, simulate
 from mocaptools.capture.stabilise import distance_consistency
 from mocaptools.errors import MocapError
 from mocaptools.layout.constraints import STABILISATION_SITES, stabilisation_markers

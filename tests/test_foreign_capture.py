@@ -1,6 +1,6 @@
 """A foreign capture through the default path, with files and the CLI: calibrate TAKE RIG, train, solve.
 
-The take comes from :mod:`mocaptools.capture.foreign` on the bundled sample
+The take comes from :mod:`mocaptools.simulate.foreign` on the bundled sample
 rig (another seed of it is the actor): z up in mm facing −y, a rigid scalp
 cap, a ghost marker, a neutral hold in the middle, 0.1 mm jitter, 1 mm
 misplacement. Every figure is checked against the truth the generator keeps.
@@ -17,8 +17,8 @@ from scipy.spatial.transform import Rotation
 
 from cli_helpers import run
 from mocaptools import io, synth
-from mocaptools.capture.foreign import GHOST_LABEL, ForeignSettings, cap_points, foreign_capture
-from mocaptools.capture.simulate import model_rng
+from mocaptools.simulate.foreign import GHOST_LABEL, ForeignSettings, cap_points, foreign_capture
+from mocaptools.simulate import model_rng
 from mocaptools.evaluate import vertex_rms_mm
 from mocaptools.io.bvh import read_head_bvh
 from mocaptools.io.c3d import read_markers, write_markers

@@ -80,7 +80,7 @@ def test_the_methods_use_the_one_loop(module):
 
 
 def test_virtual_marker_jitter_is_written_once():
-    from mocaptools.capture.noise import Context, Jitter
+    from mocaptools.simulate.noise import Context, Jitter
 
     P = np.zeros((50, 4, 3))
     a = Jitter(0.3).apply(P, np.random.default_rng(7), Context(rate=60.0, labels=list("abcd")))

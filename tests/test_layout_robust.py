@@ -10,7 +10,7 @@ from scipy.spatial.distance import pdist
 from sklearn.base import clone
 
 from mocaptools import registry, synth
-from mocaptools.capture.noise import Context, Misplacement
+from mocaptools.simulate.noise import Context, Misplacement
 from mocaptools.errors import LayoutError
 from mocaptools.layout.constraints import zone_vertices
 from mocaptools.layout.greedy import GreedyLayout
@@ -78,7 +78,7 @@ def test_misplacement_changes_the_choice(small):
 
 
 def test_noise_model_matches_the_misplacement_simulation(small):
-    """The Jacobian-weighted misplacement covariance vs Monte Carlo of capture.noise.Misplacement."""
+    """The Jacobian-weighted misplacement covariance vs Monte Carlo of simulate.noise.Misplacement."""
     rig, rom = small
     lay = KMeansLayout(8).fit(rig, rom).layout_
     W = rom.weights[::6]

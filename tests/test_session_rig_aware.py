@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mocaptools.capture import HeadMotion, Jitter, Misplacement, simulate
-from mocaptools.capture.session import SessionModel, SessionOptions, convert
+from mocaptools.simulate import HeadMotion, Jitter, Misplacement, simulate
+from mocaptools.session import SessionModel, SessionOptions, convert
 from mocaptools.curves import Curves
 from mocaptools.evaluate import vertex_rms_mm
 from mocaptools.layout.empirical import place
@@ -85,7 +85,7 @@ def test_a_layout_without_head_markers_solves_as_well_as_predict(sample_rig):
 def test_neutral_offsets_are_each_markers_own(sample_rig, setup):
     """The neutral frames' head pose comes from misplaced markers too: the offsets must not carry its tilt."""
     from mocaptools.pose import weighted_kabsch
-    from mocaptools.capture.session import neutral_offsets
+    from mocaptools.session import neutral_offsets
 
     layout, captured, truth = setup
     sm = SessionModel.from_model(train_model(sample_rig, layout, rom(sample_rig, 20.0), solver="lsq"), sample_rig)

@@ -103,7 +103,7 @@ def test_another_rigs_model_is_exact_on_its_rig_and_not_on_the_actor(cross_run):
 
 
 def test_relocate_moves_the_actors_neutral_onto_the_rigs(cross_run):
-    from mocaptools.capture.simulate import simulate
+    from mocaptools.simulate import simulate
     from mocaptools.curves import Curves
 
     cfg, _ = cross_run

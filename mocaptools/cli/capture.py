@@ -66,7 +66,7 @@ def simulate_cmd(rig_path, layout_arg, curves_path, output, jitter_mm, drift_mm,
     rate, the rig, layout and curves) is written into the file's MOCAPTOOLS
     parameters.
     """
-    from ..capture import Drift, Dropout, Gaps, HeadMotion, Jitter, LabelSwap, Misplacement, simulate
+    from ..simulate import Drift, Dropout, Gaps, HeadMotion, Jitter, LabelSwap, Misplacement, simulate
     from ..io.c3d import write_markers
     from ..names import read_mapping
 
@@ -175,7 +175,7 @@ def calibrate(rig_path, take_path, output, neutral, neutral_frame, head, ignore,
     still works this release (with a notice).
     """
     rig_path, take_path = options.rig_first("calibrate", rig_path, take_path, "TAKE.c3d")
-    from ..capture.calibrate import calibrate as run, calibration_frames, read_correspondences
+    from ..session.calibrate import calibrate as run, calibration_frames, read_correspondences
 
     out = Path(output)
     if out.suffix.lower() != ".json":
@@ -240,7 +240,7 @@ def solve(take_path, model_path, output, rig_path, bvh_path, labels_path, old_la
           chunk_frames, mesh) -> None:
     """Convert a C3D session into weight curves (.glb, .csv Live Link Face, .json) with a trained model."""
     from ..capture.labels import read_label_mapping
-    from ..capture.session import SessionOptions, convert, load_session_model
+    from ..session import SessionOptions, convert, load_session_model
 
     if old_labels_path is not None:
         options.deprecated("solve --mapping LABELS.json", "solve --labels LABELS.json")

@@ -14,7 +14,7 @@ The model (all lengths in mm). A marker at skin point ``p`` reads
 where the second term is misplacement: the marker sits at ``p + T_p δ``
 (δ ~ N(0, I₂) along the skin, ``T_p`` the 3 × 2 tangent frame, ``s_p`` the
 region scale of :data:`~mocaptools.layout.geometry.DEFAULT_REGION_SCALE`,
-shared with :class:`~mocaptools.capture.noise.Misplacement`), so its
+shared with :class:`~mocaptools.simulate.noise.Misplacement`), so its
 neutral moves by ``T_p δ`` and its motion by ``J_p(w) δ = Σ_l w_l ∂D_l/∂t δ``
 — a Jacobian-weighted term that is large where the deltas change quickly
 along the skin (lip and eyelid edges) and small on smooth regions. The
@@ -36,7 +36,7 @@ mirror pair) whose rank-3 (rank-6) update lowers the error most per marker,
 under the constraints of the other methods (spacing, exclusion zones,
 symmetry, stabilisation markers). :func:`expected_error` evaluates the same
 criterion for any layout, so layouts from other methods can be compared on
-it before any simulation. :func:`~mocaptools.capture.noise.Misplacement` and
+it before any simulation. :func:`~mocaptools.simulate.noise.Misplacement` and
 this model agree within a few per cent on the noise of a marker set
 (``tests/test_layout_robust.py``); how much the criterion's ranking of
 layouts carries over to a full capture simulation is what a study measures.

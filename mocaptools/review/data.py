@@ -184,7 +184,7 @@ def _check_report(report: dict[str, Any], path: Path, n: int) -> None:
 def build_review(take: MarkerTake, rig, curves, *, layout=None, report: dict[str, Any] | None = None,
                  report_path: Path | None = None, title: str = "review") -> Review:
     """The page's data from a take, the rig and curves of the solved glTF, and optionally the layout and report."""
-    from ..capture.calibrate import marker_rig
+    from ..session.calibrate import marker_rig
     from ..capture.gaps import runs
     from ..capture.labels import match_labels
 

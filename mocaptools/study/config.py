@@ -544,7 +544,7 @@ def _plain(v: Any) -> Any:
 
 def _noise(ck: _Checker, data: dict[str, Any]) -> tuple[list[NoiseCondition], list[str], list[str]]:
     """The noise conditions (levels of all tables crossed), a description of each table, and of its fixed part."""
-    from ..capture.noise import from_settings
+    from ..simulate.noise import from_settings
 
     entries = data.get("noise", [])
     if isinstance(entries, dict):
@@ -611,7 +611,7 @@ def _noise(ck: _Checker, data: dict[str, Any]) -> tuple[list[NoiseCondition], li
 def _session(ck: _Checker, data: Any) -> dict[str, Any]:
     from dataclasses import fields
 
-    from ..capture.session import SessionOptions
+    from ..session import SessionOptions
 
     data = ck.table(data, "session")
     allowed = tuple(f.name for f in fields(SessionOptions))

@@ -171,8 +171,8 @@ def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: Solv
 def run_cell(cfg: StudyConfig, cell: Cell, paths: Paths) -> dict[str, Any]:
     """Simulate, solve and measure one cell; the worker writes its result file before returning."""
     _watch_owner()
-    from ..capture.noise import from_settings
-    from ..capture.simulate import simulate
+    from ..simulate.noise import from_settings
+    from ..simulate import simulate
     from ..layout.core import Layout
     from ..solve.model import load_model
 
@@ -226,7 +226,7 @@ def relocate(take, layout, actor_rig, model_rig):
 def _solve(cfg: StudyConfig, rig, layout, model, take) -> np.ndarray:
     """Weights from a simulated take: straight through the model, or the full session conversion."""
     if cfg.solve_with == "session":
-        from ..capture.session import SessionModel, SessionOptions, convert
+        from ..session import SessionModel, SessionOptions, convert
 
         sm = SessionModel.from_rig(rig, layout, model.predict, name="study")
         return convert(take, sm, options=SessionOptions(**cfg.session)).curves.weights

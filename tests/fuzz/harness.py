@@ -257,7 +257,7 @@ sigma_mm = 0.5
 def make_corpus(folder: Path) -> dict[str, Path]:
     """Valid files of every format, made by the suite (same bytes for the same code)."""
     from mocaptools import io, synth
-    from mocaptools.capture.simulate import simulate
+    from mocaptools.simulate import simulate
     from mocaptools.io.c3d import write_markers
     from mocaptools.layout.core import vertex_markers
     from mocaptools.sample import make_sample_rig

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from ..curves import Curves
-from .labels import LabelMatch
+from ..capture.labels import LabelMatch
 from ..pose import RigidMotion
 
 
@@ -79,7 +79,7 @@ def _quantiles(x: np.ndarray) -> dict[str, float]:
 
 
 def _runs(mask: np.ndarray, limit: int = 1000) -> list[list[int]]:
-    from .gaps import runs
+    from ..capture.gaps import runs
 
     return [list(r) for r in runs(mask)[:limit]]
 #: Label segments kept per marker in a report.

@@ -50,7 +50,7 @@ from ..io import read_json
 from ..layout.core import EXPRESSION, STABILISATION, Layout, Marker
 from ..linalg import thin_svd
 from ..markers import MarkerTake
-from .labels import matching as _matching
+from ..capture.labels import matching as _matching
 from ..pose import Similarity, umeyama  # noqa: F401 (the calibration's API; capture → rig similarities live in pose)
 
 #: Key of the rigid offsets (metres, rig frame) of off-skin markers in a layout's provenance.
@@ -393,7 +393,7 @@ def calibrate(take: MarkerTake, rig, *, frame: int | None = None, neutral: Any =
     frame_index : int array (n_frames,), optional
         The file frame of each frame of ``take`` (when it holds every k-th frame).
     """
-    from .stabilise import rigid_group
+    from ..capture.stabilise import rigid_group
 
     if not np.isfinite(off_skin_mm) or off_skin_mm <= 0:
         raise LayoutError(f"calibrate: off_skin_mm must be a positive number, got {off_skin_mm}")
@@ -505,7 +505,7 @@ def expression_scores(S: np.ndarray, x0: np.ndarray, D: np.ndarray) -> np.ndarra
 
 def _head_frame(take: MarkerTake, ref: np.ndarray, is_head: np.ndarray) -> np.ndarray:
     """Every frame brought onto the head markers' reference positions ``ref`` (robust rigid fit); NaN without a fit."""
-    from .stabilise import stabilise
+    from ..capture.stabilise import stabilise
 
     cols = np.flatnonzero(is_head)
     if cols.size >= 3:
@@ -530,7 +530,7 @@ def track(take: MarkerTake, ref: np.ndarray, is_head: np.ndarray, start: int, *,
     and ghosts are so read as the markers they show.
     """
     from ..pose import weighted_kabsch
-    from .labels import assign_markers
+    from ..capture.labels import assign_markers
 
     X = take.positions
     n, K = X.shape[0], ref.shape[0]

@@ -4,7 +4,7 @@ Each model is a small dataclass with ``apply(positions, rng, context) ->
 positions`` (metres, (n_frames, n_markers, 3), NaN = missing); they are
 registered as entry points in ``mocaptools.noise`` so a plugin adds its own
 the same way. Models write what they did into ``context.truth`` (the head
-poses, gap masks, swapped labels...), which :func:`~mocaptools.capture.simulate`
+poses, gap masks, swapped labels...), which :func:`~mocaptools.simulate.simulate`
 returns as ground truth.
 
 Magnitudes follow ``CAPTURE.md``: jitter σ 0.025–0.2 mm per axis (typical),

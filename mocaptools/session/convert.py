@@ -48,11 +48,11 @@ For every chunk of frames (a long session streams through in bounded memory):
    ``refuse_mm`` (10 mm) refuses the take unless ``force``.
 
 The steps live beside this module: the model adapter and rig loading in
-:mod:`~mocaptools.capture.session_model`, the per-chunk steps in
-:mod:`~mocaptools.capture.session_steps`, the pose refinement in
+:mod:`~mocaptools.session.model`, the per-chunk steps in
+:mod:`~mocaptools.session.steps`, the pose refinement in
 :mod:`~mocaptools.capture.stabilise`, the per-frame assignment in
 :mod:`~mocaptools.capture.labels`, the result and its report in
-:mod:`~mocaptools.capture.session_report`; this module streams the chunks
+:mod:`~mocaptools.session.report`; this module streams the chunks
 through them (and re-exports their public names).
 
 Chunks overlap by ``overlap_frames`` on each side, so gap fills and the
@@ -77,14 +77,14 @@ from threadpoolctl import threadpool_limits
 from ..curves import Curves
 from ..errors import ConfigError, ReadError, SolveError
 from ..markers import MarkerTake
-from .gaps import METHODS, RIGID, SPLINE, UNFILLED, fill_gaps
-from .labels import LabelMatch, _needs_assignment, assign_markers, match_labels, matching
+from ..capture.gaps import METHODS, RIGID, SPLINE, UNFILLED, fill_gaps
+from ..capture.labels import LabelMatch, _needs_assignment, assign_markers, match_labels, matching
 from ..pose import RigidMotion, matrix_to_euler
-from .session_model import FastPredict, Predict, SessionModel, load_session_model, model_rig_path
-from .session_report import Session, _assignment_line, _assignment_report, _quantiles, _rounded, _runs
-from .session_steps import (_head_poses, _interpolate_poses, _interpolate_weights, _lowpass, _pose_refits, _rig_fill,
+from .model import FastPredict, Predict, SessionModel, load_session_model, model_rig_path
+from .report import Session, _assignment_line, _assignment_report, _quantiles, _rounded, _runs
+from .steps import (_head_poses, _interpolate_poses, _interpolate_weights, _lowpass, _pose_refits, _rig_fill,
                             _robust_predict, _stand_ins, neutral_offsets)
-from .stabilise import PoseBasis, refine_poses
+from ..capture.stabilise import PoseBasis, refine_poses
 
 __all__ = ["ASSIGN_GATE_M", "FILLED_FROM_RIG", "FLAG_NAMES", "FastPredict", "HIGH_RESIDUAL", "NO_DATA", "NO_POSE",
            "PoseBasis", "Predict", "Session", "SessionModel", "SessionOptions", "assign_markers", "convert",

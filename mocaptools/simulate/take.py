@@ -119,7 +119,7 @@ def simulate(rig, layout, curves: Curves, *, noise: Sequence[Any] = (), rate: fl
     from .. import __version__
 
     settings = {
-        "generator": "mocaptools.capture.simulate", "version": __version__, "seed": int(seed), "rate": rate,
+        "generator": "mocaptools.simulate", "version": __version__, "seed": int(seed), "rate": rate,
         "source_fps": float(curves.meta.get("resampled_from", curves.fps)), "n_frames": int(clean.shape[0]),
         "rig": rig.name, "layout": layout.name, "curves": str(src), "noise": applied,
     }

@@ -37,7 +37,7 @@ from ..errors import ConfigError
 from ..markers import MarkerTake, jitter
 from .noise import HeadMotion, Misplacement
 from ..pose import RigidMotion
-from .simulate import model_rng, simulate
+from .take import model_rng, simulate
 
 VARIANTS = ("labelled", "stripped", "corrupted")
 #: Rig frame (y up, face +z) → capture frame (z up, face −y): x stays, y → z, z → −y.
@@ -209,7 +209,7 @@ def foreign_capture(actor, curves: Curves, *, variant: str = "labelled", setting
     elif variant == "corrupted":
         P, identity = _corrupt(P, identity, face.shape[1], s, rng)
     meta = {"source": f"foreign-{variant}", "units": "mm", "layout": s.layout,
-            "simulation": {"generator": "mocaptools.capture.foreign", "seed": int(seed), "variant": variant,
+            "simulation": {"generator": "mocaptools.simulate.foreign", "seed": int(seed), "variant": variant,
                            "actor": actor.name, **{k: v for k, v in asdict(s).items()}}}
     take = MarkerTake(P, labels, rate, meta)
     truth = ForeignTruth(curves, head_truth, (start, start + h), identity, physical, [s.prefix + c for c in cap_labels],
@@ -241,7 +241,7 @@ def _ghost_frames(n: int, fraction: float, rng: np.random.Generator) -> np.ndarr
 
 def _strip(P: np.ndarray, identity: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Every run of seen frames of every point its own column, columns shuffled, labels ``Unlabeled N``."""
-    from .gaps import runs
+    from ..capture.gaps import runs
 
     cols, ids = [], []
     n = P.shape[0]

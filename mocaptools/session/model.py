@@ -2,7 +2,7 @@
 
 :class:`SessionModel` adapts any predictor of weights from markers (a
 trained :class:`~mocaptools.solve.model.Model`, or a bare function) to the
-conversion in :mod:`~mocaptools.capture.session`; :func:`load_session_model`
+conversion in :mod:`~mocaptools.session`; :func:`load_session_model`
 reads a model file and the rig it was trained on.
 """
 
@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ReadError, SolveError
-from .stabilise import PoseBasis
+from ..capture.stabilise import PoseBasis
 
 #: Share of the skin markers (and the least number) that stand in for missing stabilisation markers.
 QUIET_FRACTION, QUIET_MIN = 1 / 3, 4

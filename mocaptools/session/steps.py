@@ -1,4 +1,4 @@
-"""The per-chunk steps of a session (:mod:`~mocaptools.capture.session`): head poses, the rig fill of
+"""The per-chunk steps of a session (:mod:`~mocaptools.session`): head poses, the rig fill of
 missing markers, neutral offsets, the robust solve and its pose refits, interpolation of what has no data."""
 
 from __future__ import annotations
@@ -9,11 +9,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..pose import weighted_kabsch
-from .session_model import SessionModel
-from .stabilise import refine_poses, stabilise
+from .model import SessionModel
+from ..capture.stabilise import refine_poses, stabilise
 
 if TYPE_CHECKING:
-    from .session import SessionOptions
+    from .convert import SessionOptions
 
 #: Tikhonov pull (relative to the mean diagonal) of the rig fit that predicts missing markers.
 RIG_FIT_ALPHA = 1e-4
