@@ -234,7 +234,7 @@ def test_solve_refuses_before_working(run, files, session, tmp_path):
 
 
 def test_interrupted_solve_leaves_no_output(run, session, tmp_path, monkeypatch):
-    import mocaptools.session.convert as sess
+    import mocaptools.session.stream as sess
 
     real = sess._process
     calls = {"n": 0}

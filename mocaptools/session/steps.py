@@ -13,7 +13,7 @@ from .model import SessionModel
 from ..capture.stabilise import refine_poses, stabilise
 
 if TYPE_CHECKING:
-    from .convert import SessionOptions
+    from .stream import SessionOptions
 
 #: Tikhonov pull (relative to the mean diagonal) of the rig fit that predicts missing markers.
 RIG_FIT_ALPHA = 1e-4
