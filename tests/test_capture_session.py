@@ -71,7 +71,10 @@ def test_head_motion_is_removed_and_recovered(sample_rig, layout, model, curves)
     a, b = convert(still, model), convert(moving, model)
     ra = vertex_rms_mm(sample_rig, truth0.curves.weights, a.curves.weights)
     rb = vertex_rms_mm(sample_rig, truth.curves.weights, b.curves.weights)
-    assert rb < 1.1 * ra
+    unsmoothed = convert(still, model, options=SessionOptions(smooth_pose=False))
+    r0 = vertex_rms_mm(sample_rig, truth0.curves.weights, unsmoothed.curves.weights)
+    # measured: still 0.0300 mm unsmoothed, 0.0261 smoothed; moving 0.0298 smoothed (0.0300 unsmoothed)
+    assert rb < 1.1 * r0 and ra < 0.95 * r0  # a still head's poses gain most from the smoothing
     E = np.einsum("nji,njk->nik", b.head.rotations, truth.head.rotations)
     ang = np.degrees(np.arccos(np.clip((np.trace(E, axis1=1, axis2=2) - 1) / 2, -1, 1)))
     assert np.median(ang) < 0.1 and ang.max() < 0.5  # 3 stabilisation markers on skin that moves a little
@@ -150,8 +153,8 @@ def test_neutral_frames_calibrate_out_misplacement(sample_rig, layout, model):
 
 def test_filter_removes_jitter(sample_rig, layout, model, curves):
     take, truth = simulate(sample_rig, layout, curves, noise=[Jitter(0.3)], rate=120, seed=8)
-    raw = convert(take, model)
-    low = convert(take, model, options=SessionOptions(filter_hz=8.0))
+    raw = convert(take, model, options=SessionOptions(smooth_pose=False))  # the weights' filter alone
+    low = convert(take, model, options=SessionOptions(filter_hz=8.0, smooth_pose=False))
     assert vertex_rms_mm(sample_rig, truth.curves.weights, low.curves.weights) < \
         0.9 * vertex_rms_mm(sample_rig, truth.curves.weights, raw.curves.weights)
     rough = lambda W: np.abs(np.diff(W, 2, axis=0)).mean()  # noqa: E731
@@ -162,11 +165,16 @@ def test_filter_removes_jitter(sample_rig, layout, model, curves):
 
 
 def test_streaming_from_c3d_matches_in_memory(tmp_path, sample_rig, layout, model, curves):
-    take, _ = simulate(sample_rig, layout, curves, noise=[Jitter(0.1), Gaps(15, 12), HeadMotion(5, 10)], rate=60, seed=4)
+    take, truth = simulate(sample_rig, layout, curves, noise=[Jitter(0.1), Gaps(15, 12), HeadMotion(5, 10)], rate=60,
+                           seed=4)
     path = write_markers(take, tmp_path / "take.c3d")
     back = read_markers(path)  # float32 millimetres in the file
+    # the pose smoothing chooses its smoothness per chunk: as accurate in chunks of 100 frames, not the same numbers
+    whole, streamed = convert(back, model), convert(path, model, options=SessionOptions(chunk_frames=100))
+    err = [vertex_rms_mm(sample_rig, truth.curves.weights, s.curves.weights) for s in (whole, streamed)]
+    assert err[1] < 1.05 * err[0], err
     # float32 products of the pose refinement round differently in other chunk sizes: 1e-5, not 1e-12
-    for opts, tol in ((SessionOptions(), 5e-5), (SessionOptions(filter_hz=6.0), 1e-3)):
+    for opts, tol in ((SessionOptions(smooth_pose=False), 5e-5), (SessionOptions(filter_hz=6.0, smooth_pose=False), 1e-3)):
         whole = convert(back, model, options=opts)
         seen = []
         small = SessionOptions(**{**opts.__dict__, "chunk_frames": 100})

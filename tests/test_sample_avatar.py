@@ -112,8 +112,8 @@ def test_solve_on_the_landmark_free_avatar_is_as_good_as_predict(session, tmp_pa
     for kind in ("solved", "predicted"):
         out = run("evaluate", AVATAR, "--truth", session["truth"], "--estimate", session[kind], "-o", tmp_path / kind)
         rms[kind] = float(out.split("per-vertex RMS ")[1].split(" mm")[0])
-    # issue 14 asks for 1.3x; the head pose from 24 markers with 0.1 mm jitter leaves 1.4x (predict knows the pose)
-    assert rms["solved"] <= 1.5 * rms["predicted"], rms
+    # issue 14 asks for 1.3x: the head poses smoothed over time (GCV) take 1.41x to 1.26x (predict knows the pose)
+    assert rms["solved"] <= 1.3 * rms["predicted"], rms
 
 
 @pytest.mark.parametrize("kind", ["solved", "predicted", "converted"])

@@ -83,7 +83,7 @@ from ..pose import RigidMotion, matrix_to_euler
 from .model import FastPredict, Predict, SessionModel, load_session_model, model_rig_path
 from .report import Session, _assignment_line, _assignment_report, _quantiles, _rounded, _runs
 from .steps import (_head_poses, _interpolate_poses, _interpolate_weights, _lowpass, _pose_refits, _rig_fill,
-                            _robust_predict, _stand_ins, neutral_offsets)
+                            _robust_predict, _stand_ins, neutral_offsets, smoothing_correction)
 from ..capture.stabilise import PoseBasis, refine_poses
 
 __all__ = ["ASSIGN_GATE_M", "FILLED_FROM_RIG", "FLAG_NAMES", "FastPredict", "HIGH_RESIDUAL", "NO_DATA", "NO_POSE",
@@ -148,6 +148,9 @@ class SessionOptions:
         Frames seeing fewer stabilisation markers are stabilised on all.
     refine_pose : bool, default=True
         Correct the head poses with every marker (:func:`refine_poses`).
+    smooth_pose : bool, default=True
+        Smooth the head poses over time (:func:`~mocaptools.session.steps.smooth_poses`,
+        smoothness by cross-validation on the take's own poses).
     assign : bool, default=True
         Re-label every frame: observed points (every capture column, the
         unmatched ones too) go to the markers where the solved rig predicts
@@ -177,6 +180,7 @@ class SessionOptions:
     units: str | None = None
     min_stable: int = 3
     refine_pose: bool = True
+    smooth_pose: bool = True
     assign: bool = True
     gate_mm: float = ASSIGN_GATE_M * 1e3
     head: tuple[str, ...] = ()
@@ -329,6 +333,10 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
             inputs[rows] = np.matmul(inputs[rows] - d[:, None], E)
             t[rows] = t[rows] + np.einsum("nij,nj->ni", R[rows], d)
             R[rows] = R[rows] @ E
+    if opts.smooth_pose:  # the head moves smoothly, a few markers' per-frame fit does not
+        E, d = smoothing_correction(R, t, valid, model.neutral.mean(0))
+        S, inputs = np.matmul(S - d[:, None], E), np.matmul(inputs - d[:, None], E)
+        t, R = t + np.einsum("nij,nj->ni", R, d), R @ E
     W = np.zeros((X.shape[0], len(model.shape_names)))
     if ok.any():
         robust_seen = seen & skin[None]
@@ -336,7 +344,7 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
         quick = bool(refits) and model.fast is not None
         W[ok], cur = _robust_predict(model, inputs[ok], robust_seen[ok], quick=quick)
         if refits:
-            W = _pose_refits(model, ok & valid, ok, W, cur, inputs, S, R, t, robust_seen, quick)
+            W = _pose_refits(model, ok & valid, ok, W, cur, inputs, S, R, t, robust_seen, quick, opts.smooth_pose)
     if not np.isfinite(W).all():
         raise SolveError("the model predicted non-finite weights")
     W = np.clip(W, model.lo, model.hi)

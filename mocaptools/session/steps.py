@@ -194,7 +194,7 @@ def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tu
 
 def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.ndarray, cur: np.ndarray,
                  inputs: np.ndarray, S: np.ndarray, R: np.ndarray, t: np.ndarray, seen: np.ndarray,
-                 quick: bool) -> np.ndarray:
+                 quick: bool, smooth: bool = False) -> np.ndarray:
     """:data:`POSE_REFITS` alternations of pose (:func:`_pose_from_fit`) and expression, in place on ``inputs, S, R, t``.
 
     Each refit moves every frame's pose; only frames that moved a marker by
@@ -212,6 +212,8 @@ def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.nda
         if not rows.size:
             break
         E, d = _pose_from_fit(inputs[rows], W[rows], model)
+        if smooth:
+            E, d = _smoothed_refit(R, t, rows, E, d, model.neutral.mean(0))
         new = np.matmul(inputs[rows] - d[:, None], E)
         moved = np.abs(new - inputs[rows]).max((1, 2)) > REFIT_TOL_M
         S[rows] = np.matmul(S[rows] - d[:, None], E)
@@ -296,3 +298,95 @@ def _interpolate_weights(W: np.ndarray, bad: np.ndarray) -> np.ndarray:
     for l in range(W.shape[1]):
         out[bad, l] = np.interp(frames[bad], good, W[good, l])
     return out
+
+
+#: Smoothness weights that generalised cross-validation chooses among (on second differences, per frame²).
+POSE_SMOOTHNESS = np.logspace(-6, 10, 161)
+#: Fewer posed frames than this in a window: the poses are left as fitted (too few to cross-validate).
+POSE_SMOOTH_MIN_FRAMES = 16
+
+
+def gcv_smooth(Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each column of ``Y`` (n, m), evenly sampled, smoothed by a penalised least-squares fit; and the weights chosen.
+
+    The fit minimises ``‖y − z‖² + s‖Δ²z‖²`` (a discrete cubic smoothing
+    spline, Whittaker-Henderson; free ends), one banded solve per weight.
+    ``s`` is chosen per column from :data:`POSE_SMOOTHNESS` by generalised
+    cross-validation on the column itself, ``n‖y − z‖² / (n − tr H)²``, the
+    trace from the penalty's cosine spectrum (Garcia 2010, *Robust smoothing
+    of gridded data*): noise that is white from sample to sample is removed,
+    motion is kept, whatever its speed (fast motion: ``s`` near 0).
+    """
+    from scipy.linalg import solveh_banded
+
+    n, m = Y.shape
+    if n < 3:
+        return Y.copy(), np.zeros(m)
+    band = np.zeros((3, n))  # the penalty DᵀD (Δ² rows: 1, -2, 1) is five-banded, upper form
+    for a, w in enumerate((1.0, -2.0, 1.0)):
+        for b, v in enumerate((1.0, -2.0, 1.0)):
+            if b >= a:  # DᵀD[i + a, i + b] += w v over the n - 2 rows i
+                band[2 - (b - a), b : n - 2 + b] += w * v
+    eig = (2.0 - 2.0 * np.cos(np.pi * np.arange(n) / n)) ** 2
+    best, score, Z = np.zeros(m), np.full(m, np.inf), Y.copy()
+    for s in POSE_SMOOTHNESS:
+        ab = s * band
+        ab[2] += 1.0
+        fit = solveh_banded(ab, Y, check_finite=False)
+        trace = float((1.0 / (1.0 + s * eig)).sum())
+        gcv = n * ((Y - fit) ** 2).sum(0) / (n - trace) ** 2
+        better = gcv < score
+        best[better], score[better], Z[:, better] = s, gcv[better], fit[:, better]
+    return Z, best
+
+
+def smooth_poses(R: np.ndarray, t: np.ndarray, valid: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Head poses (row form ``x_head = (x − t) R``) smoothed over time, per-frame fitting noise removed.
+
+    A pose fitted on a few stabilisation markers per frame carries their
+    jitter from frame to frame; the head itself moves smoothly. The rotation
+    (a rotation vector about the window's mean rotation) and the path of
+    ``centre`` (the head point the markers surround, so that rotation noise
+    does not leak into the translation) are each smoothed by
+    :func:`gcv_smooth`, whose smoothness is cross-validated on the poses
+    themselves. Frames without a pose are bridged for the fit and stay NaN.
+    """
+    from scipy.spatial.transform import Rotation
+
+    rows = np.flatnonzero(valid)
+    if rows.size < POSE_SMOOTH_MIN_FRAMES:
+        return R, t
+    rot = Rotation.from_matrix(R[rows])
+    ref = rot.mean()
+    Y = np.c_[(ref.inv() * rot).as_rotvec(), np.einsum("nij,j->ni", R[rows], centre) + t[rows]]
+    span = np.arange(rows[0], rows[-1] + 1)
+    if span.size > rows.size:
+        Y = np.stack([np.interp(span, rows, Y[:, k]) for k in range(Y.shape[1])], axis=1)
+    Z = gcv_smooth(Y)[0][rows - rows[0]]
+    R_s, t_s = R.copy(), t.copy()
+    R_s[rows] = (ref * Rotation.from_rotvec(Z[:, :3])).as_matrix()
+    t_s[rows] = Z[:, 3:] - R_s[rows] @ centre
+    return R_s, t_s
+
+
+def smoothing_correction(R: np.ndarray, t: np.ndarray, valid: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`smooth_poses` as a per-frame correction ``(E, d)`` (row form, ``x_head ← (x_head − d) E``; identity
+    where there is no pose), the form the session applies to its head-frame markers."""
+    R_s, t_s = smooth_poses(R, t, valid, centre)
+    E = np.broadcast_to(np.eye(3), R.shape).copy()
+    d = np.zeros_like(t)
+    E[valid] = np.swapaxes(R[valid], 1, 2) @ R_s[valid]
+    d[valid] = np.einsum("nji,nj->ni", R[valid], t_s[valid] - t[valid])
+    return E, d
+
+
+def _smoothed_refit(R: np.ndarray, t: np.ndarray, rows: np.ndarray, E: np.ndarray, d: np.ndarray,
+                    centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A refit's per-frame correction ``(E, d)`` of the poses ``R[rows], t[rows]``, made so the corrected poses are smoothed."""
+    valid = np.zeros(len(R), dtype=bool)
+    valid[rows] = True
+    R1, t1 = R.copy(), t.copy()
+    R1[rows] = R[rows] @ E
+    t1[rows] = t[rows] + np.einsum("nij,nj->ni", R[rows], d)
+    E1, d1 = smoothing_correction(R1, t1, valid, centre)
+    return E @ E1[rows], d + np.einsum("nij,nj->ni", E, d1[rows])
