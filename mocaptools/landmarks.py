@@ -25,7 +25,9 @@ over:
    down the jaw's underside on a rig whose jaw is wider or deeper than the
    sample's (ICT: 9-30 mm off, 0-14 mm from the front); on the side of the
    face (0-3, 13-16) the surface is grazing and the frontal position fixes
-   the point poorly, so the registration's stays;
+   the point poorly: those go onto the rig's outline seen from the front,
+   in the 68-point convention's directions from the eyes (:func:`_outline`,
+   after step 5);
 5. where the rig's skin is cut open, as a face mesh usually is (eyeballs
    and mouth are other meshes), the eye and inner lip landmarks go onto the
    cut, seen along the same axis: eye corners at the ends of the opening
@@ -79,6 +81,18 @@ INNER_LIP_CORNERS = (60, 64)
 INNER_LIPS = np.arange(60, 68)
 #: The mouth is cut open (the inner lips are on the cut) when the skin has an open edge this near them (template metres).
 LIP_REACH_M = 0.010
+#: The jaw contour's side (Multi-PIE 0-3 and 13-16), placed on the face's outline seen from the front (:func:`_outline`).
+SIDE_LANDMARKS = np.r_[0:4, 13:17]
+#: Their directions from the eyes' centre seen from the front, degrees below the horizontal (0 and 16, 1 and 15, 2
+#: and 14, 3 and 13): the 68-point convention's mean shape (iBUG 300-W, as dlib and OpenFace align to), mirrored.
+SIDE_ANGLES_DEG = (0.7, 15.6, 29.4, 41.5)
+#: The outline: where the skin seen along the view turns more than this from it (degrees), or the surface jumps back.
+OUTLINE_DEG = 80.0
+#: A jump back of the front-most surface by more than this from one ray to the next is an occluding edge (template metres).
+OUTLINE_JUMP_M = 0.005
+#: The outline is looked for along each direction between these fractions of the registered point's distance from
+#: the eyes (the registration has the distance to a few mm, not the height: ears, hair and neck lie beyond).
+OUTLINE_SPAN = (0.8, 1.25)
 #: Face skin that no shape moves more than this is rigid: where stabilisation markers go (metres)...
 RIGID_M = 0.0005
 #: ... or, on a rig whose whole face moves a little (ICT's forehead: up to 1.6 mm), its least-moving tenth.
@@ -197,7 +211,9 @@ def transfer_landmarks(rig: Rig, template: Rig | None = None) -> Transfer:
     points = registered[lm]
     points[FRONTAL_LANDMARKS] = _frontal(target, template.landmark_positions()[FRONTAL_LANDMARKS],
                                          points[FRONTAL_LANDMARKS], FRONTAL_REACH_M)
-    points = _refine(_Front.of(target), points, template.landmark_positions())
+    front = _Front.of(target)
+    points = _refine(front, points, template.landmark_positions())
+    points = _outline(front, points)
     landmarks = _nearest_vertices(local, rig.triangles, target, points)
     distinct = np.unique(landmarks).size
     if distinct < MIN_DISTINCT or landmarks[36] == landmarks[45]:
@@ -277,6 +293,49 @@ class _Front:
         through = np.ones(X.size, dtype=bool)
         through[rays[first]] = self.mesh.face_normals[tris[first], 2] * self.facing < 0
         return Z.reshape(X.shape), through.reshape(X.shape)
+
+
+    def along(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Front-most depth at each (x, y) (-inf on a miss) and how far the skin there faces the view (cosine, outwards)."""
+        origins = np.c_[xy, np.full(len(xy), float(self.mesh.vertices[:, 2].max()) + 1.0)]
+        hits, rays, tris = self.mesh.ray.intersects_location(origins, np.tile([0.0, 0.0, -1.0], (len(origins), 1)))
+        Z, facing = np.full(len(xy), -np.inf), np.full(len(xy), -1.0)
+        if len(rays):
+            np.maximum.at(Z, rays, np.asarray(hits).reshape(-1, 3)[:, 2])
+            first = np.flatnonzero(hits[:, 2] >= Z[rays])
+            facing[rays[first]] = self.mesh.face_normals[tris[first], 2] * self.facing
+        return Z, facing
+
+
+def _outline(front: _Front, points: np.ndarray) -> np.ndarray:
+    """The jaw contour's side (:data:`SIDE_LANDMARKS`) on the face's outline seen from the front.
+
+    The 68-point convention puts the contour on the outline of a frontal
+    view: a property of the view, not a fixed vertex, so a template's
+    contour vertex lands on the front of a wider or deeper jaw, 10-15 mm from
+    where the outline is. Each point goes in the convention's direction from
+    the eyes' centre (:data:`SIDE_ANGLES_DEG`), to the first surface point
+    there, outwards from near the registered point, where the skin turns
+    :data:`OUTLINE_DEG` from the view or the surface jumps back (an ear, the
+    neck behind). No outline in the span: the registered point stays.
+    """
+    out = np.array(points, dtype=np.float64)
+    centre = points[36:48, :2].mean(0)
+    cos = np.cos(np.radians(OUTLINE_DEG))
+    for k in SIDE_LANDMARKS:
+        a = np.radians(SIDE_ANGLES_DEG[min(k, 16 - k)])
+        u = np.array([np.sign(points[k, 0] - centre[0]) * np.cos(a), -np.sin(a)])
+        r = float(np.linalg.norm(points[k, :2] - centre))
+        rr = np.arange(OUTLINE_SPAN[0] * r, OUTLINE_SPAN[1] * r, RAY_STEP_M)
+        xy = centre + rr[:, None] * u
+        Z, facing = front.along(xy)
+        with np.errstate(invalid="ignore"):
+            edge = ~np.isfinite(Z) | (facing < cos) | np.r_[Z[:-1] - Z[1:] > OUTLINE_JUMP_M, False]
+        hit = np.flatnonzero(edge)
+        if hit.size and hit[0] > 0:
+            j = hit[0] if np.isfinite(Z[hit[0]]) and facing[hit[0]] > 0 else hit[0] - 1
+            out[k] = [xy[j, 0], xy[j, 1], Z[j]]
+    return out
 
 
 def _axis(lo: float, hi: float) -> np.ndarray:

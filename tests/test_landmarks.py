@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from mocaptools.cli.main import cli
 from mocaptools.io import read_rig
-from mocaptools.landmarks import LANDMARKS, transfer_landmarks, with_landmarks
+from mocaptools.landmarks import LANDMARKS, SIDE_ANGLES_DEG, SIDE_LANDMARKS, transfer_landmarks, with_landmarks
 from mocaptools.layout import empirical
 from mocaptools.rig import Rig
 from mocaptools.sample import make_sample_rig
@@ -28,9 +28,26 @@ def _errors_mm(rig: Rig, ids: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.linalg.norm(rig.neutral[ids] - rig.neutral[truth], axis=1) * 1e3
 
 
+#: Every landmark but the jaw contour's side, which goes onto the outline seen from the front.
+KEPT = np.setdiff1d(np.arange(68), SIDE_LANDMARKS)
+
+
+def _assert_on_the_frontal_outline(rig: Rig, ids: np.ndarray) -> None:
+    """The jaw contour's side of ``ids`` (a y-up, +z-facing rig) on the face's outline seen from the front: skin
+    turned over 75° from the view, in the 68-point convention's directions from the eyes' centre (within 3°)."""
+    P = rig.neutral[ids]
+    d = P[SIDE_LANDMARKS] - P[36:48].mean(0)
+    below = np.degrees(np.arctan2(-d[:, 1], np.abs(d[:, 0])))
+    want = np.array([SIDE_ANGLES_DEG[min(k, 16 - k)] for k in SIDE_LANDMARKS])
+    turned = np.degrees(np.arccos(rig.trimesh().vertex_normals[ids[SIDE_LANDMARKS], 2]))
+    assert np.abs(below - want).max() < 3.0 and turned.min() > 75.0, (below - want, turned)
+
+
 def test_the_sample_rig_onto_itself_gets_its_own_landmarks_and_regions(sample_rig):
     t = transfer_landmarks(_bare(sample_rig))
-    np.testing.assert_array_equal(t.landmarks, sample_rig.landmarks[LANDMARKS])
+    np.testing.assert_array_equal(t.landmarks[KEPT], sample_rig.landmarks[LANDMARKS][KEPT])
+    # the sample's own contour side sits on the front of its jaw (skin 70-77° from the view), not the outline
+    _assert_on_the_frontal_outline(sample_rig, t.landmarks)
     assert t.scale == pytest.approx(1.0, abs=1e-6) and t.fit_mm < 0.01
     for name in ("face", "mouth", "nose", "jaw"):
         got, want = set(t.regions[name].tolist()), set(sample_rig.regions[name].tolist())
@@ -46,9 +63,10 @@ def test_another_topology_in_centimetres_turned_and_standing_gets_the_same_landm
                 (100 * actor.deltas.astype(np.float64)) @ R.T, actor.shape_names, {}, {}, "avatar")
     plain, turned = transfer_landmarks(_bare(actor)), transfer_landmarks(moved)
     assert turned.scale == pytest.approx(100 * plain.scale, rel=0.01)
-    err = _errors_mm(actor, plain.landmarks, actor.landmarks[LANDMARKS])
-    # mostly the very vertex; a coarse mesh's neighbour vertex (up to 15 mm apart on the jaw's side) elsewhere
+    err = _errors_mm(actor, plain.landmarks, actor.landmarks[LANDMARKS])[KEPT]
+    # mostly the very vertex; a coarse mesh's neighbour vertex (up to 15 mm apart on the jaw) elsewhere
     assert err.mean() < 2.0 and np.median(err) == 0.0 and err.max() < 15.0, err.round(1)
+    _assert_on_the_frontal_outline(actor, plain.landmarks)
     same = _errors_mm(actor, turned.landmarks, plain.landmarks)
     assert np.median(same) == 0.0 and same.max() < 3.0
 
@@ -124,13 +142,14 @@ def test_ict_rigs_get_landmarks_near_their_own(name):
     t = transfer_landmarks(rig)
     err = _errors_mm(rig, t.landmarks, truth)
     # measured (bench_landmarks.py): eyes 36-47 1.2-1.7 mm mean, 3.2-4.4 max, inner lips 60-67 1.1-1.5 / 1.9-4.0
-    # (on the eye and mouth openings); 17-67 1.9-2.7 / 4.3-8.5; all 68 3.6-4.4 / 15.7-20.5 (the jaw contour's
-    # side, 0-3 and 13-16: 11-16 mm mean; the issue's 3 / 8 mm is not met)
+    # (on the eye and mouth openings); 17-67 1.9-2.7 / 4.3-8.5; the jaw contour's side (0-3, 13-16) on the frontal
+    # outline 5.1-10.0 / 9.3-14.5 (11-16 mean on the registration's vertices); all 68 2.84-3.76 / 9.3-14.5
+    # (the issue's 3 / 8 mm is met by the mean on generic only)
     assert err[36:48].mean() < 2.0 and err[36:48].max() < 5.0, err.round(1)
     assert err[60:68].mean() < 2.0 and err[60:68].max() < 4.5, err.round(1)
     assert err[17:].mean() < 3.2 and err[17:].max() < 9.5, err.round(1)
-    assert err[4:13].mean() < 8.0, err.round(1)
-    assert err.mean() < 4.8 and err.max() < 22.0, err.round(1)
+    assert err[4:13].mean() < 8.0 and err[SIDE_LANDMARKS].mean() < 11.0, err.round(1)
+    assert err.mean() < 4.2 and err.max() < 16.0, err.round(1)
     assert t.fit_mm < 1.0
 
 
@@ -150,11 +169,12 @@ def test_star_and_man_layouts_on_a_landmark_free_actor_sit_near_those_from_its_l
     gaps = {}
     for name in empirical.names():
         d, n = _layout_gaps_mm(name, rig, bare)
-        assert len(d) >= 0.8 * n, name  # MAN sets are pruned on each rig: a few markers may differ
+        # MAN sets are pruned on each rig (D-optimal on its motion): a pair or two may differ (man15-like: 11 of 15)
+        assert len(d) >= 0.7 * n, name
         gaps[name] = float(d.mean())
-    # measured: STAR sets 3.00-3.33 mm per marker on average, MAN sets 2.15-3.52 mm on the markers both keep
-    # (the jaw angle, brow ends and cheeks follow the jaw contour and brows: the issue's 3 mm is not met)
-    assert max(gaps.values()) < 3.9 and np.mean(list(gaps.values())) < 3.4, gaps
+    # measured: STAR sets 2.76-3.23 mm per marker on average, MAN sets 1.41-3.23 mm on the markers both keep (the
+    # jaw angles, 4 and 12, at 14.3 mm: the issue's 3 mm is met by mpeg4-53, signcom41-like, man15-like, man30-like)
+    assert max(gaps.values()) < 3.5 and np.mean(list(gaps.values())) < 3.1, gaps
     assert "face" in bare.regions and bare.meta["landmarks_transferred"]["fit_mm"] < 1.0
 
 
@@ -165,7 +185,7 @@ def test_rig_landmarks_command_writes_the_whole_avatar_with_them(tmp_path):
     assert res.exit_code == 0, res.output
     assert "carried multipie68 over from the sample rig" in res.output
     rig = read_rig(out)
-    np.testing.assert_array_equal(rig.landmarks[LANDMARKS], make_sample_rig().landmarks[LANDMARKS])
+    np.testing.assert_array_equal(rig.landmarks[LANDMARKS][KEPT], make_sample_rig().landmarks[LANDMARKS][KEPT])
     assert {"face", "stabilisation"} <= set(rig.regions)
     assert read_rig(out, mesh="Teeth").landmarks == {}  # the sets sit in the head mesh's extras
     res = CliRunner().invoke(cli, ["rig", "landmarks", str(out), "-o", str(out)])
