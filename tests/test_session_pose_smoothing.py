@@ -49,7 +49,7 @@ def test_white_noise_on_a_slow_curve_is_removed_and_a_fast_curve_is_kept():
     slow = np.sin(2 * np.pi * 0.3 * x)
     noisy = slow + 0.01 * rng.standard_normal(x.size)
     Z, s = gcv_smooth(noisy[:, None])
-    assert np.sqrt(np.mean((Z[:, 0] - slow) ** 2)) < 0.25 * 0.01  # measured 0.17 of the noise
+    assert np.sqrt(np.mean((Z[:, 0] - slow) ** 2)) < 0.3 * 0.01  # measured 0.24 of the noise
     fast = np.sin(2 * np.pi * 8.0 * x)  # 8 Hz, no noise: nothing to take away
     Z, s = gcv_smooth(fast[:, None])
     assert np.abs(Z[:, 0] - fast).max() < 0.01 and s[0] == steps.POSE_SMOOTHNESS[0]

@@ -310,34 +310,53 @@ def gcv_smooth(Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each column of ``Y`` (n, m), evenly sampled, smoothed by a penalised least-squares fit; and the weights chosen.
 
     The fit minimises ``‖y − z‖² + s‖Δ²z‖²`` (a discrete cubic smoothing
-    spline, Whittaker-Henderson; free ends), one banded solve per weight.
-    ``s`` is chosen per column from :data:`POSE_SMOOTHNESS` by generalised
-    cross-validation on the column itself, ``n‖y − z‖² / (n − tr H)²``, the
-    trace from the penalty's cosine spectrum (Garcia 2010, *Robust smoothing
-    of gridded data*): noise that is white from sample to sample is removed,
-    motion is kept, whatever its speed (fast motion: ``s`` near 0).
+    spline, Whittaker-Henderson; free ends: one banded solve). ``s`` is
+    chosen per column from :data:`POSE_SMOOTHNESS` by generalised
+    cross-validation on the column itself, ``n‖y − z‖² / (n − tr H)²``,
+    scored for every weight at once in the cosine basis that diagonalises
+    the penalty with reflecting ends (Garcia 2010, *Robust smoothing of
+    gridded data*), the columns' end slopes taken out first (a reflected
+    slope is a kink the score would read as noise): noise that is white
+    from sample to sample is removed, motion is kept, whatever its speed
+    (fast motion: ``s`` near 0).
     """
+    from scipy.fft import dct
     from scipy.linalg import solveh_banded
 
     n, m = Y.shape
     if n < 3:
         return Y.copy(), np.zeros(m)
+    C2 = dct(Y - _end_slopes(Y), type=2, norm="ortho", axis=0) ** 2
+    eig = (2.0 - 2.0 * np.cos(np.pi * np.arange(n) / n)) ** 2
+    G = 1.0 / (1.0 + POSE_SMOOTHNESS[:, None] * eig[None])  # (k, n): the smoother's gain per cosine
+    score = n * (((1.0 - G) ** 2) @ C2) / ((n - G.sum(1)) ** 2)[:, None]
+    best = POSE_SMOOTHNESS[score.argmin(0)]
     band = np.zeros((3, n))  # the penalty DᵀD (Δ² rows: 1, -2, 1) is five-banded, upper form
     for a, w in enumerate((1.0, -2.0, 1.0)):
         for b, v in enumerate((1.0, -2.0, 1.0)):
             if b >= a:  # DᵀD[i + a, i + b] += w v over the n - 2 rows i
                 band[2 - (b - a), b : n - 2 + b] += w * v
-    eig = (2.0 - 2.0 * np.cos(np.pi * np.arange(n) / n)) ** 2
-    best, score, Z = np.zeros(m), np.full(m, np.inf), Y.copy()
-    for s in POSE_SMOOTHNESS:
+    Z = np.empty_like(Y, dtype=np.float64)
+    for s in np.unique(best):
+        cols = best == s
         ab = s * band
         ab[2] += 1.0
-        fit = solveh_banded(ab, Y, check_finite=False)
-        trace = float((1.0 / (1.0 + s * eig)).sum())
-        gcv = n * ((Y - fit) ** 2).sum(0) / (n - trace) ** 2
-        better = gcv < score
-        best[better], score[better], Z[:, better] = s, gcv[better], fit[:, better]
+        Z[:, cols] = solveh_banded(ab, Y[:, cols], check_finite=False)
     return Z, best
+
+
+def _end_slopes(Y: np.ndarray, w: int = 10) -> np.ndarray:
+    """The cubic of zero value at both ends with each column's slope there (least squares over ``w`` samples)."""
+    n = Y.shape[0]
+    w = max(2, min(w, n // 4))
+    x = np.arange(w) - 0.5 * (w - 1)
+
+    def slope(part: np.ndarray) -> np.ndarray:
+        return x @ (part - part.mean(0)) / (x @ x)
+
+    L = n - 1.0
+    t = (np.arange(n) / L)[:, None]
+    return L * ((t**3 - 2 * t**2 + t) * slope(Y[:w]) + (t**3 - t**2) * slope(Y[-w:]))
 
 
 def smooth_poses(R: np.ndarray, t: np.ndarray, valid: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
