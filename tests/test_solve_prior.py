@@ -114,6 +114,32 @@ def test_a_warm_started_solve_finds_the_same_weights_and_can_skip_the_polish():
     assert 0 < np.abs(rough.weights - first.weights).max() < 1e-2
 
 
+@settings(max_examples=8, deadline=None)
+@given(seed=st.integers(0, 2**16), missing=st.booleans())
+def test_the_smoothed_solve_needs_no_per_frame_start(seed, missing):
+    """Started from the EM's clipped posterior means, the coupled solve finds the same bounded MAP as started from
+    the per-frame bounded solve (the problem is strictly convex); without the polish it stays within the ADMM
+    tolerance; the same inputs give the same bytes."""
+    from mocaptools.solve.rigaware import _inv_spd
+
+    rng = np.random.default_rng(seed)
+    est, X, _ = _take(rng, 120)
+    if missing:
+        X[rng.random(X.shape) < 0.05] = np.nan
+    got = est.solve(X)
+    assert got.smooth.any()
+    B, obs, lo, hi = est._inputs(X)
+    inv_s2 = 1.0 / got.noise**2
+    prec = _inv_spd(got.prior_cov)
+    H = est._gram() * inv_s2 + prec
+    per_frame = est._per_frame(H, B, obs, prec, prec @ got.prior_mean, inv_s2, lo, hi)
+    old = est._smoothed(H, B, obs, prec @ got.prior_mean, inv_s2, got.smooth, lo, hi, per_frame)
+    # the same answer; missing coordinates are re-filled a fixed number of times, from the other start
+    assert np.abs(got.weights - old).max() < (1e-3 if missing else 1e-9)
+    assert np.abs(est.solve(X, polish=False).weights - got.weights).max() < 5e-3
+    assert est.solve(X).weights.tobytes() == got.weights.tobytes()
+
+
 def test_em_on_a_subsample_of_a_long_take(monkeypatch):
     """The EM steps see an even subsample (sums scaled to the take): the same prior, to sampling error."""
     from mocaptools.solve import rigaware

@@ -46,6 +46,10 @@ FALLBACK_STRENGTH = 10.0
 #: Frames the prior's EM steps look at (an even subsample of a longer take, e.g. a whole take passed at once; the
 #: last E-step sees every frame). A session's chunks are this long.
 EM_FRAMES = 8192
+#: ADMM tolerance of the smoothed solve (relative residuals) before its exact polish, and without the polish
+#: (``polish=False``, the session's quick refits: 1e-4 moves no vertex RMS of the ICT takes by 0.0001 mm and
+#: needs about half the iterations of 1e-5).
+SMOOTH_TOL, QUICK_TOL = 1e-5, 1e-4
 #: Held-out ROM parts, frames per held-out block, and the shortest block worth scoring.
 CV_FOLDS, CV_BLOCK, CV_MIN_BLOCK = 4, 300, 10
 
@@ -232,13 +236,14 @@ class _RigAwareSolver(StateMixin, RegressorMixin, BaseEstimator):
             W[rows] = box_qp(Hn, R[rows], lo, hi, W0=guess(rows))
         return W
 
-    def _smoothed(self, Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish: bool = True) -> np.ndarray:
+    def _smoothed(self, Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish: bool = True,
+                  tol: float = SMOOTH_TOL) -> np.ndarray:
         """Frames coupled by smoothing; missing coordinates re-filled from the current fit (a majorise-minimise step)."""
         missing = ~obs
         for _ in range(MISSING_ITERATIONS if missing.any() else 1):
             Bf = np.where(missing, W @ self.A_.T, B)
             R = (Bf @ self.A_) * inv_s2 + prior_r
-            W = smooth_box_qp(Hc, R, lam, lo, hi, W0=W, polish=int(polish))
+            W = smooth_box_qp(Hc, R, lam, lo, hi, W0=W, polish=int(polish), tol=tol)
         return W
 
 
@@ -308,8 +313,9 @@ class PriorLSQSolver(_RigAwareSolver):
         (w_{n−1} − 2 w_n + w_{n+1})_l ~ N(0, τ_l²)                   (smoothness)
         lo ≤ w_n ≤ hi                                                (bounds)
 
-    and the answer is the most probable W, found exactly frame by frame and
-    then with the frames coupled (:func:`~mocaptools.solve.qp.smooth_box_qp`).
+    and the answer is the most probable W, found with the frames coupled
+    (:func:`~mocaptools.solve.qp.smooth_box_qp`, started from the EM's
+    posterior means clipped to the bounds), or frame by frame without smoothing.
     Every scale comes from the data:
 
     - σ from the take: the residual of the rig fit (:func:`estimate_noise`),
@@ -456,9 +462,14 @@ class PriorLSQSolver(_RigAwareSolver):
         prec = _inv_spd(cov)
         Hc = AtA + prec
         prior_r = prec @ mu
-        W = self._per_frame(Hc, B, obs, prec, prior_r, inv_s2, lo, hi, W0)
         if lam.any() and N >= 3:
-            W = self._smoothed(Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish)
+            # the coupled problem is strictly convex: any feasible start reaches its one answer, so the
+            # per-frame bounded solve before it is not needed (the EM's posterior means, clipped, start it)
+            start = np.clip(M, lo, hi) if W0 is None else np.asarray(W0, dtype=np.float64)
+            W = self._smoothed(Hc, B, obs, prior_r, inv_s2, lam, lo, hi, start, polish,
+                               tol=SMOOTH_TOL if polish else QUICK_TOL)
+        else:
+            W = self._per_frame(Hc, B, obs, prec, prior_r, inv_s2, lo, hi, W0)
         return RigSolveResult(W, sigma, lam, mu, cov)
 
     def _noise(self, B: np.ndarray) -> float:
