@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from .linalg import finite_points
+
 from .errors import LayoutError, MocapError
 
 #: Euler orders a BVH joint can carry (rotation channels, applied left to right).
@@ -134,47 +136,94 @@ def matrix_to_euler(rotations: np.ndarray, order: str = "ZXY", *, unwrap: bool =
     return np.degrees(np.unwrap(np.radians(A), axis=0)) if unwrap and len(A) > 1 else A
 
 
-#: Newton steps of the polar decomposition, and the orthogonality error that accepts its answer.
-POLAR_STEPS, POLAR_TOL = 12, 1e-12
+#: Newton steps on the characteristic polynomial (QCP), and the relative change that stops them.
+QCP_STEPS, QCP_TOL = 50, 1e-11
+#: Largest residual ``‖(N − λI) q‖`` (relative to the spread) at which the quaternion is accepted; the SVD does the rest.
+QCP_ACCEPT = 1e-9
 
 
-def _polar(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Orthogonal polar factor of 3 × 3 matrices ``M`` (n, 3, 3) by scaled Newton steps ``X ← (γX + X⁻ᵀ/γ)/2``.
+def _det3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Determinants of the 3 × 3 matrices with rows a, b, c (each (3, n)), elementwise over n."""
+    return (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+            + a[2] * (b[0] * c[1] - b[1] * c[0]))
 
-    Elementwise over the batch (cofactors by cross products): several times
-    faster than a batched SVD of 3 × 3 matrices. Returns the factors and
-    which frames converged (``M`` well conditioned, positive determinant).
+
+def _qcp(H: np.ndarray, e0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations ``R`` maximising ``tr(R H)`` for cross-covariances ``H = Σ w s xᵀ`` (n, 3, 3), and which are sure.
+
+    Horn's quaternion form (the rotation is the top eigenvector of a 4 × 4
+    symmetric matrix N) with Theobald's QCP: the top eigenvalue by Newton
+    steps on N's characteristic polynomial from ``e0`` (half the weighted
+    spread of both point sets, an upper bound), the eigenvector as the
+    generalised cross product of three rows of ``N − λI``. Elementwise over
+    the frames, no per-frame LAPACK call: several times faster than a batched
+    SVD. Frames whose quaternion does not solve ``(N − λI) q = 0`` to
+    :data:`QCP_ACCEPT` (collinear markers, a double top eigenvalue) are not sure.
     """
-    X = M.copy()
-    conv = np.zeros(len(M), dtype=bool)
-    for _ in range(POLAR_STEPS):
-        C = np.stack([np.cross(X[:, 1], X[:, 2]), np.cross(X[:, 2], X[:, 0]), np.cross(X[:, 0], X[:, 1])], axis=1)
-        det = np.einsum("ni,ni->n", X[:, 0], C[:, 0])
-        good = det > 0
-        safe = np.where(good, det, 1.0)
-        Xit = C / safe[:, None, None]  # X⁻ᵀ
-        g = np.sqrt(np.sqrt((Xit * Xit).sum((1, 2)) / np.maximum((X * X).sum((1, 2)), 1e-300)))
-        g = np.where(good & (g > 0), g, 1.0)
-        X = np.where(good[:, None, None], 0.5 * (g[:, None, None] * X + Xit / g[:, None, None]), X)
-        err = np.abs(np.einsum("nki,nkj->nij", X, X) - np.eye(3)).max((1, 2))
-        conv = good & (err < POLAR_TOL)
-        if conv.all():
+    n = H.shape[0]
+    S = H.reshape(n, 9).T
+    sxx, sxy, sxz, syx, syy, syz, szx, szy, szz = S
+    N = np.empty((4, 4, n))
+    N[0, 0] = sxx + syy + szz
+    N[0, 1] = N[1, 0] = syz - szy
+    N[0, 2] = N[2, 0] = szx - sxz
+    N[0, 3] = N[3, 0] = sxy - syx
+    N[1, 1] = sxx - syy - szz
+    N[1, 2] = N[2, 1] = sxy + syx
+    N[1, 3] = N[3, 1] = szx + sxz
+    N[2, 2] = -sxx + syy - szz
+    N[2, 3] = N[3, 2] = syz + szy
+    N[3, 3] = -sxx - syy + szz
+    c2 = -2.0 * (S * S).sum(0)
+    c1 = -8.0 * _det3(S[0:3], S[3:6], S[6:9])
+    c0 = np.linalg.det(np.moveaxis(N, 2, 0))
+    lam = np.array(e0, dtype=np.float64)
+    act = np.arange(n)
+    for _ in range(QCP_STEPS):
+        l, a2, a1 = lam[act], c2[act], c1[act]
+        l2 = l * l
+        p = (l2 + a2) * l2 + a1 * l + c0[act]
+        dp = 4.0 * l2 * l + 2.0 * a2 * l + a1
+        new = l - p / np.where(dp != 0, dp, 1.0)
+        lam[act] = new
+        act = act[np.abs(new - l) > QCP_TOL * np.abs(new)]
+        if act.size == 0:
             break
-    return X, conv
+    M = N.copy()
+    for i in range(4):
+        M[i, i] -= lam
+    q = np.zeros((4, n))
+    qn = np.zeros(n)
+    for skip in range(4):  # the null vector from the three other rows; the largest of the four candidates
+        a, b, c = (M[r] for r in range(4) if r != skip)
+        cand = np.stack([(-1.0) ** i * _det3(a[cols], b[cols], c[cols])
+                         for i, cols in enumerate(([1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]))])
+        size = (cand * cand).sum(0)
+        bigger = size > qn
+        q[:, bigger], qn[bigger] = cand[:, bigger], size[bigger]
+    q /= np.sqrt(np.where(qn > 0, qn, 1.0))
+    w, x, y, z = q
+    R = np.empty((n, 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 0, 2] = w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)
+    R[:, 1, 0], R[:, 1, 1], R[:, 1, 2] = 2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)
+    R[:, 2, 0], R[:, 2, 1], R[:, 2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z
+    resid = np.sqrt(sum((M[i] * q).sum(0) ** 2 for i in range(4)))
+    sure = (qn > 0) & np.isfinite(resid) & (resid <= QCP_ACCEPT * np.maximum(e0, 1e-300))
+    return R, sure
 
 
-def _nearest_rotation(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The rotation nearest each ``M`` (n, 3, 3) (Kabsch: ``R = V diag(1, 1, d) Uᵀ`` of ``Mᵀ = U S Vᵀ``), and ok.
+def _nearest_rotation(H: np.ndarray, e0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation R maximising ``tr(R H)`` for each cross-covariance ``H`` (n, 3, 3), and ok.
 
-    The polar factor where it converges (a well-spread marker set: nearly
-    every frame), the SVD for the rest (reflections, near-collinear markers).
+    QCP where it is sure (a well-spread marker set: nearly every frame), the
+    SVD for the rest (Kabsch: ``R = V diag(1, 1, d) Uᵀ`` of ``H = U S Vᵀ``).
     ``ok`` is False where the second singular value vanishes.
     """
-    R, conv = _polar(M)
-    ok = np.ones(len(M), dtype=bool)
-    rest = np.flatnonzero(~conv)
+    R, sure = _qcp(H, e0)
+    ok = np.ones(len(H), dtype=bool)
+    rest = np.flatnonzero(~sure)
     if rest.size:
-        U, sv, Vt = np.linalg.svd(M[rest].transpose(0, 2, 1))
+        U, sv, Vt = np.linalg.svd(H[rest])
         V = Vt.transpose(0, 2, 1)
         Ut = U.transpose(0, 2, 1)
         d = np.sign(np.linalg.det(V @ Ut))
@@ -204,7 +253,7 @@ def weighted_kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray)
     n, K, _ = X.shape
     S = np.asarray(source, dtype=np.float64)
     W = np.asarray(weights, dtype=np.float64)
-    bad = ~np.isfinite(X).all(-1) | ~np.isfinite(S).all(-1)
+    bad = ~finite_points(X) | ~finite_points(S)
     if bad.any():
         W = np.where(bad, 0.0, W)
         X = np.where(bad[..., None], 0.0, X)
@@ -212,13 +261,17 @@ def weighted_kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray)
     sw = W.sum(1)
     safe = np.where(sw > 0, sw, 1.0)[:, None]
     Wn = W / safe  # normalised weights: centroids and cross-covariance in one pass each
-    sbar = Wn @ S if S.ndim == 2 else np.einsum("nk,nkx->nx", Wn, S)
-    xbar = np.einsum("nk,nkx->nx", Wn, X)
+    sbar = Wn @ S if S.ndim == 2 else np.matmul(Wn[:, None], S)[:, 0]
+    xbar = np.matmul(Wn[:, None], X)[:, 0]
+    WX = Wn[..., None] * X
     if S.ndim == 2:
-        H = np.matmul(S.T, Wn[..., None] * X) - sbar[:, :, None] * xbar[:, None, :]
+        H = np.matmul(S.T, WX) - sbar[:, :, None] * xbar[:, None, :]
+        ss = Wn @ (S * S).sum(1)
     else:
-        H = np.einsum("nk,nki,nkj->nij", Wn, S, X) - sbar[:, :, None] * xbar[:, None, :]
-    R, ok = _nearest_rotation(H.transpose(0, 2, 1))
+        H = np.matmul(S.transpose(0, 2, 1), WX) - sbar[:, :, None] * xbar[:, None, :]
+        ss = (Wn[..., None] * S * S).sum((1, 2))
+    e0 = 0.5 * (ss - (sbar * sbar).sum(1) + (WX * X).sum((1, 2)) - (xbar * xbar).sum(1))  # half the centred spreads
+    R, ok = _nearest_rotation(H, e0)
     t = xbar - np.einsum("nij,nj->ni", R, sbar)
     ok &= (W > 0).sum(1) >= 3
     R[~ok] = np.eye(3)

@@ -173,3 +173,44 @@ def test_bad_input():
         stabilise(MarkerTake(np.zeros((2, 6, 3)), list("abcdef"), 30.0), HEAD, ["zz"])
     with pytest.raises(MocapError, match="min_markers"):
         stabilise(np.zeros((2, 6, 3)), HEAD, min_markers=2)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), k=st.integers(3, 12), noise=st.sampled_from([0.0, 1e-4, 1e-2]))
+def test_kabsch_qcp_matches_the_svd(seed, k, noise):
+    """The quaternion (QCP) rotation is the SVD's Kabsch rotation on noisy, weighted fits, per-frame sources too."""
+    from mocaptools.pose import _nearest_rotation
+
+    rng = np.random.default_rng(seed)
+    n = 16
+    S = rng.normal(size=(n, k, 3)) * 0.05
+    m = head_motion(n, seed)
+    X = np.einsum("nij,nkj->nki", m.rotations, S) + m.translations[:, None]
+    X = X + rng.normal(scale=noise, size=X.shape)
+    W = rng.uniform(0.1, 1.0, size=(n, k))
+    R, t, ok = weighted_kabsch(S, X, W)
+    Wn = W / W.sum(1, keepdims=True)
+    sb, xb = np.einsum("nk,nkx->nx", Wn, S), np.einsum("nk,nkx->nx", Wn, X)
+    H = np.einsum("nk,nki,nkj->nij", Wn, S - sb[:, None], X - xb[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.transpose(0, 2, 1) @ U.transpose(0, 2, 1)))
+    V = Vt.transpose(0, 2, 1).copy()
+    V[:, :, 2] *= d[:, None]
+    np.testing.assert_allclose(R, V @ U.transpose(0, 2, 1), atol=1e-8)
+    assert ok.all() and np.allclose(np.linalg.det(R), 1.0)
+    e0 = np.zeros(n)  # a bound of 0 for the top eigenvalue is wrong, so QCP is not sure and the SVD answers
+    R2, ok2 = _nearest_rotation(H, e0)
+    np.testing.assert_allclose(R2, R, atol=1e-8)
+
+
+def test_finite_points_and_norms():
+    from mocaptools.linalg import finite_points, point_norms, point_sq_norms
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(50, 7, 3))
+    X[rng.uniform(size=X.shape) < 0.1] = np.nan
+    X[3, 2, 1], X[4, 4, 0], X[5, 1, 2] = np.inf, -np.inf, 1e308
+    assert (finite_points(X) == np.isfinite(X).all(-1)).all()
+    D = rng.normal(size=(9, 4, 3))
+    np.testing.assert_allclose(point_norms(D), np.linalg.norm(D, axis=-1), rtol=1e-15)
+    np.testing.assert_allclose(point_sq_norms(D), (D**2).sum(-1), rtol=1e-15)

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..linalg import finite_points
+
 from ..errors import MocapError
 from ..markers import MarkerTake
 from ..pose import weighted_kabsch
@@ -129,7 +131,7 @@ def _rigid_from(X: np.ndarray, k: int, anchor: int, frames: np.ndarray, neighbou
     if cand.size < 3:
         return out, np.zeros(frames.size, dtype=bool)
     target = X[frames][:, cand]
-    w = np.isfinite(target).all(-1).astype(np.float64)
+    w = finite_points(target).astype(np.float64)
     R, t, ok = weighted_kabsch(X[anchor, cand], target, w)
     out[ok] = np.einsum("nij,j->ni", R[ok], X[anchor, k]) + t[ok]
     return out, ok
@@ -204,7 +206,7 @@ def fill_gaps(take: MarkerTake | np.ndarray, *, max_spline_frames: int = 10, spl
         raise MocapError(f"fill_gaps: positions must be (n_frames, n_markers, 3), got {X.shape}")
     if max_spline_frames < 0 or spline_context < 1 or neighbours < 3:
         raise MocapError("fill_gaps: max_spline_frames must be >= 0, spline_context >= 1 and neighbours >= 3")
-    X[~np.isfinite(X).all(-1)] = np.nan
+    X[~finite_points(X)] = np.nan
     method = np.where(np.isnan(X[..., 0]), UNFILLED, OBSERVED).astype(np.int8)
     if max_spline_frames > 0:
         _spline_fill(X, method, max_spline_frames, spline_context, smoothing)

@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from ..linalg import point_norms
+
 from ..errors import LayoutError, ReadError
 from ..io import read_json
 
@@ -228,7 +230,7 @@ def _needs_assignment(X: np.ndarray, C: np.ndarray, pred: np.ndarray, base: np.n
     posed = np.isfinite(pred[..., 0]).all(1)
     seen = np.isfinite(X[..., 0])
     with np.errstate(invalid="ignore"):
-        far = (seen & ~(np.linalg.norm(X - pred, axis=-1) < gate_m)).any(1)
+        far = (seen & ~(point_norms(X - pred) < gate_m)).any(1)
     other = np.setdiff1d(np.arange(C.shape[1]), base[base >= 0])
     near = np.zeros(X.shape[0], dtype=bool)
     if other.size:

@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from ..linalg import finite_points, point_norms, point_sq_norms
+
 from ..errors import MocapError
 from ..markers import MarkerTake
 from ..pose import RigidMotion, weighted_kabsch
@@ -147,14 +149,14 @@ def robust_rigid_fit(reference: np.ndarray, observed: np.ndarray, mask: np.ndarr
     iterating once no weight changes by more than ``tol``: most frames need
     one or two refits, so the batched SVDs shrink as the fit converges.
     """
-    used = mask & np.isfinite(observed).all(-1)
+    used = mask & finite_points(observed)
     X = np.where(used[..., None], observed, 0.0)
     W = _initial_weights(reference, X, used, noise_floor) if init == "distances" else used.astype(np.float64)
     R, t, ok = weighted_kabsch(reference, X, W)
     active = np.arange(X.shape[0])
     for step in range(huber_steps + tukey_steps):
         Xa, ua = X[active], used[active]
-        r = np.linalg.norm(reference @ R[active].transpose(0, 2, 1) + t[active, None] - Xa, axis=-1)
+        r = point_norms(np.matmul(reference, R[active].transpose(0, 2, 1)) + t[active, None] - Xa)
         scale = _robust_scale(r, ua, noise_floor)
         w = _huber(r, HUBER_K * scale) if step < huber_steps else _tukey(r, TUKEY_C * scale)
         w = np.where(ua, w, 0.0)
@@ -228,7 +230,7 @@ def stabilise(take: MarkerTake | np.ndarray, reference: np.ndarray, stable: np.n
             raise MocapError(f"stabilise: stable mask must have {K} entries, got {mask.shape}")
     if min_markers < 3:
         raise MocapError(f"stabilise: min_markers must be at least 3, got {min_markers}")
-    seen = np.isfinite(X).all(-1)
+    seen = finite_points(X)
     n_stable = (seen & mask).sum(1)
     fallback = n_stable < min_markers
     n = X.shape[0]
@@ -244,8 +246,8 @@ def stabilise(take: MarkerTake | np.ndarray, reference: np.ndarray, stable: np.n
     t[~ok] = np.nan
     motion = RigidMotion(R, t, rate, {"method": "irls-tukey", "stable": int(mask.sum())})
     out = motion.remove(X)
-    pred = np.einsum("nij,kj->nki", np.nan_to_num(R), ref) + np.nan_to_num(t)[:, None]
-    r2 = np.where(W > 0, ((pred - np.where(seen[..., None], X, 0.0)) ** 2).sum(-1), 0.0)
+    pred = np.matmul(ref, np.nan_to_num(R).transpose(0, 2, 1)) + np.nan_to_num(t)[:, None]
+    r2 = np.where(W > 0, point_sq_norms(pred - np.where(seen[..., None], X, 0.0)), 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         res = np.sqrt((W * r2).sum(1) / W.sum(1)) * 1e3
     res[~ok] = np.nan

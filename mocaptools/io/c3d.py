@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from ..linalg import finite_points
+
 from ..errors import ReadError, WriteError
 from ..markers import MarkerTake
 from . import Format, atomic_path
@@ -233,7 +235,7 @@ def _decode_points(words: np.ndarray, plan: _Layout) -> tuple[np.ndarray, np.nda
         raw = np.ascontiguousarray(words[:, : 4 * K * 2]).reshape(-1).view(int16(plan.proc)).reshape(n, K, 4)
         xyz = raw[..., :3].astype(np.float64) * abs(plan.scale)
         missing = raw[..., 3] < 0
-    missing |= ~np.isfinite(xyz).all(-1)
+    missing |= ~finite_points(xyz)
     xyz[missing] = np.nan
     return xyz, missing
 
@@ -268,7 +270,7 @@ def _ezc3d_points(path: Path, plan: _Layout) -> tuple[np.ndarray, list[str], flo
     pts = np.asarray(c["data"]["points"], dtype=np.float64)
     res = np.asarray(c["data"]["meta_points"]["residuals"], dtype=np.float64)[0]
     xyz = np.ascontiguousarray(pts[:3].transpose(2, 1, 0))
-    missing = (res.T < 0) | ~np.isfinite(xyz).all(-1)
+    missing = (res.T < 0) | ~finite_points(xyz)
     xyz[missing] = np.nan
     labels: list[str] = []
     k = 1

@@ -75,6 +75,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from ..curves import Curves
+from ..linalg import point_sq_norms
 from ..errors import ConfigError, ReadError, SolveError
 from ..markers import MarkerTake
 from ..capture.gaps import METHODS, RIGID, SPLINE, UNFILLED, fill_gaps
@@ -346,7 +347,7 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     Wc = W[c]
     D = model.deltas.reshape(model.deltas.shape[0], -1)
     fit = (Wc @ D).reshape(Wc.shape[0], -1, 3) + model.neutral
-    d2 = np.where(seen[c], ((fit - np.nan_to_num(S[c])) ** 2).sum(-1), 0.0)
+    d2 = np.where(seen[c], point_sq_norms(fit - np.nan_to_num(S[c])), 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         use = seen[c] & skin[None]
         res = np.sqrt((d2 * use).sum(1) / use.sum(1)) * 1e3
@@ -363,7 +364,7 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     R[~valid] = np.nan
     t[~valid] = np.nan
     head_fit = (W @ D).reshape(W.shape[0], -1, 3) + model.neutral + offsets
-    pred = np.einsum("nij,nkj->nki", R, head_fit) + t[:, None]  # where each marker should be seen (NaN: no pose)
+    pred = np.matmul(head_fit, R.transpose(0, 2, 1)) + t[:, None]  # where each marker should be seen (NaN: no pose)
     return {
         "pred": pred, "W": Wc, "R": R[c], "t": t[c], "stab": stab, "res": res,
         "flags": flags, "observed": int((m == 0).sum()), "spline": int((m == SPLINE).sum()),

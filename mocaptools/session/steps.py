@@ -8,6 +8,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..linalg import finite_points, point_norms
+
 from ..pose import weighted_kabsch
 from .model import SessionModel
 from ..capture.stabilise import refine_poses, stabilise
@@ -152,7 +154,7 @@ def _head_poses(X: np.ndarray, ref: np.ndarray, stable: np.ndarray | None, min_s
     if cols.size == 3:
         # three markers leave a robust reweighting nothing to reject: one plain fit (the pose refinement follows)
         Xs = X[:, cols]
-        seen = np.isfinite(Xs).all(-1)
+        seen = finite_points(Xs)
         R, t, valid = weighted_kabsch(ref[cols], np.where(seen[..., None], Xs, 0.0), seen.astype(np.float64))
         R[~valid], t[~valid] = np.nan, np.nan
         res = np.full(n, np.nan)
@@ -182,7 +184,7 @@ def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tu
     skin = model.skin
     D = model.deltas[:, skin]
     fit = (W @ D.reshape(D.shape[0], -1)).reshape(len(W), -1, 3) + model.neutral[skin]
-    r = np.linalg.norm(inputs[:, skin] - fit, axis=-1)
+    r = point_norms(inputs[:, skin] - fit)
     c = ROBUST_K * np.maximum(1.4826 * np.median(r, axis=1, keepdims=True), ROBUST_FLOOR_M)
     weights = np.minimum(1.0, c / np.maximum(r, 1e-12)) * model.rigidity[skin]  # Huber: a stray marker counts less
     Rk, tk, ok = weighted_kabsch(inputs[:, skin], fit, weights)
@@ -257,7 +259,7 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
     cur = inputs
     for _ in range(steps):
         fit = (np.clip(W, model.lo, model.hi) @ D).reshape(inputs.shape) + model.input_neutral
-        r = np.linalg.norm(inputs - fit, axis=-1)
+        r = point_norms(inputs - fit)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # frames that see no skin marker: no scale, no change
             med = np.nanmedian(np.where(seen, r, np.nan), axis=1, keepdims=True)

@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from ..linalg import finite_points
+
 from .. import __version__, registry
 from ..curves import Curves
 from ..errors import ConfigError, MocapError, ReadError, SolveError, WriteError
@@ -161,7 +163,7 @@ class Model:
                 raise SolveError(
                     f"{source}: expected (n_frames, {self.n_markers}, 3) marker positions for this model, got {P.shape}"
                 )
-        finite = np.isfinite(P).all(-1)
+        finite = finite_points(P)
         if np.isinf(P).any():
             raise SolveError(f"{source}: marker positions contain infinite values")
         if finite.any():
