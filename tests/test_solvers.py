@@ -105,6 +105,31 @@ def test_box_qp_shared_matrix_solves_only_the_free_block():
     np.testing.assert_array_equal(shared[1], lo)
 
 
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), p_free=st.sampled_from([0.2, 0.5, 0.8, 0.95]))
+def test_box_qp_bound_block_equals_free_block(seed, p_free):
+    """Frames with fewer bound than free weights solve the bound block of H⁻¹: the same answer as the free block,
+    and box_qp the same as scipy's BVLS; an ill-conditioned H (no accurate inverse) keeps the free block."""
+    rng = np.random.default_rng(seed)
+    L = 12
+    A = rng.normal(size=(30, L))
+    H = A.T @ A + 1e-3 * np.eye(L)
+    R = rng.normal(size=(200, L)) @ H * 0.5
+    state = rng.choice([qp.FREE, qp.LOW, qp.UP], size=R.shape, p=[p_free, (1 - p_free) * 0.7, (1 - p_free) * 0.3]).astype(np.int8)
+    lo, hi = np.zeros(L), np.ones(L)
+    assert qp._inverse(H) is not None
+    shared = qp._solve_free_dense(H, R, state, lo, hi)
+    per_frame = qp._solve_free_dense(np.broadcast_to(H, (200, L, L)).copy(), R, state, lo, hi)
+    np.testing.assert_allclose(shared, per_frame, atol=1e-9)
+    W = box_qp(H, R)
+    C = np.linalg.cholesky(H)
+    for k in range(0, 200, 40):  # ½wᵀHw − rᵀw = ½‖Cᵀw − C⁻¹r‖² + const
+        ref = lsq_linear(C.T, np.linalg.solve(C, R[k]), bounds=(0, 1), method="bvls", tol=1e-14).x
+        np.testing.assert_allclose(W[k], ref, atol=1e-8)
+    bad = np.diag(np.r_[1.0, np.full(L - 1, 1e-9)])
+    assert qp._inverse(bad) is None
+
+
 def test_box_qp_with_a_normal_matrix_per_frame_and_other_bounds():
     A, B = ill_posed(1, n=25)
     rng = np.random.default_rng(2)

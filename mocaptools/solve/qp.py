@@ -136,34 +136,79 @@ def _solve_free_dense(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.nd
 
 
 def _solve_free_shared(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """:func:`_solve_free_dense` for one ``H`` shared by every frame: the free block only, frames grouped by its size.
+    """:func:`_solve_free_dense` for one ``H`` shared by every frame: the smaller of two exact m × m systems per frame.
 
     A frame with m free weights needs an m × m system, not the L × L one
     with the bound rows masked out; a face take has about half its shapes at
-    zero, so each factorisation costs a fifth to an eighth. (Grouping frames
-    by their free set instead finds nothing to share on a face take: with
-    53 shapes nearly every frame has its own.)
+    zero, so each factorisation costs a fifth to an eighth. Where fewer
+    weights are bound than free (and ``H`` is well conditioned, so that its
+    inverse is accurate), the bound block of ``P = H⁻¹`` gives the answer
+    instead: with ``g`` the bound weights' gradients, ``w = P(r + g)`` and
+    ``w_B = v_B`` make ``P_BB g = v_B − (P r)_B``, a system of the bound
+    count (:data:`COMPLEMENT_COND`). Frames are grouped by system size.
+    (Grouping frames by their free set instead finds nothing to share on a
+    face take: with 53 shapes nearly every frame has its own.)
     """
     n, L = R.shape
     f = state == FREE
     Wb = _bound_values(state, lo, hi)
-    rhs = R - Wb @ H
     m = f.sum(1)
-    order = np.argsort(~f, axis=1, kind="stable")  # the free indices first, in increasing order
-    out = Wb
-    for size in np.unique(m):
-        if size == 0:
-            continue
-        rows = np.flatnonzero(m == size)
-        if size == L:
-            out[rows] = linalg.cho_solve(linalg.cho_factor(H, check_finite=False), rhs[rows].T, check_finite=False).T
-            continue
-        for s in range(0, rows.size, CHUNK):
-            r = rows[s : s + CHUNK]
-            ii = order[r, :size]
-            x = np.linalg.solve(H[ii[:, :, None], ii[:, None, :]], np.take_along_axis(rhs[r], ii, axis=1)[..., None])
-            out[r[:, None], ii] = x[..., 0]
+    out = Wb.copy()
+    P = _inverse(H) if (L - m < m).any() else None
+    comp = (L - m < m) if P is not None else np.zeros(n, dtype=bool)
+    if (~comp).any():
+        rows_f = np.flatnonzero(~comp)
+        rhs = R[rows_f] - Wb[rows_f] @ H
+        mf = m[rows_f]
+        order = np.argsort(~f[rows_f], axis=1, kind="stable")  # the free indices first, in increasing order
+        for size in np.unique(mf):
+            if size == 0:
+                continue
+            sel = np.flatnonzero(mf == size)
+            if size == L:
+                out[rows_f[sel]] = linalg.cho_solve(linalg.cho_factor(H, check_finite=False), rhs[sel].T,
+                                                    check_finite=False).T
+                continue
+            for s in range(0, sel.size, CHUNK):
+                q = sel[s : s + CHUNK]
+                ii = order[q, :size]
+                x = np.linalg.solve(H[ii[:, :, None], ii[:, None, :]], np.take_along_axis(rhs[q], ii, axis=1)[..., None])
+                out[rows_f[q][:, None], ii] = x[..., 0]
+    if comp.any():
+        rows_c = np.flatnonzero(comp)
+        Pr = R[rows_c] @ P
+        nb = L - m[rows_c]
+        order = np.argsort(f[rows_c], axis=1, kind="stable")  # the bound indices first
+        for size in np.unique(nb):
+            sel = np.flatnonzero(nb == size)
+            if size == 0:
+                out[rows_c[sel]] = Pr[sel]
+                continue
+            for s in range(0, sel.size, CHUNK):
+                q = sel[s : s + CHUNK]
+                jj = order[q, :size]
+                r = rows_c[q]
+                g = np.linalg.solve(P[jj[:, :, None], jj[:, None, :]],
+                                    (np.take_along_axis(Wb[r], jj, axis=1) - np.take_along_axis(Pr[q], jj, axis=1))[..., None])
+                G = np.zeros((q.size, L))
+                at = np.arange(q.size)[:, None]
+                G[at, jj] = g[..., 0]
+                w = Pr[q] + G @ P  # P is symmetric: P g for every frame in one product
+                w[at, jj] = Wb[r][at, jj]
+                out[r] = w
     return out
+
+
+#: Largest condition number of a shared ``H`` whose inverse solves the frames with fewer bound than free weights.
+COMPLEMENT_COND = 1e7
+
+
+def _inverse(H: np.ndarray) -> np.ndarray | None:
+    """``H⁻¹`` when ``H`` is well conditioned enough (:data:`COMPLEMENT_COND`) for its inverse to be accurate, else None."""
+    ev = np.linalg.eigvalsh(H)
+    if not ev[0] > 0 or ev[-1] / ev[0] > COMPLEMENT_COND:
+        return None
+    return linalg.cho_solve(linalg.cho_factor(H, check_finite=False), np.eye(H.shape[0]), check_finite=False)
 
 
 def _grad_dense(H: np.ndarray, W: np.ndarray, R: np.ndarray) -> np.ndarray:
