@@ -13,6 +13,13 @@ import numpy as np
 
 from .errors import MocapError
 
+#: Metres per unit of length, as capture files and options spell them: the one unit table (C3D ``POINT:UNITS``,
+#: ``solve --units``, BVH output).
+METRES_PER_UNIT = {"mm": 1e-3, "millimeters": 1e-3, "millimetres": 1e-3, "cm": 1e-2, "dm": 0.1, "m": 1.0,
+                   "meters": 1.0, "metres": 1.0}
+#: The units a user may name (an override of what a file declares, BVH output).
+UNIT_NAMES = ("mm", "cm", "m")
+
 
 @dataclass(eq=False)
 class MarkerTake:

@@ -186,6 +186,25 @@ def test_units_are_checked_and_can_be_overridden(tmp_path, sample_rig, layout, m
     assert vertex_rms_mm(sample_rig, truth.curves.weights, fixed.curves.weights) < 1e-3
 
 
+def test_units_override_of_a_file_equals_the_in_memory_one(tmp_path, sample_rig, layout, model, curves):
+    """A C3D's units override is converted by the reader (the session never rescales): same curves as in memory."""
+    from mocaptools.io.c3d import read_markers, write_markers
+
+    take, truth = simulate(sample_rig, layout, curves.slice(0, 90), rate=30)
+    path = tmp_path / "t.c3d"  # metre numbers in a file that says millimetres
+    write_markers(MarkerTake(take.positions * 1e-3, take.labels, take.rate, {}), path)
+    with pytest.raises(ReadError, match="wrong units"):
+        convert(path, model)
+    opts = SessionOptions(units="m", chunk_frames=32)
+    from_file = convert(path, model, options=opts)
+    in_memory = convert(read_markers(path), model, options=opts)
+    np.testing.assert_allclose(from_file.curves.weights, in_memory.curves.weights, atol=1e-9)
+    assert vertex_rms_mm(sample_rig, truth.curves.weights, from_file.curves.weights) < 1e-2
+    assert from_file.report["units"] == {"declared": "mm", "override": "m"}
+    with pytest.raises(ConfigError, match="units must be one of mm, cm, m"):
+        convert(path, model, options=SessionOptions(units="inch"))
+
+
 def test_nothing_to_solve(sample_rig, layout, model):
     empty = MarkerTake(np.full((20, len(layout), 3), np.nan), layout.labels, 60.0, {"source": "gone.c3d"})
     with pytest.raises(ReadError, match="gone.c3d: every sample of the 35 matched markers is missing"):

@@ -358,6 +358,23 @@ def test_units(tmp_path, units, factor):
     assert take.meta["units"] == units
 
 
+@pytest.mark.parametrize("declared, override, factor", [("m", "mm", 1e-3), ("mm", "cm", 1e-2), ("cm", "m", 1.0)])
+def test_units_override_is_converted_by_the_reader(tmp_path, declared, override, factor):
+    """``units=`` says what the numbers really are: both readers and the chunked one give metres from it, once."""
+    from mocaptools.io.c3d import iter_markers
+
+    X = np.random.default_rng(1).uniform(-2, 2, size=(7, 2, 3))
+    path = encode_c3d(tmp_path / "o.c3d", X, ["A", "B"], 100.0, units=declared)
+    for reader in ("ezc3d", "numpy"):
+        take = read_markers(path, reader=reader, units=override)
+        np.testing.assert_allclose(take.positions, X * factor, rtol=1e-6)
+        assert take.meta["units"] == declared and take.meta["units_override"] == override
+    parts = list(iter_markers(path, chunk_frames=3, units=override))
+    np.testing.assert_allclose(np.concatenate([c.positions for c in parts]), X * factor, rtol=1e-6)
+    with pytest.raises(ReadError, match="units must be one of mm, cm, m"):
+        read_markers(path, units="inch")
+
+
 def test_clean_labels():
     labels, meta = clean_labels(["A:LBRO", "B:LBRO", "A:CHIN", "", "*12", "X", "X"], 8)
     assert labels == ["A:LBRO", "B:LBRO", "CHIN", "*3", "*12", "X", "X_2", "*7"]

@@ -21,9 +21,10 @@ import numpy as np
 
 from ..pose import RigidMotion, euler_to_matrix, matrix_to_euler
 from ..errors import ReadError, WriteError
+from ..markers import METRES_PER_UNIT, UNIT_NAMES
 from . import Format, atomic_path
 
-UNITS = {"cm": 100.0, "mm": 1000.0, "m": 1.0}
+UNITS = {u: 1.0 / METRES_PER_UNIT[u] for u in UNIT_NAMES}  # BVH numbers per metre
 ORDERS = ("ZXY", "YXZ", "XYZ", "XZY", "YZX", "ZYX")
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 

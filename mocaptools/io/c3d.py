@@ -282,6 +282,15 @@ def _ezc3d_points(path: Path, plan: _Layout) -> tuple[np.ndarray, list[str], flo
     return xyz, labels[: plan.n_points], rate, units
 
 
+def _units_of(units: str, path: Path) -> float:
+    """Metres per unit of an override (``mm``, ``cm``, ``m``); one error line for another name."""
+    from ..markers import UNIT_NAMES
+
+    if units not in UNIT_NAMES:
+        raise ReadError(f"{path}: units must be one of {', '.join(UNIT_NAMES)}, got {units!r}")
+    return UNIT_SCALE[units]
+
+
 def _unit_factor(units: str, path: Path, meta: dict[str, Any]) -> float:
     if units in UNIT_SCALE:
         return UNIT_SCALE[units]
@@ -354,7 +363,7 @@ def _decoded_parameters(sec: Section) -> dict[str, Any]:
 
 
 def _take(path: Path, xyz: np.ndarray, labels: list[str], rate: float, units: str, plan: _Layout, sec: Section,
-          reader: str, skipped: list[str], prefix_strip: bool) -> MarkerTake:
+          reader: str, skipped: list[str], prefix_strip: bool, override: str | None = None) -> MarkerTake:
     meta: dict[str, Any] = {
         "source": str(path), "reader": reader, "processor": PROCESSORS[plan.proc],
         "storage": "float" if plan.is_float else "int16", "units": units or "mm", "scale": plan.scale,
@@ -362,7 +371,11 @@ def _take(path: Path, xyz: np.ndarray, labels: list[str], rate: float, units: st
     }
     if skipped:
         meta["skipped"] = list(skipped)
-    factor = _unit_factor(units, path, meta)
+    if override is not None:  # what the numbers really are, whatever the file declares: converted here, once
+        meta["units_override"] = override
+        factor = _units_of(override, path)
+    else:
+        factor = _unit_factor(units, path, meta)
     names, label_meta = clean_labels(labels, plan.n_points, prefix_strip=prefix_strip)
     meta.update(label_meta)
     params = _decoded_parameters(sec)
@@ -376,7 +389,8 @@ def _take(path: Path, xyz: np.ndarray, labels: list[str], rate: float, units: st
     return MarkerTake(xyz, names, rate, meta)
 
 
-def read_markers(path: str | Path, *, prefix_strip: bool = True, reader: str = "auto") -> MarkerTake:
+def read_markers(path: str | Path, *, prefix_strip: bool = True, reader: str = "auto",
+                 units: str | None = None) -> MarkerTake:
     """Read the 3D points of a C3D file as a :class:`MarkerTake` in metres.
 
     Parameters
@@ -391,6 +405,9 @@ def read_markers(path: str | Path, *, prefix_strip: bool = True, reader: str = "
         the parameter section has records ezc3d could crash on; MIPS files
         and takes longer than 65,535 frames, which ezc3d cannot read, go to
         the numpy reader silently. ``"numpy"`` forces the tolerant reader.
+    units : {"mm", "cm", "m"}, optional
+        What the numbers really are, whatever ``POINT:UNITS`` declares (the
+        take is in metres either way; ``meta["units_override"]`` records it).
 
     Samples with a negative residual (or non-finite coordinates) are NaN.
     ``meta`` records the reader, processor, storage, units, subjects,
@@ -398,6 +415,7 @@ def read_markers(path: str | Path, *, prefix_strip: bool = True, reader: str = "
     ``simulation``) and, in ``skipped``, parameters that could not be read.
     """
     path = Path(path)
+    override = units  # the name is the file's declared units below
     if reader not in ("auto", "ezc3d", "numpy"):
         raise ReadError(f"{path}: unknown C3D reader {reader!r} (use auto, ezc3d or numpy)")
     buf, size = _read_head(path)
@@ -419,19 +437,23 @@ def read_markers(path: str | Path, *, prefix_strip: bool = True, reader: str = "
         else:
             if xyz.shape[:2] == (plan.n_frames, plan.n_points):
                 # labels as the parameter parser decoded them (decode_text), not ezc3d's own decoding
-                return _take(path, xyz, plan.raw_labels or labels, rate, units, plan, sec, "ezc3d", skipped, prefix_strip)
+                return _take(path, xyz, plan.raw_labels or labels, rate, units, plan, sec, "ezc3d", skipped, prefix_strip,
+                             override)
             skipped.insert(0, f"ezc3d read {xyz.shape[0]} frames x {xyz.shape[1]} points, the file declares {plan.n_frames} x {plan.n_points}")
     if skipped:
         warnings.warn(f"{path}: read with the tolerant C3D reader: {'; '.join(skipped)}", C3DWarning, stacklevel=2)
     xyz = _numpy_points(path, plan)
-    return _take(path, xyz, plan.raw_labels, plan.rate, plan.units, plan, sec, "numpy", skipped, prefix_strip)
+    return _take(path, xyz, plan.raw_labels, plan.rate, plan.units, plan, sec, "numpy", skipped, prefix_strip, override)
 
 
-def iter_markers(path: str | Path, *, chunk_frames: int = 8192, prefix_strip: bool = True) -> Iterator[MarkerTake]:
+def iter_markers(path: str | Path, *, chunk_frames: int = 8192, prefix_strip: bool = True,
+                 units: str | None = None) -> Iterator[MarkerTake]:
     """Read a C3D file in chunks of ``chunk_frames`` frames (bounded memory for long sessions).
 
     Uses the tolerant numpy reader on a memory map; each chunk is a
     :class:`MarkerTake` whose ``meta["frame_offset"]`` is its first frame index.
+    ``units`` (``mm``, ``cm``, ``m``) says what the numbers really are,
+    whatever ``POINT:UNITS`` declares: the chunks are in metres either way.
     """
     path = Path(path)
     if chunk_frames < 1:
@@ -442,7 +464,8 @@ def iter_markers(path: str | Path, *, chunk_frames: int = 8192, prefix_strip: bo
         warnings.warn(f"{path}: read with the tolerant C3D reader: {'; '.join(plan.skipped)}", C3DWarning, stacklevel=2)
     for s in range(0, plan.n_frames, chunk_frames):
         e = min(plan.n_frames, s + chunk_frames)
-        take = _take(path, _numpy_points(path, plan, s, e), plan.raw_labels, plan.rate, plan.units, plan, sec, "numpy", plan.skipped, prefix_strip)
+        take = _take(path, _numpy_points(path, plan, s, e), plan.raw_labels, plan.rate, plan.units, plan, sec, "numpy",
+                     plan.skipped, prefix_strip, units)
         take.meta["frame_offset"] = s
         take.meta["n_frames_total"] = plan.n_frames
         yield take

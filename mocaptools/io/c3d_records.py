@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ReadError
+from ..markers import METRES_PER_UNIT
 
 BLOCK = 512
 PROCESSORS = {84: "intel", 85: "dec", 86: "mips"}
@@ -26,7 +27,7 @@ MAX_STRING = 255
 JSON_CHUNKS_PER_PARAM = 120
 #: Parameter blocks a file can declare (one byte): the whole parameter section.
 MAX_PARAMETER_BYTES = 255 * BLOCK
-UNIT_SCALE = {"mm": 1e-3, "millimeters": 1e-3, "millimetres": 1e-3, "cm": 1e-2, "dm": 0.1, "m": 1.0, "meters": 1.0, "metres": 1.0}
+UNIT_SCALE = METRES_PER_UNIT  # metres per C3D POINT:UNITS (the table in mocaptools.markers)
 JSON_DESC = "json"
 GROUP = "MOCAPTOOLS"
 NAME_RE = re.compile(r"^[A-Z0-9_]{1,64}$")

@@ -77,7 +77,7 @@ from threadpoolctl import threadpool_limits
 from ..curves import Curves
 from ..linalg import point_sq_norms
 from ..errors import ConfigError, ReadError, SolveError
-from ..markers import MarkerTake
+from ..markers import METRES_PER_UNIT, UNIT_NAMES, MarkerTake
 from ..capture.gaps import METHODS, RIGID, SPLINE, UNFILLED, fill_gaps
 from ..capture.labels import LabelMatch, _needs_assignment, assign_markers, match_labels, matching
 from ..pose import RigidMotion, matrix_to_euler
@@ -103,7 +103,6 @@ ASSIGN_GATE_M = 5e-3
 NEUTRAL_SCAN, NEUTRAL_SECONDS, NEUTRAL_MAX_WEIGHT = 2000, 0.5, 0.25
 #: A window's assignment is used only if it keeps at least this share of the samples the labels gave.
 MIN_AGREEMENT = 0.5
-UNIT_FACTORS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 
 
 Progress = Callable[[int, int], None]
@@ -200,8 +199,11 @@ class SessionOptions:
                 raise ConfigError(f"filter cut-off must be between 0 and half the capture rate ({rate / 2:g} Hz), got {self.filter_hz:g} Hz")
             if not 1 <= self.filter_order <= 8:
                 raise ConfigError(f"filter order must be 1..8, got {self.filter_order}")
-        if self.units is not None and self.units not in UNIT_FACTORS:
-            raise ConfigError(f"units must be one of {', '.join(UNIT_FACTORS)}, got {self.units!r}")
+        self.check_units()
+
+    def check_units(self) -> None:
+        if self.units is not None and self.units not in UNIT_NAMES:
+            raise ConfigError(f"units must be one of {', '.join(UNIT_NAMES)}, got {self.units!r}")
 
     def overlap(self, rate: float) -> int:
         """Frames of context on each side of a chunk."""
@@ -247,14 +249,15 @@ def _windows(chunks: Iterable[np.ndarray], overlap: int) -> Iterator[tuple[np.nd
 # -- the steps ------------------------------------------------------------------------
 
 
-def _units_factor(take: MarkerTake, units: str | None) -> float:
+def _in_units(take: MarkerTake, units: str | None) -> MarkerTake:
+    """An in-memory take read as ``units`` instead of what it declares (a C3D file is converted by its reader)."""
     if units is None:
-        return 1.0
-    declared = str(take.meta.get("units", "mm")).lower()
-    from ..io.c3d import UNIT_SCALE
-
-    have = UNIT_SCALE.get(declared, 1e-3)
-    return UNIT_FACTORS[units] / have
+        return take
+    have = METRES_PER_UNIT.get(str(take.meta.get("units", "mm")).lower(), 1e-3)
+    factor = METRES_PER_UNIT[units] / have
+    if factor == 1.0:
+        return take
+    return MarkerTake(take.positions * factor, take.labels, take.rate, dict(take.meta) | {"units_override": units})
 
 
 def _check_spacing(X: np.ndarray, model: SessionModel, source: str, declared: str) -> None:
@@ -388,7 +391,9 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
         ``progress(frames_done, frames_total)`` after every chunk.
     """
     opts = options or SessionOptions()
+    opts.check_units()
     if isinstance(source, MarkerTake):
+        source = _in_units(source, opts.units)
         first_take = source
         chunks: Iterator[MarkerTake] = _chunks_of(source, opts.chunk_frames)
         name = str(source.meta.get("source", "take"))
@@ -396,7 +401,7 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
         from ..io.c3d import iter_markers
 
         name = str(source)
-        chunks = iter_markers(source, chunk_frames=opts.chunk_frames)
+        chunks = iter_markers(source, chunk_frames=opts.chunk_frames, units=opts.units)  # metres, converted once
         first_take = None
     first = next(chunks, None)
     if first is None or first.n_frames == 0:
@@ -407,7 +412,6 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
     n_total = int(first.meta.get("n_frames_total", first.n_frames))
     match = match_labels(first.labels, model.layout.labels, mapping=mapping,
                          original_labels=first.meta.get("labels_original"), source=name)
-    factor = _units_factor(first, opts.units)
     ignored = matching(first.labels, opts.ignore)
     stable_all = model.stable
     if opts.head:
@@ -425,23 +429,22 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
 
     sim = model.similarity
 
-    def to_rig(P: np.ndarray) -> np.ndarray:
+    def in_rig(P: np.ndarray) -> np.ndarray:
+        """Capture columns (metres) with the ignored ones missing, in the rig's frame (the calibration's similarity)."""
         if ignored.any():
             P = np.where(ignored[None, :, None], np.nan, P)
-        X = match.apply(P)
-        if factor != 1.0:
-            X *= factor
         if sim is not None:  # the calibration's capture → rig similarity: head poses and outputs in the rig's frame
-            X = sim.apply(X.reshape(-1, 3)).reshape(X.shape)
-        return X
+            P = sim.apply(P.reshape(-1, 3)).reshape(P.shape)
+        return P
 
+    def to_rig(P: np.ndarray) -> np.ndarray:
+        return match.apply(in_rig(P))
 
     def layout_chunks() -> Iterator[np.ndarray]:
         # the layout's markers, then every capture column (for the per-frame assignment)
         for part in _prepend(first, chunks):
-            P = np.where(ignored[None, :, None], np.nan, part.positions) * factor
-            C = sim.apply(P.reshape(-1, 3)).reshape(P.shape) if sim is not None else P
-            yield np.concatenate([to_rig(part.positions), C], axis=1)
+            C = in_rig(part.positions)
+            yield np.concatenate([match.apply(C), C], axis=1)
 
     stretch, neutral_how = _neutral_stretch(opts, model, name, n_total)
     if stretch is None and neutral_how == "auto":
@@ -457,7 +460,7 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
     state["neutral_how"] = neutral_how
     if stretch is not None:
         a, b = stretch
-        Xn = to_rig(_frames_of(source, a, b, opts.chunk_frames, name))
+        Xn = to_rig(_frames_of(source, a, b, opts.chunk_frames, name, opts.units))
         _check_spacing(Xn, model, name, str(first.meta.get("units", "mm")) if opts.units is None else opts.units)
         state["offsets"] = neutral_offsets(Xn, model, stable_mask, opts, rate)
         state["neutral"] = {"frames": [a, b], "from": neutral_how}
@@ -533,7 +536,7 @@ def _auto_stretch(source: MarkerTake | str | Path, opts: SessionOptions, model: 
         from ..io.c3d import iter_markers
 
         parts = []
-        for chunk in iter_markers(source, chunk_frames=opts.chunk_frames):
+        for chunk in iter_markers(source, chunk_frames=opts.chunk_frames, units=opts.units):
             g = int(chunk.meta["frame_offset"]) + np.arange(chunk.n_frames)
             parts.append(chunk.positions[g % step == 0])
         P = np.concatenate(parts) if parts else np.zeros((0, len(match.capture_labels), 3))
@@ -558,14 +561,15 @@ def _auto_stretch(source: MarkerTake | str | Path, opts: SessionOptions, model: 
     return start, min(start + max(1, int(round(NEUTRAL_SECONDS * rate))), n_total)
 
 
-def _frames_of(source: MarkerTake | str | Path, a: int, b: int, chunk_frames: int, name: str) -> np.ndarray:
-    """Frames ``a:b`` of a take or a C3D file (capture columns, metres)."""
+def _frames_of(source: MarkerTake | str | Path, a: int, b: int, chunk_frames: int, name: str,
+               units: str | None = None) -> np.ndarray:
+    """Frames ``a:b`` of a take or a C3D file (capture columns, metres; ``units`` overrides the file's)."""
     if isinstance(source, MarkerTake):
         return source.positions[a:b]
     from ..io.c3d import iter_markers
 
     parts = []
-    for chunk in iter_markers(source, chunk_frames=chunk_frames):
+    for chunk in iter_markers(source, chunk_frames=chunk_frames, units=units):
         s = int(chunk.meta["frame_offset"])
         if s + chunk.n_frames > a and s < b:
             parts.append(chunk.positions[max(a - s, 0) : b - s])
