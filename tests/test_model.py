@@ -175,3 +175,32 @@ def test_training_refuses_bad_settings(sample_rig, setup):
         train_model(sample_rig, layout, rom_c, solver="sogp", params={"capacity": -3})
     with pytest.raises(SolveError, match="at least one ROM"):
         train_model(sample_rig, layout, [])
+
+
+@pytest.mark.parametrize("solver", ["sogp", "lsq"])
+def test_the_session_predicts_through_the_models_own_input_preparation(sample_rig, setup, solver):
+    """SessionModel.predict is Model.transform + Model.predict_inputs: the same weights as Model.predict."""
+    from mocaptools.session import SessionModel
+
+    layout, rom_c, test = setup
+    model = train_model(sample_rig, layout, rom_c, solver=solver, params=SOLVERS[solver])
+    P = model.marker_array(jittered(layout.tracks(sample_rig, test.weights), 0.1))
+    sm = SessionModel.from_model(model, sample_rig)
+    np.testing.assert_array_equal(sm.predict(P), model.predict(P))
+    np.testing.assert_array_equal(model.transform(P), model.inputs(P))
+
+
+def test_rig_source(sample_rig, setup, tmp_path):
+    """The rig file: the one given, else the one training recorded (beside the model file when relative), with its mesh."""
+    layout, rom_c, _ = setup
+    model = train_model(sample_rig, layout, rom_c, solver="lsq", rig_path="face.glb")
+    model.provenance["rig_mesh"] = "Head"
+    with pytest.raises(ReadError, match="m.npz: the model's rig file face.glb does not exist: pass --rig RIG"):
+        model.rig_source(tmp_path / "m.npz")
+    (tmp_path / "face.glb").write_bytes(b"")
+    assert model.rig_source(tmp_path / "m.npz") == (str(tmp_path / "face.glb"), "Head")
+    assert model.rig_source(tmp_path / "m.npz", "other.glb") == ("other.glb", None)
+    assert model.rig_source(tmp_path / "m.npz", mesh="Face") == (str(tmp_path / "face.glb"), "Face")
+    model.provenance["rig_file"] = None
+    with pytest.raises(ReadError, match="records no rig file and none was given \\(glTF\\): pass --rig RIG"):
+        model.rig_source(tmp_path / "m.npz", why="glTF")

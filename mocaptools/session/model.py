@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ReadError, SolveError
+from ..errors import SolveError
 from ..capture.stabilise import PoseBasis
 
 #: Share of the skin markers (and the least number) that stand in for missing stabilisation markers.
@@ -146,23 +146,20 @@ class SessionModel:
             )
 
         from ..solve.model import is_rig_aware
-        from ..solve.pairs import flatten_markers
 
         metric = is_rig_aware(model.solver)
 
         def predict(P: np.ndarray) -> np.ndarray:
-            # Model.predict without its per-call checks of the marker frame: the session
-            # checked the spacing once, and stabilised markers are in the rig's frame by construction
-            X = flatten_markers(P)
-            W = np.asarray(model.solver.predict(X if metric else model.normaliser.transform(X)), dtype=np.float64)
-            return np.clip(W.reshape(X.shape[0], -1), 0.0, 1.0)
+            # the model's own input preparation, without Model.inputs' per-call checks of the marker frame: the
+            # session checked the spacing once, and stabilised markers are in the rig's frame by construction
+            return model.predict_inputs(model.transform(P))
 
         name = f"{model.solver_name} ({model.layout.name or 'layout'}, {model.rig_name or 'rig'})"
         session_model = cls.from_rig(rig, model.layout, predict, name=name, rig_path=rig_path, solver=model.solver_name,
                                      rig_aware=metric)
         session_model.fast = _fast_predict(model.solver)
         if metric and hasattr(model.solver, "A_"):
-            session_model.relocate = functools.partial(_relocated, session_model, model.solver, rig)
+            session_model.relocate = functools.partial(_relocated, session_model, model, rig)
         return session_model
 
     def relocated(self, offsets: np.ndarray) -> "SessionModel":
@@ -191,7 +188,7 @@ def _fast_predict(solver: Any) -> "FastPredict | None":
 RELOCATE_MIN_M = 1e-5
 
 
-def _relocated(base: SessionModel, solver: Any, rig, offsets: np.ndarray) -> SessionModel:
+def _relocated(base: SessionModel, model: Any, rig, offsets: np.ndarray) -> SessionModel:
     """``base`` with its skin markers moved onto the skin where the neutral stretch sees them.
 
     A marker glued 1 mm off its layout point moves as the skin there moves:
@@ -204,7 +201,6 @@ def _relocated(base: SessionModel, solver: Any, rig, offsets: np.ndarray) -> Ses
     import copy
 
     from ..layout.geometry import snap
-    from ..solve.pairs import flatten_markers
 
     move = base.skin & (np.linalg.norm(offsets, axis=1) > RELOCATE_MIN_M)
     if not move.any():
@@ -215,12 +211,12 @@ def _relocated(base: SessionModel, solver: Any, rig, offsets: np.ndarray) -> Ses
         markers[k] = dataclasses.replace(markers[k], triangle=int(t), bary=tuple(b))
     moved = dataclasses.replace(base.layout, markers=markers)
     _, Di = moved.point_rig(rig)
-    solver = copy.copy(solver)
+    solver = copy.copy(model.solver)
     solver.A_ = Di.reshape(Di.shape[0], -1).T.copy()
+    moved_model = dataclasses.replace(model, solver=solver)
 
     def predict(P: np.ndarray) -> np.ndarray:
-        X = flatten_markers(P)
-        return np.clip(np.asarray(solver.predict(X), dtype=np.float64).reshape(X.shape[0], -1), 0.0, 1.0)
+        return moved_model.predict_inputs(moved_model.transform(P))
 
     deltas = base.deltas.copy()
     deltas[:, move] = Di[:, move]
@@ -231,10 +227,8 @@ RIG_MATCH_M = 1e-6
 
 
 def model_rig_path(model) -> str | None:
-    """The rig file a model records (``model.rig_path``, or ``rig_file`` in its provenance), if any."""
+    """The rig file a model records (:attr:`~mocaptools.solve.model.Model.rig_path`), if any."""
     value = getattr(model, "rig_path", None)
-    if not value and isinstance(getattr(model, "provenance", None), dict):
-        value = model.provenance.get("rig_file") or model.provenance.get("rig_path")
     return str(value) if value else None
 
 
@@ -253,16 +247,7 @@ def load_session_model(model_path: str | Path, rig_path: str | Path | None = Non
     from ..solve.model import load_model
 
     model = load_model(model_path)
-    path = str(rig_path) if rig_path is not None else model_rig_path(model)
-    if path is None:
-        why = "glTF output and the marker fit need it" if need_rig else "the marker fit and gap prediction need it"
-        raise ReadError(f"{model_path}: the model records no rig file and none was given ({why}): pass --rig RIG")
-    if rig_path is None and not Path(path).exists():
-        beside = Path(model_path).parent / path
-        if Path(path).is_absolute() or not beside.exists():
-            raise ReadError(f"{model_path}: the model's rig file {path} does not exist: pass --rig RIG")
-        path = str(beside)
-    if mesh is None and rig_path is None:
-        mesh = (getattr(model, "provenance", None) or {}).get("rig_mesh")
+    why = "glTF output and the marker fit need it" if need_rig else "the marker fit and gap prediction need it"
+    path, mesh = model.rig_source(model_path, rig_path, mesh, why=why)
     rig = read_rig(path, **({"mesh": mesh} if mesh else {}))
     return SessionModel.from_model(model, rig, rig_path=path), rig

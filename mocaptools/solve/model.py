@@ -134,6 +134,26 @@ class Model:
         """The rig file the model was trained on, when training recorded it."""
         return self.provenance.get("rig_file")
 
+    def rig_source(self, model_path: str | Path | None = None, rig_path: str | Path | None = None,
+                   mesh: str | None = None, *, why: str = "the marker fit and gap prediction need it") -> tuple[str, str | None]:
+        """The rig file to read with this model, and its face mesh: ``rig_path`` if given, else the one training
+        recorded (``rig_file``; a relative one is looked for beside ``model_path`` too) and its ``rig_mesh``.
+
+        Raises :class:`ReadError` (one line, ``why`` the rig is needed) when there is none.
+        """
+        where = model_path if model_path is not None else "model"
+        if rig_path is not None:
+            return str(rig_path), mesh
+        path = self.rig_path
+        if not path:
+            raise ReadError(f"{where}: the model records no rig file and none was given ({why}): pass --rig RIG")
+        if not Path(path).exists():
+            beside = Path(model_path).parent / path if model_path is not None else None
+            if Path(path).is_absolute() or beside is None or not beside.exists():
+                raise ReadError(f"{where}: the model's rig file {path} does not exist: pass --rig RIG")
+            path = str(beside)
+        return str(path), mesh if mesh is not None else self.provenance.get("rig_mesh")
+
     def check_rig(self, rig) -> None:
         """Raise :class:`SolveError` unless ``rig`` has this model's shapes."""
         if list(rig.shape_names) != list(self.shape_names):
@@ -192,18 +212,30 @@ class Model:
                 )
             else:
                 raise SolveError(f"missing must be 'error' or 'neutral', got {missing!r}")
+        return self.transform(P)
+
+    def transform(self, P: np.ndarray) -> np.ndarray:
+        """The solver's inputs (N, 3K) of marker positions ``P`` (N, K, 3) in this model's order, metres, rig frame.
+
+        No checks: :meth:`inputs` makes them for a take given by a user, a
+        session once per take (it stabilised the markers into the rig's frame).
+        Normalised by the ROM statistics unless the solver is rig-aware.
+        """
         X = flatten_markers(P)
         return X if is_rig_aware(self.solver) else self.normaliser.transform(X)
 
-    def predict(self, markers: MarkerTake | np.ndarray, *, missing: str = "error", source: str = "markers") -> np.ndarray:
-        """Weights (N, L), clipped to [0, 1] (the range of every rig weight)."""
-        X = self.inputs(markers, missing=missing, source=source)
+    def predict_inputs(self, X: np.ndarray, *, source: str = "markers") -> np.ndarray:
+        """Weights (N, L) of solver inputs ``X`` (:meth:`transform`), clipped to [0, 1] (the range of every rig weight)."""
         if X.shape[0] == 0:
             return np.zeros((0, len(self.shape_names)))
         W = np.asarray(self.solver.predict(X), dtype=np.float64).reshape(X.shape[0], -1)
         if not np.isfinite(W).all():
             raise SolveError(f"{source}: solver {self.solver_name!r} returned non-finite weights")
         return np.clip(W, 0.0, 1.0)
+
+    def predict(self, markers: MarkerTake | np.ndarray, *, missing: str = "error", source: str = "markers") -> np.ndarray:
+        """Weights (N, L), clipped to [0, 1] (the range of every rig weight)."""
+        return self.predict_inputs(self.inputs(markers, missing=missing, source=source), source=source)
 
     def predict_curves(self, take: MarkerTake, *, missing: str = "error", source: str = "markers") -> Curves:
         """Weight curves at the take's rate."""
