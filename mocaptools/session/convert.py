@@ -272,15 +272,17 @@ class _Accumulator:
     n: int
     L: int
     K: int
+    columns: int = 0  # capture columns: the assignment's values (int16 when they fit: an hour of 60 markers in 52 MB)
 
     def __post_init__(self) -> None:
+        self.assign_dtype = np.int16 if self.columns < np.iinfo(np.int16).max else np.int32
         self.W = np.zeros((self.n, self.L), dtype=np.float32)
         self.R = np.full((self.n, 3, 3), np.nan)
         self.t = np.full((self.n, 3), np.nan)
         self.stab = np.full(self.n, np.nan, dtype=np.float32)
         self.res = np.full(self.n, np.nan, dtype=np.float32)
         self.flags = np.zeros(self.n, dtype=np.uint8)
-        self.assign = np.full((self.n, self.K), -1, dtype=np.int32)
+        self.assign = np.full((self.n, self.K), -1, dtype=self.assign_dtype)
         self.counts = {name: 0 for name in METHODS.values()} | {"from_rig": 0}
         self.observed = 0
         self.fallback = 0
@@ -296,7 +298,7 @@ class _Accumulator:
         self.stab = np.concatenate([self.stab, np.full(extra, np.nan, dtype=np.float32)])
         self.res = np.concatenate([self.res, np.full(extra, np.nan, dtype=np.float32)])
         self.flags = np.concatenate([self.flags, np.zeros(extra, dtype=np.uint8)])
-        self.assign = np.concatenate([self.assign, np.full((extra, self.K), -1, dtype=np.int32)])
+        self.assign = np.concatenate([self.assign, np.full((extra, self.K), -1, dtype=self.assign_dtype)])
         self.n = n
 
 
@@ -424,7 +426,7 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
         stable = model.quiet & match.matched & ~np.isin(match.columns, np.flatnonzero(ignored))
     stable_mask = stable if stable.sum() >= 3 else None
     overlap = opts.overlap(rate)
-    acc = _Accumulator(n_total, len(model.shape_names), len(model.layout))
+    acc = _Accumulator(n_total, len(model.shape_names), len(model.layout), len(first.labels))
     state: dict[str, Any] = {"offsets": None}
 
     sim = model.similarity
