@@ -153,8 +153,8 @@ def _qcp(H: np.ndarray, e0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     Horn's quaternion form (the rotation is the top eigenvector of a 4 × 4
     symmetric matrix N) with Theobald's QCP: the top eigenvalue by Newton
-    steps on N's characteristic polynomial from ``e0`` (half the weighted
-    spread of both point sets, an upper bound), the eigenvector as the
+    steps on N's characteristic polynomial from ``e0`` (an upper bound of
+    it: from above, Newton's steps fall monotonically onto it), the eigenvector as the
     generalised cross product of three rows of ``N − λI``. Elementwise over
     the frames, no per-frame LAPACK call: several times faster than a batched
     SVD. Frames whose quaternion does not solve ``(N − λI) q = 0`` to
@@ -220,6 +220,10 @@ def _nearest_rotation(H: np.ndarray, e0: np.ndarray) -> tuple[np.ndarray, np.nda
     ``ok`` is False where the second singular value vanishes.
     """
     R, sure = _qcp(H, e0)
+    M = np.matmul(H.transpose(0, 2, 1), H)
+    tr = np.trace(M, axis1=1, axis2=2)
+    pairs = 0.5 * (tr * tr - (M * M).sum((1, 2)))  # Σ σi² σj²: about 0 when the markers are collinear
+    sure &= pairs > 1e-20 * tr * tr  # a rotation about their line is free: the SVD says so
     ok = np.ones(len(H), dtype=bool)
     rest = np.flatnonzero(~sure)
     if rest.size:
@@ -261,19 +265,19 @@ def weighted_kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray)
     sw = W.sum(1)
     safe = np.where(sw > 0, sw, 1.0)[:, None]
     Wn = W / safe  # normalised weights: centroids and cross-covariance in one pass each
-    sbar = Wn @ S if S.ndim == 2 else np.matmul(Wn[:, None], S)[:, 0]
-    xbar = np.matmul(Wn[:, None], X)[:, 0]
     WX = Wn[..., None] * X
+    xbar = WX.sum(1)
     if S.ndim == 2:
+        sbar = Wn @ S
         H = np.matmul(S.T, WX) - sbar[:, :, None] * xbar[:, None, :]
-        ss = Wn @ (S * S).sum(1)
     else:
+        sbar = (Wn[..., None] * S).sum(1)
         H = np.matmul(S.transpose(0, 2, 1), WX) - sbar[:, :, None] * xbar[:, None, :]
-        ss = (Wn[..., None] * S * S).sum((1, 2))
-    e0 = 0.5 * (ss - (sbar * sbar).sum(1) + (WX * X).sum((1, 2)) - (xbar * xbar).sum(1))  # half the centred spreads
+    # QCP's start: the top eigenvalue, σ1 + σ2 ± σ3 of H, is at most √3 ‖H‖_F
+    e0 = np.sqrt(3.0 * (H * H).sum((1, 2)))
     R, ok = _nearest_rotation(H, e0)
     t = xbar - np.einsum("nij,nj->ni", R, sbar)
-    ok &= (W > 0).sum(1) >= 3
+    ok &= np.count_nonzero(W > 0, axis=1) >= 3
     R[~ok] = np.eye(3)
     t[~ok] = 0.0
     return R, t, ok
