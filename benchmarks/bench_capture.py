@@ -242,11 +242,12 @@ def main() -> int:
         for s in args.solvers:
             glb = out / f"{s}-hour.glb"
             glb.unlink(missing_ok=True)
-            wall, _, mb = timed_cli("solve", hour, "--model", out / f"{s}.npz", "-o", glb)
+            wall, cpu, mb = timed_cli("solve", hour, "--model", out / f"{s}.npz", "-o", glb)
             glb.unlink(missing_ok=True)
             good = mb <= TARGET_MB
             ok &= good
             print(f"1-hour take ({HOUR_FRAMES:,} frames), {s:6s} {wall:7.1f} s {HOUR_FRAMES / wall:10,.0f} frames/s  "
+                  f"(CPU {cpu:6.1f} s: {HOUR_FRAMES / cpu:8,.0f} frames per CPU second)  "
                   f"peak RSS {mb:6.0f} MB  (target <= {TARGET_MB:,.0f} MB) {'PASS' if good else 'FAIL'}")
     shutil.rmtree(out / "tmp", ignore_errors=True)
     return 0 if ok else 1
