@@ -31,18 +31,19 @@ def load_actor(actor: Source, sample_vertices: int = 3000):
     return _MEMO[key]
 
 
-def load_rom(cfg: StudyConfig, rig) -> Any:
-    """The ROM curves of one actor, in the rig's shapes."""
-    key = ("rom", id(rig), json.dumps(cfg.rom.key(), sort_keys=True))
+def load_rom(cfg: StudyConfig, rig, actor: Source | None = None) -> Any:
+    """The ROM curves of one actor (its own when ``cfg.roms`` has one, else the study's), in the rig's shapes."""
+    spec = cfg.rom if actor is None else cfg.rom_for(actor)
+    key = ("rom", id(rig), json.dumps(spec.key(), sort_keys=True))
     if key not in _MEMO:
-        if cfg.rom.path is None:
+        if spec.path is None:
             from .. import synth
 
-            rom = synth.rom(rig.shape_names, seconds=cfg.rom.seconds, fps=cfg.rom.fps, seed=cfg.rom.seed)
+            rom = synth.rom(rig.shape_names, seconds=spec.seconds, fps=spec.fps, seed=spec.seed)
         else:
             from .. import io
 
-            rom = io.read_curves(cfg.rom.path).conform(rig.shape_names, source=str(cfg.rom.path))
+            rom = io.read_curves(spec.path).conform(rig.shape_names, source=str(spec.path))
         _MEMO[key] = rom
     return _MEMO[key]
 

@@ -37,7 +37,7 @@ import numpy as np
 from ..errors import ConfigError, MocapError
 from ..files import discard_pending, read_result, write_json
 from .inputs import load_actor, load_rom, load_take
-from .schema import Cell, LayoutSpec, SolverSpec, Source, StudyConfig
+from .schema import EMPIRICAL, Cell, LayoutSpec, SolverSpec, Source, StudyConfig
 
 Progress = Callable[[str, int, int], None]
 MANIFEST = "study.json"
@@ -112,6 +112,18 @@ class Paths:
     def cell(self, key: str) -> Path:
         return self.cells / f"{key}.json"
 
+    def per_vertex(self, key: str) -> Path:
+        return self.cells / f"{key}.npy"
+
+
+#: What a cell, layout or model records as its failure instead of stopping the study: the project's errors and
+#: the numerical ones a solver can meet (a LAPACK non-convergence, a singular system).
+FAILURES = (MocapError, np.linalg.LinAlgError, ArithmeticError, ValueError)
+
+
+def _reason(exc: BaseException) -> str:
+    return str(exc) if isinstance(exc, MocapError) else f"{type(exc).__name__}: {exc}"
+
 
 def fit_layout(cfg: StudyConfig, actor: Source, spec: LayoutSpec, paths: Paths, trained_on: str = "self") -> str:
     """Fit one layout for ``actor`` and cache it (a failure is cached too, with its reason).
@@ -119,7 +131,9 @@ def fit_layout(cfg: StudyConfig, actor: Source, spec: LayoutSpec, paths: Paths, 
     The layout is chosen on :meth:`StudyConfig.layout_actors`: the actor's
     own ROM, or the other actors' (``trained_on="others"``: each method's
     several-actor fit — K-means on the concatenated trajectories, greedy and
-    robust on the stacked actors).
+    robust on the stacked actors). An empirical set (``[layouts] sets``) is
+    placed on the actor from its landmarks, whatever its marker spacing (a
+    spacing below the set's minimum is kept in ``provenance["spacing_warning"]``).
     """
     _watch_owner()
     from .. import registry
@@ -130,27 +144,47 @@ def fit_layout(cfg: StudyConfig, actor: Source, spec: LayoutSpec, paths: Paths, 
     t0 = time.perf_counter()
     try:
         rigs = [load_actor(a, cfg.sample_vertices) for a in sources]
-        roms = [load_rom(cfg, r) for r in rigs]
-        cls = registry.get("mocaptools.layouts", spec.registered)
-        est = cls(n_markers=spec.n_markers, **spec.kwargs())
-        est.fit(rigs[0], roms[0]) if len(rigs) == 1 else est.fit(rigs, roms)
-        layout = est.layout_
-    except MocapError as exc:
-        write_json(paths.failure("layouts", key), {"error": f"layout {spec.label} on {who}: {exc}"})
+        if spec.registered == EMPIRICAL:
+            layout = _place(spec.method, rigs[0])
+        else:
+            roms = [load_rom(cfg, r, a) for r, a in zip(rigs, sources)]
+            cls = registry.get("mocaptools.layouts", spec.registered)
+            est = cls(n_markers=spec.n_markers, **spec.kwargs())
+            est.fit(rigs[0], roms[0]) if len(rigs) == 1 else est.fit(rigs, roms)
+            layout = est.layout_
+    except FAILURES as exc:
+        write_json(paths.failure("layouts", key), {"error": f"layout {spec.label} on {who}: {_reason(exc)}"})
         return key
     layout.save(paths.layout(key), extra={"study": {"actor": actor.spec, "trained_on": [a.spec for a in sources],
                                                     "seconds": time.perf_counter() - t0}})
     return key
 
 
+def _place(name: str, rig):
+    """An empirical set placed from the rig's landmarks; a spacing below the set's minimum is noted, not refused."""
+    from ..errors import LayoutError
+    from ..layout import empirical
+
+    layout = empirical.place(name, rig, check_spacing=False)
+    try:
+        empirical.check_layout_spacing(layout, rig, empirical.definition(name).min_spacing_mm)
+    except LayoutError as exc:
+        layout.provenance["spacing_warning"] = str(exc)
+    return layout
+
+
 def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: SolverSpec, paths: Paths,
-          trained_on: str = "self", model_rig: Source | None = None) -> str:
-    """Train one solver on virtual markers of the ROM on the actor's rig (or ``model_rig``) and cache the model."""
+          trained_on: str = "self", model_rig: Source | None = None, jitter_mm: float | None = None) -> str:
+    """Train one solver on virtual markers of the ROM on the actor's rig (or ``model_rig``) and cache the model.
+
+    ``jitter_mm`` is the jitter on the training markers (default: the study's ``training_jitter_mm``).
+    """
     _watch_owner()
     from ..layout.core import Layout
 
+    jitter = float(cfg.training_jitter_mm) if jitter_mm is None else float(jitter_mm)
     lkey = cfg.layout_key(actor, layout_spec, trained_on)
-    key = cfg.model_key(actor, layout_spec, solver, trained_on, model_rig)
+    key = cfg.model_key(actor, layout_spec, solver, trained_on, model_rig, jitter_mm)
     failed = read_result(paths.failure("layouts", lkey))
     if failed is not None:
         write_json(paths.failure("models", key), failed)
@@ -158,9 +192,10 @@ def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: Solv
     try:
         rig = load_actor(model_rig or actor, cfg.sample_vertices)
         layout = Layout.load(paths.layout(lkey))
-        model = _train_model(cfg, rig, layout, load_rom(cfg, rig), solver)
-    except MocapError as exc:
-        write_json(paths.failure("models", key), {"error": f"solver {solver.name} on {layout_spec.label}: {exc}"})
+        model = _train_model(cfg, rig, layout, load_rom(cfg, rig, model_rig or actor), solver, jitter)
+    except FAILURES as exc:
+        write_json(paths.failure("models", key),
+                   {"error": f"solver {solver.name} on {layout_spec.label} ({actor.label}): {_reason(exc)}"})
         return key
     from ..solve.model import save_model
 
@@ -169,7 +204,12 @@ def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: Solv
 
 
 def run_cell(cfg: StudyConfig, cell: Cell, paths: Paths) -> dict[str, Any]:
-    """Simulate, solve and measure one cell; the worker writes its result file before returning."""
+    """Simulate, solve and measure one cell; the worker writes its result file before returning.
+
+    The result holds the metrics, per-second sums of the squared vertex
+    errors (``blocks``: what a paired block bootstrap resamples) and, for the
+    actors of ``cfg.per_vertex``, the per-vertex errors in ``cells/KEY.npy``.
+    """
     _watch_owner()
     from ..simulate.noise import from_settings
     from ..simulate import simulate
@@ -198,14 +238,35 @@ def run_cell(cfg: StudyConfig, cell: Cell, paths: Paths) -> dict[str, Any]:
                 solve_rig = load_actor(cell.model_rig, cfg.sample_vertices)
                 take = relocate(take, layout, rig, solve_rig)
             W = _solve(cfg, solve_rig, layout, model, take)
-            result["metrics"] = _metrics(rig, truth.curves.weights, W, cfg.evaluate_region)
+            metrics, blocks, per_vertex = _metrics(rig, truth.curves.weights, W, cfg.evaluate_region,
+                                                   truth.curves.fps)
+            result["metrics"], result["blocks"] = metrics, blocks
             result["n_frames"] = int(W.shape[0])
-        except MocapError as exc:
-            result["error"] = f"cell {cell.layout.label}/{cell.noise.label}/seed {cell.seed}: {exc}"
+            if cell.actor.spec in cfg.per_vertex:
+                _write_per_vertex(paths.per_vertex(key), per_vertex)
+        except FAILURES as exc:
+            result["error"] = f"cell {cell.layout.label}/{cell.noise.label}/seed {cell.seed}: {_reason(exc)}"
     result["seconds"] = round(time.perf_counter() - t0, 4)
     result["pid"] = os.getpid()
     write_json(paths.cell(key), result)
     return result
+
+
+def _write_per_vertex(path: Path, values: np.ndarray) -> None:
+    from ..files import atomic_path
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.save(fh, np.asarray(values, dtype=np.float32), allow_pickle=False)
+
+
+def read_per_vertex(path: Path, n_vertices: int) -> np.ndarray | None:
+    """A cell's per-vertex RMS errors (mm), or None when missing or of another size."""
+    try:
+        v = np.load(path, allow_pickle=False)
+    except (OSError, ValueError):
+        return None
+    return v.astype(np.float64) if v.shape == (n_vertices,) else None
 
 
 def relocate(take, layout, actor_rig, model_rig):
@@ -233,22 +294,38 @@ def _solve(cfg: StudyConfig, rig, layout, model, take) -> np.ndarray:
     return model.predict(take.positions, source=str(take.meta.get("layout", "take")))
 
 
-def _train_model(cfg: StudyConfig, rig, layout, rom, solver: SolverSpec) -> Any:
+def _train_model(cfg: StudyConfig, rig, layout, rom, solver: SolverSpec, jitter_mm: float) -> Any:
     from ..solve.model import train_model
 
-    return train_model(rig, layout, rom, solver=solver.name, params=solver.kwargs(),
-                       jitter_mm=cfg.training_jitter_mm, seed=cfg.rom.seed)
+    return train_model(rig, layout, rom, solver=solver.name, params=solver.kwargs(), jitter_mm=jitter_mm,
+                       seed=cfg.rom.seed)
 
 
-def _metrics(rig, W_true: np.ndarray, W_est: np.ndarray, region: str | None) -> dict[str, float]:
-    """Vertex RMS (mm) over the region, the 95th percentile of its per-frame value (mm), weight RMS."""
-    from ..evaluate import frame_errors, vertex_rms, weight_errors, weight_rmse
+#: Length of the blocks of test frames whose squared errors a cell keeps (a block bootstrap resamples them), s.
+BLOCK_SECONDS = 1.0
+
+
+def _metrics(rig, W_true: np.ndarray, W_est: np.ndarray, region: str | None,
+             fps: float) -> tuple[dict[str, Any], dict[str, list[float]], np.ndarray]:
+    """The cell's figures over the region (all vertices when None), its error blocks, its per-vertex RMS (mm).
+
+    Metrics: vertex RMS, the paper's eq. 5 mesh RMSE, the worst vertex's RMS
+    and the 95th percentile of the per-frame RMS (mm), the weight RMS and
+    the RMS per face region. ``blocks``: frames and Σ_frames Σ_vertices
+    ‖e‖² (mm²) per :data:`BLOCK_SECONDS` of test frames.
+    """
+    from ..evaluate import evaluate, frame_errors, weight_errors
 
     ids = np.asarray(rig.regions[region]) if region is not None else None
-    per_frame = frame_errors(rig, weight_errors(rig, W_true, W_est), ids)
-    return {"vertex_rms_mm": vertex_rms(rig, W_true, W_est, ids) * 1e3,
-            "frame_rms_p95_mm": float(np.percentile(per_frame, 95)) * 1e3,
-            "weight_rms": weight_rmse(W_true, W_est)}
+    ev = evaluate(rig, W_true, W_est, vertices=ids)
+    sq = frame_errors(rig, weight_errors(rig, W_true, W_est), ids) ** 2 * ev.n_vertices * 1e6
+    step = max(1, int(round(BLOCK_SECONDS * fps)))
+    starts = np.arange(0, len(sq), step)
+    blocks = {"frames": np.diff(np.append(starts, len(sq))).tolist(), "sq_sums_mm2": np.add.reduceat(sq, starts).tolist()}
+    metrics = {"vertex_rms_mm": ev.vertex_rms_mm, "frame_rms_p95_mm": ev.frame_rms_mm["p95"],
+               "weight_rms": ev.weight_rmse, "mesh_rmse_mm": ev.mesh_rmse_mm,
+               "max_vertex_rms_mm": ev.max_vertex_rms_mm, "regions_mm": ev.regions_mm, "n_vertices": ev.n_vertices}
+    return metrics, blocks, ev.per_vertex_mm
 
 
 # -- orchestration ---------------------------------------------------------------------------------
@@ -418,28 +495,11 @@ def run_study(cfg: StudyConfig, root: str | Path, *, jobs: int = 2, fresh: bool 
         prepare(root, fresh=fresh, retry_failed=retry_failed)
         paths = Paths(root)
         write_json(root / MANIFEST, _manifest(cfg, root, len(cells)))
-        done = {k: r for k in keys if (r := read_result(paths.cell(k))) is not None and r.get("key") == k
-                and not (retry_failed and "error" in r)}
-        todo = [c for c, k in zip(cells, keys) if k not in done]
-        layout_jobs: dict[str, tuple[Source, LayoutSpec]] = {}
-        model_jobs: dict[str, tuple[Source, LayoutSpec, SolverSpec]] = {}
-        for c in todo:
-            lk = cfg.layout_key(c.actor, c.layout, c.trained_on)
-            if not paths.layout(lk).exists() and not paths.failure("layouts", lk).exists():
-                layout_jobs.setdefault(lk, (c.actor, c.layout, c.trained_on))
-            mk = cfg.cell_model_key(c)
-            if not paths.model(mk).exists() and not paths.failure("models", mk).exists():
-                model_jobs.setdefault(mk, (c.actor, c.layout, c.solver, c.trained_on, c.model_rig))
-        _stage(parallel, "layouts", [(fit_layout, (cfg, a, s, paths, tr)) for a, s, tr in layout_jobs.values()],
-               progress)
-        _stage(parallel, "models", [(train, (cfg, a, l, s, paths, tr, mr)) for a, l, s, tr, mr in model_jobs.values()], progress)
-        new = _stage(parallel, "cells", [(run_cell, (cfg, c, paths)) for c in todo], progress, offset=len(done),
-                     total=len(cells))
-        for r in new:
-            done[r["key"]] = r
+        done, new, n_layouts, n_models = execute([(cfg, c) for c in cells], paths, parallel, progress,
+                                                 retry_failed=retry_failed)
         # a reused cell may come from another study with other names for the same work: describe it as this one does
         results = [{**done[k], **c.describe()} for c, k in zip(cells, keys) if k in done]
-        run = StudyRun(root, len(cells), len(cells) - len(todo), len(new), len(layout_jobs), len(model_jobs),
+        run = StudyRun(root, len(cells), len(cells) - len(new), len(new), n_layouts, n_models,
                        time.perf_counter() - t0, results)
         _log_run(root, run)
         if report:
@@ -447,6 +507,54 @@ def run_study(cfg: StudyConfig, root: str | Path, *, jobs: int = 2, fresh: bool 
 
             write_report(cfg, root, results, run)
     return run
+
+
+def execute(work: list[tuple[StudyConfig, Cell]], paths: Paths, parallel: Callable[..., Iterator[Any]],
+            progress: Progress | None = None, *, retry_failed: bool = False) -> tuple[dict[str, Any], list[Any], int, int]:
+    """Compute the cells of ``work`` (of one or several configs) not already in ``paths``, in three phases.
+
+    Returns ``(done, new, layouts fitted, models trained)``: ``done`` maps every
+    cell key to its result (reused or new), ``new`` the results computed now.
+    A cell of an actor in its config's ``per_vertex`` is computed again when
+    its per-vertex file is missing.
+    """
+    done: dict[str, Any] = {}
+    todo: list[tuple[StudyConfig, Cell]] = []
+    seen: set[str] = set()
+    for cfg, c in work:
+        k = cfg.cell_key(c)
+        if k in seen:
+            continue
+        seen.add(k)
+        r = read_result(paths.cell(k))
+        kept = c.actor.spec not in cfg.per_vertex or paths.per_vertex(k).is_file() or (r and "error" in r)
+        if r is not None and r.get("key") == k and kept and not (retry_failed and "error" in r):
+            done[k] = r
+        else:
+            todo.append((cfg, c))
+    layout_jobs: dict[str, tuple[Any, ...]] = {}
+    model_jobs: dict[str, tuple[Any, ...]] = {}
+    for cfg, c in todo:
+        lk = cfg.layout_key(c.actor, c.layout, c.trained_on)
+        if not paths.layout(lk).exists() and not paths.failure("layouts", lk).exists():
+            layout_jobs.setdefault(lk, (cfg, c.actor, c.layout, paths, c.trained_on))
+        mk = cfg.cell_model_key(c)
+        if not paths.model(mk).exists() and not paths.failure("models", mk).exists():
+            model_jobs.setdefault(mk, (cfg, c.actor, c.layout, c.solver, paths, c.trained_on, c.model_rig,
+                                       cfg.training_jitter(c)))
+    _stage(parallel, "layouts", [(fit_layout, args) for args in layout_jobs.values()], progress)
+    models = sorted(model_jobs.values(), key=lambda a: -_COST.get(a[3].name, 2))
+    _stage(parallel, "models", [(train, args) for args in models], progress)
+    cells = sorted(todo, key=lambda w: -_COST.get(w[1].solver.name, 2))
+    new = _stage(parallel, "cells", [(run_cell, (cfg, c, paths)) for cfg, c in cells], progress, offset=len(done),
+                 total=len(done) + len(todo))
+    for r in new:
+        done[r["key"]] = r
+    return done, new, len(layout_jobs), len(model_jobs)
+
+
+#: Rough relative cost of the solvers' work (longest first, to balance the workers).
+_COST = {"gp": 5, "prior": 4, "sogp": 3, "lsq": 1, "ridge": 1}
 
 
 def _log_run(root: Path, run: StudyRun) -> None:

@@ -23,6 +23,10 @@ STUDY_VERSION = 1
 TRAINED_ON = ("self", "others", "all")
 #: ``model_rigs`` entry for a model trained on the cell's own actor.
 OWN_RIG = "self"
+#: The registered name of ``[layouts] sets``: a bundled empirical set placed from each actor's 68 landmarks.
+EMPIRICAL = "empirical"
+#: ``[solvers] training_jitter_mm = "noise"``: learned solvers train on markers with the cell's own jitter.
+MATCH_NOISE = "noise"
 
 
 # -- the parsed study -----------------------------------------------------------------
@@ -189,10 +193,14 @@ class StudyConfig:
     scheduler: str | None = None
     text: str = ""
     noise_text: list[str] = field(default_factory=list)
-    training_jitter_mm: float = 0.2
+    training_jitter_mm: float | str = 0.2
     noise_fixed: list[str] = field(default_factory=list)
     trained_on: list[str] = field(default_factory=lambda: ["self"])
     model_rigs: list[Source | None] = field(default_factory=lambda: [None])
+    #: A ROM per actor (by spec); the others use ``rom``.
+    roms: dict[str, RomSpec] = field(default_factory=dict)
+    #: Actors (specs) whose cells also keep their per-vertex errors (``cells/KEY.npy``).
+    per_vertex: list[str] = field(default_factory=list)
 
     @property
     def methods(self) -> list[str]:
@@ -227,12 +235,40 @@ class StudyConfig:
                 for mr in self.model_rigs for s in self.solvers for n in self.noise for seed in self.seeds]
 
     def layout_actors(self, actor: Source, trained_on: str = "self") -> list[Source]:
-        """The actors a layout used on ``actor`` is chosen on (their ROMs stacked)."""
+        """The actors a layout used on ``actor`` is chosen on (their ROMs stacked).
+
+        ``trained_on`` is one of :data:`TRAINED_ON`, or actor labels joined
+        by ``+`` (a fixed group, the same for every actor: the paper's B+C+D).
+        """
         if trained_on == "self":
             return [actor]
         if trained_on == "others":
             return [a for a in self.actors if a.fingerprint != actor.fingerprint]
-        return list(self.actors)
+        if trained_on == "all":
+            return list(self.actors)
+        by = {a.label: a for a in self.actors}
+        return [by[label] for label in trained_on.split("+")]
+
+    def rom_for(self, actor: Source) -> RomSpec:
+        """The ROM of one actor: its own (``roms``) or the study's."""
+        return self.roms.get(actor.spec, self.rom)
+
+    def training_jitter(self, cell: Cell) -> float:
+        """Jitter (mm) on the training markers of the cell's model.
+
+        With ``training_jitter_mm = "noise"`` a learned solver trains with the
+        cell's own jitter (the ROM is captured by the same system as the take)
+        and a rig-aware one, which takes its basis from the rig, with none: one
+        model then serves every jitter level.
+        """
+        if not isinstance(self.training_jitter_mm, str):
+            return float(self.training_jitter_mm)
+        from .. import registry
+
+        if getattr(registry.get("mocaptools.solvers", cell.solver.name), "input_space", "") == "metric":
+            return 0.0
+        sq = sum(float(s.get("sigma_mm", 0.0)) ** 2 for s in cell.noise.settings if s.get("name") == "jitter")
+        return float(sq ** 0.5)
 
     # -- stable keys of the shared work ------------------------------------------------
     def layout_key(self, actor: Source, layout: LayoutSpec, trained_on: str = "self") -> str:
@@ -240,21 +276,24 @@ class StudyConfig:
         sources = self.layout_actors(actor, trained_on)
         who: dict[str, Any] = ({"actor": actor.fingerprint} if len(sources) == 1 and sources[0] == actor else
                                {"actors": [a.fingerprint for a in sources]})
+        rom = [self.rom_for(a).key() for a in sources] if self.roms else self.rom.key()
         return stable_hash({"v": STUDY_VERSION, **who, "sample_vertices": self._sample_n(actor),
-                            "rom": self.rom.key(), "method": layout.registered, "n_markers": layout.n_markers,
+                            "rom": rom, "method": layout.registered, "n_markers": layout.n_markers,
                             "params": dict(layout.params)})
 
     def model_key(self, actor: Source, layout: LayoutSpec, solver: SolverSpec, trained_on: str = "self",
-                  model_rig: Source | None = None) -> str:
-        """One model per (layout, rig it is trained on, solver); the rig is the actor's unless ``model_rig``."""
+                  model_rig: Source | None = None, jitter_mm: float | None = None) -> str:
+        """One model per (layout, rig it is trained on, solver, training jitter); the rig is the actor's unless ``model_rig``."""
         rig = model_rig or actor
         extra = ({} if model_rig is None and trained_on == "self" else
                  {"rig": rig.fingerprint, "rig_n": self._sample_n(rig)})
         return stable_hash({"layout": self.layout_key(actor, layout, trained_on), "solver": solver.name,
-                            "params": dict(solver.params), "training_jitter_mm": self.training_jitter_mm, **extra})
+                            "params": dict(solver.params),
+                            "training_jitter_mm": self.training_jitter_mm if jitter_mm is None else jitter_mm, **extra})
 
     def cell_model_key(self, cell: Cell) -> str:
-        return self.model_key(cell.actor, cell.layout, cell.solver, cell.trained_on, cell.model_rig)
+        return self.model_key(cell.actor, cell.layout, cell.solver, cell.trained_on, cell.model_rig,
+                              self.training_jitter(cell))
 
     def cell_key(self, cell: Cell) -> str:
         # a model of another rig solves takes of many actors: the cell then names its actor too
@@ -304,5 +343,5 @@ def file_fingerprint(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
-__all__ = ["Cell", "LayoutSpec", "NoiseCondition", "OWN_RIG", "RomSpec", "STUDY_VERSION", "SolverSpec", "Source",
+__all__ = ["Cell", "EMPIRICAL", "LayoutSpec", "MATCH_NOISE", "NoiseCondition", "OWN_RIG", "RomSpec", "STUDY_VERSION", "SolverSpec", "Source",
            "StudyConfig", "TRAINED_ON", "factor_axis", "factor_text", "file_fingerprint", "stable_hash"]
