@@ -68,26 +68,24 @@ errors of the first actor's cells, kept as ``cells/…/SOLVER_jJITTER.npy``),
 from __future__ import annotations
 
 from .inputs import (
-    Actor, BLOCK_SECONDS, CELL_FORMAT, DEFAULT_COUNTS, DEFAULT_JITTERS_MM, FORMAT_TAG, FORMAT_VERSION, Inputs,
-    MANIFEST, MAN_SETS, NEAREST_MARKERS, NEGLIGIBLE_MM, N_BOOTSTRAP, PaperSettings, Progress, QUICK, SAME_RATIO,
-    STAR_SETS, Source, actor_labels, check_actors, derive_seed, load_rig, load_rom, load_takes, make_inputs,
+    Actor, BLOCK_SECONDS, DEFAULT_COUNTS, DEFAULT_JITTERS_MM, FORMAT_TAG, FORMAT_VERSION, Inputs, MANIFEST, MAN_SETS,
+    NEAREST_MARKERS, NEGLIGIBLE_MM, N_BOOTSTRAP, PaperSettings, Progress, QUICK, SAME_RATIO, STAR_SETS, actor_labels,
+    base_config, check_actors, derive_seed, load_rig, make_inputs, take_name,
 )
-from .plan import CellPlan, LayoutPlan, Plan, build_layouts, layout_signature, make_plan
-from .cells import cell_signature, per_vertex_path
+from .plan import CellPlan, LayoutPlan, Plan, make_plan
 from .findings import Comparison, Finding, PAPER_FINDINGS, assess, compare
 from .report import (
     YLABEL, fig5_layouts, plot_fig4, plot_fig5, plot_fig6, plot_fig7, plot_fig8, result_rows,
     write_paper_report,
 )
-from .run import PaperRun, prepare, run_paper
+from .run import PaperRun, figure_sweeps, paper_key, pool, prepare, run_paper
 
 __all__ = [
-    "Actor", "BLOCK_SECONDS", "CELL_FORMAT", "CellPlan", "Comparison", "DEFAULT_COUNTS", "DEFAULT_JITTERS_MM",
+    "Actor", "BLOCK_SECONDS", "CellPlan", "Comparison", "DEFAULT_COUNTS", "DEFAULT_JITTERS_MM",
     "FORMAT_TAG", "FORMAT_VERSION", "Finding", "Inputs", "LayoutPlan", "MANIFEST", "MAN_SETS",
     "NEAREST_MARKERS", "NEGLIGIBLE_MM", "N_BOOTSTRAP", "PAPER_FINDINGS", "PaperRun", "PaperSettings", "Plan",
-    "Progress", "QUICK", "SAME_RATIO", "STAR_SETS", "Source", "YLABEL", "actor_labels", "assess",
-    "build_layouts", "cell_signature", "check_actors", "compare", "derive_seed", "fig5_layouts",
-    "layout_signature", "load_rig", "load_rom", "load_takes", "make_inputs", "make_plan", "per_vertex_path",
-    "plot_fig4", "plot_fig5", "plot_fig6", "plot_fig7", "plot_fig8", "prepare", "result_rows", "run_paper",
-    "write_paper_report",
+    "Progress", "QUICK", "SAME_RATIO", "STAR_SETS", "YLABEL", "actor_labels", "assess", "base_config",
+    "check_actors", "compare", "derive_seed", "fig5_layouts", "figure_sweeps", "load_rig", "make_inputs",
+    "make_plan", "paper_key", "plot_fig4", "plot_fig5", "plot_fig6", "plot_fig7", "plot_fig8", "pool", "prepare",
+    "result_rows", "run_paper", "take_name", "write_paper_report",
 ]

@@ -1,4 +1,4 @@
-"""What the paper run reads: its settings, the actors (rig + ROM) and the test takes, loaded once per process."""
+"""What the paper run reads: its settings, the actors (rig + ROM) and the test takes, as the study's sources."""
 
 from __future__ import annotations
 
@@ -12,11 +12,13 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, LayoutError, ReadError
+from ..study.inputs import load_actor, load_rom, load_take
+from ..study.run import BLOCK_SECONDS  # the bootstrap's block length: the study's error blocks
+from ..study.schema import MATCH_NOISE, NoiseCondition, RomSpec, SolverSpec, Source, StudyConfig, file_fingerprint
 
 
 FORMAT_TAG = "mocaptools.paper"
-CELL_FORMAT = "mocaptools.paper.cell"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 MANIFEST = "paper.json"
 
 STAR_SETS = ("mpeg4-53", "facerobot35-like", "signcom41-like", "sign3d60-like")
@@ -34,10 +36,6 @@ N_BOOTSTRAP = 400
 #: Fig. 8 compares a set with K-means at the same count, interpolated inside the sweep, or at the sweep's end
 #: when that is at most this many markers away (62 vs 60); sets further outside are not compared.
 NEAREST_MARKERS = 3
-#: Bootstrap block length, seconds of test frames.
-BLOCK_SECONDS = 1.0
-#: Rough relative cost of the solvers (longest first, to balance the workers).
-_COST = {"gp": 5, "prior": 4, "sogp": 3, "lsq": 1, "ridge": 1}
 
 Progress = Callable[[str, int, int], None]
 
@@ -121,22 +119,18 @@ class PaperSettings:
 
 
 @dataclass(frozen=True)
-class Source:
-    """A rig, ROM or take: a file (``path``) or generated (``seed``); ``fingerprint`` identifies its content."""
-
-    path: str | None
-    seed: int | None
-    fingerprint: str
-    name: str
-
-
-@dataclass(frozen=True)
 class Actor:
-    """One actor: a label (A, B, ...), its rig and its ROM."""
+    """One actor: a label (A, B, ...), its rig (a study :class:`~mocaptools.study.schema.Source` whose spec is
+    the label) and its ROM."""
 
     label: str
     rig: Source
-    rom: Source
+    rom: RomSpec
+    rom_name: str = ""
+
+    @property
+    def rig_name(self) -> str:
+        return str(self.rig.path) if self.rig.path is not None else f"sample actor {self.rig.seed}"
 
 
 @dataclass(frozen=True)
@@ -148,15 +142,16 @@ class Inputs:
     sample: bool = False
 
 
-def _file_source(path: str | Path, what: str) -> Source:
+def take_name(take: Source) -> str:
+    """A test take as the report names it: its file name, or what generated it."""
+    return take.path.name if take.path is not None else f"synthetic performance (seed {take.seed})"
+
+
+def _file(path: str | Path, what: str, spec: str | None = None) -> Source:
     p = Path(path)
     if not p.is_file():
         raise ReadError(f"{p}: no such {what} file")
-    h = hashlib.blake2b(digest_size=10)
-    with open(p, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return Source(str(p), None, f"file:{h.hexdigest()}", p.name)
+    return Source(spec or str(p), p, None, f"file:{file_fingerprint(p)}")
 
 
 def actor_labels(n: int) -> list[str]:
@@ -174,42 +169,38 @@ def make_inputs(rigs: Sequence[str | Path] = (), *, roms: Sequence[str | Path] =
         raise ConfigError("give rig files or --sample, not both")
     if not sample and not rigs:
         raise ConfigError("no actors: give rig files (--rigs A.glb B.glb ...) or --sample")
+    n = 4 if sample else len(rigs)
+    labels = actor_labels(n)
     if sample:
-        rig_sources = [Source(None, k, f"sample:{k}:{settings.sample_vertices}:{SAMPLE_VERSION}", f"sample actor {k}")
-                       for k in range(4)]
+        rig_sources = [Source(lab, None, k, f"sample:{k}:v{SAMPLE_VERSION}") for k, lab in enumerate(labels)]
     else:
         resolved = [str(Path(r).resolve()) for r in rigs]
         dup = sorted({r for r in resolved if resolved.count(r) > 1})
         if dup:
             raise ConfigError(f"{dup[0]}: the same rig is given twice (each actor needs its own rig file)")
-        rig_sources = [_file_source(r, "rig") for r in rigs]
-    n = len(rig_sources)
+        rig_sources = [_file(r, "rig", lab) for r, lab in zip(rigs, labels)]
     if len(roms) not in (0, 1, n):
         raise ConfigError(f"{len(roms)} ROM files for {n} actors: give none (synthetic ROMs), one for all, or one per rig")
-    labels = actor_labels(n)
-    if roms:
-        rom_files = [_file_source(r, "ROM curve") for r in roms]
-        rom_sources = rom_files * n if len(rom_files) == 1 else rom_files
-    else:
-        rom_sources = []
-        for i in range(n):
+    rom_specs: list[tuple[RomSpec, str]] = []
+    for i in range(n):
+        if roms:
+            f = _file(roms[0] if len(roms) == 1 else roms[i], "ROM curve")
+            rom_specs.append((RomSpec(settings.rom_seconds, settings.rom_fps, 0, f.path, f.fingerprint), str(f.path)))
+        else:
             s = derive_seed(settings.seed, "rom", i)
-            rom_sources.append(Source(None, s, f"synth.rom:{settings.rom_seconds}:{settings.rom_fps}:{s}",
-                                      f"synthetic ROM {settings.rom_seconds:g} s (seed {s})"))
+            rom_specs.append((RomSpec(settings.rom_seconds, settings.rom_fps, s),
+                              f"synthetic ROM {settings.rom_seconds:g} s (seed {s})"))
     if takes:
-        take_sources = [_file_source(t, "take curve") for t in takes]
+        take_sources = [_file(t, "take curve") for t in takes]
     else:
-        take_sources = []
-        for t in range(settings.n_synthetic_takes):
-            s = derive_seed(settings.seed, "take", t)
-            take_sources.append(Source(None, s, f"synth.performance:{settings.take_seconds}:{s}",
-                                       f"synthetic performance {settings.take_seconds:g} s (seed {s})"))
-    roms_fp = {r.fingerprint: r for r in rom_sources}
+        take_sources = [Source(f"performance:{s}", None, s, f"performance:{s}")
+                        for s in (derive_seed(settings.seed, "take", t) for t in range(settings.n_synthetic_takes))]
+    roms_fp = {r.fingerprint: name for r, name in rom_specs if r.path is not None}
     for t in take_sources:
         if t.fingerprint in roms_fp:
-            raise ConfigError(f"{t.path}: this test take is the ROM {roms_fp[t.fingerprint].path}: the ROM is for "
+            raise ConfigError(f"{t.path}: this test take is the ROM {roms_fp[t.fingerprint]}: the ROM is for "
                               "training only (§3.2), give other takes")
-    actors = tuple(Actor(lab, r, m) for lab, r, m in zip(labels, rig_sources, rom_sources))
+    actors = tuple(Actor(lab, r, rom, name) for lab, r, (rom, name) in zip(labels, rig_sources, rom_specs))
     return Inputs(actors, tuple(take_sources), bool(sample))
 
 
@@ -219,84 +210,51 @@ def derive_seed(seed: int, *parts: Any) -> int:
     return int.from_bytes(h, "little") % (2**31 - 1)
 
 
-def _hash(obj: Any) -> str:
-    return hashlib.blake2b(json.dumps(obj, sort_keys=True, default=str).encode(), digest_size=10).hexdigest()
+def base_config(inputs: Inputs, settings: PaperSettings, root: Path | None = None) -> StudyConfig:
+    """The study every figure's sweep starts from: the actors (each with its ROM), the pooled test takes, the
+    solvers, one noise condition per jitter level, learned solvers trained with the cell's jitter, errors over
+    every vertex (eq. 5); no layouts yet (each figure adds its own)."""
+    from ..simulate.noise import from_settings
+
+    noise = []
+    for j in settings.jitters_mm:
+        canon = json.dumps(from_settings({"name": "jitter", "sigma_mm": j}).settings(), sort_keys=True)
+        noise.append(NoiseCondition((canon,), (("jitter.sigma_mm", j),)))
+    solvers = [SolverSpec(s, tuple(sorted(settings.solver_params.get(s, {}).items()))) for s in settings.solvers]
+    return StudyConfig(
+        path=Path(root or ".") / MANIFEST, name="paper", actors=[a.rig for a in inputs.actors],
+        takes=list(inputs.takes), rom=RomSpec(settings.rom_seconds, settings.rom_fps, settings.seed), layouts=[],
+        solvers=solvers, noise=noise, seeds=[settings.seed], take_seconds=settings.take_seconds, take_fps=30.0,
+        sample_vertices=settings.sample_vertices, solve_with="direct", evaluate_region=None,
+        training_jitter_mm=MATCH_NOISE, roms={a.rig.spec: a.rom for a in inputs.actors},
+        per_vertex=[inputs.actors[0].rig.spec])
 
 
-# -- loading (memoised per process: workers keep rigs across tasks) ------------------------------
-
-_MEMO: dict[tuple[Any, ...], Any] = {}
-
-
-def load_rig(source: Source, settings: PaperSettings):
-    """The actor's rig (a file, or ``make_sample_rig(seed=k)``)."""
-    key = ("rig", source.fingerprint)
-    if key not in _MEMO:
-        if source.path is None:
-            from ..sample import make_sample_rig
-
-            rig = make_sample_rig(seed=int(source.seed), n_vertices_hint=settings.sample_vertices)
-        else:
-            from .. import io
-
-            rig = io.read_rig(source.path)
-        _MEMO[key] = rig
-    return _MEMO[key]
-
-
-def load_rom(actor: Actor, rig, settings: PaperSettings):
-    """The actor's ROM curves in its rig's shapes."""
-    key = ("rom", actor.rig.fingerprint, actor.rom.fingerprint)
-    if key not in _MEMO:
-        if actor.rom.path is None:
-            from .. import synth
-
-            rom = synth.rom(rig.shape_names, seconds=settings.rom_seconds, fps=settings.rom_fps, seed=int(actor.rom.seed))
-        else:
-            from .. import io
-
-            rom = io.read_curves(actor.rom.path).conform(rig.shape_names, source=actor.rom.path)
-        _MEMO[key] = rom
-    return _MEMO[key]
-
-
-def load_takes(inputs: Inputs, actor: Actor, rig, settings: PaperSettings) -> list[Any]:
-    """The test takes in the actor's rig shapes."""
-    key = ("takes", actor.rig.fingerprint, tuple(t.fingerprint for t in inputs.takes))
-    if key not in _MEMO:
-        out = []
-        for t in inputs.takes:
-            if t.path is None:
-                from .. import synth
-
-                c = synth.performance(rig.shape_names, seconds=settings.take_seconds, fps=30.0, seed=int(t.seed))
-            else:
-                from .. import io
-
-                c = io.read_curves(t.path).conform(rig.shape_names, source=t.path)
-            out.append(c)
-        _MEMO[key] = out
-    return _MEMO[key]
+def load_rig(actor: Actor, settings: PaperSettings):
+    """The actor's rig (the study's loader)."""
+    return load_actor(actor.rig, settings.sample_vertices)
 
 
 def check_actors(inputs: Inputs, settings: PaperSettings) -> list[Any]:
     """Load every rig, ROM and take; check the rigs share one topology, shape set and the 68 landmarks; returns the rigs."""
-    rigs = [load_rig(a.rig, settings) for a in inputs.actors]
+    cfg = base_config(inputs, settings)
+    rigs = [load_rig(a, settings) for a in inputs.actors]
     first, fa = rigs[0], inputs.actors[0]
     for a, r in zip(inputs.actors, rigs):
-        load_rom(a, r, settings)
-        load_takes(inputs, a, r, settings)
+        load_rom(cfg, r, a.rig)
+        for t in inputs.takes:
+            load_take(cfg, t, r)
     for a, r in zip(inputs.actors, rigs):
         lm = r.landmarks.get("multipie68")
         if lm is None or len(lm) != 68:
-            raise LayoutError(f"{a.rig.name}: rig has no 68 'multipie68' landmarks, needed to place the STAR and MAN sets")
+            raise LayoutError(f"{a.rig_name}: rig has no 68 'multipie68' landmarks, needed to place the STAR and MAN sets")
         if r.n_vertices != first.n_vertices or r.n_triangles != first.n_triangles or not np.array_equal(r.triangles, first.triangles):
             raise LayoutError(
-                f"{a.rig.name}: {r.n_vertices} vertices / {r.n_triangles} triangles, {fa.rig.name}: {first.n_vertices} / "
+                f"{a.rig_name}: {r.n_vertices} vertices / {r.n_triangles} triangles, {fa.rig_name}: {first.n_vertices} / "
                 f"{first.n_triangles}: the actors must share one mesh topology (layouts are placed on every actor)"
             )
         if list(r.shape_names) != list(first.shape_names):
-            raise LayoutError(f"{a.rig.name}: its blendshapes differ from those of {fa.rig.name} (the actors must share one shape set)")
+            raise LayoutError(f"{a.rig_name}: its blendshapes differ from those of {fa.rig_name} (the actors must share one shape set)")
     return rigs
 
 

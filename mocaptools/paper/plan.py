@@ -1,13 +1,10 @@
-"""The cells of Figs. 4, 6, 7 and 8 (deduplicated) and their layouts, fitted or placed once and cached."""
+"""The cells of Figs. 4, 6, 7 and 8 (deduplicated) and their layouts: what the findings and the report read."""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
-from typing import Any
+from dataclasses import dataclass, field
 
-from ..errors import LayoutError
-from .inputs import Inputs, MAN_SETS, PaperSettings, Progress, STAR_SETS, _hash, load_rig, load_rom
+from .inputs import Inputs, MAN_SETS, PaperSettings, STAR_SETS
 
 
 # -- the plan ----------------------------------------------------------------------------------------
@@ -49,9 +46,6 @@ class CellPlan:
     @property
     def key(self) -> tuple[str, str, str, float]:
         return (self.actor, self.layout.id, self.solver, self.jitter_mm)
-
-    def path(self, root: Path) -> Path:
-        return root / "cells" / self.actor / self.layout.id / f"{self.solver}_j{self.jitter_mm:g}.json"
 
 
 @dataclass
@@ -114,69 +108,3 @@ def make_plan(inputs: Inputs, settings: PaperSettings) -> Plan:
         for k in settings.marker_counts:
             add("fig8", a, kmeans_plan(k, combined))
     return Plan(cells, layouts, combined, notes)
-
-
-# -- layouts -----------------------------------------------------------------------------------------
-
-
-def _definitions_hash() -> str:
-    from ..layout.empirical import DATA
-
-    return _hash({p.name: p.read_text(encoding="utf-8") for p in sorted(DATA.glob("*.toml"))})
-
-
-def layout_signature(lp: LayoutPlan, inputs: Inputs, settings: PaperSettings) -> str:
-    """Hash of everything that determines a layout."""
-    by = {a.label: a for a in inputs.actors}
-    if lp.group == "K-means":
-        return _hash({"method": "kmeans", "k": lp.n_markers, "seed": settings.seed,
-                      "trained_on": [(by[a].rig.fingerprint, by[a].rom.fingerprint) for a in lp.trained_on]})
-    return _hash({"method": "empirical", "name": lp.name, "rig": by[lp.placed_on].rig.fingerprint,
-                  "definitions": _definitions_hash()})
-
-
-def build_layouts(plan: Plan, inputs: Inputs, settings: PaperSettings, root: Path,
-                  progress: Progress | None = None) -> dict[str, Any]:
-    """Every planned layout, fitted or placed once and cached in ``root/layouts/ID.json``."""
-    from ..layout import empirical
-    from ..layout.core import Layout
-    from ..layout.kmeans import KMeansLayout
-    from ..files import read_result
-
-    by = {a.label: a for a in inputs.actors}
-    out: dict[str, Any] = {}
-    todo = list(plan.layouts.values())
-    for i, lp in enumerate(todo):
-        if progress:
-            progress("layouts", i, len(todo))
-        path = root / "layouts" / f"{lp.id}.json"
-        sig = layout_signature(lp, inputs, settings)
-        data = read_result(path)
-        if data is not None and data.get("paper", {}).get("signature") == sig:
-            out[lp.id] = Layout.from_dict(data, source=str(path))
-            continue
-        if lp.group == "K-means":
-            actors = [by[a] for a in lp.trained_on]
-            rigs = [load_rig(a.rig, settings) for a in actors]
-            roms = [load_rom(a, r, settings) for a, r in zip(actors, rigs)]
-            layout = KMeansLayout(lp.n_markers, random_state=settings.seed).fit(rigs, roms).layout_
-            layout.name = lp.label
-        else:
-            rig = load_rig(by[lp.placed_on].rig, settings)
-            layout = empirical.place(lp.name, rig, check_spacing=False)
-            try:
-                empirical.check_layout_spacing(layout, rig, empirical.definition(lp.name).min_spacing_mm)
-            except LayoutError as exc:
-                layout.provenance["spacing_warning"] = str(exc)
-        layout.save(path, extra={"paper": {"signature": sig, "plan": asdict(lp)}})
-        out[lp.id] = layout
-    if progress:
-        progress("layouts", len(todo), len(todo))
-    for lid, layout in out.items():
-        warn = layout.provenance.get("spacing_warning")
-        if warn:
-            plan.notes.append(f"actor {plan.layouts[lid].placed_on}: {warn} (placed anyway: the experiment puts "
-                              "markers on the skin whatever their spacing).")
-    return out
-
-

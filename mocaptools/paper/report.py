@@ -10,11 +10,11 @@ from typing import Any
 import numpy as np
 
 from .inputs import (
-    BLOCK_SECONDS, Inputs, MAN_SETS, NEGLIGIBLE_MM, N_BOOTSTRAP, PaperSettings, SAME_RATIO, STAR_SETS, load_rig,
-    load_takes,
+    BLOCK_SECONDS, Inputs, MAN_SETS, NEGLIGIBLE_MM, N_BOOTSTRAP, PaperSettings, SAME_RATIO, STAR_SETS, base_config,
+    load_rig, take_name,
 )
+from ..study.inputs import load_take
 from .plan import Plan
-from .cells import _read_per_vertex
 from .findings import Finding, PAPER_FINDINGS, _Cells, _kmeans_id, _mm
 
 
@@ -237,8 +237,7 @@ def plot_fig5(root: Path, c: _Cells, plan: Plan, rig, layouts: dict[str, Any], a
     panels = []
     for lid in fig5_layouts(plan, actor, counts):
         r = c.get(actor, lid, solver, j)
-        cell = plan.cells.get((actor, lid, solver, j))
-        pv = _read_per_vertex(cell.path(root), rig.n_vertices) if r and cell else None
+        pv = r.get("_per_vertex_mm") if r else None
         if pv is None:
             continue
         lp = plan.layouts[lid]
@@ -317,7 +316,7 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
         pngs["fig8"].append((j, plot_fig8(c, plan, actors, counts, solvers, j,
                                           root / f"fig8_comparison_{_jtag(j)}.png").name))
         heat_solver = _best_solver(c, actors, solvers, j)
-        fig5 = plot_fig5(root, c, plan, load_rig(inputs.actors[0].rig, settings), layouts, actors[0], counts,
+        fig5 = plot_fig5(root, c, plan, load_rig(inputs.actors[0], settings), layouts, actors[0], counts,
                          heat_solver, j, root / f"fig5_heatmaps_{_jtag(j)}.png")
         if fig5 is not None:
             heat_maps.append((j, heat_solver, fig5.name))
@@ -334,24 +333,25 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
           "Figs. 4 to 8 reproduced", ""]
     L += ["## Setup", ""]
     for a in inputs.actors:
-        rig = load_rig(a.rig, settings)
-        L.append(f"- actor {a.label}: `{a.rig.path or a.rig.name}` ({rig.n_vertices} vertices, {rig.n_shapes} shapes); "
-                 f"ROM: {('`' + a.rom.path + '`') if a.rom.path else a.rom.name}")
-    first = load_rig(inputs.actors[0].rig, settings)
-    takes = load_takes(inputs, inputs.actors[0], first, settings)
+        rig = load_rig(a, settings)
+        L.append(f"- actor {a.label}: `{a.rig_name}` ({rig.n_vertices} vertices, {rig.n_shapes} shapes); "
+                 f"ROM: {f'`{a.rom.path}`' if a.rom.path else a.rom_name}")
+    first = load_rig(inputs.actors[0], settings)
+    cfg = base_config(inputs, settings)
+    takes = [load_take(cfg, t, first) for t in inputs.takes]
     for t, cv in zip(inputs.takes, takes):
-        L.append(f"- test take: {('`' + t.path + '`') if t.path else t.name}, {cv.n_frames} frames at {cv.fps:g} fps "
+        L.append(f"- test take: {f'`{t.path}`' if t.path else take_name(t)}, {cv.n_frames} frames at {cv.fps:g} fps "
                  "(conformed to each rig)")
     L += [f"- solvers: {', '.join(solvers)}" + "".join(f"; {s} with {p}" for s, p in settings.solver_params.items()),
           f"- marker jitter (Gaussian, per axis): {', '.join(f'{j:g}' for j in jitters)} mm; learned solvers (sogp, gp, "
           "ridge) are trained on ROM markers with the same jitter, rig-aware ones (lsq, prior) use the rig's own "
-          "marker basis",
+          "marker basis; the jitter is the study's noise model `jitter` (one noise condition per level)",
           f"- K-means marker counts: {', '.join(map(str, counts))}; combined actors: {comb}; seed {settings.seed}",
           f"- cells: {len(plan.cells)} (actor × layout × solver × jitter); this run computed "
           f"{runs[-1]['computed'] if runs else 0} and reused {runs[-1]['reused'] if runs else 0} in "
           f"{runs[-1]['seconds'] if runs else 0:.0f} s wall time ({settings.jobs} worker(s))"
           + (f"; {len(runs)} runs in this folder took {sum(r['seconds'] for r in runs):.0f} s in all" if len(runs) > 1
-             else "") + f"; training + solving time summed over all cells: {cell_s:.0f} s ("
+             else "") + f"; simulating + solving time summed over all cells: {cell_s:.0f} s ("
           + ", ".join(f"{k} {v:.0f} s" for k, v in sorted(by_solver.items(), key=lambda kv: -kv[1])) + ")",
           "- error: per-vertex RMS over all vertices of the mesh and all frames of all test takes (the ROM is never a "
           "test frame), in mm; the paper's eq. 5 (which grows with the number of vertices) is `mesh_rmse_mm` in "
@@ -426,8 +426,8 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
                      for k, label, lid in sets])
     L += ["## Files", "",
           "- `results.csv`: every cell of every figure (all metrics, regions, takes, timings); `findings.csv`: the "
-          "verdicts above; `cells/`: one JSON per cell (reused on a rerun); `layouts/`: every layout; `paper.json`: "
-          "settings and runs.", ""]
+          "verdicts above; `cells/` and `cache/`: the study engine's cells (one per test take, reused on a rerun), "
+          "layouts and models; `paper.json`: settings and runs.", ""]
     path = root / "report.md"
     with atomic_path(path, inputs=tuple(p for p in [*(a.rig.path for a in inputs.actors),
                                                     *(t.path for t in inputs.takes)] if p)) as tmp:

@@ -27,12 +27,14 @@ import os
 import shutil
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from sklearn.exceptions import ConvergenceWarning
 
 from ..errors import ConfigError, MocapError
 from ..files import discard_pending, read_result, write_json
@@ -192,7 +194,9 @@ def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: Solv
     try:
         rig = load_actor(model_rig or actor, cfg.sample_vertices)
         layout = Layout.load(paths.layout(lkey))
-        model = _train_model(cfg, rig, layout, load_rom(cfg, rig, model_rig or actor), solver, jitter)
+        with warnings.catch_warnings():  # a GP's hyper-parameter at its bound, once per model: not the user's to act on
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            model = _train_model(cfg, rig, layout, load_rom(cfg, rig, model_rig or actor), solver, jitter)
     except FAILURES as exc:
         write_json(paths.failure("models", key),
                    {"error": f"solver {solver.name} on {layout_spec.label} ({actor.label}): {_reason(exc)}"})

@@ -60,7 +60,7 @@ class LayoutSpec:
 
     @property
     def label(self) -> str:
-        return f"{self.method}{self.n_markers}"
+        return self.method if self.entry == EMPIRICAL else f"{self.method}{self.n_markers}"
 
     def kwargs(self) -> dict[str, Any]:
         return {k: _unfreeze(v) for k, v in self.params}
@@ -237,7 +237,7 @@ class StudyConfig:
     def layout_actors(self, actor: Source, trained_on: str = "self") -> list[Source]:
         """The actors a layout used on ``actor`` is chosen on (their ROMs stacked).
 
-        ``trained_on`` is one of :data:`TRAINED_ON`, or actor labels joined
+        ``trained_on`` is one of :data:`TRAINED_ON`, or actor specs joined
         by ``+`` (a fixed group, the same for every actor: the paper's B+C+D).
         """
         if trained_on == "self":
@@ -246,8 +246,8 @@ class StudyConfig:
             return [a for a in self.actors if a.fingerprint != actor.fingerprint]
         if trained_on == "all":
             return list(self.actors)
-        by = {a.label: a for a in self.actors}
-        return [by[label] for label in trained_on.split("+")]
+        by = {a.spec: a for a in self.actors}
+        return [by[spec] for spec in trained_on.split("+")]
 
     def rom_for(self, actor: Source) -> RomSpec:
         """The ROM of one actor: its own (``roms``) or the study's."""
