@@ -20,12 +20,12 @@ from mocaptools.paper import (
     Comparison,
     PaperSettings,
     compare,
-    derive_seed,
+    base_config,
+    figure_sweeps,
     load_rig,
-    load_rom,
-    load_takes,
     make_inputs,
     make_plan,
+    paper_key,
     run_paper,
 )
 from mocaptools.sample import make_sample_rig
@@ -41,7 +41,8 @@ QUICK = PaperSettings.quick(solvers=("ridge", "lsq"), jitters_mm=(0.0, 0.5), job
 
 
 def cell_files(root: Path) -> list[Path]:
-    return sorted((root / "cells").rglob("*.json"))
+    """The study engine's cells: one per (paper cell, test take)."""
+    return sorted((root / "cells").glob("*.json"))
 
 
 @pytest.fixture(scope="module")
@@ -132,14 +133,15 @@ def test_report_has_plots_tables_and_every_finding(report):
 def test_heat_maps_come_from_the_first_actors_per_vertex_errors(report):
     """Fig. 5: the first actor's cells keep per-vertex errors (whose RMS is the cell's), the others do not."""
     out, _ = report
-    kept = sorted((out / "cells").rglob("*.npy"))
-    assert kept and {p.relative_to(out / "cells").parts[0] for p in kept} == {"A"}
-    assert len(kept) == len(list((out / "cells" / "A").rglob("*.json")))
-    cell = out / "cells" / "A" / "mpeg4-53@A" / "lsq_j0.5.json"
-    pv = np.load(cell.with_suffix(".npy"))
+    cells = [json.loads(p.read_text()) for p in cell_files(out)]
+    kept = sorted((out / "cells").glob("*.npy"))
+    assert kept and {p.stem for p in kept} == {c["key"] for c in cells if c["actor"] == "A"}
+    cell = next(c for c in cells if c["actor"] == "A" and c["method"] == "mpeg4-53" and c["solver"] == "lsq"
+                and c["factors"] == {"jitter.sigma_mm": 0.5})
+    pv = np.load(out / "cells" / f"{cell['key']}.npy")
     assert pv.shape == (3002,) and pv.dtype == np.float32
-    rms = json.loads(cell.read_text())["metrics"]["vertex_rms_mm"]
-    assert float(np.sqrt(np.mean(pv.astype(np.float64) ** 2))) == pytest.approx(rms, rel=1e-5)
+    assert float(np.sqrt(np.mean(pv.astype(np.float64) ** 2))) == pytest.approx(cell["metrics"]["vertex_rms_mm"],
+                                                                                 rel=1e-5)
     text = (out / "report.md").read_text(encoding="utf-8")
     assert "![Fig. 5, lsq, jitter 0.5 mm](fig5_heatmaps_j0.5.png)" in text or "![Fig. 5, ridge, jitter 0.5 mm]" in text
     assert (out / "fig5_heatmaps_j0.5.png").stat().st_size > 50_000
@@ -151,7 +153,7 @@ def test_results_csv_holds_every_cell_of_every_figure(report):
     s = QUICK.checked()
     plan = make_plan(make_inputs(sample=True, settings=s), s)
     assert len(rows) == sum(len(plan.figure(f)) for f in ("fig4", "fig6", "fig7", "fig8"))
-    assert len(cell_files(out)) == len(plan.cells)
+    assert len(cell_files(out)) == len(plan.cells)  # one test take: one study cell per paper cell
     assert {r["layout"] for r in rows if r["figure"] == "fig4"} == set(STAR_SETS)
     assert {r["layout"] for r in rows if r["figure"] == "fig6"} == set(MAN_SETS)
     assert all(r["error"] == "" and np.isfinite(float(r["vertex_rms_mm"])) for r in rows)
@@ -171,45 +173,67 @@ def test_results_csv_holds_every_cell_of_every_figure(report):
 
 
 def test_a_cell_equals_an_independent_solve(report):
+    """A paper cell is the study's cell: the layout from the combined actors, a model trained with the cell's
+    jitter, the take simulated with the study's jitter model at the study seed, the error over every vertex."""
+    from mocaptools.layout.kmeans import KMeansLayout
+    from mocaptools.simulate import simulate
+    from mocaptools.study.inputs import load_rom, load_take
+
     out, _ = report
     s = QUICK.checked()
     inputs = make_inputs(sample=True, settings=s)
+    cfg = base_config(inputs, s)
     actor = inputs.actors[1]
-    layout_id = "kmeans30-BCD"
-    cell = json.loads((out / "cells" / "B" / layout_id / "ridge_j0.5.json").read_text())
-    from mocaptools.layout.core import Layout
-
-    layout = Layout.load(out / "layouts" / f"{layout_id}.json")
-    rig = load_rig(actor.rig, s)
-    model = train_model(rig, layout, load_rom(actor, rig, s), solver="ridge", jitter_mm=0.5,
-                        seed=derive_seed(s.seed, "train", "B", layout_id, 0.5))
-    take = load_takes(inputs, actor, rig, s)[0]
-    P = layout.tracks(rig, take.weights)
-    P = P + np.random.default_rng(derive_seed(s.seed, "test", "B", layout_id, 0.5, 0)).normal(scale=5e-4, size=P.shape)
-    expected = vertex_rms_mm(rig, take.weights, model.predict(P))
-    assert cell["metrics"]["vertex_rms_mm"] == pytest.approx(expected, rel=1e-9)
-    assert cell["n_markers"] == 30 and cell["n_frames"] == take.n_frames
-    assert sum(cell["blocks"]["frames"]) == take.n_frames
+    rows = {(r["figure"], r["actor"], r["layout"], r["solver"], r["jitter_mm"]): r
+            for r in csv.DictReader(open(out / "results.csv", encoding="utf-8"))}
+    row = rows[("fig8", "B", "K-means30_B+C+D", "ridge", "0.5")]
+    rigs = [load_rig(a, s) for a in inputs.actors[1:]]
+    layout = KMeansLayout(30, random_state=s.seed).fit(rigs, [load_rom(cfg, r, a.rig) for r, a in
+                                                              zip(rigs, inputs.actors[1:])]).layout_
+    rig = rigs[0]
+    model = train_model(rig, layout, load_rom(cfg, rig, actor.rig), solver="ridge", jitter_mm=0.5, seed=s.seed)
+    take, truth = simulate(rig, layout, load_take(cfg, inputs.takes[0], rig),
+                           noise=[{"name": "jitter", "sigma_mm": 0.5}], seed=s.seed)
+    expected = vertex_rms_mm(rig, truth.curves.weights, model.predict(take.positions))
+    assert float(row["vertex_rms_mm"]) == pytest.approx(expected, rel=1e-9)
+    assert row["n_markers"] == "30" and int(row["n_frames"]) == truth.curves.n_frames
 
 
-def test_rerun_reuses_cells_and_recomputes_missing_or_stale_ones(report):
+def test_the_figures_are_study_sweeps_sharing_their_cells():
+    s = QUICK.checked()
+    inputs = make_inputs(sample=True, settings=s)
+    plan = make_plan(inputs, s)
+    sweeps = figure_sweeps(inputs, s, plan)
+    assert sorted(cfg.trained_on[0] for cfg, _ in sweeps) == ["B+C+D", "self"]
+    keys = {}
+    for cfg, cells in sweeps:
+        for c in cells:
+            keys.setdefault(paper_key(c, plan), set()).add(cfg.cell_key(c))
+    # every paper cell is exactly one study cell per test take, whichever figures show it
+    assert set(keys) == set(plan.cells) and all(len(v) == len(inputs.takes) for v in keys.values())
+    combined = next(cfg for cfg, _ in sweeps if cfg.trained_on == ["B+C+D"])
+    assert [a.spec for a in combined.layout_actors(inputs.actors[0].rig, "B+C+D")] == ["B", "C", "D"]
+    cell = next(c for cfg, cells in sweeps for c in cells if c.solver.name == "lsq")
+    ridge = next(c for cfg, cells in sweeps for c in cells if c.solver.name == "ridge")
+    # learned solvers train with the cell's jitter, rig-aware ones with none
+    assert combined.training_jitter(cell) == 0.0
+    assert combined.training_jitter(ridge) == dict(ridge.noise.factors)["jitter.sigma_mm"]
+
+
+def test_rerun_reuses_cells_and_recomputes_missing_ones(report):
     out, _ = report
     files = cell_files(out)
     before = {p: json.loads(p.read_text())["metrics"] for p in files}
     gone = files[:3]
     for p in gone:
         p.unlink()
-    stale = files[10]
-    data = json.loads(stale.read_text())
-    data["signature"] = "0" * 20
-    stale.write_text(json.dumps(data))
-    no_heat = next(p for p in files[11:] if p.relative_to(out / "cells").parts[0] == "A")
-    no_heat.with_suffix(".npy").unlink()  # a heat-map cell without its per-vertex errors is computed again
+    heat = next(p for p in files[3:] if json.loads(p.read_text())["actor"] == "A")
+    heat.with_suffix(".npy").unlink()  # a heat-map cell without its per-vertex errors is computed again
     inputs = make_inputs(sample=True, settings=QUICK)
     run_ = run_paper(inputs, out, QUICK)
-    assert (run_.computed, run_.reused) == (5, len(files) - 5)
-    assert no_heat.with_suffix(".npy").is_file()
-    for p in [*gone, stale]:
+    assert (run_.computed, run_.reused) == (4, len(files) - 4)
+    assert heat.with_suffix(".npy").is_file()
+    for p in gone:
         assert json.loads(p.read_text())["metrics"] == before[p]
 
 
@@ -245,7 +269,7 @@ def test_a_failing_solve_is_recorded_and_retried_on_the_next_run(tmp_path, monke
     real = model_module.train_model
 
     def flaky(rig, layout, *args, **kw):
-        if layout.name == "signcom41-like" and rig is load_rig(inputs.actors[1].rig, s):
+        if layout.name == "signcom41-like" and rig is load_rig(inputs.actors[1], s):
             raise np.linalg.LinAlgError("SVD did not converge")
         return real(rig, layout, *args, **kw)
 

@@ -130,7 +130,7 @@ class Actor:
 
     @property
     def rig_name(self) -> str:
-        return str(self.rig.path) if self.rig.path is not None else f"sample actor {self.rig.seed}"
+        return self.rig.path.name if self.rig.path is not None else f"sample actor {self.rig.seed}"
 
 
 @dataclass(frozen=True)

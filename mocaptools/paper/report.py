@@ -334,7 +334,7 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
     L += ["## Setup", ""]
     for a in inputs.actors:
         rig = load_rig(a, settings)
-        L.append(f"- actor {a.label}: `{a.rig_name}` ({rig.n_vertices} vertices, {rig.n_shapes} shapes); "
+        L.append(f"- actor {a.label}: `{a.rig.path or a.rig_name}` ({rig.n_vertices} vertices, {rig.n_shapes} shapes); "
                  f"ROM: {f'`{a.rom.path}`' if a.rom.path else a.rom_name}")
     first = load_rig(inputs.actors[0], settings)
     cfg = base_config(inputs, settings)

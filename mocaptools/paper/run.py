@@ -79,21 +79,18 @@ def figure_sweeps(inputs: Inputs, settings: PaperSettings, plan: Plan, root: Pat
     and on every actor for Fig. 8). A cell two figures share is one cell of the study."""
     base = base_config(inputs, settings, root)
     combined = "+".join(plan.combined)
-    wanted = _actor_layouts(plan)
+    where: dict[tuple[str, str], str] = {}  # (actor, layout id) -> where that layout is chosen
     groups: dict[str, dict[str, LayoutPlan]] = defaultdict(dict)
     for c in plan.cells.values():
         own = c.layout.group != "K-means" or c.layout.trained_on == (c.actor,)
-        groups["self" if own else combined][c.layout.id] = c.layout
+        where[(c.actor, c.layout.id)] = "self" if own else combined
+        groups[where[(c.actor, c.layout.id)]][c.layout.id] = c.layout
     out = []
     for trained, lps in groups.items():
         specs = list(dict.fromkeys(_layout_spec(lp, settings) for lp in lps.values()))
         cfg = replace(base, layouts=specs, trained_on=[trained])
-        out.append((cfg, [c for c in cfg.cells() if (c.actor.spec, _layout_id(c, plan)) in wanted]))
+        out.append((cfg, [c for c in cfg.cells() if where.get((c.actor.spec, _layout_id(c, plan))) == trained]))
     return out
-
-
-def _actor_layouts(plan: Plan) -> set[tuple[str, str]]:
-    return {(c.actor, c.layout.id) for c in plan.cells.values()}
 
 
 def _layout_id(cell: Cell, plan: Plan) -> str:
@@ -150,7 +147,7 @@ def pool(cp: CellPlan, parts: list[tuple[Cell, dict[str, Any]]], cfg: StudyConfi
                       "max_vertex_rms_mm": worst, "weight_rmse": pooled([x["weight_rms"] for x in m]),
                       "frame_rms_p95_mm": max(float(x["frame_rms_p95_mm"]) for x in m), "regions_mm": regions}
     out["n_frames"], out["n_vertices"] = int(n.sum()), int(n_vertices)
-    out["takes"] = [{"name": take_name(c.take), "n_frames": int(r["n_frames"]),
+    out["takes"] = [{"name": take_name(c.take), "frames": int(r["n_frames"]),
                      "vertex_rms_mm": float(r["metrics"]["vertex_rms_mm"])} for c, r in parts]
     out["blocks"] = {"frames": [f for _, r in parts for f in r["blocks"]["frames"]],
                      "sq_sums_mm2": [s for _, r in parts for s in r["blocks"]["sq_sums_mm2"]]}
