@@ -194,3 +194,110 @@ def test_cells_reused_by_another_study_are_described_by_it(tmp_path):
     assert {r["noise"] for r in again.results} == {"jitter"} and all(r["factors"] == {} for r in again.results)
     old = {r["key"]: r["metrics"] for r in first.results}
     assert all(old[r["key"]] == r["metrics"] for r in again.results)
+
+
+# -- what the paper's sweeps need from the engine ------------------------------------------------------------
+
+
+def _engine(cfg, root, jobs=1):
+    from mocaptools.study.run import Paths, _Backend, execute
+
+    with _Backend(cfg, jobs) as parallel:
+        return execute([(cfg, c) for c in cfg.cells()], Paths(root), parallel)
+
+
+def test_empirical_sets_fixed_actor_groups_and_own_roms(tmp_path):
+    """Empirical sets are placed on each actor; a layout chosen on a fixed group of actors is the same for every
+    actor; each actor trains on its own ROM."""
+    from dataclasses import replace
+
+    from mocaptools.layout.core import Layout
+    from mocaptools.study.run import Paths
+    from mocaptools.study.schema import EMPIRICAL, LayoutSpec, RomSpec
+
+    base = config(tmp_path, TINY.replace('actors = ["sample:0", "sample:2"]',
+                                         'actors = ["sample:0", "sample:1", "sample:2"]'))
+    a, b, c = base.actors
+    own = {b.spec: RomSpec(20.0, 30.0, 7)}
+    cfg = replace(base, layouts=[LayoutSpec("man15-like", 15, (), EMPIRICAL)], roms=own, noise=base.noise[:1],
+                  seeds=[0])
+    done, new, n_layouts, n_models = _engine(cfg, tmp_path / "e")
+    assert len(new) == 3 and n_layouts == 3 and all("error" not in r for r in new)
+    paths = Paths(tmp_path / "e")
+    placed = {x.spec: Layout.load(paths.layout(cfg.layout_key(x, cfg.layouts[0]))) for x in cfg.actors}
+    assert all(len(p) == 15 for p in placed.values())
+    assert not np.array_equal(placed[a.spec].barycentric, placed[b.spec].barycentric) or \
+        not np.array_equal(placed[a.spec].triangles, placed[b.spec].triangles)  # placed from each actor's landmarks
+    group = f"{b.spec}+{c.spec}"
+    km = replace(base, layouts=[LayoutSpec("kmeans", 8, (("random_state", 0),))], trained_on=[group], roms=own,
+                 noise=base.noise[:1], seeds=[0])
+    assert [x.spec for x in km.layout_actors(a, group)] == [b.spec, c.spec] == [x.spec for x in km.layout_actors(b, group)]
+    assert km.layout_key(a, km.layouts[0], group) == km.layout_key(b, km.layouts[0], group)
+    # b's own ROM enters the layout key: another ROM for b, another layout
+    other = replace(km, roms={b.spec: RomSpec(20.0, 30.0, 8)})
+    assert other.layout_key(a, km.layouts[0], group) != km.layout_key(a, km.layouts[0], group)
+    done, new, n_layouts, _ = _engine(km, tmp_path / "e")
+    assert n_layouts == 1 and len(new) == 3 and all("error" not in r for r in new)
+
+
+def test_training_jitter_that_follows_the_noise(tmp_path):
+    """``training_jitter_mm = "noise"``: learned solvers train with the cell's jitter, rig-aware ones with none."""
+    from dataclasses import replace
+
+    from mocaptools.study.schema import MATCH_NOISE, SolverSpec
+
+    base = config(tmp_path)
+    cfg = replace(base, training_jitter_mm=MATCH_NOISE, solvers=[SolverSpec("ridge"), SolverSpec("lsq")],
+                  seeds=[0], layouts=base.layouts[:1], actors=base.actors[:1])
+    cells = cfg.cells()
+    by = {(c.solver.name, dict(c.noise.factors)["jitter.sigma_mm"]): c for c in cells}
+    assert cfg.training_jitter(by[("ridge", 1.0)]) == 1.0 and cfg.training_jitter(by[("ridge", 0.05)]) == 0.05
+    assert cfg.training_jitter(by[("lsq", 1.0)]) == 0.0
+    keys = {k: cfg.cell_model_key(c) for k, c in by.items()}
+    assert keys[("ridge", 1.0)] != keys[("ridge", 0.05)] and keys[("lsq", 1.0)] == keys[("lsq", 0.05)]
+    done, new, _, n_models = _engine(cfg, tmp_path / "j")
+    assert n_models == 3 and len(new) == 4
+    # the study's own default keeps one fixed training jitter (its keys are those of earlier versions)
+    assert base.training_jitter(base.cells()[0]) == base.training_jitter_mm == 0.2
+
+
+def test_cells_keep_error_blocks_and_the_per_vertex_errors_asked_for(tmp_path):
+    from dataclasses import replace
+
+    from mocaptools.study.run import Paths, read_per_vertex
+
+    base = config(tmp_path)
+    cfg = replace(base, per_vertex=[base.actors[0].spec], evaluate_region=None, seeds=[0], layouts=base.layouts[:1])
+    done, new, _, _ = _engine(cfg, tmp_path / "v")
+    paths = Paths(tmp_path / "v")
+    for c in cfg.cells():
+        r = done[cfg.cell_key(c)]
+        m, blocks = r["metrics"], r["blocks"]
+        assert sum(blocks["frames"]) == r["n_frames"] == 120 and len(blocks["frames"]) == 4  # 4 s at 30 fps
+        n_v = m["n_vertices"]
+        assert np.sqrt(sum(blocks["sq_sums_mm2"]) / (r["n_frames"] * n_v)) == pytest.approx(m["vertex_rms_mm"], rel=1e-9)
+        assert m["mesh_rmse_mm"] == pytest.approx(m["vertex_rms_mm"] * np.sqrt(n_v), rel=1e-9)
+        pv = read_per_vertex(paths.per_vertex(r["key"]), n_v)
+        if c.actor.spec == cfg.per_vertex[0]:
+            assert pv is not None and np.sqrt(np.mean(pv ** 2)) == pytest.approx(m["vertex_rms_mm"], rel=1e-5)
+            assert pv.max() == pytest.approx(m["max_vertex_rms_mm"], rel=1e-5)
+        else:
+            assert pv is None
+    # a cell whose per-vertex errors went missing is computed again, the others are reused
+    first = next(c for c in cfg.cells() if c.actor.spec == cfg.per_vertex[0])
+    paths.per_vertex(cfg.cell_key(first)).unlink()
+    _, again, _, _ = _engine(cfg, tmp_path / "v")
+    assert [r["key"] for r in again] == [cfg.cell_key(first)]
+
+
+def test_a_numerical_failure_is_recorded_not_raised(tmp_path, monkeypatch):
+    import mocaptools.solve.model as model_module
+
+    def broken(*args, **kw):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(model_module, "train_model", broken)
+    cfg = config(tmp_path)
+    run = run_study(cfg, tmp_path / "f", jobs=1, report=False)
+    assert run.failed and all("LinAlgError: SVD did not converge" in r["error"] for r in run.failed)
+    assert len(run.failed) == run.n_cells
