@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -96,6 +96,14 @@ class _Cells:
     def compare(self, a: dict[str, Any], b: dict[str, Any]) -> Comparison:
         return compare(a, b, seed=self.seed)
 
+    def note(self, a: dict[str, Any], b: dict[str, Any], details: list[str],
+             text: Callable[[Comparison], str]) -> Comparison:
+        """:meth:`compare`; a significant difference adds ``text(comparison)`` to ``details`` (the first 4 only)."""
+        cmp = self.compare(a, b)
+        if cmp.verdict != "same" and len(details) < 4:
+            details.append(text(cmp))
+        return cmp
+
 
 def _mm(x: float) -> str:
     """An error in mm for tables: 3 significant decimals, negligible ones as ``<0.001``."""
@@ -119,12 +127,10 @@ def _assess_star(c: _Cells, actors: list[str], s: str, j: float) -> Finding:
         for i in range(len(got)):
             for k in range(i + 1, len(got)):
                 n_pairs += 1
-                cmp = c.compare(got[i][1], got[k][1])
-                if cmp.verdict != "same":
-                    sig += 1
-                    if len(details) < 4:
-                        details.append(f"{got[i][0]} {_mm(e[i])} mm vs {got[k][0]} {_mm(e[k])} mm on {a} "
-                                       f"(×{cmp.ratio:.2f}, 95 % CI {cmp.low:.2f}–{cmp.high:.2f})")
+                cmp = c.note(got[i][1], got[k][1], details,
+                             lambda cmp: f"{got[i][0]} {_mm(e[i])} mm vs {got[k][0]} {_mm(e[k])} mm on {a} "
+                                         f"(×{cmp.ratio:.2f}, 95 % CI {cmp.low:.2f}–{cmp.high:.2f})")
+                sig += cmp.verdict != "same"
     if not ratios:
         return Finding("star", s, j, "n/a", "no STAR results")
     exact = all(r == 1.0 for r in ratios) and all(c.rms(a, f"{n}@{a}", s, j) <= NEGLIGIBLE_MM for a in actors for n in STAR_SETS)
@@ -193,13 +199,11 @@ def _assess_training(c: _Cells, plan: Plan, counts: Sequence[int], s: str, j: fl
             if one is None or three is None:
                 continue
             n += 1
-            cmp = c.compare(one, three)
+            cmp = c.note(one, three, details,
+                         lambda cmp: f"on {a}, {k} markers: one actor {_mm(float(one['metrics']['vertex_rms_mm']))} mm "
+                                     f"vs combined {_mm(float(three['metrics']['vertex_rms_mm']))} mm (×{cmp.ratio:.2f})")
             ratios.append(cmp.ratio)
-            if cmp.verdict == "same":
-                same += 1
-            elif len(details) < 4:
-                details.append(f"on {a}, {k} markers: one actor {_mm(c.rms(a, _kmeans_id(k, (a,)), s, j))} mm vs "
-                               f"combined {_mm(c.rms(a, _kmeans_id(k, plan.combined), s, j))} mm (×{cmp.ratio:.2f})")
+            same += cmp.verdict == "same"
     if not n:
         return Finding("kmeans_training", s, j, "n/a", "no K-means results")
     verdict = "agrees" if same == n else "partly" if same >= 0.75 * n else "differs"

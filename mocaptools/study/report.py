@@ -11,9 +11,10 @@ the mildest to the harshest condition are given beside it.
 from __future__ import annotations
 
 import csv
+import itertools
 import io as _io
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -310,35 +311,48 @@ def _pair(stats: dict[tuple[Any, ...], Stat], key: tuple[Any, ...], test: str, b
     return None if a is None or b is None else (a.mean, b.mean)
 
 
+def _by_actor(cfg: Any, rows: Sequence[dict[str, Any]], factor: str, *, other: str) -> tuple[Any, list[str]]:
+    """Statistics per (solver, method, K, noise, actor, ``factor``) of the rows with the ``other`` cross-actor
+    factor at its default, and the actors' labels."""
+    rows = [r for r in rows if r.get(other, "self") == "self"]
+    return summarise(rows, ("solver", "method", "n_markers", "noise", "actor", factor)), [a.label for a in cfg.actors]
+
+
+def _share(other: float, own: float) -> float:
+    """The rig mismatch's share of the squared error, 1 − own² / other²."""
+    return 1 - (own / other) ** 2 if other > 0 else np.nan
+
+
+def _tables(cfg: Any, lines: list[str], groups: Sequence[str],
+            table: Callable[[str, str], tuple[str, list[str], list[list[str]]]]) -> list[str]:
+    """``lines`` and one table per (solver, group): ``table(solver, group)`` gives its caption, header and rows."""
+    for solver, group in itertools.product([s.name for s in cfg.solvers], groups):
+        caption, header, body = table(solver, group)
+        lines += [caption, ""] + _md_table(header, body) + [""]
+    return lines
+
+
 def _transfer_section(cfg: Any, rows: Sequence[dict[str, Any]], conditions: Sequence[str]) -> list[str]:
     """Leave one actor out: the error on each actor of a layout chosen on the others vs on itself."""
     if "others" not in getattr(cfg, "trained_on", ["self"]) or "self" not in cfg.trained_on:
         return []
-    rows = [r for r in rows if r.get("model_rig", "self") == "self"]
-    stats = summarise(rows, ("solver", "method", "n_markers", "noise", "actor", "trained_on"))
-    actors = [a.label for a in cfg.actors]
-    lines = ["## Leave one actor out: layout chosen on the other actors vs on the actor itself", "",
-             "Vertex RMS (mm) on each actor of the layout chosen on the other actors (their ROMs stacked: K-means "
-             "on the concatenated trajectories, greedy/robust on the stacked actors) / the layout chosen on the "
-             "actor itself, and their ratio (> 1: the unseen actor loses).", ""]
-    for solver in [s.name for s in cfg.solvers]:
-        for cond in conditions:
-            body = []
-            for m in cfg.methods:
-                for k in cfg.marker_counts:
-                    cells, ratios = [], []
-                    for a in actors:
-                        got = _pair(stats, (solver, m, k, cond, a), "others", "self")
-                        if got is None:
-                            cells.append("—")
-                            continue
-                        cells.append(f"{got[0]:.3f} / {got[1]:.3f} ({_ratio_text(*got)})")
-                        ratios.append(got[0] / got[1] if got[1] > 0 else np.nan)
-                    mean = f"×{np.nanmean(ratios):.2f}" if ratios else "—"
-                    body.append([m, str(k), *cells, mean])
-            lines += [f"Solver `{solver}`, noise {cond}:", ""]
-            lines += _md_table(["method", "K", *[f"unseen {a}" for a in actors], "mean ratio"], body) + [""]
-    return lines
+    stats, actors = _by_actor(cfg, rows, "trained_on", other="model_rig")
+
+    def table(solver: str, cond: str) -> tuple[str, list[str], list[list[str]]]:
+        body = []
+        for m, k in itertools.product(cfg.methods, cfg.marker_counts):
+            pairs = [_pair(stats, (solver, m, k, cond, a), "others", "self") for a in actors]
+            ratios = [g[0] / g[1] if g[1] > 0 else np.nan for g in pairs if g]
+            body.append([m, str(k), *(f"{g[0]:.3f} / {g[1]:.3f} ({_ratio_text(*g)})" if g else "—" for g in pairs),
+                         f"×{np.nanmean(ratios):.2f}" if ratios else "—"])
+        return (f"Solver `{solver}`, noise {cond}:", ["method", "K", *[f"unseen {a}" for a in actors], "mean ratio"],
+                body)
+
+    return _tables(cfg, [
+        "## Leave one actor out: layout chosen on the other actors vs on the actor itself", "",
+        "Vertex RMS (mm) on each actor of the layout chosen on the other actors (their ROMs stacked: K-means "
+        "on the concatenated trajectories, greedy/robust on the stacked actors) / the layout chosen on the "
+        "actor itself, and their ratio (> 1: the unseen actor loses).", ""], conditions, table)
 
 
 def _rig_section(cfg: Any, rows: Sequence[dict[str, Any]], conditions: Sequence[str]) -> list[str]:
@@ -346,33 +360,24 @@ def _rig_section(cfg: Any, rows: Sequence[dict[str, Any]], conditions: Sequence[
     others = [r.label for r in getattr(cfg, "model_rigs", [None]) if r is not None]
     if not others:
         return []
-    rows = [r for r in rows if r.get("trained_on", "self") == "self"]
-    stats = summarise(rows, ("solver", "method", "n_markers", "noise", "actor", "model_rig"))
-    actors = [a.label for a in cfg.actors]
-    lines = ["## The rig is not the actor: solved with another rig's model", "",
-             "Vertex RMS (mm) on the actor of the weights solved with a model of another rig (its layout is the "
-             "actor's, carried onto that rig by triangle and barycentric coordinates; the take's neutral offset "
-             "removed, as a neutral calibration does) vs with the actor's own model. *Rig share*: the part of the "
-             "squared error the rig mismatch adds, 1 − own² / other²; the rest is the markers (their noise and "
-             "count).", ""]
-    for solver in [s.name for s in cfg.solvers]:
-        for rig in others:
-            body = []
-            for a in actors:
-                for m in cfg.methods:
-                    for k in cfg.marker_counts:
-                        row = [a, m, str(k)]
-                        for cond in conditions:
-                            got = _pair(stats, (solver, m, k, cond, a), rig, "self")
-                            if got is None:
-                                row.append("—")
-                                continue
-                            share = 1 - (got[1] / got[0]) ** 2 if got[0] > 0 else np.nan
-                            row.append(f"{got[0]:.3f} / {got[1]:.3f} ({100 * share:.0f} %)")
-                        body.append(row)
-            lines += [f"Solver `{solver}`: model of `{rig}` / the actor's own model (rig share):", ""]
-            lines += _md_table(["actor", "method", "K", *conditions], body) + [""]
-    return lines
+    stats, actors = _by_actor(cfg, rows, "model_rig", other="trained_on")
+
+    def table(solver: str, rig: str) -> tuple[str, list[str], list[list[str]]]:
+        body = []
+        for a, m, k in itertools.product(actors, cfg.methods, cfg.marker_counts):
+            pairs = [_pair(stats, (solver, m, k, cond, a), rig, "self") for cond in conditions]
+            body.append([a, m, str(k), *(f"{g[0]:.3f} / {g[1]:.3f} ({100 * _share(*g):.0f} %)" if g else "—"
+                                         for g in pairs)])
+        return (f"Solver `{solver}`: model of `{rig}` / the actor's own model (rig share):",
+                ["actor", "method", "K", *conditions], body)
+
+    return _tables(cfg, [
+        "## The rig is not the actor: solved with another rig's model", "",
+        "Vertex RMS (mm) on the actor of the weights solved with a model of another rig (its layout is the "
+        "actor's, carried onto that rig by triangle and barycentric coordinates; the take's neutral offset "
+        "removed, as a neutral calibration does) vs with the actor's own model. *Rig share*: the part of the "
+        "squared error the rig mismatch adds, 1 − own² / other²; the rest is the markers (their noise and "
+        "count).", ""], others, table)
 
 
 __all__ = ["Stat", "factor_axis", "ok_rows", "plot_factor", "plot_markers", "robustness", "summarise", "write_csv",
