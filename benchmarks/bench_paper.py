@@ -41,7 +41,8 @@ def _run(args: list[str], out: Path, pythonpath: str | None) -> dict[str, float 
     env = dict(os.environ)
     if pythonpath:
         env["PYTHONPATH"] = pythonpath + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    cmd = [sys.executable, "-m", "mocaptools.cli.main", "paper", *args, "-o", str(out)]
+    exe = Path(sys.executable).parent / "mocaptools"  # the console script of this environment
+    cmd = [str(exe) if exe.exists() else "mocaptools", "paper", *args, "-o", str(out)]
     timed = shutil.which("time") or ("/usr/bin/time" if Path("/usr/bin/time").exists() else None)
     if timed:
         cmd = [timed, "-v", *cmd]
@@ -49,7 +50,7 @@ def _run(args: list[str], out: Path, pythonpath: str | None) -> dict[str, float 
     t0 = time.perf_counter()
     done = subprocess.run(cmd, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    if done.returncode != 0:
+    if done.returncode != 0 or not (out / "results.csv").is_file():
         raise SystemExit(f"paper failed ({' '.join(cmd)}):\n{done.stderr[-2000:]}")
     rss = next((int(line.split(":")[1]) / 1024 for line in done.stderr.splitlines()
                 if "Maximum resident set size" in line), float("nan"))

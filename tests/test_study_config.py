@@ -209,3 +209,34 @@ def test_stable_hash_ignores_key_order(d):
         changed = dict(d)
         changed[k] = ["changed", repr(d[k])]
         assert stable_hash(changed) != stable_hash(d)
+
+
+def test_empirical_sets_and_training_jitter_that_follows_the_noise(tmp_path):
+    from mocaptools.study.schema import EMPIRICAL, MATCH_NOISE
+
+    text = """\
+[study]
+actors = ["sample:0"]
+takes = ["performance:1"]
+[layouts]
+sets = ["man15-like", "mpeg4-53"]
+methods = ["kmeans"]
+n_markers = [10]
+[solvers]
+names = ["ridge", "lsq"]
+training_jitter_mm = "noise"
+[[noise]]
+name = "jitter"
+levels.sigma_mm = [0.1, 0.5]
+"""
+    p = tmp_path / "s.toml"
+    p.write_text(text, encoding="utf-8")
+    cfg = load_config(p)
+    assert [(s.method, s.n_markers, s.entry) for s in cfg.layouts] == [
+        ("man15-like", 15, EMPIRICAL), ("mpeg4-53", 53, EMPIRICAL), ("kmeans", 10, "")]
+    assert cfg.training_jitter_mm == MATCH_NOISE
+    ridge = [c for c in cfg.cells() if c.solver.name == "ridge"]
+    assert sorted(cfg.training_jitter(c) for c in ridge) == [0.1] * 3 + [0.5] * 3
+    p.write_text(text.replace('"mpeg4-53"', '"mpeg5-1"'), encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"s.toml:5: unknown empirical set 'mpeg5-1'"):
+        load_config(p)

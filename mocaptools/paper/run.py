@@ -113,10 +113,11 @@ def pool(cp: CellPlan, parts: list[tuple[Cell, dict[str, Any]]], cfg: StudyConfi
          per_vertex: list[np.ndarray] | None) -> dict[str, Any]:
     """One paper cell from the study cells of its test takes: every error over every frame of every take.
 
-    Vertex RMS, eq. 5 RMSE, weight RMS and the face regions pool exactly
-    (frame-weighted mean squares); the worst vertex and the 95th percentile
-    of the per-frame error are those of the worst take, or, with the
-    per-vertex errors of every take (the heat-map actor), the pooled worst vertex.
+    Vertex RMS, eq. 5 RMSE, weight RMS, the face regions and (for the
+    heat-map actor) the per-vertex errors pool exactly (frame-weighted mean
+    squares); the worst vertex and the 95th percentile of the per-frame
+    error are those of the worst take (the cells keep neither every
+    vertex's nor every frame's error).
     """
     lp = cp.layout
     out: dict[str, Any] = {"actor": cp.actor, "layout": lp.id, "layout_label": lp.label, "group": lp.group,
@@ -137,14 +138,11 @@ def pool(cp: CellPlan, parts: list[tuple[Cell, dict[str, Any]]], cfg: StudyConfi
         return float(np.sqrt(np.dot(n, np.square(values)) / n.sum()))
 
     regions = {k: pooled([x["regions_mm"][k] for x in m]) for k in m[0].get("regions_mm", {})}
-    worst = max(float(x["max_vertex_rms_mm"]) for x in m)
     if per_vertex is not None:
-        pv = np.sqrt(sum(w * v ** 2 for w, v in zip(n, per_vertex)) / n.sum())
-        worst = float(pv.max())
-        out["_per_vertex_mm"] = pv
+        out["_per_vertex_mm"] = np.sqrt(sum(w * v ** 2 for w, v in zip(n, per_vertex)) / n.sum())
     out["train_jitter_mm"] = cfg.training_jitter(parts[0][0])
     out["metrics"] = {"vertex_rms_mm": rms, "mesh_rmse_mm": rms * float(np.sqrt(n_vertices)),
-                      "max_vertex_rms_mm": worst, "weight_rmse": pooled([x["weight_rms"] for x in m]),
+                      "max_vertex_rms_mm": max(float(x["max_vertex_rms_mm"]) for x in m), "weight_rmse": pooled([x["weight_rms"] for x in m]),
                       "frame_rms_p95_mm": max(float(x["frame_rms_p95_mm"]) for x in m), "regions_mm": regions}
     out["n_frames"], out["n_vertices"] = int(n.sum()), int(n_vertices)
     out["takes"] = [{"name": take_name(c.take), "frames": int(r["n_frames"]),

@@ -58,6 +58,8 @@ from ..errors import ConfigError, MocapError
 from ..io import json_default
 from ..untrusted import loads_toml
 from .schema import (
+    EMPIRICAL,
+    MATCH_NOISE,
     OWN_RIG,
     TRAINED_ON,
     Cell,
@@ -415,6 +417,9 @@ def _layouts(ck: _Checker, data: dict[str, Any]) -> list[LayoutSpec]:
     if "layouts" not in data:
         raise ck.fail("no [layouts] table (methods and n_markers)")
     lt = ck.table(data["layouts"], "layouts")
+    sets = _sets(ck, lt)
+    if sets and "methods" not in lt:
+        return sets
     methods = ck.strings(lt, "layouts", "methods")
     counts = ck.integers(lt, "layouts", "n_markers", low=1)
     installed = registry.names("mocaptools.layouts")
@@ -424,7 +429,7 @@ def _layouts(ck: _Checker, data: dict[str, Any]) -> list[LayoutSpec]:
             raise ck.fail(f"unknown layout method {m!r} (installed: {', '.join(installed)})", "layouts", "methods", m)
     tables: dict[str, dict[str, Any]] = {}
     for key, value in lt.items():
-        if key in ("methods", "n_markers", "trained_on"):
+        if key in ("methods", "n_markers", "trained_on", "sets"):
             continue
         if not isinstance(value, dict):
             raise ck.fail(f"unknown key {key!r} in [layouts] (expected methods, n_markers, trained_on, or a "
@@ -448,10 +453,23 @@ def _layouts(ck: _Checker, data: dict[str, Any]) -> list[LayoutSpec]:
             est = _construct(ck, cls, f"layouts.{m}", params, n_markers=k)
             out.append(LayoutSpec(m, k, _freeze_params(est, params, skip=("n_markers",)),
                                   entries[m] if entries[m] != m else ""))
+    return sets + out
+
+
+def _sets(ck: _Checker, lt: dict[str, Any]) -> list[LayoutSpec]:
+    """``[layouts] sets``: bundled empirical sets, placed on each actor from its 68 landmarks (no marker count)."""
+    from ..layout import empirical
+
+    known = empirical.names()
+    out = []
+    for name in ck.strings(lt, "layouts", "sets", required=False) or []:
+        if name not in known:
+            raise ck.fail(f"unknown empirical set {name!r} (bundled: {', '.join(known)})", "layouts", "sets", name)
+        out.append(LayoutSpec(name, empirical.definition(name).n_markers, (), EMPIRICAL))
     return out
 
 
-def _solvers(ck: _Checker, data: dict[str, Any]) -> tuple[list[SolverSpec], float]:
+def _solvers(ck: _Checker, data: dict[str, Any]) -> tuple[list[SolverSpec], float | str]:
     from .. import registry
 
     if "solvers" not in data:
@@ -484,6 +502,8 @@ def _solvers(ck: _Checker, data: dict[str, Any]) -> tuple[list[SolverSpec], floa
         out.append(SolverSpec(n, _freeze_params(est, params)))
     from ..solve.params import TYPICAL_NOISE_MM
 
+    if sv.get("training_jitter_mm") == MATCH_NOISE:
+        return out, MATCH_NOISE
     jitter = float(ck.number(sv, "solvers", "training_jitter_mm", TYPICAL_NOISE_MM, open_low=False))
     return out, jitter
 
@@ -686,6 +706,11 @@ def _check_rigs(ck: _Checker, cfg: StudyConfig) -> None:
                           f"(it has: {', '.join(sorted(rig.regions)) or 'none'})", "study", "evaluate_region")
         seen: dict[tuple[Any, ...], int] = {}
         for spec in cfg.layouts:
+            if spec.entry == EMPIRICAL:
+                if len(rig.landmarks.get("multipie68", ())) != 68:
+                    raise ck.fail(f"empirical set {spec.method!r}: actor {actor.spec!r} has no 68 'multipie68' "
+                                  "landmarks to place it from", "layouts", "sets", spec.method)
+                continue
             p = spec.kwargs()
             region = p.get("region", "face")
             exclude = tuple(p.get("exclude", ()) or ())
