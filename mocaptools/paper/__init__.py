@@ -23,21 +23,26 @@ Experiments
 - **Fig. 8**: STAR vs MAN vs K-means from the combined actors (every actor
   but the first; the first actor alone when it is the only one) on all actors.
 
-Every cell is one (actor, layout, solver, jitter). A cell whose solver fails
-(a :class:`~mocaptools.errors.MocapError`, or a numerical error such as a
-LAPACK non-convergence) is stored with its error, shown in the report, and
-computed again on the next run; the other cells go on. A cell shared by two
-figures (a STAR set in Figs. 4 and 8, K-means from B+C+D in Figs. 7 and 8) is
-computed once. The K-means layout from combined actors is placed on every
-actor (markers are triangles + barycentric coordinates, so they transfer
-between rigs of one topology); STAR and MAN sets are placed on each actor
-from its landmarks.
+Every cell is one (actor, layout, solver, jitter). The figures are study
+sweeps (:func:`figure_sweeps`): the study engine (:mod:`mocaptools.study.run`)
+fits each layout, trains each model, simulates each test take with the
+``jitter`` noise model at the run's seed, solves it and measures it with the
+study's metric, one study cell per test take; the paper pools the takes of a
+cell (:func:`pool`). A cell whose layout, model or solve fails (a
+:class:`~mocaptools.errors.MocapError`, or a numerical error such as a LAPACK
+non-convergence) is stored with its error, shown in the report, and computed
+again on the next run; the other cells go on. A cell shared by two figures (a
+STAR set in Figs. 4 and 8, K-means from B+C+D in Figs. 7 and 8) is computed
+once. The K-means layout from combined actors is placed on every actor
+(markers are triangles + barycentric coordinates, so they transfer between
+rigs of one topology); STAR and MAN sets are placed on each actor from its
+landmarks.
 
 Jitter
 ------
 Learned solvers (``sogp``, ``gp``, ``ridge``) are trained on ROM markers with
-the same jitter as the test markers (the ROM is captured by the same system);
-rig-aware solvers (``lsq``, ``prior``) take their marker basis from the rig,
+the same jitter as the test markers (the ROM is captured by the same system:
+the study's ``training_jitter_mm = "noise"``); rig-aware solvers (``lsq``, ``prior``) take their marker basis from the rig,
 so one model serves every jitter level. At jitter 0 on an exactly linear rig,
 every layout with ``3K ≥ L`` independent marker coordinates can be solved
 exactly, so the noise-free experiment mostly shows float rounding: the
@@ -54,15 +59,15 @@ two errors both below :data:`NEGLIGIBLE_MM` (1 µm) are the same. See
 
 Files in REPORT_DIR
 -------------------
-``paper.json`` (settings, inputs, runs), ``layouts/*.json`` (every layout,
-reused on a rerun), ``cells/ACTOR/LAYOUT/SOLVER_jJITTER.json`` (one per cell,
-written atomically as it finishes, so an interrupted run resumes: a cell is
-reused when its ``signature`` — a hash of everything that determines it —
-matches), ``results.csv`` (every number, one row per figure and cell),
-``findings.csv``, ``fig4_star_jJ.png``, ``fig5_heatmaps_jJ.png`` (per-vertex
-errors of the first actor's cells, kept as ``cells/…/SOLVER_jJITTER.npy``),
-``fig6_man_jJ.png``,
-``fig7_kmeans_training_jJ.png``, ``fig8_comparison_jJ.png`` and ``report.md``.
+``paper.json`` (settings, inputs, runs); the study engine's ``cells/KEY.json``
+(one per cell and test take, written atomically as it finishes, so an
+interrupted run resumes: a cell is reused when its key — a hash of
+everything that determines it — is found), ``cells/KEY.npy`` (per-vertex
+errors of the first actor's cells, for Fig. 5) and ``cache/`` (layouts and
+models); ``results.csv`` (every number, one row per figure and cell),
+``findings.csv``, ``fig4_star_jJ.png``, ``fig5_heatmaps_jJ.png``,
+``fig6_man_jJ.png``, ``fig7_kmeans_training_jJ.png``,
+``fig8_comparison_jJ.png`` and ``report.md``.
 """
 
 from __future__ import annotations
