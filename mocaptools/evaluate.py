@@ -87,17 +87,38 @@ def vertex_error_sums(rig, dW: np.ndarray, vertices: np.ndarray | None = None) -
     return np.maximum(out, 0.0).reshape(-1, 3).sum(1)
 
 
-def frame_errors(rig, dW: np.ndarray, vertices: np.ndarray | None = None) -> np.ndarray:
-    """Per-frame vertex RMS (N,), metres: ``sqrt(mean_p ‖e_np‖²)``."""
-    D = rig.deltas if vertices is None else rig.deltas[:, np.asarray(vertices, dtype=np.int64)]
+#: Gram matrices of recently measured rigs: (deltas array, vertex ids) -> (the deltas, kept so their id
+#: stays theirs; D Dᵀ). A study measures thousands of takes on a few rigs: each Gram is made once.
+_GRAMS: dict[tuple[int, bytes | None], tuple[np.ndarray, np.ndarray]] = {}
+_MAX_GRAMS = 8
+
+
+def shape_gram(rig, vertices: np.ndarray | None = None) -> np.ndarray:
+    """``D Dᵀ`` (L, L) of the rig's deltas over ``vertices`` (all by default), float64; cached per rig."""
+    ids = None if vertices is None else np.asarray(vertices, dtype=np.int64)
+    key = (id(rig.deltas), None if ids is None else ids.tobytes())
+    hit = _GRAMS.get(key)
+    if hit is not None and hit[0] is rig.deltas:
+        return hit[1]
+    D = rig.deltas if ids is None else rig.deltas[:, ids]
     flat = D.reshape(D.shape[0], -1)
     DD = np.zeros((flat.shape[0], flat.shape[0]))
     for s in range(0, flat.shape[1], COLUMN_CHUNK):
         Dc = flat[:, s : s + COLUMN_CHUNK].astype(np.float64)
         DD += Dc @ Dc.T
+    if len(_GRAMS) >= _MAX_GRAMS:
+        _GRAMS.pop(next(iter(_GRAMS)))
+    _GRAMS[key] = (rig.deltas, DD)
+    return DD
+
+
+def frame_errors(rig, dW: np.ndarray, vertices: np.ndarray | None = None) -> np.ndarray:
+    """Per-frame vertex RMS (N,), metres: ``sqrt(mean_p ‖e_np‖²)``."""
+    DD = shape_gram(rig, vertices)
+    n_vertices = rig.n_vertices if vertices is None else len(np.asarray(vertices))
     dW = np.asarray(dW, dtype=np.float64)
     per = np.einsum("nl,lm,nm->n", dW, DD, dW)
-    return np.sqrt(np.maximum(per, 0.0) / (flat.shape[1] // 3))
+    return np.sqrt(np.maximum(per, 0.0) / n_vertices)
 
 
 def per_vertex_rms(rig, truth, estimate, vertices: np.ndarray | None = None) -> np.ndarray:

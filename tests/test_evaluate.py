@@ -173,3 +173,21 @@ def test_write_report(sample_rig, tmp_path):
     text = paths["markdown"].read_text()
     assert f"{ev.vertex_rms_mm:.4f} mm" in text and "heatmap.png" in text
     assert paths["heatmap"].stat().st_size > 10_000
+
+
+def test_the_shape_gram_is_made_once_per_rig_and_matches_the_per_frame_errors():
+    from mocaptools.evaluate import frame_errors, shape_gram
+    from mocaptools.sample import make_sample_rig
+
+    rig = make_sample_rig(n_vertices_hint=1200)
+    ids = np.arange(0, rig.n_vertices, 3)
+    assert shape_gram(rig, ids) is shape_gram(rig, ids)
+    D = rig.deltas[:, ids].reshape(rig.n_shapes, -1).astype(np.float64)
+    np.testing.assert_allclose(shape_gram(rig, ids), D @ D.T, rtol=1e-10)
+    dW = np.random.default_rng(0).normal(size=(7, rig.n_shapes)) * 0.1
+    e = rig.deltas[:, ids].astype(np.float64)  # (L, P', 3)
+    direct = np.sqrt(np.einsum("nl,lpk->npk", dW, e) ** 2).reshape(7, -1)
+    expected = np.sqrt((direct ** 2).sum(1) / len(ids))
+    np.testing.assert_allclose(frame_errors(rig, dW, ids), expected, rtol=1e-9)
+    other = make_sample_rig(seed=1, n_vertices_hint=1200)
+    assert shape_gram(other, ids) is not shape_gram(rig, ids)
