@@ -23,21 +23,26 @@ Experiments
 - **Fig. 8**: STAR vs MAN vs K-means from the combined actors (every actor
   but the first; the first actor alone when it is the only one) on all actors.
 
-Every cell is one (actor, layout, solver, jitter). A cell whose solver fails
-(a :class:`~mocaptools.errors.MocapError`, or a numerical error such as a
-LAPACK non-convergence) is stored with its error, shown in the report, and
-computed again on the next run; the other cells go on. A cell shared by two
-figures (a STAR set in Figs. 4 and 8, K-means from B+C+D in Figs. 7 and 8) is
-computed once. The K-means layout from combined actors is placed on every
-actor (markers are triangles + barycentric coordinates, so they transfer
-between rigs of one topology); STAR and MAN sets are placed on each actor
-from its landmarks.
+Every cell is one (actor, layout, solver, jitter). The figures are study
+sweeps (:func:`figure_sweeps`): the study engine (:mod:`mocaptools.study.run`)
+fits each layout, trains each model, simulates each test take with the
+``jitter`` noise model at the run's seed, solves it and measures it with the
+study's metric, one study cell per test take; the paper pools the takes of a
+cell (:func:`pool`). A cell whose layout, model or solve fails (a
+:class:`~mocaptools.errors.MocapError`, or a numerical error such as a LAPACK
+non-convergence) is stored with its error, shown in the report, and computed
+again on the next run; the other cells go on. A cell shared by two figures (a
+STAR set in Figs. 4 and 8, K-means from B+C+D in Figs. 7 and 8) is computed
+once. The K-means layout from combined actors is placed on every actor
+(markers are triangles + barycentric coordinates, so they transfer between
+rigs of one topology); STAR and MAN sets are placed on each actor from its
+landmarks.
 
 Jitter
 ------
 Learned solvers (``sogp``, ``gp``, ``ridge``) are trained on ROM markers with
-the same jitter as the test markers (the ROM is captured by the same system);
-rig-aware solvers (``lsq``, ``prior``) take their marker basis from the rig,
+the same jitter as the test markers (the ROM is captured by the same system:
+the study's ``training_jitter_mm = "noise"``); rig-aware solvers (``lsq``, ``prior``) take their marker basis from the rig,
 so one model serves every jitter level. At jitter 0 on an exactly linear rig,
 every layout with ``3K ≥ L`` independent marker coordinates can be solved
 exactly, so the noise-free experiment mostly shows float rounding: the
@@ -54,40 +59,38 @@ two errors both below :data:`NEGLIGIBLE_MM` (1 µm) are the same. See
 
 Files in REPORT_DIR
 -------------------
-``paper.json`` (settings, inputs, runs), ``layouts/*.json`` (every layout,
-reused on a rerun), ``cells/ACTOR/LAYOUT/SOLVER_jJITTER.json`` (one per cell,
-written atomically as it finishes, so an interrupted run resumes: a cell is
-reused when its ``signature`` — a hash of everything that determines it —
-matches), ``results.csv`` (every number, one row per figure and cell),
-``findings.csv``, ``fig4_star_jJ.png``, ``fig5_heatmaps_jJ.png`` (per-vertex
-errors of the first actor's cells, kept as ``cells/…/SOLVER_jJITTER.npy``),
-``fig6_man_jJ.png``,
-``fig7_kmeans_training_jJ.png``, ``fig8_comparison_jJ.png`` and ``report.md``.
+``paper.json`` (settings, inputs, runs); the study engine's ``cells/KEY.json``
+(one per cell and test take, written atomically as it finishes, so an
+interrupted run resumes: a cell is reused when its key — a hash of
+everything that determines it — is found), ``cells/KEY.npy`` (per-vertex
+errors of the first actor's cells, for Fig. 5) and ``cache/`` (layouts and
+models); ``results.csv`` (every number, one row per figure and cell),
+``findings.csv``, ``fig4_star_jJ.png``, ``fig5_heatmaps_jJ.png``,
+``fig6_man_jJ.png``, ``fig7_kmeans_training_jJ.png``,
+``fig8_comparison_jJ.png`` and ``report.md``.
 """
 
 from __future__ import annotations
 
 from .inputs import (
-    Actor, BLOCK_SECONDS, CELL_FORMAT, DEFAULT_COUNTS, DEFAULT_JITTERS_MM, FORMAT_TAG, FORMAT_VERSION, Inputs,
-    MANIFEST, MAN_SETS, NEAREST_MARKERS, NEGLIGIBLE_MM, N_BOOTSTRAP, PaperSettings, Progress, QUICK, SAME_RATIO,
-    STAR_SETS, Source, actor_labels, check_actors, derive_seed, load_rig, load_rom, load_takes, make_inputs,
+    Actor, BLOCK_SECONDS, DEFAULT_COUNTS, DEFAULT_JITTERS_MM, FORMAT_TAG, FORMAT_VERSION, Inputs, MANIFEST, MAN_SETS,
+    NEAREST_MARKERS, NEGLIGIBLE_MM, N_BOOTSTRAP, PaperSettings, Progress, QUICK, SAME_RATIO, STAR_SETS, actor_labels,
+    base_config, check_actors, derive_seed, load_rig, make_inputs, take_name,
 )
-from .plan import CellPlan, LayoutPlan, Plan, build_layouts, layout_signature, make_plan
-from .cells import cell_signature, per_vertex_path
+from .plan import CellPlan, LayoutPlan, Plan, make_plan
 from .findings import Comparison, Finding, PAPER_FINDINGS, assess, compare
 from .report import (
     YLABEL, fig5_layouts, plot_fig4, plot_fig5, plot_fig6, plot_fig7, plot_fig8, result_rows,
     write_paper_report,
 )
-from .run import PaperRun, prepare, run_paper
+from .run import PaperRun, figure_sweeps, paper_key, pool, prepare, run_paper
 
 __all__ = [
-    "Actor", "BLOCK_SECONDS", "CELL_FORMAT", "CellPlan", "Comparison", "DEFAULT_COUNTS", "DEFAULT_JITTERS_MM",
+    "Actor", "BLOCK_SECONDS", "CellPlan", "Comparison", "DEFAULT_COUNTS", "DEFAULT_JITTERS_MM",
     "FORMAT_TAG", "FORMAT_VERSION", "Finding", "Inputs", "LayoutPlan", "MANIFEST", "MAN_SETS",
     "NEAREST_MARKERS", "NEGLIGIBLE_MM", "N_BOOTSTRAP", "PAPER_FINDINGS", "PaperRun", "PaperSettings", "Plan",
-    "Progress", "QUICK", "SAME_RATIO", "STAR_SETS", "Source", "YLABEL", "actor_labels", "assess",
-    "build_layouts", "cell_signature", "check_actors", "compare", "derive_seed", "fig5_layouts",
-    "layout_signature", "load_rig", "load_rom", "load_takes", "make_inputs", "make_plan", "per_vertex_path",
-    "plot_fig4", "plot_fig5", "plot_fig6", "plot_fig7", "plot_fig8", "prepare", "result_rows", "run_paper",
-    "write_paper_report",
+    "Progress", "QUICK", "SAME_RATIO", "STAR_SETS", "YLABEL", "actor_labels", "assess", "base_config",
+    "check_actors", "compare", "derive_seed", "fig5_layouts", "figure_sweeps", "load_rig", "make_inputs",
+    "make_plan", "paper_key", "plot_fig4", "plot_fig5", "plot_fig6", "plot_fig7", "plot_fig8", "pool", "prepare",
+    "result_rows", "run_paper", "take_name", "write_paper_report",
 ]
