@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 
 from .linalg import finite_points
-
 from .errors import LayoutError, MocapError
 
 #: Euler orders a BVH joint can carry (rotation channels, applied left to right).

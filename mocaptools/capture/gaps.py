@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..linalg import finite_points
-
 from ..errors import MocapError
 from ..markers import MarkerTake
 from ..pose import weighted_kabsch

@@ -21,7 +21,6 @@ from typing import Any
 import numpy as np
 
 from ..linalg import point_norms
-
 from ..errors import LayoutError, ReadError
 from ..io import read_json
 

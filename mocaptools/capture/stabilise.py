@@ -20,7 +20,6 @@ from typing import Any
 import numpy as np
 
 from ..linalg import finite_points, point_norms, point_sq_norms
-
 from ..errors import MocapError
 from ..markers import MarkerTake
 from ..pose import RigidMotion, weighted_kabsch

@@ -35,7 +35,6 @@ from typing import Any
 import numpy as np
 
 from ..linalg import finite_points
-
 from ..errors import ReadError, WriteError
 from ..markers import MarkerTake
 from . import Format, atomic_path

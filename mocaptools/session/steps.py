@@ -9,7 +9,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..linalg import finite_points, point_norms
-
 from ..pose import weighted_kabsch
 from .model import SessionModel
 from ..capture.stabilise import refine_poses, stabilise

@@ -29,7 +29,6 @@ from typing import Any
 import numpy as np
 
 from ..linalg import finite_points
-
 from .. import __version__, registry
 from ..curves import Curves
 from ..errors import ConfigError, MocapError, ReadError, SolveError, WriteError
