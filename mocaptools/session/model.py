@@ -157,7 +157,7 @@ class SessionModel:
         name = f"{model.solver_name} ({model.layout.name or 'layout'}, {model.rig_name or 'rig'})"
         session_model = cls.from_rig(rig, model.layout, predict, name=name, rig_path=rig_path, solver=model.solver_name,
                                      rig_aware=metric)
-        session_model.fast = _fast_predict(model.solver)
+        session_model.fast = _fast_predict(model)
         if metric and hasattr(model.solver, "A_"):
             session_model.relocate = functools.partial(_relocated, session_model, model, rig)
         return session_model
@@ -167,17 +167,17 @@ class SessionModel:
         return self if self.relocate is None else self.relocate(offsets)
 
 
-def _fast_predict(solver: Any) -> "FastPredict | None":
-    """``fast(P, W0, polish)`` of a solver whose ``solve`` takes them (rig-aware solvers), else None."""
+def _fast_predict(model: Any) -> "FastPredict | None":
+    """``fast(P, W0, polish)`` of a model whose solver's ``solve`` takes them (rig-aware solvers), else None."""
     import inspect
 
+    solver = model.solver
     solve = getattr(solver, "solve", None)
     if solve is None or not {"W0", "polish"} <= set(inspect.signature(solve).parameters):
         return None
-    from ..solve.pairs import flatten_markers
 
     def fast(P: np.ndarray, W0: np.ndarray | None = None, polish: bool = False) -> tuple[np.ndarray, Any]:
-        X = flatten_markers(P)
+        X = model.transform(P)  # the model's own input preparation
         info = solver.solve(X, W0=W0, polish=polish)
         return np.clip(np.asarray(info.weights, dtype=np.float64).reshape(X.shape[0], -1), 0.0, 1.0), info
 
@@ -221,7 +221,7 @@ def _relocated(base: SessionModel, model: Any, rig, offsets: np.ndarray) -> Sess
     deltas = base.deltas.copy()
     deltas[:, move] = Di[:, move]
     return dataclasses.replace(base, predict=predict, deltas=deltas, input_deltas=Di, relocate=None,
-                               fast=_fast_predict(solver), meta=base.meta | {"relocated": int(move.sum())})
+                               fast=_fast_predict(moved_model), meta=base.meta | {"relocated": int(move.sum())})
 #: Largest distance (m) between the model's neutral markers and the layout on the given rig.
 RIG_MATCH_M = 1e-6
 
