@@ -236,7 +236,9 @@ def test_solve_refuses_before_working(run, files, session, tmp_path):
 
 
 def test_interrupted_solve_leaves_no_output(run, session, tmp_path, monkeypatch):
-    import mocaptools.session as sess
+    import importlib
+
+    sess = importlib.import_module("mocaptools.session.convert")  # the module, where the chunks are processed
 
     real = sess._process
     calls = {"n": 0}
