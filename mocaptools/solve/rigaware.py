@@ -50,6 +50,8 @@ EM_FRAMES = 8192
 #: (``polish=False``, the session's quick refits: 1e-4 moves no vertex RMS of the ICT takes by 0.0001 mm and
 #: needs about half the iterations of 1e-5).
 SMOOTH_TOL, QUICK_TOL = 1e-5, 1e-4
+#: Frames per window of the smoothed solve (its memory: the banded factor of a window, not of the input).
+SMOOTH_WINDOW = 2048
 #: Held-out ROM parts, frames per held-out block, and the shortest block worth scoring.
 CV_FOLDS, CV_BLOCK, CV_MIN_BLOCK = 4, 300, 10
 
@@ -238,13 +240,44 @@ class _RigAwareSolver(StateMixin, RegressorMixin, BaseEstimator):
 
     def _smoothed(self, Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish: bool = True,
                   tol: float = SMOOTH_TOL) -> np.ndarray:
-        """Frames coupled by smoothing; missing coordinates re-filled from the current fit (a majorise-minimise step)."""
+        """Frames coupled by smoothing, solved in windows of :data:`SMOOTH_WINDOW` frames (:func:`smoothing_overlap`
+        frames of context each side), so that memory does not grow with the input."""
+        N = B.shape[0]
+        ov = smoothing_overlap(Hc, lam)
+        if N <= SMOOTH_WINDOW + 2 * ov or ov > SMOOTH_WINDOW:
+            return self._smoothed_window(Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish, tol)
+        out = np.empty_like(W)
+        for s in range(0, N, SMOOTH_WINDOW):
+            e = min(s + SMOOTH_WINDOW, N)
+            a, b = max(s - ov, 0), min(e + ov, N)
+            part = self._smoothed_window(Hc, B[a:b], obs[a:b], prior_r, inv_s2, lam, lo, hi, W[a:b], polish, tol)
+            out[s:e] = part[s - a : s - a + e - s]
+        return out
+
+    def _smoothed_window(self, Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish, tol) -> np.ndarray:
+        """One window; missing coordinates re-filled from the current fit (a majorise-minimise step)."""
         missing = ~obs
         for _ in range(MISSING_ITERATIONS if missing.any() else 1):
             Bf = np.where(missing, W @ self.A_.T, B)
             R = (Bf @ self.A_) * inv_s2 + prior_r
             W = smooth_box_qp(Hc, R, lam, lo, hi, W0=W, polish=int(polish), tol=tol)
         return W
+
+
+def smoothing_overlap(H: np.ndarray, lam: np.ndarray) -> int:
+    """Frames of context each side of a window for the smoothed solve to match the whole take's to 1e-8.
+
+    Without bounds the answer's dependence on a frame ``n`` frames away decays
+    like ``exp(−n h^{1/4}/√2)`` for the smallest eigenvalue ``h`` of
+    ``Λ^{-1/2} H Λ^{-1/2}`` (the second-difference penalty ``Λ``); bounds only
+    cut the coupling. The overlap is ``ln(1e8)`` of those decay lengths.
+    """
+    lam = np.maximum(np.asarray(lam, dtype=np.float64), 1e-300)
+    sc = 1.0 / np.sqrt(lam)
+    h = float(np.linalg.eigvalsh(H * sc[:, None] * sc[None, :])[0])
+    if not h > 0:
+        return np.iinfo(np.int32).max
+    return int(np.ceil(np.log(1e8) * np.sqrt(2.0) / h**0.25))
 
 
 class BoundedLSQSolver(_RigAwareSolver):
