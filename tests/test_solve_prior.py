@@ -143,17 +143,20 @@ def test_the_smoothed_solve_needs_no_per_frame_start(seed, missing):
 @settings(max_examples=6, deadline=None)
 @given(seed=st.integers(0, 2**16), window=st.integers(30, 120))
 def test_the_smoothed_solve_in_windows_equals_the_whole(seed, window):
-    """Windows with :func:`smoothing_overlap` frames of context each side give the whole input's bounded MAP."""
+    """Windows with :func:`smoothing_overlap` frames of context each side give the whole input's MAP: exactly
+    without bounds (the decay the overlap is computed for), within the ADMM tolerance with them."""
     from mocaptools.solve import rigaware
 
     est, X, _ = _take(np.random.default_rng(seed), 400)
-    whole = est.solve(X)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(rigaware, "SMOOTH_WINDOW", window)
-        parts = est.solve(X)
-    H = est._gram() / whole.noise**2 + np.linalg.inv(whole.prior_cov)
-    assert 0 < rigaware.smoothing_overlap(H, whole.smooth) < window  # windowed indeed
-    np.testing.assert_allclose(parts.weights, whole.weights, atol=1e-6)
+    for bounds, atol in ((None, 1e-6), ((0.0, 1.0), 5e-3)):  # no overlap: 4e-4 without bounds
+        est.bounds = bounds
+        whole = est.solve(X)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(rigaware, "SMOOTH_WINDOW", window)
+            parts = est.solve(X)
+        H = est._gram() / whole.noise**2 + np.linalg.inv(whole.prior_cov)
+        assert 0 < rigaware.smoothing_overlap(H, whole.smooth) < window  # windowed indeed
+        np.testing.assert_allclose(parts.weights, whole.weights, rtol=0, atol=atol)
 
 
 def test_em_on_a_subsample_of_a_long_take(monkeypatch):

@@ -272,10 +272,11 @@ def smoothing_overlap(H: np.ndarray, lam: np.ndarray) -> int:
     ``Λ^{-1/2} H Λ^{-1/2}`` (the second-difference penalty ``Λ``); bounds only
     cut the coupling. The overlap is ``ln(1e8)`` of those decay lengths.
     """
-    lam = np.maximum(np.asarray(lam, dtype=np.float64), 1e-300)
+    lam = np.asarray(lam, dtype=np.float64)
+    lam = np.maximum(lam, 1e-9 * lam.max())  # as smooth_box_qp floors it
     sc = 1.0 / np.sqrt(lam)
     h = float(np.linalg.eigvalsh(H * sc[:, None] * sc[None, :])[0])
-    if not h > 0:
+    if not (np.isfinite(h) and h > 0):
         return np.iinfo(np.int32).max
     return int(np.ceil(np.log(1e8) * np.sqrt(2.0) / h**0.25))
 
