@@ -499,7 +499,7 @@ class PriorLSQSolver(_RigAwareSolver):
         if lam.any() and N >= 3:
             # the coupled problem is strictly convex: any feasible start reaches its one answer, so the
             # per-frame bounded solve before it is not needed (the EM's posterior means, clipped, start it)
-            start = np.clip(M, lo, hi) if W0 is None else np.asarray(W0, dtype=np.float64)
+            start = np.asarray(W0, dtype=np.float64) if W0 is not None else M if lo is None else np.clip(M, lo, hi)
             W = self._smoothed(Hc, B, obs, prior_r, inv_s2, lam, lo, hi, start, polish,
                                tol=SMOOTH_TOL if polish else QUICK_TOL)
         else:
