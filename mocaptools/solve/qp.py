@@ -61,6 +61,11 @@ def single_blas(func):
     return wrapper
 
 
+def _system(H, R) -> tuple[np.ndarray, np.ndarray]:
+    """The normal matrix and right-hand sides as float64, ``R`` as (N, L) even for one frame."""
+    return np.asarray(H, dtype=np.float64), np.atleast_2d(np.asarray(R, dtype=np.float64))
+
+
 def _bounds(lo, hi, L: int) -> tuple[np.ndarray, np.ndarray]:
     lo = np.broadcast_to(np.asarray(-np.inf if lo is None else lo, dtype=np.float64), (L,)).copy()
     hi = np.broadcast_to(np.asarray(np.inf if hi is None else hi, dtype=np.float64), (L,)).copy()
@@ -241,8 +246,7 @@ def box_qp(
     -------
     W : array of shape (N, L)
     """
-    R = np.atleast_2d(np.asarray(R, dtype=np.float64))
-    H = np.asarray(H, dtype=np.float64)
+    H, R = _system(H, R)
     N, L = R.shape
     lo, hi = _bounds(lo, hi, L)
     if H.ndim == 2:
@@ -517,8 +521,7 @@ def smooth_box_qp(
     -------
     W : array of shape (N, L)
     """
-    R = np.atleast_2d(np.asarray(R, dtype=np.float64))
-    H = np.asarray(H, dtype=np.float64)
+    H, R = _system(H, R)
     N, L = R.shape
     if H.shape != (L, L):
         raise SolveError(f"smoothed solve needs one (L, L) normal matrix shared by all frames, got {H.shape}")
