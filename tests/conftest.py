@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+#: ``HYPOTHESIS_PROFILE=ci`` (set by .ci/run): the property tests draw the same examples on every run, so a
+#: submission passes or fails on its code, not on the draw; a developer's run keeps exploring new examples.
+settings.register_profile("ci", derandomize=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"

@@ -198,8 +198,8 @@ def test_kabsch_qcp_matches_the_svd(seed, k, noise):
     V[:, :, 2] *= d[:, None]
     np.testing.assert_allclose(R, V @ U.transpose(0, 2, 1), atol=1e-8)
     assert ok.all() and np.allclose(np.linalg.det(R), 1.0)
-    e0 = np.zeros(n)  # a bound of 0 for the top eigenvalue is wrong, so QCP is not sure and the SVD answers
-    R2, ok2 = _nearest_rotation(H, e0)
+    unknown = np.full(n, np.nan)  # no bound for the top eigenvalue: QCP cannot start, so it is not sure and the SVD answers
+    R2, ok2 = _nearest_rotation(H, unknown)
     np.testing.assert_allclose(R2, R, atol=1e-8)
 
 

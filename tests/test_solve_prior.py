@@ -134,8 +134,9 @@ def test_the_smoothed_solve_needs_no_per_frame_start(seed, missing):
     H = est._gram() * inv_s2 + prec
     per_frame = est._per_frame(H, B, obs, prec, prec @ got.prior_mean, inv_s2, lo, hi)
     old = est._smoothed(H, B, obs, prec @ got.prior_mean, inv_s2, got.smooth, lo, hi, per_frame)
-    # the same answer; missing coordinates are re-filled a fixed number of times, from the other start
-    assert np.abs(got.weights - old).max() < (1e-3 if missing else 1e-9)
+    # the same answer; missing coordinates are re-filled a fixed number of times, from the other start (up to
+    # 1e-3 apart on 40 random takes; a start that changed the answer would be 1e-2 or more apart)
+    assert np.abs(got.weights - old).max() < (5e-3 if missing else 1e-9)
     assert np.abs(est.solve(X, polish=False).weights - got.weights).max() < 5e-3
     assert est.solve(X).weights.tobytes() == got.weights.tobytes()
 
