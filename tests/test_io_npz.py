@@ -58,3 +58,18 @@ def test_not_a_zip(tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"junk")
     with pytest.raises(ReadError, match="junk.npz: not an .npz of marker arrays"):
         read_markers(tmp_path / "junk.npz")
+
+
+def test_an_unknown_zip_compression_is_named(tmp_path):
+    """A member packed with a method zipfile cannot read (here 99, e.g. AES or zstd from another tool)."""
+    path = tmp_path / "odd.npz"
+    np.savez(path, positions=np.zeros((4, 2, 3)), rate=30.0)
+    data = bytearray(path.read_bytes())
+    for signature, offset in ((b"PK\x03\x04", 8), (b"PK\x01\x02", 10)):  # local and central headers
+        at = data.find(signature)
+        while at >= 0:
+            data[at + offset : at + offset + 2] = (99).to_bytes(2, "little")
+            at = data.find(signature, at + 4)
+    path.write_bytes(bytes(data))
+    with pytest.raises(ReadError, match=r"odd.npz: not an .npz of marker arrays \(ValueError: .*compression method 99"):
+        read_markers(path)

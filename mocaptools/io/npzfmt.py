@@ -23,6 +23,8 @@ from . import Format, atomic_path
 #: A member may expand to at most this many times its compressed size (plus a small allowance); a bomb does not.
 MAX_RATIO = 200
 _ALLOWANCE = 1 << 20
+#: The zip compression methods Python's zipfile reads (numpy writes stored or deflate).
+_COMPRESSIONS = frozenset({zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA})
 
 
 def load_arrays(path: str | Path, what: str) -> dict[str, np.ndarray]:
@@ -38,13 +40,15 @@ def load_arrays(path: str | Path, what: str) -> dict[str, np.ndarray]:
                     if (name := info.filename).endswith(".npy")}
     except FileNotFoundError:
         raise ReadError(f"{path}: no such file") from None
-    except (OSError, ValueError, zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, zlib.error,
-            NotImplementedError, RuntimeError) as exc:  # zipfile raises NotImplementedError for an unknown compression
+    except (OSError, ValueError, zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, zlib.error, RuntimeError) as exc:
         raise ReadError(f"{path}: not {what} ({type(exc).__name__}: {exc})") from None
 
 
 def _member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: str | Path) -> np.ndarray:
-    """One ``.npy`` member, its sizes checked before it is read."""
+    """One ``.npy`` member, its compression and sizes checked before it is read."""
+    if info.compress_type not in _COMPRESSIONS:
+        raise ValueError(f"member {info.filename!r} uses zip compression method {info.compress_type}, "
+                         f"which is not stored, deflate, bzip2 or lzma")
     if info.file_size > MAX_RATIO * info.compress_size + _ALLOWANCE:
         raise ValueError(f"member {info.filename!r} expands {info.compress_size} bytes to {info.file_size} "
                          f"(more than {MAX_RATIO}x): refused")

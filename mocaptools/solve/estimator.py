@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from sklearn.utils.validation import check_array, check_is_fitted
+from sklearn.utils.validation import check_array, check_is_fitted, check_X_y
 
 from .linear import LinearMap
 from .params import saved_params
@@ -59,6 +59,18 @@ def plain(v: Any) -> Any:
 
 def as_2d_y(Y: np.ndarray) -> tuple[np.ndarray, bool]:
     return (Y[:, None], True) if Y.ndim == 1 else (Y, False)
+
+
+def check_training(est, X: np.ndarray, Y: np.ndarray, *, allow_nan: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """``X, Y`` checked for ``fit`` (NaN allowed in X only with ``allow_nan``), Y as 2-D; sets ``y_1d_``,
+    ``n_features_in_`` and ``n_outputs_``."""
+    X, Y = check_X_y(X, Y, dtype=np.float64, multi_output=True, y_numeric=True,
+                     ensure_all_finite="allow-nan" if allow_nan else True)
+    if allow_nan and np.isnan(Y).any():
+        raise ValueError("Input Y contains NaN.")
+    Y, est.y_1d_ = as_2d_y(Y)
+    est.n_features_in_, est.n_outputs_ = X.shape[1], Y.shape[1]
+    return X, Y
 
 
 def check_features(est, X: np.ndarray, *, allow_nan: bool = False) -> np.ndarray:

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
-from sklearn.utils.validation import check_is_fitted, check_X_y
+from sklearn.utils.validation import check_is_fitted
 from threadpoolctl import threadpool_limits
 
 from ..params import COUNT, NON_NEGATIVE, POSITIVE, RANDOM_STATE, Integral, Interval, StrOptions
-from .estimator import StateMixin, as_2d_y, check_features, multi_output_tags
+from .estimator import StateMixin, check_features, check_training, multi_output_tags
 from .kernels import KERNELS, NOISE_FRACTION, kernel_matrix, lbfgs_capped, median_length_scale
 from .linear import fit_ridge
 from .params import validate
@@ -43,9 +43,7 @@ class RidgeSolver(StateMixin, RegressorMixin, BaseEstimator):
 
     def fit(self, X: np.ndarray, Y: np.ndarray) -> "RidgeSolver":
         validate(self)
-        X, Y = check_X_y(X, Y, dtype=np.float64, multi_output=True, y_numeric=True)
-        Y, self.y_1d_ = as_2d_y(Y)
-        self.n_features_in_, self.n_outputs_ = X.shape[1], Y.shape[1]
+        X, Y = check_training(self, X, Y)
         self.linear_ = fit_ridge(X, Y, self.alpha)
         return self
 
@@ -123,9 +121,7 @@ class ExactGPSolver(StateMixin, RegressorMixin, BaseEstimator):
         from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
 
         validate(self)
-        X, Y = check_X_y(X, Y, dtype=np.float64, multi_output=True, y_numeric=True)
-        Y, self.y_1d_ = as_2d_y(Y)
-        self.n_features_in_, self.n_outputs_ = X.shape[1], Y.shape[1]
+        X, Y = check_training(self, X, Y)
         self.linear_ = fit_ridge(X, Y) if self.linear else None
         self.y_mean_ = Y.mean(0)
         R = Y - (self.linear_.predict(X) if self.linear_ is not None else self.y_mean_)

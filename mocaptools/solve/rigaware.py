@@ -23,12 +23,12 @@ from typing import Any
 
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
-from sklearn.utils.validation import check_is_fitted, check_X_y
+from sklearn.utils.validation import check_is_fitted
 
 from ..errors import SolveError
 from ..linalg import thin_svd
 from ..params import NON_NEGATIVE, NON_NEGATIVE_INT, POSITIVE, Interval, Real, StrOptions
-from .estimator import StateMixin, as_2d_y, check_features, multi_output_tags
+from .estimator import StateMixin, check_features, check_training, multi_output_tags
 from .prior import rom_prior
 from .params import TYPICAL_NOISE_MM, validate
 from .qp import box_qp, single_blas, smooth_box_qp
@@ -163,11 +163,7 @@ class _RigAwareSolver(StateMixin, RegressorMixin, BaseEstimator):
         return lo, hi
 
     def _fit_basis(self, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
-        X, Y = check_X_y(X, Y, dtype=np.float64, multi_output=True, y_numeric=True, ensure_all_finite="allow-nan")
-        if np.isnan(Y).any():
-            raise ValueError("Input Y contains NaN.")
-        Y, self.y_1d_ = as_2d_y(Y)
-        self.n_features_in_, self.n_outputs_ = X.shape[1], Y.shape[1]
+        X, Y = check_training(self, X, Y, allow_nan=True)
         design = np.hstack([np.ones((Y.shape[0], 1)), Y])
         miss = np.isnan(X)
         if not miss.any():
