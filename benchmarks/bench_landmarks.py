@@ -9,12 +9,16 @@ landmark-free actor_A, how far each empirical layout lands from the same
 layout placed with actor_A's own landmarks (mm per marker, over the
 markers of the same name: a MAN set is pruned on each rig, a few differ). The baseline
 in the same run is the similarity alignment alone (no ICP, no non-rigid
-step): what the registration adds.
+step): what the registration adds. Last, the same transfer as a user gets it:
+``mocaptools rig landmarks`` on each rig written as a landmark-free ``.glb``.
 """
 
 from __future__ import annotations
 
+import subprocess
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -69,6 +73,28 @@ def main() -> None:
         pa, pb = dict(zip(a.labels, a.positions(rig))), dict(zip(b.labels, b.positions(bare)))
         d = np.array([np.linalg.norm(pa[k] - pb[k]) for k in sorted(set(pa) & set(pb))]) * 1e3
         print(f"  {name:18s} {len(d):3d} of {len(pa):2d} markers in both: mean {d.mean():5.2f} max {d.max():5.2f}")
+
+    _through_the_cli()
+
+
+def _through_the_cli() -> None:
+    """``mocaptools rig landmarks BARE.glb -o OUT.glb`` (default options) against the rig's own landmarks."""
+    from mocaptools.io import read_rig, write_rig
+
+    print("through the CLI (`mocaptools rig landmarks` on a landmark-free .glb):")
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in RIGS:
+            rig = ict_rig(name)
+            truth = rig.landmark_positions()
+            rig.landmarks.clear()
+            rig.regions.clear()
+            bare, out = Path(tmp) / f"bare_{name}.glb", Path(tmp) / f"lm_{name}.glb"
+            write_rig(rig, bare)
+            t0 = time.perf_counter()
+            subprocess.run(["mocaptools", "rig", "landmarks", str(bare), "-o", str(out)], check=True, capture_output=True)
+            err = np.linalg.norm(read_rig(out).landmark_positions() - truth, axis=1) * 1e3
+            print(f"  {name:8s} all 68: mean {err.mean():5.2f} max {err.max():5.2f} mm | 17-67: mean "
+                  f"{err[17:].mean():5.2f} mm | {time.perf_counter() - t0:.1f} s (process)")
 
 
 if __name__ == "__main__":
