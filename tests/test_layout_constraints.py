@@ -150,6 +150,31 @@ def test_stabilisation_on_a_landmark_free_rig_goes_on_skin_no_shape_moves(sample
     assert gap.max() < 0.03  # still at the site: forehead, temples, nose bridge
 
 
+def test_stabilisation_goes_to_the_least_moving_skin_of_its_region_near_the_site(sample_rig):
+    from mocaptools.layout.constraints import STABILISATION_REACH
+
+    sites = ["forehead", "temple_R", "temple_L", "nose_bridge"]
+    # a region whose skin moves (as ICT's forehead and temples do): the face skin the shapes move least but not at all
+    moves = sample_rig.motion_range()
+    face = sample_rig.regions["face"]
+    region = face[(moves[face] > 0) & (moves[face] <= np.quantile(moves[face], 0.5))]
+    rig = Rig(sample_rig.neutral, sample_rig.triangles, sample_rig.deltas, sample_rig.shape_names,
+              dict(sample_rig.landmarks), {**sample_rig.regions, "stabilisation": region}, "moving-region")
+    ms = stabilisation_markers(rig, sites)
+    assert {m.vertex for m in ms} <= set(region.tolist())
+    frame = face_frame(rig)
+    L = rig.landmark_positions()
+    want = np.array([STABILISATION_SITES[s][0].point(L, frame) for s in sites])
+    nearest = np.array([region[np.linalg.norm(rig.neutral[region] - p, axis=1).argmin()] for p in want])
+    got = np.array([m.vertex for m in ms])
+    # each on the least-moving region vertex within reach of its site: never more motion than the nearest vertex
+    # (none within reach: the nearest)
+    for p, v, n in zip(want, got, nearest):
+        near = region[np.linalg.norm(rig.neutral[region] - p, axis=1) <= STABILISATION_REACH * frame.scale]
+        assert moves[v] == (moves[near].min() if near.size else moves[n])
+    assert (moves[got] <= moves[nearest]).all() and (moves[got] < moves[nearest]).any(), (moves[got], moves[nearest])
+
+
 def test_picker_keeps_spacing_pairs_partners_and_explains_failure(sample_rig):
     cand = candidate_vertices([sample_rig])
     p = Picker(sample_rig, cand, 12.0, True, context=" of the test")

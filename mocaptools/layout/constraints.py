@@ -185,6 +185,11 @@ STABILISATION_SITES: dict[str, tuple[SiteRule, str | None, str]] = {
                  "left temple, between the brow tail (26) and the jaw contour at the ear (16)"),
     "nose_bridge": (SiteRule({27: 0.6, 28: 0.4}), None, "nose bridge on the nasal bone, below landmark 27"),
 }
+#: How far (face units) a stabilisation site may move to the least-moving skin of the ``stabilisation`` region:
+#: 0.15 of the outer eye-corner distance, about 13 mm on an adult, half a temple's width.
+STABILISATION_REACH = 0.15
+#: Skin motions closer than this (metres) are the same: the site keeps its own place.
+RIGID_TIE_M = 5e-5
 #: The three sites of Face Robot-style stabilisation.
 STABILISATION3 = ("forehead", "temple_R", "temple_L")
 
@@ -193,7 +198,8 @@ def stabilisation_markers(rig, sites: Sequence[str], *, prefix: str = "STAB_") -
     """Head-stabilisation markers at named sites.
 
     Placed from the 68 landmarks; a rig region ``"stabilisation"`` (quasi-rigid
-    skin) restricts the snapping to it. A rig without landmarks gets both
+    skin) restricts the snapping to it, each site on the region's least-moving
+    skin near it (:func:`_least_moving`). A rig without landmarks gets both
     carried over (:mod:`mocaptools.landmarks`: the region is then the face
     skin no shape moves), unless it has its own region: the sites are then
     spread over it by farthest-point sampling.
@@ -226,6 +232,8 @@ def stabilisation_markers(rig, sites: Sequence[str], *, prefix: str = "STAB_") -
     frame = face_frame(rig)
     L = rig.neutral[landmark_ids(rig)]
     points = np.array([STABILISATION_SITES[s][0].point(L, frame) for s in sites])
+    if "stabilisation" in rig.regions:
+        points = _least_moving(rig, points, rig.regions["stabilisation"], STABILISATION_REACH * frame.scale)
     tri, bary, _ = snap(rig, points, region_triangles(rig, "stabilisation"))
     out = []
     for site, t, b in zip(sites, tri, bary):
@@ -233,6 +241,32 @@ def stabilisation_markers(rig, sites: Sequence[str], *, prefix: str = "STAB_") -
         vertex = int(rig.triangles[t][int(np.argmax(b))])
         partner = prefix + mirror if mirror in sites else None
         out.append(Marker(prefix + site, int(t), tuple(b), vertex, partner, STABILISATION, note))
+    return out
+
+
+def _least_moving(rig, points: np.ndarray, region: np.ndarray, reach: float) -> np.ndarray:
+    """Each site moved to the vertex of ``region`` within ``reach`` of it that the rig's shapes move least.
+
+    Whatever the expressions move a stabilisation marker by goes straight
+    into the head pose solved from it, so on a rig whose quasi-rigid skin
+    still moves (ICT's forehead and temples: 0.6-1.8 mm) the least-moving
+    skin near the site serves it best; within :data:`STABILISATION_REACH`
+    the site keeps its meaning (forehead, temple). Where the nearest vertex
+    already moves least (rigid skin), the point stays.
+    """
+    from scipy.spatial import cKDTree
+
+    region = np.asarray(region, dtype=np.int64)
+    if region.size == 0 or not rig.n_shapes:
+        return points
+    moves = rig.motion_range()[region]
+    tree = cKDTree(rig.neutral[region])
+    out = np.array(points, dtype=np.float64)
+    for k, (near, within) in enumerate(zip(tree.query(points)[1], tree.query_ball_point(points, reach))):
+        within = np.asarray(within if within else [near], dtype=np.int64)
+        best = within[np.argmin(moves[within])]
+        if moves[best] < moves[near] - RIGID_TIE_M:
+            out[k] = rig.neutral[region[best]]
     return out
 
 
