@@ -4,7 +4,9 @@ For ICT generic and actor_A … actor_D (landmarks removed before the
 transfer): mean and largest landmark error in mm, all 68 and without the
 jaw contour (0-16), then per group (mean / max: the jaw contour's side 0-3
 and 13-16, its lower part 4-12, brows, nose, eyes, outer and inner lips),
-the registration's fit and time. Then, on a
+the registration's fit and time, and the jaw contour per landmark with how
+far the rig's own landmark skin turns from the view there (near 90°, on the
+outline, a point's depth is poorly fixed by where it is seen). Then, on a
 landmark-free actor_A, how far each empirical layout lands from the same
 layout placed with actor_A's own landmarks (mm per marker, over the
 markers of the same name: a MAN set is pruned on each rig, a few differ). The baseline
@@ -47,6 +49,20 @@ def _similarity_only(rig) -> np.ndarray:
     return _nearest_vertices(rig.neutral, rig.triangles, rig.trimesh(), points)
 
 
+def _view_angles(rig, ids: np.ndarray) -> np.ndarray:
+    """How far the skin at ``ids`` turns from the template's view axis after the similarity (degrees; 90: the
+    outline seen from the front): the nearer 90°, the less a point's (x, y) on the contour fixes its depth."""
+    import trimesh
+
+    from mocaptools.landmarks import _Front, _similarity
+    from mocaptools.sample import make_sample_rig
+
+    T0, _ = _similarity(make_sample_rig(), rig)
+    mesh = trimesh.Trimesh(trimesh.transform_points(rig.neutral, np.linalg.inv(T0)), rig.triangles, process=False)
+    cos = mesh.vertex_normals[ids, 2] * _Front.of(mesh).facing
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
 def main() -> None:
     for name in RIGS:
         rig = ict_rig(name)
@@ -63,6 +79,8 @@ def main() -> None:
               f"max {err[17:].max():5.2f} mm | jaw 0-16 mean {err[:17].mean():5.2f} | similarity only: mean "
               f"{base.mean():5.2f} ({base.mean() / err.mean():.2f}x) | fit {t.fit_mm:.2f} mm, {seconds:.1f} s")
         print("         " + " | ".join(f"{g} {err[i].mean():4.1f} / {err[i].max():4.1f}" for g, i in GROUPS.items()))
+        print("         jaw contour 0-16, mm:      " + " ".join(f"{e:4.1f}" for e in err[:17]))
+        print("         its own skin's angle to the view, °: " + " ".join(f"{a:2.0f}" for a in _view_angles(rig, truth[:17])))
     rig, bare = ict_rig("actor_A"), ict_rig("actor_A")
     bare.landmarks.clear()
     bare.regions.clear()
