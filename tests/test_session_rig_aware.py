@@ -112,3 +112,35 @@ def test_learned_models_are_not_pulled_by_the_rig_aware_steps(sample_rig):
     W = truth.curves.weights
     direct = vertex_rms_mm(rig, W, model.predict(captured))
     assert vertex_rms_mm(rig, W, convert(captured, sm).curves.weights) < 1.15 * direct
+
+
+def test_the_fast_solve_passes_its_tolerance_to_solvers_that_take_one(sample_rig, setup):
+    """A chunk's last solve (``steps.FINAL_TOL``, no pivoting step) runs the solver at that tolerance; a solver
+    whose ``solve`` takes no ``tol`` is still a fast solver, at its own."""
+    import types
+
+    from mocaptools.session.model import _fast_predict
+    from mocaptools.session.steps import FINAL_TOL
+
+    layout, _, truth = setup
+    model = train_model(sample_rig, layout, rom(sample_rig, 20.0), solver="prior")
+    sm = SessionModel.from_model(model, sample_rig)
+    P = truth.clean[:200] + np.random.default_rng(0).normal(scale=5e-5, size=truth.clean[:200].shape)
+    X = model.transform(P)
+    want = np.clip(model.solver.solve(X, polish=False, tol=FINAL_TOL).weights, 0.0, 1.0)
+    got = sm.fast(P, None, False, FINAL_TOL)[0]
+    np.testing.assert_array_equal(got, want)
+    quick = sm.fast(P, None, False)[0]  # the solver's own default without the polish (QUICK_TOL)
+    assert not np.array_equal(quick, got)
+    exact = sm.fast(P, None, True)[0]
+    assert np.abs(got - exact).max() < 5e-3
+
+    calls = []
+
+    class NoTol:
+        def solve(self, X, *, W0=None, polish=True):
+            calls.append(polish)
+            return types.SimpleNamespace(weights=np.zeros((X.shape[0], 2)))
+
+    fast = _fast_predict(types.SimpleNamespace(solver=NoTol(), transform=lambda P: P.reshape(len(P), -1)))
+    assert fast(np.zeros((3, 4, 3)), None, False, FINAL_TOL)[0].shape == (3, 2) and calls == [False]

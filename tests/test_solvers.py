@@ -168,9 +168,31 @@ def test_smooth_box_qp_matches_the_stacked_problem(seed):
     np.testing.assert_allclose(W, want, atol=1e-6)
 
 
-def test_second_difference_gram_is_dtd():
-    n = 7
-    D = np.zeros((n - 2, n))
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_admm_started_with_its_dual_at_the_answer_stays_there(seed):
+    """The dual implied by an answer is ADMM's fixed point: one iteration from the exact answer moves nothing,
+    while the zero dual moves the weights at bounds; from a perturbed answer it reaches the same minimiser."""
+    from mocaptools.solve import qp
+
+    A, B = ill_posed(seed, n=30, m=10, L=5)
+    lam = np.array([0.3, 1.0, 5.0, 20.0, 0.1])
+    H = A.T @ A + 1e-3 * np.eye(5)
+    R = B @ A
+    exact = smooth_box_qp(H, R, lam, tol=1e-10, max_iter=5000, polish=10)
+    lo, hi = qp._bounds(0.0, 1.0, 5)
+    kept = qp._admm(H, lam, R, lo, hi, exact, tol=1e-5, max_iter=1, dual_start=True)
+    np.testing.assert_allclose(kept, exact, atol=1e-9)
+    if ((exact <= 0) | (exact >= 1)).any():  # bound weights: the zero dual does not hold them there
+        assert np.abs(qp._admm(H, lam, R, lo, hi, exact, tol=1e-5, max_iter=1) - exact).max() > 1e-6
+    near = np.clip(exact + np.random.default_rng(seed).normal(scale=0.02, size=exact.shape), 0, 1)
+    warm = smooth_box_qp(H, R, lam, W0=near, tol=1e-10, max_iter=5000, polish=10, dual_start=True)
+    np.testing.assert_allclose(warm, exact, atol=1e-6)
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 3, 4, 7, 50])
+def test_second_difference_gram_is_dtd(n):
+    D = np.zeros((max(n - 2, 0), n))
     for i in range(n - 2):
         D[i, i : i + 3] = (1.0, -2.0, 1.0)
     G = D.T @ D

@@ -168,17 +168,21 @@ class SessionModel:
 
 
 def _fast_predict(model: Any) -> "FastPredict | None":
-    """``fast(P, W0, polish)`` of a model whose solver's ``solve`` takes them (rig-aware solvers), else None."""
+    """``fast(P, W0, polish, tol=None)`` of a model whose solver's ``solve`` takes them (rig-aware solvers), else None."""
     import inspect
 
     solver = model.solver
     solve = getattr(solver, "solve", None)
-    if solve is None or not {"W0", "polish"} <= set(inspect.signature(solve).parameters):
+    params = set(inspect.signature(solve).parameters) if solve is not None else set()
+    if not {"W0", "polish"} <= params:
         return None
+    takes_tol = "tol" in params
 
-    def fast(P: np.ndarray, W0: np.ndarray | None = None, polish: bool = False) -> tuple[np.ndarray, Any]:
+    def fast(P: np.ndarray, W0: np.ndarray | None = None, polish: bool = False,
+             tol: float | None = None) -> tuple[np.ndarray, Any]:
         X = model.transform(P)  # the model's own input preparation
-        info = solver.solve(X, W0=W0, polish=polish)
+        # ``tol``: the smoothed solve's tolerance, for solvers that take one (else their own)
+        info = solver.solve(X, W0=W0, polish=polish, **({"tol": tol} if takes_tol and tol is not None else {}))
         return np.clip(np.asarray(info.weights, dtype=np.float64).reshape(X.shape[0], -1), 0.0, 1.0), info
 
     # a final exact solve changes the answer only when the solver smooths over time or estimates per take (noise, prior)

@@ -30,6 +30,11 @@ ROBUST_STEPS, ROBUST_K, ROBUST_FLOOR_M = 3, 1.345, 0.5e-3
 #: least jitter of a marker capture (0.1 mm); on ICT takes the second refit moves markers by ~6 µm and changes
 #: the vertex error by 0.0001 mm.
 REFIT_TOL_M = 1e-5
+#: ADMM tolerance (relative residuals) of the last solve of a chunk's refits (``model.fast(..., tol=)``), which
+#: skips the smoothed solve's exact pivoting step (the banded factorisation of every free weight, more than half
+#: that solve's time, and on a face take it seldom settles). On the ICT bench take (72,000 frames) this moves
+#: the weights by at most 4e-4 and the vertex RMS by 1e-5 mm (benchmarks/bench_capture.py).
+FINAL_TOL = 1e-5
 
 
 def _rig_fill(inputs: np.ndarray, need: np.ndarray, seen: np.ndarray, model: SessionModel) -> tuple[np.ndarray, np.ndarray]:
@@ -202,9 +207,9 @@ def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.nda
     more than :data:`REFIT_TOL_M` are solved again (started from their
     weights), the others are where the last solve put them. With ``quick``
     the refits' solves start from the last weights and stop a smoothing
-    solver at its ADMM answer (``model.fast``); one exact solve of the last
-    winsorised markers gives the weights (for solvers that smooth or
-    estimate per take: ``fast.final``).
+    solver at its ADMM answer (``model.fast``); one more solve of the last
+    winsorised markers, to the tighter :data:`FINAL_TOL`, gives the weights
+    (for solvers that smooth or estimate per take: ``fast.final``).
     """
     winsor = np.full_like(inputs, np.nan)
     winsor[ok] = cur
@@ -227,7 +232,8 @@ def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.nda
             break
         W[mv], winsor[mv] = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv])
     if quick and getattr(model.fast, "final", True):
-        W[ok] = model.fast(winsor[ok], W[ok], True)[0]  # the take's prior again, from the refitted poses
+        # the take's prior again, from the refitted poses: ADMM to FINAL_TOL, without the exact pivoting step
+        W[ok] = model.fast(winsor[ok], W[ok], False, FINAL_TOL)[0]
     return W
 
 

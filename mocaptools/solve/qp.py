@@ -365,16 +365,10 @@ def _fallback(H: np.ndarray, R: np.ndarray, rows: np.ndarray, lo: np.ndarray, hi
 
 def second_difference_gram(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Diagonals (main, +1, +2) of ``D₂ᵀD₂`` for ``n`` frames (zeros when n < 3)."""
-    d0, d1, d2 = np.zeros(n), np.zeros(max(n - 1, 0)), np.zeros(max(n - 2, 0))
-    for i in range(n - 2):
-        c = (i, i + 1, i + 2)
-        w = (1.0, -2.0, 1.0)
-        for a in range(3):
-            d0[c[a]] += w[a] * w[a]
-        d1[i] += w[0] * w[1]
-        d1[i + 1] += w[1] * w[2]
-        d2[i] += w[0] * w[2]
-    return d0, d1, d2
+    if n < 3:
+        return np.zeros(n), np.zeros(max(n - 1, 0)), np.zeros(max(n - 2, 0))
+    rows = np.ones(n - 2)  # each of the n - 2 rows (1, -2, 1) adds its products to the three diagonals
+    return np.convolve(rows, [1.0, 4.0, 1.0]), np.convolve(rows, [-2.0, -2.0]), rows
 
 
 def _dtd_apply(W: np.ndarray) -> np.ndarray:
@@ -413,16 +407,23 @@ def _banded_solver(H, lam, free, diags):
         if both.any():
             u = max(u, int((pos[k:] - pos[:-k])[both].max()))
     ab = np.zeros((u + 1, nf))
+    flat = ab.reshape(-1)  # the band's entry (u + r − c, c) is flat[(u + r − c)·nf + c]
     ia, ib = np.triu_indices(L)
+    H_pairs = H[ia, ib] if H.ndim == 2 else None
     for s in range(0, N, BAND_BLOCK):
         e = min(s + BAND_BLOCK, N)
-        # within a frame: H (shared or per frame) plus λ_l · (D₂ᵀD₂)_nn on the diagonal
+        # within a frame: H (shared or per frame) plus λ_l · (D₂ᵀD₂)_nn on the diagonal; every (r, c) of the band
+        # is one pair of one frame or one shape across frames, so plain assignment (no accumulation) fills it
         n_idx, pair = np.nonzero(free[s:e, ia] & free[s:e, ib])
         n_idx += s
-        a, b = ia[pair], ib[pair]
-        hv = H[a, b] if H.ndim == 2 else H[n_idx, a, b]
-        r, c = pos[n_idx, a], pos[n_idx, b]
-        ab[u + r - c, c] += hv + np.where(a == b, lam[a] * diags[0][n_idx], 0.0)
+        a = ia[pair]
+        hv = H_pairs[pair] if H_pairs is not None else H[n_idx, a, ib[pair]]
+        r, c = pos[n_idx, a], pos[n_idx, ib[pair]]
+        flat[(u + r - c) * nf + c] = hv
+        d = np.flatnonzero(free[s:e])
+        dn, dl = np.divmod(d, L)
+        dc = pos[dn + s, dl]
+        flat[u * nf + dc] += lam[dl] * diags[0][dn + s]
         # across frames: the same shape at n and n+k, k = 1, 2
         for k in (1, 2):
             stop = min(e, N - k)
@@ -431,7 +432,7 @@ def _banded_solver(H, lam, free, diags):
             n_idx, l_idx = np.nonzero(free[s:stop] & free[s + k : stop + k])
             n_idx += s
             r, c = pos[n_idx, l_idx], pos[n_idx + k, l_idx]
-            ab[u + r - c, c] += lam[l_idx] * diags[k][n_idx]
+            flat[(u + r - c) * nf + c] = lam[l_idx] * diags[k][n_idx]
     try:
         cb = linalg.cholesky_banded(ab, overwrite_ab=True, lower=False, check_finite=False)  # ab is not needed again
     except linalg.LinAlgError:
@@ -443,13 +444,16 @@ def _objective(H, lam, R, W) -> float:
     return 0.5 * float((W * (_matvec(H, lam, W) - 2.0 * R)).sum())
 
 
-def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int) -> np.ndarray:
+def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool = False) -> np.ndarray:
     """ADMM on ``W = Z`` (Z in the box) with an exact W-step.
 
     With ``s_l = λ_l^{-1/2}`` and ``W = W′ diag(s)`` the penalty becomes
     ``½‖D₂W′‖²``; in the eigenbasis of ``diag(s) H diag(s)`` the W-step splits
     into L pentadiagonal systems ``(D₂ᵀD₂ + (h_l + ρ) I) x = t``, factorised
     once per ρ. ρ is rebalanced from the primal and dual residuals.
+    ``dual_start``: the dual starts at the bound multipliers ``W0`` implies
+    (:func:`_dual_start`), for a ``W0`` that is the answer to nearly the same
+    problem; otherwise at 0.
     """
     N, L = R.shape
     sc = 1.0 / np.sqrt(lam)
@@ -470,7 +474,7 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int) -> np.ndarray:
     rho = 1.0  # the penalty's own scale after the change of variables
     fac = factor(rho)
     Z = np.clip(W0 / sc, los, his)
-    U = np.zeros((N, L))
+    U = _dual_start(H, lam, R, Z * sc, Z, los, his, sc, rho) if dual_start else np.zeros((N, L))
     RV = Rs @ V
     scale = np.sqrt(N * L)
     for it in range(max_iter):
@@ -493,10 +497,28 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int) -> np.ndarray:
     return Z * sc
 
 
+def _dual_start(H, lam, R, W, Z, los, his, sc, rho: float) -> np.ndarray:
+    """ADMM's scaled dual for a start ``W`` (box-feasible; ``Z = W / sc``): the bound multipliers it implies.
+
+    At ADMM's fixed point the W-step's optimality gives ``U = −∇f(W)/ρ``
+    (scaled coordinates) on the weights at a bound, 0 on the free ones. From
+    a start near the answer (the previous solve of nearly the same markers)
+    the bound multipliers are then nearly right at once, instead of being
+    rebuilt from zero over tens of iterations (a fifth fewer iterations on a
+    face take's last solve; from a rough start, such as the EM's clipped
+    means, it costs iterations instead). Entries whose gradient points into
+    the box (the bound would not hold) start at 0.
+    """
+    G = (_matvec(H, lam, W) - R) * sc
+    low = (Z <= los) & (G > 0)
+    up = (Z >= his) & (G < 0)
+    return np.where(low | up, -G / rho, 0.0)
+
+
 @single_blas
 def smooth_box_qp(
     H: np.ndarray, R: np.ndarray, lam, lo=0.0, hi=1.0, *, W0: np.ndarray | None = None,
-    tol: float = 1e-5, max_iter: int = 300, polish: int = 1,
+    tol: float = 1e-5, max_iter: int = 300, polish: int = 1, dual_start: bool = False,
 ) -> np.ndarray:
     """Solve ``min Σ_n (½w_nᵀH w_n − r_nᵀw_n) + ½ Σ_l λ_l ‖D₂ w_{:,l}‖², lo ≤ w ≤ hi``.
 
@@ -516,6 +538,9 @@ def smooth_box_qp(
     lo, hi : float or array of shape (L,)
     W0 : array of shape (N, L), optional
         Starting point (e.g. the per-frame solution).
+    dual_start : bool
+        ``W0`` is the answer to nearly the same problem (a refit): ADMM's dual
+        starts at the bound multipliers it implies, not at 0.
 
     Returns
     -------
@@ -539,7 +564,7 @@ def smooth_box_qp(
         return W
     if W0 is None:
         W0 = box_qp(H, R, lo, hi)
-    Z = _admm(H, lam, R, lo, hi, np.asarray(W0, dtype=np.float64), tol=tol, max_iter=max_iter)
+    Z = _admm(H, lam, R, lo, hi, np.asarray(W0, dtype=np.float64), tol=tol, max_iter=max_iter, dual_start=dual_start)
     best, best_f = Z, _objective(H, lam, R, Z)
     tol_w, tol_g = _tolerances(H, R, lo, hi)
     state = _initial_state(Z, lo + tol_w, hi - tol_w)

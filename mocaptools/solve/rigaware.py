@@ -235,28 +235,29 @@ class _RigAwareSolver(StateMixin, RegressorMixin, BaseEstimator):
         return W
 
     def _smoothed(self, Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish: bool = True,
-                  tol: float = SMOOTH_TOL) -> np.ndarray:
+                  tol: float = SMOOTH_TOL, warm: bool = False) -> np.ndarray:
         """Frames coupled by smoothing, solved in windows of :data:`SMOOTH_WINDOW` frames (:func:`smoothing_overlap`
-        frames of context each side), so that memory does not grow with the input."""
+        frames of context each side), so that memory does not grow with the input. ``warm``: ``W`` is the answer
+        to nearly the same problem (a refit's), which also starts ADMM's dual (``smooth_box_qp(dual_start=)``)."""
         N = B.shape[0]
         ov = smoothing_overlap(Hc, lam)
         if N <= SMOOTH_WINDOW + 2 * ov or ov > SMOOTH_WINDOW:
-            return self._smoothed_window(Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish, tol)
+            return self._smoothed_window(Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish, tol, warm)
         out = np.empty_like(W)
         for s in range(0, N, SMOOTH_WINDOW):
             e = min(s + SMOOTH_WINDOW, N)
             a, b = max(s - ov, 0), min(e + ov, N)
-            part = self._smoothed_window(Hc, B[a:b], obs[a:b], prior_r, inv_s2, lam, lo, hi, W[a:b], polish, tol)
+            part = self._smoothed_window(Hc, B[a:b], obs[a:b], prior_r, inv_s2, lam, lo, hi, W[a:b], polish, tol, warm)
             out[s:e] = part[s - a : s - a + e - s]
         return out
 
-    def _smoothed_window(self, Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish, tol) -> np.ndarray:
+    def _smoothed_window(self, Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish, tol, warm=False) -> np.ndarray:
         """One window; missing coordinates re-filled from the current fit (a majorise-minimise step)."""
         missing = ~obs
         for _ in range(MISSING_ITERATIONS if missing.any() else 1):
             Bf = np.where(missing, W @ self.A_.T, B)
             R = (Bf @ self.A_) * inv_s2 + prior_r
-            W = smooth_box_qp(Hc, R, lam, lo, hi, W0=W, polish=int(polish), tol=tol)
+            W = smooth_box_qp(Hc, R, lam, lo, hi, W0=W, polish=int(polish), tol=tol, dual_start=warm)
         return W
 
 
@@ -479,9 +480,12 @@ class PriorLSQSolver(_RigAwareSolver):
         return float(STRENGTH_GRID[int(np.argmin(rms))]), {float(nu): float(r) for nu, r in zip(STRENGTH_GRID, rms)}
 
     @single_blas
-    def solve(self, X: np.ndarray, *, W0: np.ndarray | None = None, polish: bool = True) -> RigSolveResult:
+    def solve(self, X: np.ndarray, *, W0: np.ndarray | None = None, polish: bool = True,
+              tol: float | None = None) -> RigSolveResult:
         """Weights and the noise, prior and smoothness the solve used (``W0``, ``polish``: as in
-        :meth:`BoundedLSQSolver.solve`)."""
+        :meth:`BoundedLSQSolver.solve`; ``tol``: the smoothed solve's ADMM tolerance, by default
+        :data:`SMOOTH_TOL` with the polish and :data:`QUICK_TOL` without). A ``W0`` (a refit's last answer)
+        also starts the smoothed solve's dual."""
         B, obs, lo, hi = self._inputs(X)
         N, L = B.shape[0], self.A_.shape[1]
         sigma = self._noise(B)
@@ -496,8 +500,9 @@ class PriorLSQSolver(_RigAwareSolver):
             # the coupled problem is strictly convex: any feasible start reaches its one answer, so the
             # per-frame bounded solve before it is not needed (the EM's posterior means, clipped, start it)
             start = np.asarray(W0, dtype=np.float64) if W0 is not None else M if lo is None else np.clip(M, lo, hi)
-            W = self._smoothed(Hc, B, obs, prior_r, inv_s2, lam, lo, hi, start, polish,
-                               tol=SMOOTH_TOL if polish else QUICK_TOL)
+            if tol is None:
+                tol = SMOOTH_TOL if polish else QUICK_TOL
+            W = self._smoothed(Hc, B, obs, prior_r, inv_s2, lam, lo, hi, start, polish, tol=tol, warm=W0 is not None)
         else:
             W = self._per_frame(Hc, B, obs, prec, prior_r, inv_s2, lo, hi, W0)
         return RigSolveResult(W, sigma, lam, mu, cov)
