@@ -32,8 +32,9 @@ ROBUST_STEPS, ROBUST_K, ROBUST_FLOOR_M = 3, 1.345, 0.5e-3
 REFIT_TOL_M = 1e-5
 #: ADMM tolerance (relative residuals) of the last solve of a chunk's refits (``model.fast(..., tol=)``), which
 #: skips the smoothed solve's exact pivoting step (the banded factorisation of every free weight, more than half
-#: that solve's time, and on a face take it seldom settles). On the ICT bench take (72,000 frames) this moves
-#: the weights by at most 4e-4 and the vertex RMS by 1e-5 mm (benchmarks/bench_capture.py).
+#: that solve's time, and on a face take it seldom settles). On the ICT bench take (benchmarks/bench_capture.py,
+#: 72,000 frames) it moves the weights by at most 4e-4 (a frame's vertices by at most 8e-4 mm RMS) and the
+#: vertex RMS against the truth by 1e-7 mm, for 30 % less CPU time.
 FINAL_TOL = 1e-5
 
 
