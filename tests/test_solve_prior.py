@@ -174,3 +174,41 @@ def test_em_on_a_subsample_of_a_long_take(monkeypatch):
     assert np.abs(np.sqrt(np.diag(sub.prior_cov)) - np.sqrt(np.diag(full.prior_cov))).max() < 0.02
     err = lambda W: np.sqrt(((W - truth) ** 2).mean())  # noqa: E731
     assert err(sub.weights) < 1.05 * err(full.weights)
+
+
+@settings(max_examples=5, deadline=None)
+@given(seed=st.integers(0, 2**16))
+def test_the_em_with_missing_coordinates_matches_a_frame_by_frame_em(seed):
+    """The EM's E-steps (the likelihood precision of each incomplete frame computed once for all steps) give the
+    take's prior and posterior means of the textbook EM, written frame by frame."""
+    rng = np.random.default_rng(seed)
+    est, X, _ = _take(rng, 60)
+    est.em_iter, est.prior_strength_ = 3, 10.0
+    X[rng.random(X.shape) < 0.1] = np.nan
+    B, obs, lo, hi = est._inputs(X)
+    sigma = 1e-4
+    inv_s2 = 1.0 / sigma**2
+    mu, cov, M, _ = est._adapt_prior(B, obs, est._gram() * inv_s2, inv_s2)
+
+    A, L = est.A_, est.A_.shape[1]
+    nu, mu0, cov0 = est._strength(), est.prior_mean_, est.prior_cov_
+    m, c = mu0.copy(), cov0 + np.diag(np.broadcast_to((hi - lo) ** 2 / 12.0, (L,)))
+
+    def posterior(m, c):
+        prec = np.linalg.inv(c)
+        out, P_sum = [], np.zeros((L, L))
+        for n in range(len(B)):
+            o = obs[n]
+            Pn = np.linalg.inv(A[o].T @ A[o] * inv_s2 + prec)
+            out.append(Pn @ (A[o].T @ B[n, o] * inv_s2 + prec @ m))
+            P_sum += Pn
+        return np.array(out), P_sum
+
+    for _ in range(3):
+        Mn, P_sum = posterior(m, c)
+        m = (nu * mu0 + Mn.sum(0)) / (nu + len(B))
+        d0, dM = m - mu0, Mn - m
+        c = (nu * (cov0 + np.outer(d0, d0)) + dM.T @ dM + P_sum) / (nu + len(B))
+    np.testing.assert_allclose(mu, m, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(cov, c, rtol=1e-6, atol=1e-9 * np.abs(c).max())
+    np.testing.assert_allclose(M, posterior(m, c)[0], rtol=1e-6, atol=1e-8)

@@ -540,25 +540,35 @@ class PriorLSQSolver(_RigAwareSolver):
         scale = N / sub.size
         AtB = (np.where(obs, B, 0.0) @ self.A_) * inv_s2
 
-        def e_step(rows: np.ndarray, prec: np.ndarray, Pc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        def frames(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+            """What the E-steps of ``rows`` share whatever the prior: AᵀB/σ², which frames are complete, and the
+            likelihood precision of each incomplete one (computed once, not once per EM step)."""
             full = obs[rows].all(1)
-            M = (AtB[rows] + prec @ mu) @ Pc
-            P_sum = Pc * int(full.sum())
             part = rows[~full]
+            G = None
             if part.size:
                 Am = obs[part][:, :, None] * self.A_[None]
-                Pn = np.linalg.inv(np.einsum("nmi,mj->nij", Am, self.A_) * inv_s2 + prec)
-                M[~full] = np.einsum("nij,nj->ni", Pn, AtB[part] + prec @ mu)
+                G = np.einsum("nmi,mj->nij", Am, self.A_) * inv_s2
+            return AtB[rows], full, G
+
+        def e_step(shared, prec: np.ndarray, Pc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            AtB_r, full, G = shared
+            M = (AtB_r + prec @ mu) @ Pc
+            P_sum = Pc * int(full.sum())
+            if G is not None:
+                Pn = np.linalg.inv(G + prec)
+                M[~full] = np.einsum("nij,nj->ni", Pn, AtB_r[~full] + prec @ mu)
                 P_sum = P_sum + Pn.sum(0)
             return M, P_sum
 
+        sub_frames = frames(sub) if iters else None
         for it in range(iters + 1):
             prec = _inv_spd(cov)
             Pc = _inv_spd(AtA + prec)
             if it == iters:
-                M, _ = e_step(np.arange(N), prec, Pc)
+                M, _ = e_step(frames(np.arange(N)), prec, Pc)
                 break
-            M, P_sum = e_step(sub, prec, Pc)
+            M, P_sum = e_step(sub_frames, prec, Pc)
             mu = (nu * mu0 + scale * M.sum(0)) / (nu + N)
             dM = M - mu
             d0 = mu - mu0
