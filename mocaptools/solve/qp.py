@@ -477,16 +477,21 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool 
     U = _dual_start(H, lam, R, Z * sc, Z, los, his, sc, rho) if dual_start else np.zeros((N, L))
     RV = Rs @ V
     scale = np.sqrt(N * L)
+    # every step into preallocated (N, L) buffers: fresh arrays of this size cost more than the arithmetic
+    T, Wp, Wr, Zn, tmp = (np.empty((N, L)) for _ in range(5))
     for it in range(max_iter):
-        T = RV + rho * ((Z - U) @ V)
-        T = linalg.cho_solve_banded((fac, False), T.T.ravel(), check_finite=False).reshape(L, N).T
-        Wp = T @ V.T
-        Wr = RELAX * Wp + (1.0 - RELAX) * Z
-        Zn = np.clip(Wr + U, los, his)
-        U += Wr - Zn
-        r_prim = float(np.linalg.norm(Wp - Zn))
-        r_dual = rho * float(np.linalg.norm(Zn - Z))
-        Z = Zn
+        np.matmul(np.subtract(Z, U, out=tmp), V, out=T)
+        T *= rho
+        T += RV
+        X = linalg.cho_solve_banded((fac, False), T.T.ravel(), check_finite=False).reshape(L, N).T
+        np.matmul(X, V.T, out=Wp)
+        np.multiply(Wp, RELAX, out=Wr)
+        Wr += np.multiply(Z, 1.0 - RELAX, out=tmp)
+        np.minimum(np.maximum(np.add(Wr, U, out=Zn), los, out=Zn), his, out=Zn)
+        U += np.subtract(Wr, Zn, out=tmp)
+        r_prim = float(np.linalg.norm(np.subtract(Wp, Zn, out=tmp)))
+        r_dual = rho * float(np.linalg.norm(np.subtract(Zn, Z, out=tmp)))
+        Z, Zn = Zn, Z
         if r_prim <= tol * (scale + max(np.linalg.norm(Wp), np.linalg.norm(Z))) and r_dual <= tol * (scale + rho * np.linalg.norm(U)):
             break
         if it % 10 == 9 and (r_prim > 10 * r_dual or r_dual > 10 * r_prim):
