@@ -25,9 +25,9 @@ QUIET_FRACTION, QUIET_MIN = 1 / 3, 4
 #: Marker motion (m, RMS over the shapes) at which a marker counts half in the pose refit.
 RIGID_SCALE_M = 1e-3
 Predict = Callable[[np.ndarray], np.ndarray]
-#: ``fast(P, W0, polish)`` → ``(W, info)``: weights of markers ``P`` started from the guess ``W0``, the smoothed
-#: solve exact or not.
-FastPredict = Callable[[np.ndarray, "np.ndarray | None", bool], tuple[np.ndarray, Any]]
+#: ``fast(P, W0, polish, tol=None)`` → ``(W, info)``: weights of markers ``P`` started from the guess ``W0``, the
+#: smoothed solve exact or not, to the ADMM tolerance ``tol`` (None: the solver's own).
+FastPredict = Callable[..., tuple[np.ndarray, Any]]
 
 
 @dataclass(eq=False)
@@ -55,9 +55,10 @@ class SessionModel:
     rig_path : str or None
         The rig file the model was trained on (for glTF output).
     fast : callable or None
-        For solvers that take them (the rig-aware ones): ``fast(P, W0, polish)``,
-        the prediction started from a guess, with ``polish=False`` the
-        smoothed solve left at its ADMM answer: the pose refits' cheap solves.
+        For solvers that take them (the rig-aware ones): ``fast(P, W0, polish,
+        tol=None)``, the prediction started from a guess, with ``polish=False``
+        the smoothed solve left at its ADMM answer (to ``tol``, for solvers
+        whose ``solve`` takes one): the pose refits' cheap solves.
     """
 
     layout: Any
