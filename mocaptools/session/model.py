@@ -25,9 +25,9 @@ QUIET_FRACTION, QUIET_MIN = 1 / 3, 4
 #: Marker motion (m, RMS over the shapes) at which a marker counts half in the pose refit.
 RIGID_SCALE_M = 1e-3
 Predict = Callable[[np.ndarray], np.ndarray]
-#: ``fast(P, W0, polish)`` → ``(W, info)``: weights of markers ``P`` started from the guess ``W0``, the smoothed
-#: solve exact or not.
-FastPredict = Callable[[np.ndarray, "np.ndarray | None", bool], tuple[np.ndarray, Any]]
+#: ``fast(P, W0, polish, tol=None)`` → ``(W, info)``: weights of markers ``P`` started from the guess ``W0``, the
+#: smoothed solve exact or not, to the ADMM tolerance ``tol`` (None: the solver's own).
+FastPredict = Callable[..., tuple[np.ndarray, Any]]
 
 
 @dataclass(eq=False)
@@ -55,9 +55,10 @@ class SessionModel:
     rig_path : str or None
         The rig file the model was trained on (for glTF output).
     fast : callable or None
-        For solvers that take them (the rig-aware ones): ``fast(P, W0, polish)``,
-        the prediction started from a guess, with ``polish=False`` the
-        smoothed solve left at its ADMM answer: the pose refits' cheap solves.
+        For solvers that take them (the rig-aware ones): ``fast(P, W0, polish,
+        tol=None)``, the prediction started from a guess, with ``polish=False``
+        the smoothed solve left at its ADMM answer (to ``tol``, for solvers
+        whose ``solve`` takes one): the pose refits' cheap solves.
     """
 
     layout: Any
@@ -168,17 +169,21 @@ class SessionModel:
 
 
 def _fast_predict(model: Any) -> "FastPredict | None":
-    """``fast(P, W0, polish)`` of a model whose solver's ``solve`` takes them (rig-aware solvers), else None."""
+    """``fast(P, W0, polish, tol=None)`` of a model whose solver's ``solve`` takes them (rig-aware solvers), else None."""
     import inspect
 
     solver = model.solver
     solve = getattr(solver, "solve", None)
-    if solve is None or not {"W0", "polish"} <= set(inspect.signature(solve).parameters):
+    params = set(inspect.signature(solve).parameters) if solve is not None else set()
+    if not {"W0", "polish"} <= params:
         return None
+    takes_tol = "tol" in params
 
-    def fast(P: np.ndarray, W0: np.ndarray | None = None, polish: bool = False) -> tuple[np.ndarray, Any]:
+    def fast(P: np.ndarray, W0: np.ndarray | None = None, polish: bool = False,
+             tol: float | None = None) -> tuple[np.ndarray, Any]:
         X = model.transform(P)  # the model's own input preparation
-        info = solver.solve(X, W0=W0, polish=polish)
+        # ``tol``: the smoothed solve's tolerance, for solvers that take one (else their own)
+        info = solver.solve(X, W0=W0, polish=polish, **({"tol": tol} if takes_tol and tol is not None else {}))
         return np.clip(np.asarray(info.weights, dtype=np.float64).reshape(X.shape[0], -1), 0.0, 1.0), info
 
     # a final exact solve changes the answer only when the solver smooths over time or estimates per take (noise, prior)
