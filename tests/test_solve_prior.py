@@ -94,6 +94,25 @@ def test_prior_strength_is_chosen_on_the_rom_and_saved(tmp_path):
     assert PriorLSQSolver.from_state(meta, arrays)._strength() == 10.0
 
 
+def test_the_strength_is_chosen_with_the_solver_s_own_em():
+    """The held-out ROM blocks are solved by the class being fitted, so a subclass that changes the EM
+    (a variant of the take-adapted prior) has its strength chosen for that EM, not for the base class's."""
+    seen = []
+
+    class Variant(PriorLSQSolver):
+        def _adapt_prior(self, B, obs, AtA, inv_s2):
+            seen.append(type(self))
+            return super()._adapt_prior(B, obs, AtA, inv_s2)
+
+    rng = np.random.default_rng(4)
+    L, K = 6, 8
+    x0, deltas = rng.normal(size=(K, 3)) * 0.05, rng.normal(scale=0.004, size=(L, K, 3))
+    W = np.clip(rng.normal(0.3, 0.2, size=(400, L)), 0, 1)
+    est = Variant.from_basis(x0, deltas, weights=W, em_iter=2)
+    assert len(seen) == 4 * len(STRENGTH_GRID) and set(seen) == {Variant}
+    assert est.strength_scores_[est.prior_strength_] == min(est.strength_scores_.values())
+
+
 def _take(rng, n, L=10, K=12):
     x0, deltas = rng.normal(size=(K, 3)) * 0.05, rng.normal(scale=0.004, size=(L, K, 3))
     W = np.clip(rng.normal(0.3, 0.2, size=(600, L)), 0, 1)

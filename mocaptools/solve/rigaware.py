@@ -464,7 +464,7 @@ class PriorLSQSolver(_RigAwareSolver):
             start = a + (b - a - block) // 2
             Wt = Y[start : start + block]
             B = Wt @ self.A_.T + rng.normal(scale=sigma, size=(block, self.A_.shape[0]))
-            trial = PriorLSQSolver(em_iter=self.em_iter)
+            trial = type(self)(em_iter=self.em_iter)  # a subclass's own EM
             trial.A_ = self.A_
             trial.prior_mean_, trial.prior_cov_ = rom_prior(np.vstack([Y[:a], Y[b:]]), lo, hi)
             obs = np.ones(B.shape, dtype=bool)
