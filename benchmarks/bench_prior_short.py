@@ -173,6 +173,21 @@ def cell(model, actor: str, take: str, cond: str, out: Path) -> float:
     return vertex_rms_mm(rig, truth.weights[skip:], W[skip:])
 
 
+def visibility(actor: str, out: Path, sigma_mm: float = 0.1, top: int = 5) -> str:
+    """The shapes a layout sees worst: per-frame least-squares standard deviation of each weight at ``sigma_mm``."""
+    from mocaptools.layout import Layout
+
+    rig, parts = _rig(actor), []
+    for lay in ("kmeans30", "greedy30"):
+        _, D = Layout.load(out / actor / f"{lay}.json").point_rig(rig)
+        A = D.reshape(D.shape[0], -1).T
+        sd = np.sqrt(np.diag(np.linalg.inv(A.T @ A))) * sigma_mm / 1000.0
+        parts.append((lay, sd))
+    order = np.argsort(-parts[0][1])[:top]
+    return f"{actor}, weight std of a per-frame fit at {sigma_mm:g} mm (K-means 30 / greedy 30): " + ", ".join(
+        f"{rig.shape_names[i]} {parts[0][1][i]:.3f} / {parts[1][1][i]:.3f}" for i in order)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("-o", "--out", type=Path, required=True, help="bench_defaults work folder (inputs made when absent)")
@@ -188,6 +203,8 @@ def main() -> int:
     conds = ("j0.1", "j0.1+mis1") if args.mis else ("j0.1",)
     for a in ACTORS:
         prepare_actor(a, args.out)
+    for a in ACTORS:
+        print(visibility(a, args.out))
     cols = [(a, r, t, c) for a in ACTORS for r in ROMS for t in TAKES for c in conds]
     print(f"{'variant':10} " + " ".join(f"{a[-1]}/{r[:3]}/{t[:5]}/{c:>9}" for a, r, t, c in cols) + "  CPU s")
     with threadpool_limits(1):
