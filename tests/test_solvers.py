@@ -64,16 +64,20 @@ def test_box_qp_with_fewer_markers_than_shapes_reaches_the_optimum(seed, m):
     assert W.min() >= 0.0 and W.max() <= 1.0
     want = np.array([bvls(A, b) for b in B])
     cost = lambda W: ((W @ A.T - B) ** 2).sum(1)  # noqa: E731
-    assert np.all(cost(W) <= cost(want) + 1e-9)
+    # the method stops when no bound weight's gradient breaks the KKT conditions by more than tol_g, so the
+    # cost (twice the objective) may exceed the optimum by up to 2·L·tol_g (each weight moves at most 1)
+    slack = lambda H, R: 2 * L * qp._tolerances(H, R, np.zeros(L), np.ones(L))[1]  # noqa: E731
+    assert np.all(cost(W) <= cost(want) + slack(H, B @ A))
     masks = rng.random(B.shape) > 0.3  # one normal matrix per frame (missing markers)
     Hn = np.einsum("mi,nm,mj->nij", A, masks.astype(float), A) + 1e-12 * np.eye(L)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(qp, "_fallback", lambda *a: pytest.fail("fell back to scipy"))
         Wn = box_qp(Hn, (B * masks) @ A)
+    tol = slack(Hn, (B * masks) @ A)
     for n in range(len(B)):
         o = masks[n]
         ref = bvls(A[o], B[n, o])
-        assert ((A[o] @ Wn[n] - B[n, o]) ** 2).sum() <= ((A[o] @ ref - B[n, o]) ** 2).sum() + 1e-9
+        assert ((A[o] @ Wn[n] - B[n, o]) ** 2).sum() <= ((A[o] @ ref - B[n, o]) ** 2).sum() + tol
 
 
 @settings(max_examples=25, deadline=None)
