@@ -26,6 +26,6 @@ def required(name: str) -> bool:
 
 def missing(name: str, reason: str) -> NoReturn:
     """Skip the test because ``name`` is absent, or fail it if ``name`` is required here."""
-    if required(name):
-        pytest.fail(f"{reason} (required here: MOCAPTOOLS_TEST_REQUIRE includes {name!r})", pytrace=False)
-    pytest.skip(reason, allow_module_level=True)
+    if not required(name):
+        pytest.skip(reason, allow_module_level=True)
+    pytest.fail(f"{reason} (required here: MOCAPTOOLS_TEST_REQUIRE includes {name!r})", pytrace=False)

@@ -71,10 +71,12 @@ def test_per_marker_halves_a_pair():
 
 @pytest.mark.parametrize("module", ["mocaptools.layout.greedy", "mocaptools.layout.robust", "mocaptools_fps.layout"])
 def test_the_methods_use_the_one_loop(module):
-    import importlib
+    import importlib.util
 
-    if module.startswith("mocaptools_fps"):
-        pytest.importorskip("mocaptools_fps")
+    if module.startswith("mocaptools_fps") and importlib.util.find_spec("mocaptools_fps") is None:
+        from optional import missing
+
+        missing("fps-plugin", "example plugin not installed: pip install -e plugins/mocaptools-fps")
     src = inspect.getsource(importlib.import_module(module))
     assert "select(" in src and "while placed <" not in src and "feasible(" not in src
 
