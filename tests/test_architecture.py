@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1] / "mocaptools"
 #: Floors, lowest first: a module may import its own floor or a lower one (the longest matching prefix decides).
 FLOORS: dict[int, tuple[str, ...]] = {
     0: ("mocaptools.errors", "mocaptools.params", "mocaptools.linalg", "mocaptools.registry", "mocaptools.untrusted",
-        "mocaptools.files"),
+        "mocaptools.files", "mocaptools.sklearn_api"),
     1: ("mocaptools", "mocaptools.rig", "mocaptools.curves", "mocaptools.markers", "mocaptools.names", "mocaptools.pose"),
     2: ("mocaptools.io", "mocaptools.sample", "mocaptools.synth", "mocaptools.landmarks"),
     3: ("mocaptools.layout",),

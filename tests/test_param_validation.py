@@ -5,10 +5,11 @@ from __future__ import annotations
 import inspect
 
 import pytest
-from sklearn.utils._param_validation import Interval, InvalidParameterError
+from sklearn.utils._param_validation import InvalidParameterError
 
 from mocaptools import registry
 from mocaptools.errors import MocapError
+from mocaptools.params import Interval
 
 GROUPS = ("mocaptools.solvers", "mocaptools.layouts", "mocaptools.noise")
 
@@ -55,9 +56,8 @@ def test_a_bad_value_is_one_mocaptools_error_naming_the_parameter(group, name, c
         assert msg.startswith(f"The '{key}' parameter of {cls.__name__} must be") and "\n" not in msg, msg
 
 
-def test_sogp_uses_scikit_learns_validate_params():
-    from sklearn.base import BaseEstimator
-
+def test_sogp_uses_the_shared_validate_params():
+    from mocaptools.sklearn_api import BaseEstimator
     from mocaptools.solve.sogp import SOGPRegressor
 
     assert "_validate_params" not in vars(SOGPRegressor)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from sklearn.gaussian_process import GaussianProcessRegressor
@@ -167,6 +169,11 @@ def test_state_round_trip_predicts_the_same():
     np.testing.assert_allclose(back.predict(X), m.predict(X), atol=1e-10)
 
 
-@parametrize_with_checks([SOGPRegressor(capacity=30)])
+with warnings.catch_warnings():  # scikit-learn's API from mocaptools.sklearn_api, not scikit-learn's base class
+    warnings.filterwarnings("ignore", "Estimator .* does not inherit from `sklearn.base.BaseEstimator`", UserWarning)
+    _CONTRACT = parametrize_with_checks([SOGPRegressor(capacity=30)])
+
+
+@_CONTRACT
 def test_sklearn_estimator_contract(estimator, check):
     check(estimator)

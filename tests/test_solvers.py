@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -370,12 +372,17 @@ ORDER_DEPENDENT = {
 }
 
 
-@parametrize_with_checks(
-    [RidgeSolver(), ExactGPSolver(n_subsample=40, optimize=False), BoundedLSQSolver(bounds=None), BoundedLSQSolver(),
-     PriorLSQSolver(bounds=None)],
-    expected_failed_checks=lambda est: ORDER_DEPENDENT if isinstance(est, PriorLSQSolver)
-    else {"check_regressors_train": "weights are bounded to [0, 1]"} if getattr(est, "bounds", None) else {},
-)
+with warnings.catch_warnings():  # scikit-learn's API from mocaptools.sklearn_api, not scikit-learn's base class
+    warnings.filterwarnings("ignore", "Estimator .* does not inherit from `sklearn.base.BaseEstimator`", UserWarning)
+    _CONTRACT = parametrize_with_checks(
+        [RidgeSolver(), ExactGPSolver(n_subsample=40, optimize=False), BoundedLSQSolver(bounds=None), BoundedLSQSolver(),
+         PriorLSQSolver(bounds=None)],
+        expected_failed_checks=lambda est: ORDER_DEPENDENT if isinstance(est, PriorLSQSolver)
+        else {"check_regressors_train": "weights are bounded to [0, 1]"} if getattr(est, "bounds", None) else {},
+    )
+
+
+@_CONTRACT
 def test_sklearn_estimator_contract(estimator, check):
     check(estimator)
 

@@ -30,7 +30,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from sklearn.base import BaseEstimator
+from ..sklearn_api import BaseEstimator
 
 from ..errors import LayoutError
 from ..linalg import thin_svd

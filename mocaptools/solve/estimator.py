@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from sklearn.utils.validation import check_array, check_is_fitted, check_X_y
+from ..sklearn_api import check_array, check_is_fitted, check_X_y
 
 from .linear import LinearMap
 from .params import saved_params

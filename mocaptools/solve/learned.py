@@ -9,8 +9,8 @@
 from __future__ import annotations
 
 import numpy as np
-from sklearn.base import BaseEstimator, RegressorMixin
-from sklearn.utils.validation import check_is_fitted
+from ..sklearn_api import BaseEstimator, RegressorMixin
+from ..sklearn_api import check_is_fitted
 from threadpoolctl import threadpool_limits
 
 from ..params import COUNT, NON_NEGATIVE, POSITIVE, RANDOM_STATE, Integral, Interval, StrOptions

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sklearn.base import BaseEstimator, RegressorMixin
-from sklearn.utils.validation import check_is_fitted
+from ..sklearn_api import BaseEstimator, RegressorMixin
+from ..sklearn_api import check_is_fitted
 
 from ..errors import SolveError
 from ..linalg import thin_svd

@@ -44,8 +44,8 @@ import numpy as np
 from scipy import linalg
 from scipy.linalg import blas
 from threadpoolctl import threadpool_limits
-from sklearn.base import BaseEstimator, RegressorMixin
-from sklearn.utils.validation import check_array, check_is_fitted, check_X_y
+from ..sklearn_api import BaseEstimator, RegressorMixin
+from ..sklearn_api import check_array, check_is_fitted, check_X_y
 
 from ..errors import SolveError
 from .kernels import KERNELS, NOISE_FRACTION, kernel_from_sq, lbfgs_capped, median_length_scale, squared_distances

@@ -34,7 +34,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sklearn.exceptions import ConvergenceWarning
 
 from ..errors import ConfigError, MocapError
 from ..files import discard_pending, read_result, write_json
@@ -182,6 +181,8 @@ def train(cfg: StudyConfig, actor: Source, layout_spec: LayoutSpec, solver: Solv
     ``jitter_mm`` is the jitter on the training markers (default: the study's ``training_jitter_mm``).
     """
     _watch_owner()
+    from sklearn.exceptions import ConvergenceWarning  # here: the CLI imports this module at start-up
+
     from ..layout.core import Layout
 
     jitter = float(cfg.training_jitter_mm) if jitter_mm is None else float(jitter_mm)
