@@ -97,8 +97,6 @@ def smoothing_spline_fill(frames: np.ndarray, values: np.ndarray, lo: int, hi: i
 
 def _spline_fill(X: np.ndarray, method: np.ndarray, max_frames: int, context: int, smoothing: bool) -> None:
     """Fill interior gaps of at most ``max_frames`` frames per marker, in place."""
-    from scipy.interpolate import CubicSpline
-
     n, K, _ = X.shape
     for k in range(K):
         miss = ~np.isfinite(X[:, k, 0])
@@ -115,6 +113,8 @@ def _spline_fill(X: np.ndarray, method: np.ndarray, max_frames: int, context: in
             elif smoothing and seen.size >= 6 and hi - lo <= MAX_SMOOTHING_WINDOW:
                 X[a:b, k] = smoothing_spline_fill(seen, X[seen, k], lo, hi)[a - lo : b - lo]
             else:
+                from scipy.interpolate import CubicSpline  # here: importing scipy.interpolate costs ~0.3 s
+
                 X[a:b, k] = CubicSpline(seen, X[seen, k], axis=0, bc_type="natural")(frames)
             method[a:b, k] = SPLINE
 
