@@ -95,6 +95,38 @@ def test_box_qp_from_a_guess_reaches_the_same_optimum(seed, n, shift):
         np.testing.assert_allclose(box_qp(H, B @ A, W0=guess), cold, atol=1e-9)
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 300), st.floats(1e-6, 1.0), st.sampled_from([(0.0, 1.0), (-0.5, 0.5), (0.0, None)]))
+def test_box_qp_started_by_admm_ends_at_the_same_optimum(seed, n, ridge, bounds):
+    """A cold solve on a well-conditioned shared H starts pivoting from a few ADMM steps: the same KKT point as from
+    the clipped unconstrained answer (the start without them), to the pivoting's tolerance."""
+    A, B = ill_posed(seed, n=n, m=20, L=12)
+    H = A.T @ A + ridge * np.eye(12)
+    R = B @ A
+    lo, hi = bounds
+    W0 = np.linalg.solve(H, R.T).T
+    assert qp._admm_start(H, R, W0, *qp._bounds(lo, hi, 12)) is not None
+    W = box_qp(H, R, lo, hi)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(qp, "_admm_start", lambda *a: None)
+        plain = box_qp(H, R, lo, hi)
+    np.testing.assert_allclose(W, plain, atol=1e-9)
+    G = W @ H - R  # KKT: zero gradient on the free weights, pointing out of the box on the bound ones
+    lo_, hi_ = np.full(12, lo), np.full(12, np.inf if hi is None else hi)
+    free = (W > lo_ + 1e-9) & (W < hi_ - 1e-9)
+    tol = 1e-8 * (np.abs(R).max() + np.abs(H).max())
+    assert np.abs(G[free]).max(initial=0.0) <= tol
+    assert (G[W <= lo_ + 1e-9] >= -tol).all() and (G[W >= hi_ - 1e-9] <= tol).all()
+
+
+def test_the_admm_start_is_left_out_for_an_ill_conditioned_matrix():
+    """Fewer marker coordinates than shapes: many bound sets reach the optimum to the tolerance, so the start stays."""
+    A, B = ill_posed(0, n=20, m=8, L=12)
+    H = A.T @ A + 1e-12 * np.eye(12)
+    lo, hi = qp._bounds(0.0, 1.0, 12)
+    assert qp._admm_start(H, B @ A, np.zeros((20, 12)), lo, hi) is None
+
+
 def test_box_qp_shared_matrix_solves_only_the_free_block():
     """The shared-H path (free blocks grouped by size) equals the per-frame-H path, with the bound rows masked."""
     A, B = ill_posed(4, n=300, m=40, L=20)

@@ -177,7 +177,7 @@ def _solve_free_shared(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.n
             for s in range(0, sel.size, CHUNK):
                 q = sel[s : s + CHUNK]
                 ii = order[q, :size]
-                x = np.linalg.solve(H[ii[:, :, None], ii[:, None, :]], np.take_along_axis(rhs[q], ii, axis=1)[..., None])
+                x = np.linalg.solve(_submatrices(H, ii), np.take_along_axis(rhs[q], ii, axis=1)[..., None])
                 out[rows_f[q][:, None], ii] = x[..., 0]
     if comp.any():
         rows_c = np.flatnonzero(comp)
@@ -193,7 +193,7 @@ def _solve_free_shared(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.n
                 q = sel[s : s + CHUNK]
                 jj = order[q, :size]
                 r = rows_c[q]
-                g = np.linalg.solve(P[jj[:, :, None], jj[:, None, :]],
+                g = np.linalg.solve(_submatrices(P, jj),
                                     (np.take_along_axis(Wb[r], jj, axis=1) - np.take_along_axis(Pr[q], jj, axis=1))[..., None])
                 G = np.zeros((q.size, L))
                 at = np.arange(q.size)[:, None]
@@ -202,6 +202,13 @@ def _solve_free_shared(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.n
                 w[at, jj] = Wb[r][at, jj]
                 out[r] = w
     return out
+
+
+def _submatrices(H: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``H[idx_n][:, idx_n]`` for every row ``idx_n`` of ``idx`` (n, m): one ``take`` of flat indices (2–3× faster
+    than indexing with three broadcast index arrays, whose cost matched the solve's)."""
+    L = H.shape[0]
+    return H.ravel().take(idx[:, :, None] * L + idx[:, None, :])
 
 
 #: Largest condition number of a shared ``H`` whose inverse solves the frames with fewer bound than free weights.
@@ -260,6 +267,8 @@ def box_qp(
     if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
         return W
     tol_w, tol_g = _tolerances(H, R, lo, hi)
+    if W0 is None and H.ndim == 2:
+        W0 = _admm_start(H, R, W, lo, hi)
     state = _initial_state(W if W0 is None else np.asarray(W0, dtype=np.float64).reshape(N, L), lo, hi)
     best_state = state.copy()
     todo = np.arange(N)
@@ -294,6 +303,38 @@ def box_qp(
     if rest.size:
         out[rest] = _fallback(H, R, rest, lo, hi)
     return out
+
+
+#: ADMM steps whose bound set starts a cold pivoting (each one (N, L) × (L, L) product for all frames).
+START_ITER = 10
+
+
+def _admm_start(H: np.ndarray, R: np.ndarray, W: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+    """A start for the pivoting of frames sharing a well-conditioned ``H``: :data:`START_ITER` ADMM steps.
+
+    Pivoting from the unconstrained answer clipped to the box takes about
+    four free-block solves per frame (per-frame LAPACK calls); a few ADMM
+    steps (ρ = √(λmin λmax), the shared ``(H + ρI)⁻¹``: one matrix product
+    per step for every frame) guess most of the bound set, and pivoting
+    from there takes about three (a fifth less time on a face take). The
+    answer is the same: pivoting ends only at the KKT point, unique for a
+    positive definite ``H``. None where ``H`` is ill conditioned
+    (:data:`COMPLEMENT_COND`; e.g. fewer marker coordinates than shapes):
+    there many bound sets reach the optimum to the tolerance, and the start
+    would pick another.
+    """
+    ev, Q = np.linalg.eigh(H)
+    if not ev[0] > 0 or ev[-1] / ev[0] > COMPLEMENT_COND:
+        return None
+    rho = float(np.sqrt(ev[0] * ev[-1]))
+    M = (Q / (ev + rho)) @ Q.T
+    Z = np.clip(W, lo, hi)
+    U = np.zeros_like(Z)
+    for _ in range(START_ITER):
+        Wr = ((R + rho * (Z - U)) @ M) * RELAX + (1.0 - RELAX) * Z
+        Z = np.clip(Wr + U, lo, hi)
+        U += Wr - Z
+    return Z
 
 
 def _active_set(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol_g: float,
