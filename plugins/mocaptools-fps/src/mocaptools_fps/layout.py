@@ -22,13 +22,13 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
-from sklearn.base import BaseEstimator
 
 from mocaptools.errors import LayoutError
 from mocaptools.layout import vertex_markers
 from mocaptools.layout.base import select
 from mocaptools.layout.constraints import DEFAULT_EXCLUDE, Picker, candidate_vertices, validate
 from mocaptools.params import COUNT, NON_NEGATIVE, StrOptions
+from mocaptools.sklearn_api import BaseEstimator
 
 METRICS = ("geodesic", "euclidean")
 
