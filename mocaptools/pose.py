@@ -270,7 +270,7 @@ def weighted_kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray)
         sbar = Wn @ S
         H = np.matmul(S.T, WX) - sbar[:, :, None] * xbar[:, None, :]
     else:
-        sbar = (Wn[..., None] * S).sum(1)
+        sbar = np.matmul(Wn[:, None, :], S)[:, 0]
         H = np.matmul(S.transpose(0, 2, 1), WX) - sbar[:, :, None] * xbar[:, None, :]
     # QCP's start: the top eigenvalue, σ1 + σ2 ± σ3 of H, is at most √3 ‖H‖_F
     e0 = np.sqrt(3.0 * (H * H).sum((1, 2)))

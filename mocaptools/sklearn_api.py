@@ -9,8 +9,9 @@ call, so that loading a model and predicting import scikit-learn only when
 an algorithm uses it (a GP's kernel fit, a K-means layout):
 
 - :class:`BaseEstimator`, :class:`RegressorMixin`: the introspection of
-  ``__init__`` and the nested ``a__b`` parameters are here; tags, ``repr``,
-  metadata routing and ``score`` are scikit-learn's, imported on first use;
+  ``__init__``, the nested ``a__b`` parameters and ``repr`` (the parameters
+  that differ from their defaults) are here; tags, metadata routing and
+  ``score`` are scikit-learn's, imported on first use;
 - :func:`check_is_fitted`, :func:`check_array`, :func:`check_X_y`: an
   input that plainly passes (a finite float64 ndarray of the right shape,
   an estimator with the named attributes) is returned as scikit-learn

@@ -186,7 +186,7 @@ def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tu
     the markers to it is a better pose: one step of alternating pose and
     expression, as in ICP.
     """
-    skin = model.skin
+    skin = slice(None) if model.skin.all() else model.skin  # all skin (the usual layout): no copies by mask
     D = model.deltas[:, skin]
     fit = (W @ D.reshape(D.shape[0], -1)).reshape(len(W), -1, 3) + model.neutral[skin]
     r = point_norms(inputs[:, skin] - fit)
