@@ -359,8 +359,9 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     c = slice(lo, hi)
     Wc = W[c]
     D = model.deltas.reshape(model.deltas.shape[0], -1)
-    fit = (Wc @ D).reshape(Wc.shape[0], -1, 3) + model.neutral
-    d2 = np.where(seen[c], point_sq_norms(fit - np.nan_to_num(S[c])), 0.0)
+    face = (W @ D).reshape(W.shape[0], -1, 3)  # the solved face's marker motion: the residual here, the prediction below
+    fit = face[c] + model.neutral
+    d2 = np.where(seen[c], point_sq_norms(fit - S[c]), 0.0)  # NaN where unseen, replaced by 0
     with np.errstate(invalid="ignore", divide="ignore"):
         use = seen[c] & skin[None]
         res = np.sqrt((d2 * use).sum(1) / use.sum(1)) * 1e3
@@ -376,7 +377,7 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     m = filled.method[c]
     R[~valid] = np.nan
     t[~valid] = np.nan
-    head_fit = (W @ D).reshape(W.shape[0], -1, 3) + model.neutral + offsets
+    head_fit = face + (model.neutral + offsets)
     pred = np.matmul(head_fit, R.transpose(0, 2, 1)) + t[:, None]  # where each marker should be seen (NaN: no pose)
     return {
         "pred": pred, "W": Wc, "R": R[c], "t": t[c], "stab": stab, "res": res,
