@@ -48,7 +48,7 @@ def check_number(owner: object, name: str, value: Any, *, error: type[Exception]
     if not ok:
         left = "(" if low_open else "["
         extra = "".join(f" or {c!r}" for c in choices) + (" or None" if allow_none else "")
-        raise error(
+        raise _as_raised(error)(
             f"The {name!r} parameter of {type(owner).__name__} must be {kind} in the range "
             f"{left}{low:g}, {high:g}]{extra}. Got {value!r} instead."
         )
@@ -57,7 +57,8 @@ def check_number(owner: object, name: str, value: Any, *, error: type[Exception]
 def check_choice(owner: object, name: str, value: Any, choices: Sequence[str], *, error: type[Exception]) -> None:
     """Raise ``error`` unless ``value`` is one of ``choices``."""
     if value not in choices:
-        raise error(f"The {name!r} parameter of {type(owner).__name__} must be one of {list(choices)}. Got {value!r} instead.")
+        raise _as_raised(error)(f"The {name!r} parameter of {type(owner).__name__} must be one of {list(choices)}. "
+                                f"Got {value!r} instead.")
 
 
 # -- scikit-learn's validation: ``_parameter_constraints`` checked by ``validate_parameter_constraints`` --
@@ -162,6 +163,11 @@ def _raised_as(error: type[Exception]) -> type[Exception]:
         return error
     return type(error.__name__, (error, _Sk), {"__module__": error.__module__, "__qualname__": error.__qualname__,
                                                "__reduce__": lambda self: (error, self.args)})
+
+
+def _as_raised(error: type[Exception]) -> type[Exception]:
+    """The class to raise for ``error``: a parameter error is also scikit-learn's (:func:`_raised_as`)."""
+    return _raised_as(error) if issubclass(error, InvalidParameterError) else error
 
 
 def validate(owner: Any, error: type[Exception], params: dict[str, Any] | None = None) -> None:

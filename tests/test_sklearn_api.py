@@ -119,6 +119,10 @@ def test_a_bad_value_is_scikit_learns_error_and_message():
     assert str(info.value) == str(theirs.value)
     back = pickle.loads(pickle.dumps(info.value))  # a study's worker sends it back pickled
     assert type(back) is SolverParameterError and str(back) == str(info.value)
+    from mocaptools.solve.params import check_number
+
+    with pytest.raises(skpv.InvalidParameterError, match="'x' parameter of object must be a float"):
+        check_number(object(), "x", -1.0, low=0.0)  # a check outside the constraint tables: the same error
 
 
 class _Toy(sklearn_api.RegressorMixin, sklearn_api.BaseEstimator):
