@@ -110,8 +110,14 @@ def vertex_rms_mm(rig, W: np.ndarray, truth: np.ndarray) -> float:
 
 
 def anchor_fps(out: Path) -> float:
-    """Frames/s of scipy's ``lsq_linear`` (BVLS) per frame on the lsq model's rig and the take's markers."""
+    """Frames/s of scipy's ``lsq_linear`` (BVLS) per frame on the lsq model's rig and the take's markers.
+
+    BLAS runs on one thread, as in the project's own small solves: two
+    OpenBLAS threads on a 180×53 least squares are 30× slower as soon as
+    another process holds a core, which made the baseline swing with the load.
+    """
     from scipy.optimize import lsq_linear
+    from threadpoolctl import threadpool_limits
 
     from mocaptools.solve.model import load_model
 
@@ -119,10 +125,11 @@ def anchor_fps(out: Path) -> float:
     A, x0 = model.solver.A_, model.solver.x0_
     clean = np.load(out / "truth.npz")["clean"][:ANCHOR_FRAMES].astype(np.float64)
     b = clean.reshape(len(clean), -1) + np.random.default_rng(0).normal(scale=1e-4, size=(len(clean), A.shape[0])) - x0
-    t = time.perf_counter()
-    for row in b:
-        lsq_linear(A, row, bounds=(0, 1), method="bvls", tol=1e-12)
-    return len(b) / (time.perf_counter() - t)
+    with threadpool_limits(limits=1, user_api="blas"):
+        t = time.perf_counter()
+        for row in b:
+            lsq_linear(A, row, bounds=(0, 1), method="bvls", tol=1e-12)
+        return len(b) / (time.perf_counter() - t)
 
 
 # -- a 1-hour C3D without holding it in memory ---------------------------------------
