@@ -19,8 +19,9 @@ The table is printed and written to ``OUT/results.csv``; the acceptance
 checks of issue 10 follow it. ``--moonshot`` adds 15 greedy markers with the
 default solver at 0.1 mm. The lsq column is the baseline of the same run.
 
-    python benchmarks/bench_defaults.py -o /tmp/bench-defaults            # all 7 actors
+    python benchmarks/bench_defaults.py -o /tmp/bench-defaults            # all 8 ICT rigs
     python benchmarks/bench_defaults.py -o /tmp/bd --actors actor_A actor_G --layouts kmeans
+    python benchmarks/bench_defaults.py -o /tmp/bd-paper --layouts kmeans --representative centroid  # the paper's rule
 
 Cells run in-process through click (the same code as the ``mocaptools``
 command, without ~1 s of start-up per call) on ``--jobs`` processes; a cell
@@ -40,7 +41,7 @@ import numpy as np
 
 from _common import SHARED
 
-ACTORS = ("actor_A", "actor_B", "actor_C", "actor_D", "actor_G", "actor_H", "actor_J")
+ACTORS = ("generic", "actor_A", "actor_B", "actor_C", "actor_D", "actor_G", "actor_H", "actor_J")
 ROMS = ("csv", "recorded", "json")
 LAYOUTS = ("kmeans", "greedy")
 TAKES = ("performance", "short_take")
@@ -61,8 +62,11 @@ def cli(*args) -> str:
     return r.output
 
 
-def prepare_actor(actor: str, out: Path) -> None:
-    """ROM files, layouts and simulated takes of one actor (skipped when present)."""
+def prepare_actor(actor: str, out: Path, representative: str | None = None) -> None:
+    """ROM files, layouts and simulated takes of one actor (skipped when present).
+
+    ``representative``: passed to ``layout kmeans --representative`` (None: the command's default).
+    """
     from mocaptools import io
     from mocaptools.curves import Curves
 
@@ -74,7 +78,8 @@ def prepare_actor(actor: str, out: Path) -> None:
             cli("curves", "rom", rig, "-o", d / f"rom.{ext}")
     for method in LAYOUTS:
         if not (d / f"{method}30.json").exists():
-            cli("layout", method, rig, "--rom", d / "rom.json", "-k", 30, "-o", d / f"{method}30.json")
+            extra = ("--representative", representative) if method == "kmeans" and representative else ()
+            cli("layout", method, rig, "--rom", d / "rom.json", "-k", 30, "-o", d / f"{method}30.json", *extra)
     for take in TAKES:
         src = SHARED / "curves" / f"livelinkface_{take}.csv"
         held = d / f"{take}_neutral.json"
@@ -217,6 +222,9 @@ def main() -> int:
     ap.add_argument("--layouts", nargs="+", default=list(LAYOUTS), choices=LAYOUTS)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--moonshot", action="store_true")
+    ap.add_argument("--representative", choices=("observability", "centroid"),
+                    help="layout kmeans --representative (default: the command's default); "
+                         "centroid = the paper's rule, for a before/after pair")
     args = ap.parse_args()
     if not (SHARED / "README.md").exists():
         print(f"needs the real data at {SHARED}", file=sys.stderr)
@@ -224,7 +232,7 @@ def main() -> int:
     from joblib import Parallel, delayed
 
     t0 = time.perf_counter()
-    Parallel(n_jobs=args.jobs)(delayed(prepare_actor)(a, args.out) for a in args.actors)
+    Parallel(n_jobs=args.jobs)(delayed(prepare_actor)(a, args.out, args.representative) for a in args.actors)
     groups = [(a, r, m) for a in args.actors for r in args.roms for m in args.layouts]
     rows = [row for part in Parallel(n_jobs=args.jobs)(delayed(run_group)(a, r, m, args.out) for a, r, m in groups)
             for row in part]

@@ -59,6 +59,31 @@ def test_kmeans_writes_a_layout_recording_how_it_was_made(files):
     assert json.loads(out.read_text())["markers"] == json.loads(again.read_text())["markers"]
 
 
+def test_kmeans_representative_option_records_the_rule(files):
+    """``--representative centroid`` is the paper's vertex nearest each centroid; the default swaps for observability."""
+    from mocaptools.io import read_rig
+    from mocaptools.layout.kmeans import KMeansLayout
+    from mocaptools.io import read_curves
+
+    made = {}
+    for rule in ("centroid", "observability", None):
+        out = files / f"km_{rule}.json"
+        extra = () if rule is None else ("--representative", rule)
+        res = run("layout", "kmeans", files / "sample.glb", "--rom", files / "rom.csv", "-k", 20, "-o", out, *extra)
+        assert res.exit_code == 0, res.output
+        made[rule] = Layout.load(out)
+        assert made[rule].provenance["params"]["representative"] == (rule or "observability")
+    assert [m.vertex for m in made[None].markers] == [m.vertex for m in made["observability"].markers]
+    assert [m.vertex for m in made["centroid"].markers] != [m.vertex for m in made["observability"].markers]
+    rig = read_rig(files / "sample.glb")
+    rom = read_curves(files / "rom.csv").conform(rig.shape_names)
+    paper = KMeansLayout(20, random_state=0, representative="centroid").fit(rig, rom)
+    assert [m.vertex for m in made["centroid"].markers] == paper.marker_vertices_.tolist()
+    res = run("layout", "kmeans", files / "sample.glb", "--rom", files / "rom.csv", "-o", files / "x.json",
+              "--representative", "nearest")
+    assert res.exit_code == 2 and "'nearest' is not one of" in res.output
+
+
 @pytest.mark.parametrize("method", ["greedy", "qr"])
 def test_optimisers_with_symmetry_and_stabilisation(files, method):
     out = files / f"{method}.json"

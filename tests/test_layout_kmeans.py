@@ -14,6 +14,7 @@ from mocaptools.errors import LayoutError, ShapeNameError
 from mocaptools.layout import Layout
 from mocaptools.layout.constraints import LayoutParameterError
 from mocaptools.layout.geometry import mirror_frame, mirror_vertices
+from mocaptools.layout.greedy import marker_basis
 from mocaptools.layout.kmeans import KMeansLayout, rig_features, track_features, trajectory_matrix
 from mocaptools.rig import Rig
 
@@ -75,7 +76,7 @@ def test_same_clusters_as_sklearn_kmeans_on_raw_rows(seed):
 
 def test_one_marker_per_cluster_on_the_vertex_nearest_its_centroid():
     rig = tiny_rig(3)
-    est = KMeansLayout(10, random_state=4, move_threshold_mm=0.5).fit(rig, tiny_rom(rig))
+    est = KMeansLayout(10, random_state=4, move_threshold_mm=0.5, representative="centroid").fit(rig, tiny_rom(rig))
     assert len(est.layout_) == 10 and len(set(est.marker_vertices_)) == 10
     F, c = est.features_, est.cluster_centers_
     for v in est.marker_vertices_:
@@ -86,6 +87,85 @@ def test_one_marker_per_cluster_on_the_vertex_nearest_its_centroid():
         assert members[np.argmin(d)] == i
     labels_of_markers = {int(est.labels_[np.flatnonzero(est.candidates_ == v)[0]]) for v in est.marker_vertices_}
     assert labels_of_markers == set(range(10))
+
+
+def _weight_variances(rig: Rig, vertices: np.ndarray, alpha: float = 0.01) -> np.ndarray:
+    """Per-shape ``diag((JᵀJ + αI)⁻¹)``: each weight's variance per mm² of marker noise, seen from ``vertices``."""
+    J = marker_basis(rig, np.asarray(vertices)).reshape(-1, rig.n_shapes)
+    return np.diag(np.linalg.inv(J.T @ J + alpha * np.eye(rig.n_shapes)))
+
+
+def test_observability_rule_sees_the_shapes_the_centroid_rule_misses(sample_rig):
+    """Same clusters; the swaps make the worst-seen shape's variance several times lower and leave none poorly seen."""
+    from mocaptools.synth import rom
+
+    r = rom(sample_rig.shape_names, seconds=60, fps=30, seed=0)
+    paper = KMeansLayout(40, random_state=0, representative="centroid").fit(sample_rig, r)
+    ours = KMeansLayout(40, random_state=0).fit(sample_rig, r)
+    np.testing.assert_array_equal(paper.labels_, ours.labels_)
+    old, new = _weight_variances(sample_rig, paper.marker_vertices_), _weight_variances(sample_rig, ours.marker_vertices_)
+    assert new.max() * 5 < old.max()
+    assert (old > 1).sum() >= 3 and (new > 1).sum() == 0  # var > 1: a weight's std over 0.1 at 0.1 mm noise
+    assert ours.a_optimality_ == pytest.approx(new.sum(), rel=1e-9)
+    assert ours.a_optimality_centroid_ == pytest.approx(old.sum(), rel=1e-9) and paper.n_swaps_ == 0
+    assert ours.n_swaps_ > 0 and ours.a_optimality_ * 5 < paper.a_optimality_
+    assert ours.layout_.provenance["params"]["representative"] == "observability"
+    assert paper.layout_.provenance["params"]["representative"] == "centroid"
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 1000), k=st.integers(4, 14), spacing=st.sampled_from([None, 0.0, 9.0, 14.0]),
+       symmetric=st.booleans(), rounds=st.integers(0, 4))
+def test_swaps_never_raise_the_criterion_and_keep_the_constraints(seed, k, spacing, symmetric, rounds):
+    rig = tiny_rig(seed % 20)
+    rom = tiny_rom(rig, seed=seed)
+    kw = dict(random_state=seed, move_threshold_mm=0.5, min_spacing_mm=spacing, symmetric=symmetric)
+    try:
+        paper = KMeansLayout(k, representative="centroid", **kw).fit(rig, rom)
+    except LayoutError:
+        return  # the constraints do not fit on the sheet: nothing to swap
+    crit = [paper.a_optimality_]
+    for n in range(1, rounds + 1):
+        est = KMeansLayout(k, swap_rounds=n, **kw).fit(rig, rom)
+        crit.append(est.a_optimality_)
+        assert est.a_optimality_centroid_ == pytest.approx(paper.a_optimality_, rel=1e-12)
+    assert all(b <= a * (1 + 1e-12) for a, b in zip(crit, crit[1:]))
+    est = KMeansLayout(k, swap_rounds=rounds, **kw).fit(rig, rom)
+    v = est.marker_vertices_
+    assert len(v) == k and len(set(v.tolist())) == k
+    assert np.isin(v, est.candidates_).all()
+    # each marker stays in a cluster the paper's rule served with the same number of markers
+    lab = est.labels_[np.searchsorted(est.candidates_, v)]
+    plab = paper.labels_[np.searchsorted(paper.candidates_, paper.marker_vertices_)]
+    if not symmetric:
+        assert sorted(lab.tolist()) == sorted(plab.tolist())
+    P = rig.neutral[v]
+    gap = (spacing if spacing is not None else 10.0) * 1e-3
+    moved = ~np.isin(v, paper.marker_vertices_)
+    for i in np.flatnonzero(moved):
+        d = np.linalg.norm(P - P[i], axis=1)
+        d[i] = np.inf
+        assert d.min() >= gap * (1 - 1e-9) or (gap == 0 and d.min() > 0)
+    if symmetric:
+        mirror = mirror_vertices(rig)
+        by = {m.name: m for m in est.layout_.markers}
+        assert all(by[m.mirror].vertex == mirror[m.vertex] for m in est.layout_.markers if m.mirror)
+
+
+def test_swaps_keep_stabilisation_and_exclusions_on_the_sample_rig(sample_rig):
+    from mocaptools.synth import rom
+
+    r = rom(sample_rig.shape_names, seconds=20, fps=30, seed=0)
+    kw = dict(random_state=0, min_spacing_mm=12.0, stabilisation=("forehead", "temple_R", "temple_L"),
+              exclude=("eyelid_margin", "inner_lips"))
+    paper = KMeansLayout(20, representative="centroid", **kw).fit(sample_rig, r)
+    est = KMeansLayout(20, **kw).fit(sample_rig, r)
+    assert est.n_swaps_ > 0 and est.a_optimality_ < paper.a_optimality_
+    assert [m.name for m in est.layout_.markers if m.name.startswith("STAB_")] == \
+        [m.name for m in paper.layout_.markers if m.name.startswith("STAB_")]
+    assert pdist(est.layout_.positions(sample_rig)).min() >= 12e-3 - 1e-9
+    banned = np.r_[sample_rig.regions["eyelid_margin"], sample_rig.regions["inner_lips"]]
+    assert not np.isin(est.marker_vertices_, banned).any()
 
 
 def test_seed_gives_same_layout_and_other_seeds_differ():
@@ -171,6 +251,8 @@ def test_bad_input_says_what_is_wrong():
         KMeansLayout(5).fit([rig, tiny_rig(1, n=8)], [rom, rom])
     with pytest.raises(LayoutError, match="constraints cannot be met"):
         KMeansLayout(40, min_spacing_mm=30.0, move_threshold_mm=0.5).fit(rig, rom)
+    with pytest.raises(LayoutParameterError, match="'representative' parameter of KMeansLayout"):
+        KMeansLayout(5, representative="nearest").fit(rig, rom)
 
 
 def test_sklearn_estimator_contract():

@@ -82,10 +82,14 @@ def layout() -> None:
 @options.seed
 @options.output
 @click.option("--n-init", type=click.IntRange(min=1), default=1, show_default=True, help="Random initialisations.")
+@click.option("--representative", type=click.Choice(["observability", "centroid"]), default="observability",
+              show_default=True,
+              help="Each cluster's marker vertex: the member that best lets every shape be recovered (A-optimal "
+                   "swaps within the cluster), or the vertex nearest the centroid (the paper's exact rule).")
 @constraint_options(None)
 @options.mesh
 @options.mapping
-def kmeans(rig_paths, rom_paths, n_markers, seed, output, n_init, min_spacing_mm, symmetric, exclude,
+def kmeans(rig_paths, rom_paths, n_markers, seed, output, n_init, representative, min_spacing_mm, symmetric, exclude,
            stabilisation, region, move_threshold_mm, mesh, mapping) -> None:
     """K-means on the normalised ROM trajectories of the moving vertices (paper §6.1)."""
     rigs = _read_rigs(rig_paths, mesh)
@@ -94,7 +98,7 @@ def kmeans(rig_paths, rom_paths, n_markers, seed, output, n_init, min_spacing_mm
     zones = _exclude(exclude)
     est = cls(n_markers, random_state=seed, move_threshold_mm=move_threshold_mm, region=region,
               min_spacing_mm=min_spacing_mm, symmetric=symmetric, exclude=zones or (),
-              stabilisation=tuple(stabilisation), n_init=n_init)
+              stabilisation=tuple(stabilisation), n_init=n_init, representative=representative)
     with options.Progress("K-means") as progress:
         est.fit(rigs if len(rigs) > 1 else rigs[0], roms if len(roms) > 1 else roms[0], progress=progress)
     est.layout_.save(output, inputs=tuple(rig_paths) + tuple(rom_paths) + (mapping,))

@@ -31,8 +31,9 @@ from threadpoolctl import threadpool_limits
 
 from ..errors import LayoutError
 from ..linalg import thin_svd
-from ..params import COUNT, NON_NEGATIVE, RANDOM_STATE, StrOptions
+from ..params import COUNT, NON_NEGATIVE, NON_NEGATIVE_INT, POSITIVE, RANDOM_STATE, StrOptions
 from .constraints import (
+    DEFAULT_SPACING_MM,
     Picker,
     candidate_vertices,
     COMMON_CONSTRAINTS,
@@ -47,6 +48,8 @@ from .geometry import mirror_frame
 #: A coordinate whose standard deviation over the ROM is below this (metres, 1 µm) counts as still:
 #: its eq. 6 row is zero instead of float rounding noise blown up to unit variance.
 STILL_STD = 1e-6
+#: How a cluster's marker vertex is chosen among its members (``representative``).
+REPRESENTATIVES = ("observability", "centroid")
 
 Progress = Callable[[str, int, int], None]
 
@@ -215,18 +218,26 @@ class KMeansLayout(BaseEstimator):
     marker_vertices_ : int array of shape (n_markers - n_stabilisation,)
     inertia_ : float
     n_iter_ : int
+    a_optimality_ : float
+        ``trace((JᵀJ + αI)⁻¹)`` of the final markers (stabilisation markers
+        included; summed over rigs), for either rule.
+    a_optimality_centroid_ : float
+        The same for the paper's centroid picks (before any swap).
+    n_swaps_ : int
     """
 
     _parameter_constraints: dict = {
         **COMMON_CONSTRAINTS,
         "random_state": [RANDOM_STATE], "n_init": [COUNT], "max_iter": [COUNT], "tol": [NON_NEGATIVE],
         "init": [StrOptions({"random", "k-means++"})], "n_threads": [COUNT, None],
+        "representative": [StrOptions(set(REPRESENTATIVES))], "alpha": [POSITIVE], "swap_rounds": [NON_NEGATIVE_INT],
     }
 
     def __init__(self, n_markers: int = 30, *, random_state: int = 0, move_threshold_mm: float | None = 1.0,
                  region: str | None = "face", min_spacing_mm: float | None = None, symmetric: bool = False,
                  exclude: Sequence[str] = (), stabilisation: Sequence[str] = (), n_init: int = 1,
-                 max_iter: int = 300, tol: float = 1e-4, init: str = "random", n_threads: int | None = 1) -> None:
+                 max_iter: int = 300, tol: float = 1e-4, init: str = "random", n_threads: int | None = 1,
+                 representative: str = "observability", alpha: float = 0.01, swap_rounds: int = 10) -> None:
         self.n_markers = n_markers
         self.random_state = random_state
         self.move_threshold_mm = move_threshold_mm
@@ -240,6 +251,9 @@ class KMeansLayout(BaseEstimator):
         self.tol = tol
         self.init = init
         self.n_threads = n_threads
+        self.representative = representative
+        self.alpha = alpha
+        self.swap_rounds = swap_rounds
 
     def _validate(self) -> None:
         validate(self)
@@ -327,6 +341,8 @@ class KMeansLayout(BaseEstimator):
         members = {c: np.flatnonzero(labels == c)[np.argsort(dist[c], kind="stable")] for c in order}
         served = np.zeros(k, dtype=bool)
         picks: list[list[int]] = []
+        owners: list[int] = []
+        base_ok = picker.feasible(2).copy()
         placed = 0
         for sweep in range(2):
             for c in order:
@@ -346,17 +362,121 @@ class KMeansLayout(BaseEstimator):
                 units = picker.take(i)
                 served[labels[units]] = True
                 picks.append(units)
+                owners.append(int(c))
                 placed += len(units)
             if placed >= k:
                 break
         if placed < k:
             raise picker.fail(k, placed)
+        spacing = picker.spacing if self.min_spacing_mm is not None else DEFAULT_SPACING_MM * 1e-3
+        swaps = RepresentativeSwaps(rigs, self.candidates_, self.stabilisation_markers_, self.alpha, base_ok,
+                                    picker.partner, picker.positions, spacing)
+        self.a_optimality_centroid_ = swaps.criterion(picks)
+        rounds = self.swap_rounds if self.representative == "observability" else 0
+        picks, self.n_swaps_ = swaps.run(picks, [members[c] for c in owners], rounds)
+        self.a_optimality_ = swaps.criterion(picks)
         self.marker_vertices_ = self.candidates_[np.concatenate(picks)]
         names = marker_names(picks, picker.positions, mirror_frame(rig) if self.symmetric else None,
                              prefix="K", symmetric=bool(self.symmetric))
         self.layout_ = _vertex_layout(rig, self.marker_vertices_, names, self.stabilisation_markers_,
                                       name=f"kmeans{self.n_markers}",
                                       provenance=_provenance(self, "kmeans", rigs) | provenance)
+
+
+class RepresentativeSwaps:
+    """Swaps of each cluster's marker vertex among the cluster's members that lower the A-optimal criterion.
+
+    The criterion is ``Σ_rigs trace((M₀ + Σ_markers A_vᵀA_v)⁻¹)`` with ``A_v``
+    the 3 × L deltas (mm) at vertex ``v`` and ``M₀ = αI`` plus the
+    stabilisation markers' information: per mm² of isotropic marker noise,
+    the summed variance of the weights a least-squares fit recovers. A swap
+    replaces one pick (a vertex, or a mirror pair) by a member of the same
+    cluster (with its partner) that keeps the spacing to every other marker;
+    it is taken only when it lowers the criterion, so the criterion never
+    rises. ``base_ok``: the candidates the constraints allow at all.
+    """
+
+    def __init__(self, rigs: list[Any], candidates: np.ndarray, stabilisation: list[Marker], alpha: float,
+                 base_ok: np.ndarray, partner: np.ndarray, positions: np.ndarray, spacing: float) -> None:
+        from .greedy import marker_basis, point_basis
+
+        self.bases = [marker_basis(r, candidates) for r in rigs]
+        L = self.bases[0].shape[-1]
+        self.m0 = []
+        for rig in rigs:
+            M = alpha * np.eye(L)
+            if stabilisation:
+                U = point_basis(rig, Layout(stabilisation)).reshape(-1, L)
+                M = M + U.T @ U
+            self.m0.append(M)
+        self.fixed = Layout(stabilisation).positions(rigs[0]) if stabilisation else np.zeros((0, 3))
+        self.base_ok, self.partner, self.positions, self.spacing = base_ok, partner, positions, spacing
+
+    def information(self, units: list[int]) -> list[np.ndarray]:
+        """``M₀ + Σ A_vᵀA_v`` over candidate indices ``units``, per rig."""
+        out = []
+        for A, M0 in zip(self.bases, self.m0):
+            U = A[units].reshape(-1, A.shape[-1])
+            out.append(M0 + U.T @ U)
+        return out
+
+    def criterion(self, picks: list[list[int]]) -> float:
+        units = [u for p in picks for u in p]
+        return float(sum(np.trace(np.linalg.inv(M)) for M in self.information(units)))
+
+    def run(self, picks: list[list[int]], pools: list[np.ndarray], rounds: int) -> tuple[list[list[int]], int]:
+        """Up to ``rounds`` passes over the picks; each pick may move within its pool (its cluster's members)."""
+        picks = [list(p) for p in picks]
+        n_swaps = 0
+        for _ in range(rounds):
+            moved = False
+            for j, pool in enumerate(pools):
+                others = [u for i, p in enumerate(picks) if i != j for u in p]
+                options = self._options(pool, others, len(picks[j]))
+                if not options.size:
+                    continue
+                P = [np.linalg.inv(M) for M in self.information(others)]
+                current = np.array([picks[j][0]])
+                gain = sum(self._gain(A, Pi, options) for A, Pi in zip(self.bases, P))
+                here = sum(self._gain(A, Pi, current) for A, Pi in zip(self.bases, P))[0]
+                best = int(np.argmax(gain))
+                if int(options[best]) != picks[j][0] and gain[best] > here + 1e-12 * max(abs(here), 1.0):
+                    picks[j] = self._unit(int(options[best]))
+                    n_swaps += 1
+                    moved = True
+            if not moved:
+                break
+        return picks, n_swaps
+
+    def _unit(self, i: int) -> list[int]:
+        return [i] if self.partner[i] == i else [i, int(self.partner[i])]
+
+    def _options(self, pool: np.ndarray, others: list[int], size: int) -> np.ndarray:
+        """Members of ``pool`` that (with their partner) make a pick of ``size`` markers clear of ``others``."""
+        pool = pool[self.base_ok[pool]]
+        pool = pool[(self.partner[pool] != pool) == (size == 2)]
+        taken = np.vstack([self.positions[others], self.fixed]) if others or len(self.fixed) else np.zeros((0, 3))
+        if self.spacing > 0 and len(taken):
+            limit = self.spacing * (1 - 1e-9)
+            clear = np.ones(pool.size, dtype=bool)
+            for ids in (pool, self.partner[pool]):
+                clear &= np.linalg.norm(self.positions[ids][:, None] - taken[None], axis=2).min(1) >= limit
+            pool = pool[clear]
+        elif others:
+            pool = pool[~(np.isin(pool, others) | np.isin(self.partner[pool], others))]
+        return pool
+
+    def _gain(self, A: np.ndarray, P: np.ndarray, options: np.ndarray) -> np.ndarray:
+        """``trace(P) − trace((P⁻¹ + UᵀU)⁻¹)`` for each option's block U (its 3 rows, plus its partner's)."""
+        U = A[options]
+        pair = self.partner[options] != options
+        if pair.any():
+            U = np.concatenate([U, A[self.partner[options]]], axis=1)
+        UP = U @ P
+        S = UP @ U.transpose(0, 2, 1)
+        T = UP @ UP.transpose(0, 2, 1)
+        eye = np.eye(S.shape[1])
+        return np.trace(np.linalg.solve(eye + S, T), axis1=1, axis2=2)
 
 
 def start_candidates(est: BaseEstimator, rigs: list[Any]) -> int:
