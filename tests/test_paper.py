@@ -188,7 +188,7 @@ def test_a_cell_equals_an_independent_solve(report):
             for r in csv.DictReader(open(out / "results.csv", encoding="utf-8"))}
     row = rows[("fig8", "B", "K-means30_B+C+D", "ridge", "0.5")]
     rigs = [load_rig(a, s) for a in inputs.actors[1:]]
-    layout = KMeansLayout(30, random_state=s.seed).fit(rigs, [load_rom(cfg, r, a.rig) for r, a in
+    layout = KMeansLayout(30, random_state=s.seed, representative="centroid").fit(rigs, [load_rom(cfg, r, a.rig) for r, a in
                                                               zip(rigs, inputs.actors[1:])]).layout_
     rig = rigs[0]
     model = train_model(rig, layout, load_rom(cfg, rig, actor.rig), solver="ridge", jitter_mm=0.5, seed=s.seed)

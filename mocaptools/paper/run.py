@@ -66,8 +66,9 @@ def prepare(root: Path) -> None:
 
 
 def _layout_spec(lp: LayoutPlan, settings: PaperSettings) -> LayoutSpec:
+    """K-means with the paper's own rule (the vertex nearest each centroid): the figures reproduce §6, not our layouts."""
     if lp.group == "K-means":
-        return LayoutSpec("kmeans", lp.n_markers, (("random_state", settings.seed),))
+        return LayoutSpec("kmeans", lp.n_markers, (("random_state", settings.seed), ("representative", "centroid")))
     return LayoutSpec(lp.name, lp.n_markers, (), EMPIRICAL)
 
 
