@@ -12,7 +12,8 @@
    in [0, 1]) with a small Tikhonov term; vertex RMS = sqrt(mean over frames
    and the 9,409 face vertices of the squared vertex error), computed on
    ``rig.displacements(W_true - W_est)``. Table for K = 15, 30, 45: the
-   paper's K-means, greedy D-optimal, block-pivoted QR (all >= 10 mm apart
+   paper's K-means (vertex nearest each centroid), K-means with the
+   default observability rule ("kmeans-obs"), greedy D-optimal, block-pivoted QR (all >= 10 mm apart
    except K-means, which has no spacing rule, and "qr-free", QR without any
    constraint), then the empirical sets at their own sizes. Targets: greedy
    >= 45 % below K-means at 0.1 mm and >= 30 % at 0.5 mm, markers >= 10 mm apart.
@@ -71,13 +72,13 @@ def kmeans_timing(rig, rom) -> None:
 
     from mocaptools.layout.kmeans import KMeansLayout, trajectory_matrix
 
-    KMeansLayout(30, random_state=0).fit(rig, rom)  # warm-up (imports, BLAS threads)
+    KMeansLayout(30, random_state=0, representative="centroid").fit(rig, rom)  # warm-up (imports, BLAS threads)
     for threads in (None, 1):
         with threadpool_limits(threads):
             times = []
             for _ in range(3):
                 t = time.perf_counter()
-                est = KMeansLayout(30, random_state=0).fit(rig, rom)
+                est = KMeansLayout(30, random_state=0, representative="centroid").fit(rig, rom)
                 times.append(time.perf_counter() - t)
             ours = min(times)
             t = time.perf_counter()
@@ -124,7 +125,8 @@ def main() -> None:
         f"{f'{s:g} mm jitter':>13} {'vs kmeans':>9}" for s in JITTER_MM)
     print(header)
     methods = {
-        "kmeans": lambda k: KMeansLayout(k, random_state=0).fit(rig, rom),
+        "kmeans": lambda k: KMeansLayout(k, random_state=0, representative="centroid").fit(rig, rom),
+        "kmeans-obs": lambda k: KMeansLayout(k, random_state=0).fit(rig, rom),
         "greedy": lambda k: GreedyLayout(k).fit(rig, rom),
         "qr": lambda k: QRLayout(k).fit(rig, rom),
         "qr-free": lambda k: QRLayout(k, min_spacing_mm=None, exclude=()).fit(rig, rom),

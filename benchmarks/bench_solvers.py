@@ -47,7 +47,8 @@ def ict_setup():
 
     rig = read_rig(SHARED / "ict-facekit" / "actor_A.glb")
     rom = synth.rom(rig.shape_names, seconds=100.0, fps=30.0, seed=0)
-    layout = KMeansLayout(n_markers=30, random_state=0).fit(rig, rom).layout_
+    # the paper's rule (vertex nearest each centroid): the layout docs/measurements.md's solver table was measured on
+    layout = KMeansLayout(n_markers=30, random_state=0, representative="centroid").fit(rig, rom).layout_
     test_path = SHARED / "curves" / "livelinkface_performance.csv"
     test = read_curves(test_path).conform(rig.shape_names, source=str(test_path))
     return rig, layout, rom, test
@@ -126,7 +127,7 @@ def bench_few_markers(setup, k: int = 10, n_ref: int = 100) -> None:
     from mocaptools.solve import BoundedLSQSolver
 
     rig, _, rom, test = setup
-    layout = KMeansLayout(n_markers=k, random_state=0).fit(rig, rom).layout_
+    layout = KMeansLayout(n_markers=k, random_state=0, representative="centroid").fit(rig, rom).layout_
     lsq = BoundedLSQSolver.from_basis(*layout.point_rig(rig))
     P = layout.tracks(rig, test.weights).reshape(test.n_frames, -1)
     P = P + np.random.default_rng(0).normal(scale=1e-4, size=P.shape)

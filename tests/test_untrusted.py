@@ -269,6 +269,19 @@ def test_decompression_bomb_is_refused_before_decompressing(tmp_path):
         load_arrays(bomb, "a model")
 
 
+def test_a_sparse_model_array_is_not_taken_for_a_bomb(tmp_path):
+    """A GP trained to a kernel near the identity stores a near-diagonal 500 × 500 factor: ~400× deflate, legitimate."""
+    from mocaptools.io.npzfmt import MAX_RATIO, load_arrays
+
+    chol = np.eye(500)
+    np.savez_compressed(tmp_path / "m.npz", chol_=chol)
+    import zipfile
+
+    info = zipfile.ZipFile(tmp_path / "m.npz").getinfo("chol_.npy")
+    assert info.file_size > MAX_RATIO * info.compress_size + (1 << 20)  # refused by the old 1 MiB allowance
+    np.testing.assert_array_equal(load_arrays(tmp_path / "m.npz", "a model")["chol_"], chol)
+
+
 def test_npy_header_claiming_more_than_its_bytes(tmp_path):
     import io
     import zipfile

@@ -20,9 +20,11 @@ from ..markers import MarkerTake
 from . import Format, atomic_path
 
 
-#: A member may expand to at most this many times its compressed size (plus a small allowance); a bomb does not.
+#: A member may expand to at most this many times its compressed size (plus an allowance); a bomb does not.
 MAX_RATIO = 200
-_ALLOWANCE = 1 << 20
+#: Up to this many bytes a member may expand by any ratio: a trained model's near-diagonal matrix (a GP's
+#: 500 × 500 Cholesky factor of a kernel close to the identity, 2 MB) deflates about 400×.
+_ALLOWANCE = 1 << 24
 #: The zip compression methods Python's zipfile reads (numpy writes stored or deflate).
 _COMPRESSIONS = frozenset({zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA})
 
