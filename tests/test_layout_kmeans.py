@@ -89,37 +89,46 @@ def test_one_marker_per_cluster_on_the_vertex_nearest_its_centroid():
     assert labels_of_markers == set(range(10))
 
 
-def _weight_variances(rig: Rig, vertices: np.ndarray, alpha: float = 0.01) -> np.ndarray:
-    """Per-shape ``diag((JᵀJ + αI)⁻¹)``: each weight's variance per mm² of marker noise, seen from ``vertices``."""
+def _posterior(rig: Rig, vertices: np.ndarray, alpha: float = 0.01) -> np.ndarray:
+    """``(JᵀJ + αI)⁻¹``: the weights' covariance per mm² of marker noise, seen from ``vertices``."""
     J = marker_basis(rig, np.asarray(vertices)).reshape(-1, rig.n_shapes)
-    return np.diag(np.linalg.inv(J.T @ J + alpha * np.eye(rig.n_shapes)))
+    return np.linalg.inv(J.T @ J + alpha * np.eye(rig.n_shapes))
 
 
-def test_observability_rule_sees_the_shapes_the_centroid_rule_misses(sample_rig):
+def _vertex_mse(rig: Rig, C: np.ndarray) -> float:
+    """Mean over the mesh's vertices of the squared error (mm² per mm² of noise) that weight covariance C gives."""
+    D = rig.deltas.reshape(rig.n_shapes, -1).astype(np.float64) * 1e3
+    return float(np.trace(D @ D.T @ C) / rig.n_vertices)
+
+
+@pytest.mark.parametrize("observe", ["vertices", "weights"])
+def test_observability_rule_sees_the_shapes_the_centroid_rule_misses(sample_rig, observe):
     """Same clusters; the swaps make the worst-seen shape's variance several times lower and leave none poorly seen."""
     from mocaptools.synth import rom
 
     r = rom(sample_rig.shape_names, seconds=60, fps=30, seed=0)
     paper = KMeansLayout(40, random_state=0, representative="centroid").fit(sample_rig, r)
-    ours = KMeansLayout(40, random_state=0).fit(sample_rig, r)
+    ours = KMeansLayout(40, random_state=0, observe=observe).fit(sample_rig, r)
     np.testing.assert_array_equal(paper.labels_, ours.labels_)
-    old, new = _weight_variances(sample_rig, paper.marker_vertices_), _weight_variances(sample_rig, ours.marker_vertices_)
-    assert new.max() * 5 < old.max()
-    assert (old > 1).sum() >= 3 and (new > 1).sum() == 0  # var > 1: a weight's std over 0.1 at 0.1 mm noise
-    assert ours.a_optimality_ == pytest.approx(new.sum(), rel=1e-9)
-    assert ours.a_optimality_centroid_ == pytest.approx(old.sum(), rel=1e-9) and paper.n_swaps_ == 0
-    assert ours.n_swaps_ > 0 and ours.a_optimality_ * 5 < paper.a_optimality_
+    old, new = _posterior(sample_rig, paper.marker_vertices_), _posterior(sample_rig, ours.marker_vertices_)
+    assert np.diag(new).max() * 5 < np.diag(old).max()
+    assert (np.diag(old) > 1).sum() >= 3 and (np.diag(new) > 1).sum() == 0  # var > 1: std over 0.1 at 0.1 mm noise
+    crit = _vertex_mse if observe == "vertices" else (lambda rig, C: float(np.trace(C)))
+    assert ours.a_optimality_ == pytest.approx(crit(sample_rig, new), rel=1e-9)
+    assert ours.a_optimality_centroid_ == pytest.approx(crit(sample_rig, old), rel=1e-9) and paper.n_swaps_ == 0
+    assert ours.n_swaps_ > 0 and ours.a_optimality_ * 5 < ours.a_optimality_centroid_
+    assert _vertex_mse(sample_rig, new) * 5 < _vertex_mse(sample_rig, old)
     assert ours.layout_.provenance["params"]["representative"] == "observability"
     assert paper.layout_.provenance["params"]["representative"] == "centroid"
 
 
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 1000), k=st.integers(4, 14), spacing=st.sampled_from([None, 0.0, 9.0, 14.0]),
-       symmetric=st.booleans(), rounds=st.integers(0, 4))
-def test_swaps_never_raise_the_criterion_and_keep_the_constraints(seed, k, spacing, symmetric, rounds):
+       symmetric=st.booleans(), rounds=st.integers(0, 4), observe=st.sampled_from(["vertices", "weights"]))
+def test_swaps_never_raise_the_criterion_and_keep_the_constraints(seed, k, spacing, symmetric, rounds, observe):
     rig = tiny_rig(seed % 20)
     rom = tiny_rom(rig, seed=seed)
-    kw = dict(random_state=seed, move_threshold_mm=0.5, min_spacing_mm=spacing, symmetric=symmetric)
+    kw = dict(random_state=seed, move_threshold_mm=0.5, min_spacing_mm=spacing, symmetric=symmetric, observe=observe)
     try:
         paper = KMeansLayout(k, representative="centroid", **kw).fit(rig, rom)
     except LayoutError:

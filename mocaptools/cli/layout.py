@@ -84,8 +84,9 @@ def layout() -> None:
 @click.option("--n-init", type=click.IntRange(min=1), default=1, show_default=True, help="Random initialisations.")
 @click.option("--representative", type=click.Choice(["observability", "centroid"]), default="observability",
               show_default=True,
-              help="Each cluster's marker vertex: the member that best lets every shape be recovered (A-optimal "
-                   "swaps within the cluster), or the vertex nearest the centroid (the paper's exact rule).")
+              help="Each cluster's marker vertex: the member with which the markers best recover the face "
+                   "(A-optimal swaps within the cluster, rig only), or the vertex nearest the centroid "
+                   "(the paper's exact rule).")
 @constraint_options(None)
 @options.mesh
 @options.mapping

@@ -200,6 +200,25 @@ class KMeansLayout(BaseEstimator):
         reduced problem is small (about 9,000 × 159 on ICT): one thread ran
         the whole fit twice as fast as two on the project's shared 2-core
         machine, and leaves the other cores to parallel work.
+    representative : {"observability", "centroid"}, default="observability"
+        Which member of each cluster carries its marker. ``"centroid"`` is the
+        paper's rule: the vertex nearest the centroid. ``"observability"``
+        starts from it and swaps each cluster's vertex for another member of
+        the same cluster while that lowers the A-optimal criterion of the
+        rig's deltas at the markers (J, mm per unit weight): the expected
+        squared error per mm² of isotropic marker noise of a least-squares
+        fit, so that no shape is left unseen. Rig only (no take), constraints
+        kept; without ``min_spacing_mm`` a swap keeps 10 mm from the others.
+    observe : {"vertices", "weights"}, default="vertices"
+        What the criterion's error is of: the mesh's vertices,
+        ``trace(G (JᵀJ + αI)⁻¹)`` with ``G = Σ_v D_vᵀD_v / n_vertices`` over
+        every vertex of the rig (the mean squared vertex error), or the
+        weights, ``trace((JᵀJ + αI)⁻¹)`` (each shape counts the same).
+    alpha : float, default=0.01
+        The criterion's Tikhonov term, mm²: (0.1 mm noise)² over a unit weight
+        variance, which caps a shape nothing sees at 1/α.
+    swap_rounds : int, default=10
+        Passes over the clusters at most (a pass without a swap ends it).
 
     Attributes
     ----------
@@ -219,8 +238,8 @@ class KMeansLayout(BaseEstimator):
     inertia_ : float
     n_iter_ : int
     a_optimality_ : float
-        ``trace((JᵀJ + αI)⁻¹)`` of the final markers (stabilisation markers
-        included; summed over rigs), for either rule.
+        The criterion (``observe``) of the final markers (stabilisation
+        markers included; summed over rigs), for either rule.
     a_optimality_centroid_ : float
         The same for the paper's centroid picks (before any swap).
     n_swaps_ : int
@@ -231,13 +250,15 @@ class KMeansLayout(BaseEstimator):
         "random_state": [RANDOM_STATE], "n_init": [COUNT], "max_iter": [COUNT], "tol": [NON_NEGATIVE],
         "init": [StrOptions({"random", "k-means++"})], "n_threads": [COUNT, None],
         "representative": [StrOptions(set(REPRESENTATIVES))], "alpha": [POSITIVE], "swap_rounds": [NON_NEGATIVE_INT],
+        "observe": [StrOptions({"weights", "vertices"})],
     }
 
     def __init__(self, n_markers: int = 30, *, random_state: int = 0, move_threshold_mm: float | None = 1.0,
                  region: str | None = "face", min_spacing_mm: float | None = None, symmetric: bool = False,
                  exclude: Sequence[str] = (), stabilisation: Sequence[str] = (), n_init: int = 1,
                  max_iter: int = 300, tol: float = 1e-4, init: str = "random", n_threads: int | None = 1,
-                 representative: str = "observability", alpha: float = 0.01, swap_rounds: int = 10) -> None:
+                 representative: str = "observability", alpha: float = 0.01, swap_rounds: int = 10,
+                 observe: str = "vertices") -> None:
         self.n_markers = n_markers
         self.random_state = random_state
         self.move_threshold_mm = move_threshold_mm
@@ -254,6 +275,7 @@ class KMeansLayout(BaseEstimator):
         self.representative = representative
         self.alpha = alpha
         self.swap_rounds = swap_rounds
+        self.observe = observe
 
     def _validate(self) -> None:
         validate(self)
@@ -370,7 +392,7 @@ class KMeansLayout(BaseEstimator):
             raise picker.fail(k, placed)
         spacing = picker.spacing if self.min_spacing_mm is not None else DEFAULT_SPACING_MM * 1e-3
         swaps = RepresentativeSwaps(rigs, self.candidates_, self.stabilisation_markers_, self.alpha, base_ok,
-                                    picker.partner, picker.positions, spacing)
+                                    picker.partner, picker.positions, spacing, vertices=self.observe == "vertices")
         self.a_optimality_centroid_ = swaps.criterion(picks)
         rounds = self.swap_rounds if self.representative == "observability" else 0
         picks, self.n_swaps_ = swaps.run(picks, [members[c] for c in owners], rounds)
@@ -386,10 +408,12 @@ class KMeansLayout(BaseEstimator):
 class RepresentativeSwaps:
     """Swaps of each cluster's marker vertex among the cluster's members that lower the A-optimal criterion.
 
-    The criterion is ``Σ_rigs trace((M₀ + Σ_markers A_vᵀA_v)⁻¹)`` with ``A_v``
-    the 3 × L deltas (mm) at vertex ``v`` and ``M₀ = αI`` plus the
-    stabilisation markers' information: per mm² of isotropic marker noise,
-    the summed variance of the weights a least-squares fit recovers. A swap
+    The criterion is ``Σ_rigs trace(G (M₀ + Σ_markers A_vᵀA_v)⁻¹)`` with
+    ``A_v`` the 3 × L deltas (mm) at vertex ``v``, ``M₀ = αI`` plus the
+    stabilisation markers' information, and ``G`` the identity (the summed
+    variance of the weights a least-squares fit recovers, per mm² of
+    isotropic marker noise) or, with ``vertices``, the rig's mean vertex
+    Gram matrix (the mean squared vertex error). A swap
     replaces one pick (a vertex, or a mirror pair) by a member of the same
     cluster (with its partner) that keeps the spacing to every other marker;
     it is taken only when it lowers the criterion, so the criterion never
@@ -397,7 +421,8 @@ class RepresentativeSwaps:
     """
 
     def __init__(self, rigs: list[Any], candidates: np.ndarray, stabilisation: list[Marker], alpha: float,
-                 base_ok: np.ndarray, partner: np.ndarray, positions: np.ndarray, spacing: float) -> None:
+                 base_ok: np.ndarray, partner: np.ndarray, positions: np.ndarray, spacing: float, *,
+                 vertices: bool = False) -> None:
         from .greedy import marker_basis, point_basis
 
         self.bases = [marker_basis(r, candidates) for r in rigs]
@@ -411,6 +436,7 @@ class RepresentativeSwaps:
             self.m0.append(M)
         self.fixed = Layout(stabilisation).positions(rigs[0]) if stabilisation else np.zeros((0, 3))
         self.base_ok, self.partner, self.positions, self.spacing = base_ok, partner, positions, spacing
+        self.gram = [_vertex_gram(r) if vertices else np.eye(L) for r in rigs]
 
     def information(self, units: list[int]) -> list[np.ndarray]:
         """``M₀ + Σ A_vᵀA_v`` over candidate indices ``units``, per rig."""
@@ -422,7 +448,7 @@ class RepresentativeSwaps:
 
     def criterion(self, picks: list[list[int]]) -> float:
         units = [u for p in picks for u in p]
-        return float(sum(np.trace(np.linalg.inv(M)) for M in self.information(units)))
+        return float(sum(np.trace(G @ np.linalg.inv(M)) for G, M in zip(self.gram, self.information(units))))
 
     def run(self, picks: list[list[int]], pools: list[np.ndarray], rounds: int) -> tuple[list[list[int]], int]:
         """Up to ``rounds`` passes over the picks; each pick may move within its pool (its cluster's members)."""
@@ -437,8 +463,8 @@ class RepresentativeSwaps:
                     continue
                 P = [np.linalg.inv(M) for M in self.information(others)]
                 current = np.array([picks[j][0]])
-                gain = sum(self._gain(A, Pi, options) for A, Pi in zip(self.bases, P))
-                here = sum(self._gain(A, Pi, current) for A, Pi in zip(self.bases, P))[0]
+                gain = sum(self._gain(A, Pi, G, options) for A, Pi, G in zip(self.bases, P, self.gram))
+                here = sum(self._gain(A, Pi, G, current) for A, Pi, G in zip(self.bases, P, self.gram))[0]
                 best = int(np.argmax(gain))
                 if int(options[best]) != picks[j][0] and gain[best] > here + 1e-12 * max(abs(here), 1.0):
                     picks[j] = self._unit(int(options[best]))
@@ -456,6 +482,9 @@ class RepresentativeSwaps:
         pool = pool[self.base_ok[pool]]
         pool = pool[(self.partner[pool] != pool) == (size == 2)]
         taken = np.vstack([self.positions[others], self.fixed]) if others or len(self.fixed) else np.zeros((0, 3))
+        if size == 2 and self.spacing > 0:  # a mirror pair's own two markers keep the spacing too
+            pair_gap = np.linalg.norm(self.positions[pool] - self.positions[self.partner[pool]], axis=1)
+            pool = pool[pair_gap >= self.spacing * (1 - 1e-9)]
         if self.spacing > 0 and len(taken):
             limit = self.spacing * (1 - 1e-9)
             clear = np.ones(pool.size, dtype=bool)
@@ -466,17 +495,23 @@ class RepresentativeSwaps:
             pool = pool[~(np.isin(pool, others) | np.isin(self.partner[pool], others))]
         return pool
 
-    def _gain(self, A: np.ndarray, P: np.ndarray, options: np.ndarray) -> np.ndarray:
-        """``trace(P) − trace((P⁻¹ + UᵀU)⁻¹)`` for each option's block U (its 3 rows, plus its partner's)."""
+    def _gain(self, A: np.ndarray, P: np.ndarray, G: np.ndarray, options: np.ndarray) -> np.ndarray:
+        """``trace(GP) − trace(G(P⁻¹ + UᵀU)⁻¹)`` for each option's block U (its 3 rows, plus its partner's)."""
         U = A[options]
         pair = self.partner[options] != options
         if pair.any():
             U = np.concatenate([U, A[self.partner[options]]], axis=1)
         UP = U @ P
         S = UP @ U.transpose(0, 2, 1)
-        T = UP @ UP.transpose(0, 2, 1)
+        T = UP @ G @ UP.transpose(0, 2, 1)
         eye = np.eye(S.shape[1])
         return np.trace(np.linalg.solve(eye + S, T), axis1=1, axis2=2)
+
+
+def _vertex_gram(rig) -> np.ndarray:
+    """``Σ_v D_vᵀD_v / n_vertices`` (mm²): with it the criterion is the mean squared vertex error, not the weights'."""
+    D = rig.deltas.reshape(rig.n_shapes, -1).astype(np.float64) * 1e3
+    return D @ D.T / rig.n_vertices
 
 
 def start_candidates(est: BaseEstimator, rigs: list[Any]) -> int:
