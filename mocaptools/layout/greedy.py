@@ -46,35 +46,9 @@ from .constraints import (
 from .base import Progress, per_marker, select
 from .core import Layout
 from .geometry import mirror_frame
-from .kmeans import _provenance, _source, _vertex_layout, as_rig_list, gram_root, rom_weights, start_candidates
+from .kmeans import (_provenance, _source, _vertex_layout, as_rig_list, marker_basis, point_basis, rom_weights,
+                     start_candidates)
 
-
-
-def marker_basis(rig, candidates: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """Deltas at the candidates in mm, (n, 3, r): one 3 × r block per vertex.
-
-    With ROM ``weights`` (N, L) the deltas are whitened by the weight
-    covariance: block ``D_v Sᵀ`` with ``SᵀS = cov(W)``, so that
-    ``Σ (D_v Sᵀ)ᵀ(D_v Sᵀ)`` is the information in the ROM's coordinates.
-    """
-    D = rig.deltas[:, candidates].astype(np.float64) * 1e3  # (L, n, 3)
-    A = D.transpose(1, 2, 0)  # (n, 3, L)
-    if weights is None:
-        return np.ascontiguousarray(A)
-    W = np.asarray(weights, dtype=np.float64)
-    S = gram_root(W - W.mean(0)) / np.sqrt(W.shape[0])
-    return np.ascontiguousarray(A @ S.T)
-
-
-def point_basis(rig, layout: Layout, weights: np.ndarray | None = None) -> np.ndarray:
-    """:func:`marker_basis` of a layout's surface points (stabilisation markers...)."""
-    _, D = layout.point_rig(rig)
-    A = (D * 1e3).transpose(1, 2, 0)
-    if weights is None:
-        return A
-    W = np.asarray(weights, dtype=np.float64)
-    S = gram_root(W - W.mean(0)) / np.sqrt(W.shape[0])
-    return A @ S.T
 
 
 def log_det_information(blocks: np.ndarray, alpha: float) -> float:

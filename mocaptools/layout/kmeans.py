@@ -120,6 +120,33 @@ def gram_root(Wc: np.ndarray) -> np.ndarray:
     return np.sqrt(lam[keep])[:, None] * V[:, keep].T
 
 
+def marker_basis(rig, candidates: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Deltas at the candidates in mm, (n, 3, r): one 3 × r block per vertex.
+
+    With ROM ``weights`` (N, L) the deltas are whitened by the weight
+    covariance: block ``D_v Sᵀ`` with ``SᵀS = cov(W)``, so that
+    ``Σ (D_v Sᵀ)ᵀ(D_v Sᵀ)`` is the information in the ROM's coordinates.
+    """
+    D = rig.deltas[:, candidates].astype(np.float64) * 1e3  # (L, n, 3)
+    A = D.transpose(1, 2, 0)  # (n, 3, L)
+    if weights is None:
+        return np.ascontiguousarray(A)
+    W = np.asarray(weights, dtype=np.float64)
+    S = gram_root(W - W.mean(0)) / np.sqrt(W.shape[0])
+    return np.ascontiguousarray(A @ S.T)
+
+
+def point_basis(rig, layout: Layout, weights: np.ndarray | None = None) -> np.ndarray:
+    """:func:`marker_basis` of a layout's surface points (stabilisation markers...)."""
+    _, D = layout.point_rig(rig)
+    A = (D * 1e3).transpose(1, 2, 0)
+    if weights is None:
+        return A
+    W = np.asarray(weights, dtype=np.float64)
+    S = gram_root(W - W.mean(0)) / np.sqrt(W.shape[0])
+    return A @ S.T
+
+
 def trajectory_matrix(rigs: Any, roms: Any, candidates: np.ndarray) -> np.ndarray:
     """The paper's matrix V (eq. 6) for ``candidates``: rows of length 3·ΣN, float64.
 
@@ -423,7 +450,6 @@ class RepresentativeSwaps:
     def __init__(self, rigs: list[Any], candidates: np.ndarray, stabilisation: list[Marker], alpha: float,
                  base_ok: np.ndarray, partner: np.ndarray, positions: np.ndarray, spacing: float, *,
                  vertices: bool = False) -> None:
-        from .greedy import marker_basis, point_basis
 
         self.bases = [marker_basis(r, candidates) for r in rigs]
         L = self.bases[0].shape[-1]
