@@ -31,8 +31,9 @@ from threadpoolctl import threadpool_limits
 
 from ..errors import LayoutError
 from ..linalg import thin_svd
-from ..params import COUNT, NON_NEGATIVE, RANDOM_STATE, StrOptions
+from ..params import COUNT, NON_NEGATIVE, NON_NEGATIVE_INT, POSITIVE, RANDOM_STATE, StrOptions
 from .constraints import (
+    DEFAULT_SPACING_MM,
     Picker,
     candidate_vertices,
     COMMON_CONSTRAINTS,
@@ -47,6 +48,8 @@ from .geometry import mirror_frame
 #: A coordinate whose standard deviation over the ROM is below this (metres, 1 µm) counts as still:
 #: its eq. 6 row is zero instead of float rounding noise blown up to unit variance.
 STILL_STD = 1e-6
+#: How a cluster's marker vertex is chosen among its members (``representative``).
+REPRESENTATIVES = ("observability", "centroid")
 
 Progress = Callable[[str, int, int], None]
 
@@ -115,6 +118,33 @@ def gram_root(Wc: np.ndarray) -> np.ndarray:
     lam, V = np.linalg.eigh(G)
     keep = lam > max(lam.max(initial=0.0), 0.0) * 1e-13
     return np.sqrt(lam[keep])[:, None] * V[:, keep].T
+
+
+def marker_basis(rig, candidates: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Deltas at the candidates in mm, (n, 3, r): one 3 × r block per vertex.
+
+    With ROM ``weights`` (N, L) the deltas are whitened by the weight
+    covariance: block ``D_v Sᵀ`` with ``SᵀS = cov(W)``, so that
+    ``Σ (D_v Sᵀ)ᵀ(D_v Sᵀ)`` is the information in the ROM's coordinates.
+    """
+    D = rig.deltas[:, candidates].astype(np.float64) * 1e3  # (L, n, 3)
+    A = D.transpose(1, 2, 0)  # (n, 3, L)
+    if weights is None:
+        return np.ascontiguousarray(A)
+    W = np.asarray(weights, dtype=np.float64)
+    S = gram_root(W - W.mean(0)) / np.sqrt(W.shape[0])
+    return np.ascontiguousarray(A @ S.T)
+
+
+def point_basis(rig, layout: Layout, weights: np.ndarray | None = None) -> np.ndarray:
+    """:func:`marker_basis` of a layout's surface points (stabilisation markers...)."""
+    _, D = layout.point_rig(rig)
+    A = (D * 1e3).transpose(1, 2, 0)
+    if weights is None:
+        return A
+    W = np.asarray(weights, dtype=np.float64)
+    S = gram_root(W - W.mean(0)) / np.sqrt(W.shape[0])
+    return A @ S.T
 
 
 def trajectory_matrix(rigs: Any, roms: Any, candidates: np.ndarray) -> np.ndarray:
@@ -197,6 +227,25 @@ class KMeansLayout(BaseEstimator):
         reduced problem is small (about 9,000 × 159 on ICT): one thread ran
         the whole fit twice as fast as two on the project's shared 2-core
         machine, and leaves the other cores to parallel work.
+    representative : {"observability", "centroid"}, default="observability"
+        Which member of each cluster carries its marker. ``"centroid"`` is the
+        paper's rule: the vertex nearest the centroid. ``"observability"``
+        starts from it and swaps each cluster's vertex for another member of
+        the same cluster while that lowers the A-optimal criterion of the
+        rig's deltas at the markers (J, mm per unit weight): the expected
+        squared error per mm² of isotropic marker noise of a least-squares
+        fit, so that no shape is left unseen. Rig only (no take), constraints
+        kept; without ``min_spacing_mm`` a swap keeps 10 mm from the others.
+    observe : {"vertices", "weights"}, default="vertices"
+        What the criterion's error is of: the mesh's vertices,
+        ``trace(G (JᵀJ + αI)⁻¹)`` with ``G = Σ_v D_vᵀD_v / n_vertices`` over
+        every vertex of the rig (the mean squared vertex error), or the
+        weights, ``trace((JᵀJ + αI)⁻¹)`` (each shape counts the same).
+    alpha : float, default=0.01
+        The criterion's Tikhonov term, mm²: (0.1 mm noise)² over a unit weight
+        variance, which caps a shape nothing sees at 1/α.
+    swap_rounds : int, default=10
+        Passes over the clusters at most (a pass without a swap ends it).
 
     Attributes
     ----------
@@ -215,18 +264,28 @@ class KMeansLayout(BaseEstimator):
     marker_vertices_ : int array of shape (n_markers - n_stabilisation,)
     inertia_ : float
     n_iter_ : int
+    a_optimality_ : float
+        The criterion (``observe``) of the final markers (stabilisation
+        markers included; summed over rigs), for either rule.
+    a_optimality_centroid_ : float
+        The same for the paper's centroid picks (before any swap).
+    n_swaps_ : int
     """
 
     _parameter_constraints: dict = {
         **COMMON_CONSTRAINTS,
         "random_state": [RANDOM_STATE], "n_init": [COUNT], "max_iter": [COUNT], "tol": [NON_NEGATIVE],
         "init": [StrOptions({"random", "k-means++"})], "n_threads": [COUNT, None],
+        "representative": [StrOptions(set(REPRESENTATIVES))], "alpha": [POSITIVE], "swap_rounds": [NON_NEGATIVE_INT],
+        "observe": [StrOptions({"weights", "vertices"})],
     }
 
     def __init__(self, n_markers: int = 30, *, random_state: int = 0, move_threshold_mm: float | None = 1.0,
                  region: str | None = "face", min_spacing_mm: float | None = None, symmetric: bool = False,
                  exclude: Sequence[str] = (), stabilisation: Sequence[str] = (), n_init: int = 1,
-                 max_iter: int = 300, tol: float = 1e-4, init: str = "random", n_threads: int | None = 1) -> None:
+                 max_iter: int = 300, tol: float = 1e-4, init: str = "random", n_threads: int | None = 1,
+                 representative: str = "observability", alpha: float = 0.01, swap_rounds: int = 10,
+                 observe: str = "vertices") -> None:
         self.n_markers = n_markers
         self.random_state = random_state
         self.move_threshold_mm = move_threshold_mm
@@ -240,6 +299,10 @@ class KMeansLayout(BaseEstimator):
         self.tol = tol
         self.init = init
         self.n_threads = n_threads
+        self.representative = representative
+        self.alpha = alpha
+        self.swap_rounds = swap_rounds
+        self.observe = observe
 
     def _validate(self) -> None:
         validate(self)
@@ -327,6 +390,8 @@ class KMeansLayout(BaseEstimator):
         members = {c: np.flatnonzero(labels == c)[np.argsort(dist[c], kind="stable")] for c in order}
         served = np.zeros(k, dtype=bool)
         picks: list[list[int]] = []
+        owners: list[int] = []
+        base_ok = picker.feasible(2).copy()
         placed = 0
         for sweep in range(2):
             for c in order:
@@ -346,17 +411,133 @@ class KMeansLayout(BaseEstimator):
                 units = picker.take(i)
                 served[labels[units]] = True
                 picks.append(units)
+                owners.append(int(c))
                 placed += len(units)
             if placed >= k:
                 break
         if placed < k:
             raise picker.fail(k, placed)
+        spacing = picker.spacing if self.min_spacing_mm is not None else DEFAULT_SPACING_MM * 1e-3
+        swaps = RepresentativeSwaps(rigs, self.candidates_, self.stabilisation_markers_, self.alpha, base_ok,
+                                    picker.partner, picker.positions, spacing, vertices=self.observe == "vertices")
+        self.a_optimality_centroid_ = swaps.criterion(picks)
+        rounds = self.swap_rounds if self.representative == "observability" else 0
+        picks, self.n_swaps_ = swaps.run(picks, [members[c] for c in owners], rounds)
+        self.a_optimality_ = swaps.criterion(picks)
         self.marker_vertices_ = self.candidates_[np.concatenate(picks)]
         names = marker_names(picks, picker.positions, mirror_frame(rig) if self.symmetric else None,
                              prefix="K", symmetric=bool(self.symmetric))
         self.layout_ = _vertex_layout(rig, self.marker_vertices_, names, self.stabilisation_markers_,
                                       name=f"kmeans{self.n_markers}",
                                       provenance=_provenance(self, "kmeans", rigs) | provenance)
+
+
+class RepresentativeSwaps:
+    """Swaps of each cluster's marker vertex among the cluster's members that lower the A-optimal criterion.
+
+    The criterion is ``Σ_rigs trace(G (M₀ + Σ_markers A_vᵀA_v)⁻¹)`` with
+    ``A_v`` the 3 × L deltas (mm) at vertex ``v``, ``M₀ = αI`` plus the
+    stabilisation markers' information, and ``G`` the identity (the summed
+    variance of the weights a least-squares fit recovers, per mm² of
+    isotropic marker noise) or, with ``vertices``, the rig's mean vertex
+    Gram matrix (the mean squared vertex error). A swap
+    replaces one pick (a vertex, or a mirror pair) by a member of the same
+    cluster (with its partner) that keeps the spacing to every other marker;
+    it is taken only when it lowers the criterion, so the criterion never
+    rises. ``base_ok``: the candidates the constraints allow at all.
+    """
+
+    def __init__(self, rigs: list[Any], candidates: np.ndarray, stabilisation: list[Marker], alpha: float,
+                 base_ok: np.ndarray, partner: np.ndarray, positions: np.ndarray, spacing: float, *,
+                 vertices: bool = False) -> None:
+
+        self.bases = [marker_basis(r, candidates) for r in rigs]
+        L = self.bases[0].shape[-1]
+        self.m0 = []
+        for rig in rigs:
+            M = alpha * np.eye(L)
+            if stabilisation:
+                U = point_basis(rig, Layout(stabilisation)).reshape(-1, L)
+                M = M + U.T @ U
+            self.m0.append(M)
+        self.fixed = Layout(stabilisation).positions(rigs[0]) if stabilisation else np.zeros((0, 3))
+        self.base_ok, self.partner, self.positions, self.spacing = base_ok, partner, positions, spacing
+        self.gram = [_vertex_gram(r) if vertices else np.eye(L) for r in rigs]
+
+    def information(self, units: list[int]) -> list[np.ndarray]:
+        """``M₀ + Σ A_vᵀA_v`` over candidate indices ``units``, per rig."""
+        out = []
+        for A, M0 in zip(self.bases, self.m0):
+            U = A[units].reshape(-1, A.shape[-1])
+            out.append(M0 + U.T @ U)
+        return out
+
+    def criterion(self, picks: list[list[int]]) -> float:
+        units = [u for p in picks for u in p]
+        return float(sum(np.trace(G @ np.linalg.inv(M)) for G, M in zip(self.gram, self.information(units))))
+
+    def run(self, picks: list[list[int]], pools: list[np.ndarray], rounds: int) -> tuple[list[list[int]], int]:
+        """Up to ``rounds`` passes over the picks; each pick may move within its pool (its cluster's members)."""
+        picks = [list(p) for p in picks]
+        n_swaps = 0
+        for _ in range(rounds):
+            moved = False
+            for j, pool in enumerate(pools):
+                others = [u for i, p in enumerate(picks) if i != j for u in p]
+                options = self._options(pool, others, len(picks[j]))
+                if not options.size:
+                    continue
+                P = [np.linalg.inv(M) for M in self.information(others)]
+                current = np.array([picks[j][0]])
+                gain = sum(self._gain(A, Pi, G, options) for A, Pi, G in zip(self.bases, P, self.gram))
+                here = sum(self._gain(A, Pi, G, current) for A, Pi, G in zip(self.bases, P, self.gram))[0]
+                best = int(np.argmax(gain))
+                if int(options[best]) != picks[j][0] and gain[best] > here + 1e-12 * max(abs(here), 1.0):
+                    picks[j] = self._unit(int(options[best]))
+                    n_swaps += 1
+                    moved = True
+            if not moved:
+                break
+        return picks, n_swaps
+
+    def _unit(self, i: int) -> list[int]:
+        return [i] if self.partner[i] == i else [i, int(self.partner[i])]
+
+    def _options(self, pool: np.ndarray, others: list[int], size: int) -> np.ndarray:
+        """Members of ``pool`` that (with their partner) make a pick of ``size`` markers clear of ``others``."""
+        pool = pool[self.base_ok[pool]]
+        pool = pool[(self.partner[pool] != pool) == (size == 2)]
+        taken = np.vstack([self.positions[others], self.fixed]) if others or len(self.fixed) else np.zeros((0, 3))
+        if size == 2 and self.spacing > 0:  # a mirror pair's own two markers keep the spacing too
+            pair_gap = np.linalg.norm(self.positions[pool] - self.positions[self.partner[pool]], axis=1)
+            pool = pool[pair_gap >= self.spacing * (1 - 1e-9)]
+        if self.spacing > 0 and len(taken):
+            limit = self.spacing * (1 - 1e-9)
+            clear = np.ones(pool.size, dtype=bool)
+            for ids in (pool, self.partner[pool]):
+                clear &= np.linalg.norm(self.positions[ids][:, None] - taken[None], axis=2).min(1) >= limit
+            pool = pool[clear]
+        elif others:
+            pool = pool[~(np.isin(pool, others) | np.isin(self.partner[pool], others))]
+        return pool
+
+    def _gain(self, A: np.ndarray, P: np.ndarray, G: np.ndarray, options: np.ndarray) -> np.ndarray:
+        """``trace(GP) − trace(G(P⁻¹ + UᵀU)⁻¹)`` for each option's block U (its 3 rows, plus its partner's)."""
+        U = A[options]
+        pair = self.partner[options] != options
+        if pair.any():
+            U = np.concatenate([U, A[self.partner[options]]], axis=1)
+        UP = U @ P
+        S = UP @ U.transpose(0, 2, 1)
+        T = UP @ G @ UP.transpose(0, 2, 1)
+        eye = np.eye(S.shape[1])
+        return np.trace(np.linalg.solve(eye + S, T), axis1=1, axis2=2)
+
+
+def _vertex_gram(rig) -> np.ndarray:
+    """``Σ_v D_vᵀD_v / n_vertices`` (mm²): with it the criterion is the mean squared vertex error, not the weights'."""
+    D = rig.deltas.reshape(rig.n_shapes, -1).astype(np.float64) * 1e3
+    return D @ D.T / rig.n_vertices
 
 
 def start_candidates(est: BaseEstimator, rigs: list[Any]) -> int:
