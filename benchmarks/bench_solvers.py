@@ -72,8 +72,17 @@ def speed_data(setup):
     return Normaliser.fit(X).transform(X), X, Y, x0, deltas, "random linear rig (no shared data)"
 
 
-def bench_speed(setup) -> None:
+def scipy_per_frame(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """scipy's ``lsq_linear`` (BVLS) frame by frame, BLAS on one thread as the project's own small solves
+    (two OpenBLAS threads are 30× slower on these sizes as soon as another process holds a core)."""
     from scipy.optimize import lsq_linear
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return np.array([lsq_linear(A, row, bounds=(0, 1), method="bvls", tol=1e-12).x for row in b])
+
+
+def bench_speed(setup) -> None:
     from sklearn.gaussian_process import GaussianProcessRegressor
     from sklearn.gaussian_process.kernels import RBF, ConstantKernel
 
@@ -110,7 +119,7 @@ def bench_speed(setup) -> None:
     t_lsq, W = timed(lsq.predict, noisy, repeat=2)
     A, b = lsq.A_, noisy - lsq.x0_
     n_ref = 300
-    t_ref, ref = timed(lambda: np.array([lsq_linear(A, b[i], bounds=(0, 1), method="bvls", tol=1e-12).x for i in range(n_ref)]))
+    t_ref, ref = timed(lambda: scipy_per_frame(A, b[:n_ref]))
     fps_lsq, fps_ref = X.shape[0] / t_lsq, n_ref / t_ref
     print(f"bounded LSQ, batched pivoting:    {fps_lsq:10.0f} frames/s; scipy lsq_linear per frame {fps_ref:8.0f} frames/s "
           f"({fps_lsq / fps_ref:5.1f}× faster; max |Δw| {np.abs(W[:n_ref] - ref).max():.1e})")
@@ -121,8 +130,6 @@ def bench_speed(setup) -> None:
 
 def bench_few_markers(setup, k: int = 10, n_ref: int = 100) -> None:
     """Bounded LSQ with fewer marker coordinates than shapes (3K < L: pivoting alone cycles here), vs scipy."""
-    from scipy.optimize import lsq_linear
-
     from mocaptools.layout.kmeans import KMeansLayout
     from mocaptools.solve import BoundedLSQSolver
 
@@ -133,8 +140,7 @@ def bench_few_markers(setup, k: int = 10, n_ref: int = 100) -> None:
     P = P + np.random.default_rng(0).normal(scale=1e-4, size=P.shape)
     t_lsq, W = timed(lsq.predict, P)
     A, b = lsq.A_, P - lsq.x0_
-    t_ref, ref = timed(lambda: np.array([lsq_linear(A, b[i], bounds=(0, 1), method="bvls", tol=1e-12).x
-                                         for i in range(n_ref)]))
+    t_ref, ref = timed(lambda: scipy_per_frame(A, b[:n_ref]))
     cost = lambda W: ((W @ A.T - b[: len(W)]) ** 2).sum(1)  # noqa: E731
     worse = float((cost(W[:n_ref]) - cost(ref)).max())
     print(f"bounded LSQ, {k} markers ({3 * k} coordinates < {A.shape[1]} shapes), {test.n_frames} frames, 0.1 mm jitter: "
