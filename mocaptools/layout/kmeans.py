@@ -128,23 +128,21 @@ def marker_basis(rig, candidates: np.ndarray, weights: np.ndarray | None = None)
     ``Σ (D_v Sᵀ)ᵀ(D_v Sᵀ)`` is the information in the ROM's coordinates.
     """
     D = rig.deltas[:, candidates].astype(np.float64) * 1e3  # (L, n, 3)
-    A = D.transpose(1, 2, 0)  # (n, 3, L)
-    if weights is None:
-        return np.ascontiguousarray(A)
-    W = np.asarray(weights, dtype=np.float64)
-    S = gram_root(W - W.mean(0)) / np.sqrt(W.shape[0])
-    return np.ascontiguousarray(A @ S.T)
+    return np.ascontiguousarray(_whitened(D.transpose(1, 2, 0), weights))
 
 
 def point_basis(rig, layout: Layout, weights: np.ndarray | None = None) -> np.ndarray:
     """:func:`marker_basis` of a layout's surface points (stabilisation markers...)."""
     _, D = layout.point_rig(rig)
-    A = (D * 1e3).transpose(1, 2, 0)
+    return _whitened((D * 1e3).transpose(1, 2, 0), weights)
+
+
+def _whitened(A: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
+    """``A`` (n, 3, L) in the ROM weights' coordinates (``A Sᵀ``, ``SᵀS = cov(W)``), or as it is without weights."""
     if weights is None:
         return A
     W = np.asarray(weights, dtype=np.float64)
-    S = gram_root(W - W.mean(0)) / np.sqrt(W.shape[0])
-    return A @ S.T
+    return A @ (gram_root(W - W.mean(0)) / np.sqrt(W.shape[0])).T
 
 
 def trajectory_matrix(rigs: Any, roms: Any, candidates: np.ndarray) -> np.ndarray:
