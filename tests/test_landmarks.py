@@ -97,6 +97,29 @@ def test_a_mesh_that_is_no_face_is_one_clear_error_and_keeps_the_bounds_mirror()
     assert LANDMARKS not in tiny.landmarks
 
 
+def test_a_failed_transfer_is_not_tried_again_on_the_same_mesh(monkeypatch):
+    from gltf_helpers import grid_rig
+
+    from mocaptools import landmarks as lm
+    from mocaptools.errors import LayoutError
+    from mocaptools.layout.geometry import ensure_landmarks
+
+    calls = []
+    real = lm.transfer_landmarks
+    monkeypatch.setattr(lm, "transfer_landmarks", lambda rig, template=None: calls.append(rig.name) or real(rig, template))
+    tiny = grid_rig()
+    errors = []
+    for _ in range(3):
+        with pytest.raises(LayoutError, match="rig 'tiny' has no 68 landmarks and they cannot be carried over") as e:
+            ensure_landmarks(tiny)
+        errors.append(str(e.value))
+    assert calls == ["tiny"] and len(set(errors)) == 1
+    tiny.neutral = tiny.neutral * 2.0  # another mesh: tried again
+    with pytest.raises(LayoutError):
+        ensure_landmarks(tiny)
+    assert calls == ["tiny", "tiny"]
+
+
 def _cut_open(rig: Rig) -> Rig:
     """``rig`` without landmarks, its eyes and mouth cut open as a face mesh usually is (eyeballs and mouth
     are other meshes): the triangles whose centre is, seen from the front, inside an eye's six landmarks or

@@ -122,7 +122,7 @@ def test_observability_rule_sees_the_shapes_the_centroid_rule_misses(sample_rig,
     assert paper.layout_.provenance["params"]["representative"] == "centroid"
 
 
-@settings(max_examples=6, deadline=None)  # a symmetric example registers the sample's landmarks onto the sheet (slow)
+@settings(max_examples=20, deadline=None)  # a symmetric example tries the landmark transfer once per sheet
 @given(seed=st.integers(0, 1000), k=st.integers(4, 14), spacing=st.sampled_from([None, 0.0, 9.0, 14.0]),
        symmetric=st.booleans(), rounds=st.integers(0, 4), observe=st.sampled_from(["vertices", "weights"]))
 def test_swaps_never_raise_the_criterion_and_keep_the_constraints(seed, k, spacing, symmetric, rounds, observe):

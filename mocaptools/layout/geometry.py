@@ -79,13 +79,28 @@ def ensure_landmarks(rig) -> None:
     ids = rig.landmarks.get(LANDMARKS)
     if ids is not None and len(ids) == 68:
         return
+    failed = rig.meta.get(TRANSFER_FAILED)
+    if failed is not None and failed[0] == _geometry_key(rig):
+        raise LayoutError(failed[1])
     from ..errors import MocapError
     from ..landmarks import with_landmarks
 
     try:
         with_landmarks(rig)
     except MocapError as exc:
-        raise LayoutError(f"rig {rig.name!r} has no 68 landmarks and they cannot be carried over: {exc}") from None
+        message = f"rig {rig.name!r} has no 68 landmarks and they cannot be carried over: {exc}"
+        rig.meta[TRANSFER_FAILED] = (_geometry_key(rig), message)
+        raise LayoutError(message) from None
+
+
+#: ``rig.meta`` key remembering a failed transfer: the registration is deterministic, so trying again on the same
+#: mesh (every fit of a symmetric layout asks for the mirror plane) fails the same way, seconds later.
+TRANSFER_FAILED = "landmarks_transfer_failed"
+
+
+def _geometry_key(rig) -> tuple:
+    """What the transfer reads of a rig (a failure is remembered for this geometry only)."""
+    return rig.neutral.shape, rig.triangles.shape, hash(rig.neutral.tobytes()), hash(rig.triangles.tobytes())
 
 
 def landmark_ids(rig) -> np.ndarray:
