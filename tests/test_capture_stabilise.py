@@ -214,3 +214,45 @@ def test_finite_points_and_norms():
     D = rng.normal(size=(9, 4, 3))
     np.testing.assert_allclose(point_norms(D), np.linalg.norm(D, axis=-1), rtol=1e-15)
     np.testing.assert_allclose(point_sq_norms(D), (D**2).sum(-1), rtol=1e-15)
+
+
+def _face_markers(sample_rig, n: int, seed: int):
+    """Head-frame markers of ``n`` frames of random expressions on 30 face vertices, and the layout's PoseBasis."""
+    from mocaptools.capture.stabilise import PoseBasis
+
+    rng = np.random.default_rng(seed)
+    ids = rng.choice(sample_rig.regions["face"], 30, replace=False)
+    x0, D = sample_rig.neutral[ids], np.asarray(sample_rig.deltas[:, ids], dtype=np.float64)
+    W = rng.uniform(0, 1, (n, D.shape[0])) * (rng.uniform(size=(n, D.shape[0])) < 0.3)
+    return x0 + np.einsum("nl,lkc->nkc", W, D), PoseBasis.of(x0, D), rng
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000), deg=st.floats(0.0, 12.0), mm=st.floats(0.0, 20.0))
+def test_refine_poses_recovers_a_pose_degrees_off(sample_rig, seed, deg, mm):
+    """A first fit several degrees off (skin stand-ins moving with the face) is corrected, not kept."""
+    from scipy.spatial.transform import Rotation
+
+    from mocaptools.capture.stabilise import refine_poses
+
+    X, basis, rng = _face_markers(sample_rig, 8, seed)
+    axes = rng.normal(size=(8, 3))
+    E_true = Rotation.from_rotvec(axes / np.linalg.norm(axes, axis=1, keepdims=True) * np.radians(deg)).as_matrix()
+    d_true = rng.normal(size=(8, 3)) * mm * 1e-3 / np.sqrt(3)
+    S = np.matmul(X, E_true.transpose(0, 2, 1)) + d_true[:, None]  # (S − d) E = X
+    E, d, ok = refine_poses(S, basis)
+    assert ok.all()
+    assert np.abs(np.matmul(S - d[:, None], E) - X).max() < 3e-5  # 0.03 mm (float32 products, the ridge) of the truth
+
+
+def test_refine_poses_keeps_the_pose_an_outlier_would_pull(sample_rig):
+    """One marker 30 mm off (a ghost or a swap): the least-squares correction would make the others worse."""
+    from mocaptools.capture.stabilise import refine_poses
+
+    X, basis, _ = _face_markers(sample_rig, 6, 3)
+    S = X.copy()
+    S[:, 7] += [0.03, 0.0, 0.0]
+    E, d, ok = refine_poses(S, basis)
+    assert not ok.any()
+    np.testing.assert_array_equal(E, np.broadcast_to(np.eye(3), E.shape))
+    np.testing.assert_array_equal(d, 0.0)

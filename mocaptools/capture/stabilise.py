@@ -381,10 +381,13 @@ def rigid_group(positions: np.ndarray, labels: list[str], *, rigid_mm: float = R
 # -- pose refinement: every marker, the rig's expression space projected out ------------------
 #: Ridge term of the expression space behind the pose refinement (relative to the mean diagonal of AᵀA).
 POSE_ALPHA = 1e-5
-#: Gauss-Newton steps of the pose refinement (one is usually enough: the problem is nearly linear).
-POSE_STEPS = 1
-#: Largest pose correction (degrees, millimetres) the refinement may make to the stabilisation fit.
-POSE_MAX_DEG, POSE_MAX_MM = 5.0, 10.0
+#: Gauss-Newton steps of the pose refinement at most. Only the rotation is non-linear, so a frame whose step
+#: turned it by less than :data:`POSE_STEP_TOL_RAD` is done: what that step left is of the order of its angle
+#: squared times the markers' lever arm, micrometres (one step for nearly every frame of a take).
+POSE_STEPS = 10
+POSE_STEP_TOL_RAD = 5e-3
+#: Corrections that move some marker by more than this (metres) are checked against the median marker's residual.
+POSE_CHECK_M = 0.5e-3
 
 
 @dataclass(frozen=True)
@@ -461,14 +464,29 @@ def _pose_step(S: np.ndarray, basis: PoseBasis) -> np.ndarray:
     return -np.linalg.solve(H, g[..., None])[..., 0]
 
 
-def refine_poses(S: np.ndarray, basis: PoseBasis, *, steps: int = POSE_STEPS, max_deg: float = POSE_MAX_DEG,
-                 max_mm: float = POSE_MAX_MM) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _projected_residuals(S: np.ndarray, basis: PoseBasis) -> np.ndarray:
+    """Per-marker distance (n, K) of complete head-frame markers ``S`` from the neutral plus their best expression."""
+    n, K, _ = S.shape
+    e = (S - basis.neutral).reshape(n, -1)
+    fit = (e.astype(np.float32) @ basis.Q.T) @ basis.Q
+    return np.linalg.norm((e - fit).reshape(n, K, 3), axis=2)
+
+
+def refine_poses(S: np.ndarray, basis: PoseBasis, *, steps: int = POSE_STEPS,
+                 check_m: float = POSE_CHECK_M) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Expression-aware correction of head poses from complete head-frame markers ``S`` (n, K, 3).
 
     Returns ``E`` (n, 3, 3), ``d`` (n, 3) and ``ok`` (n,): the corrected
     markers are ``(s − d) @ E`` and the corrected pose ``R' = R E``,
-    ``t' = t + R d``. A frame whose correction exceeds ``max_deg`` or
-    ``max_mm`` (an outlier the robust first fit handled better) keeps its pose.
+    ``t' = t + R d``. Gauss-Newton steps, each frame until a step turns it by
+    less than :data:`POSE_STEP_TOL_RAD`. The refinement is least squares over every marker,
+    so an outlier (a ghost, a swapped label) can pull it; a correction that
+    moves some marker by more than ``check_m`` is kept only if the median
+    marker is then explained at least as well as before (the outlier case
+    makes the others worse; the robust first fit handled it better). The
+    size of a correction is no test: where the stabilisation markers move
+    with the face (a layout without head markers, where the quietest skin
+    markers stand in) the first fit can be several degrees off.
     """
     from scipy.spatial.transform import Rotation
 
@@ -476,18 +494,26 @@ def refine_poses(S: np.ndarray, basis: PoseBasis, *, steps: int = POSE_STEPS, ma
     E = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
     d = np.zeros((n, 3))
     cur = S
+    todo = slice(None)  # every frame takes the first step; the few that turned far take more
     for _ in range(steps):
-        step = _pose_step(cur, basis)
-        if not np.isfinite(step).all():
-            step = np.where(np.isfinite(step).all(1, keepdims=True), step, 0.0)
-        Ei = Rotation.from_rotvec(step[:, :3]).as_matrix()
-        d = d + np.einsum("nji,nj->ni", E, step[:, 3:])  # accumulated translation, first head frame
-        E = E @ Ei
-        cur = np.matmul(S - d[:, None], E)
-        if np.abs(step).max() < 1e-9:
+        step = _pose_step(cur[todo], basis)
+        step = np.where(np.isfinite(step).all(1, keepdims=True), step, 0.0)
+        d[todo] += np.einsum("nij,nj->ni", E[todo], step[:, 3:])  # (cur − t) Eᵢ = (S − d − t Eᵀ) E Eᵢ: d gains E t
+        E[todo] = E[todo] @ Rotation.from_rotvec(step[:, :3]).as_matrix()
+        if isinstance(todo, slice):
+            cur = np.matmul(S - d[:, None], E)
+            todo = np.arange(n)
+        else:
+            cur[todo] = np.matmul(S[todo] - d[todo, None], E[todo])
+        todo = todo[np.linalg.norm(step[:, :3], axis=1) > POSE_STEP_TOL_RAD]
+        if not todo.size:
             break
-    ang = np.degrees(np.linalg.norm(Rotation.from_matrix(E).as_rotvec(), axis=1))
-    ok = (ang <= max_deg) & (np.linalg.norm(d, axis=1) <= max_mm * 1e-3)
+    ok = np.ones(n, dtype=bool)
+    big = np.flatnonzero(np.sqrt(((cur - S) ** 2).sum(-1)).max(1) > check_m)
+    if big.size:
+        before = np.median(_projected_residuals(S[big], basis), axis=1)
+        after = np.median(_projected_residuals(cur[big], basis), axis=1)
+        ok[big] = after <= before
     E[~ok] = np.eye(3)
     d[~ok] = 0.0
     return E, d, ok
