@@ -245,14 +245,18 @@ def test_refine_poses_recovers_a_pose_degrees_off(sample_rig, seed, deg, mm):
     assert np.abs(np.matmul(S - d[:, None], E) - X).max() < 3e-5  # 0.03 mm (float32 products, the ridge) of the truth
 
 
-def test_refine_poses_keeps_the_pose_an_outlier_would_pull(sample_rig):
-    """One marker 30 mm off (a ghost or a swap): the least-squares correction would make the others worse."""
+def test_refine_poses_leaves_an_outlier_out(sample_rig):
+    """One marker 30 mm off (a ghost or a swap) on frames that are also 3 degrees off: the pose is found on the others."""
+    from scipy.spatial.transform import Rotation
+
     from mocaptools.capture.stabilise import refine_poses
 
-    X, basis, _ = _face_markers(sample_rig, 6, 3)
-    S = X.copy()
+    X, basis, rng = _face_markers(sample_rig, 6, 3)
+    E_true = Rotation.from_rotvec(rng.normal(size=(6, 3)) * np.radians(3.0) / np.sqrt(3)).as_matrix()
+    S = np.matmul(X, E_true.transpose(0, 2, 1))
     S[:, 7] += [0.03, 0.0, 0.0]
     E, d, ok = refine_poses(S, basis)
-    assert not ok.any()
-    np.testing.assert_array_equal(E, np.broadcast_to(np.eye(3), E.shape))
-    np.testing.assert_array_equal(d, 0.0)
+    assert ok.all()
+    err = np.linalg.norm(np.matmul(S - d[:, None], E) - X, axis=-1)
+    assert np.delete(err, 7, axis=1).max() < 3e-5
+    assert (err[:, 7] > 0.029).all()  # the outlier stays where it was seen

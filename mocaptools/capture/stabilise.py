@@ -386,8 +386,13 @@ POSE_ALPHA = 1e-5
 #: squared times the markers' lever arm, micrometres (one step for nearly every frame of a take).
 POSE_STEPS = 10
 POSE_STEP_TOL_RAD = 5e-3
-#: Corrections that move some marker by more than this (metres) are checked against the median marker's residual.
-POSE_CHECK_M = 0.5e-3
+#: After the refinement, a marker farther than this many robust scales of its frame's residuals (and than
+#: :data:`POSE_OUTLIER_FLOOR_M`) from the rig's best expression is an outlier (a ghost, a swapped label): its frame
+#: is refined again without it. Tukey's usual cut for a normal residual's robust scale.
+POSE_OUTLIER_K = 4.685
+POSE_OUTLIER_FLOOR_M = 1e-3
+#: Fewest markers a frame is refined on once its outliers are left out (else it keeps the first fit's pose).
+POSE_MIN_MARKERS = 6
 
 
 @dataclass(frozen=True)
@@ -404,6 +409,8 @@ class PoseBasis:
     Q: np.ndarray
     Q_by_axis: np.ndarray
     Q_sums: np.ndarray
+    deltas: np.ndarray
+    alpha: float
 
     @classmethod
     def of(cls, neutral: np.ndarray, deltas: np.ndarray, alpha: float = POSE_ALPHA) -> "PoseBasis":
@@ -416,7 +423,12 @@ class PoseBasis:
         Q = linalg.solve_triangular(linalg.cholesky(G, lower=True), A.T, lower=True)
         by_axis = np.concatenate([Q[:, c::3] for c in range(3)], axis=0)  # (3L, K): x, y, z blocks
         sums = np.stack([Q[:, c::3].sum(1) for c in range(3)], axis=1)  # (L, 3)
-        return cls(np.asarray(neutral, dtype=np.float64), Q.astype(np.float32), by_axis.astype(np.float32), sums)
+        return cls(np.asarray(neutral, dtype=np.float64), Q.astype(np.float32), by_axis.astype(np.float32), sums,
+                   np.asarray(deltas), alpha)
+
+    def subset(self, keep: np.ndarray) -> "PoseBasis":
+        """The same expression space seen by the markers ``keep`` (K,) only."""
+        return PoseBasis.of(self.neutral[keep], self.deltas[:, keep], self.alpha)
 
 
 def _pose_step(S: np.ndarray, basis: PoseBasis) -> np.ndarray:
@@ -472,22 +484,8 @@ def _projected_residuals(S: np.ndarray, basis: PoseBasis) -> np.ndarray:
     return np.linalg.norm((e - fit).reshape(n, K, 3), axis=2)
 
 
-def refine_poses(S: np.ndarray, basis: PoseBasis, *, steps: int = POSE_STEPS,
-                 check_m: float = POSE_CHECK_M) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Expression-aware correction of head poses from complete head-frame markers ``S`` (n, K, 3).
-
-    Returns ``E`` (n, 3, 3), ``d`` (n, 3) and ``ok`` (n,): the corrected
-    markers are ``(s − d) @ E`` and the corrected pose ``R' = R E``,
-    ``t' = t + R d``. Gauss-Newton steps, each frame until a step turns it by
-    less than :data:`POSE_STEP_TOL_RAD`. The refinement is least squares over every marker,
-    so an outlier (a ghost, a swapped label) can pull it; a correction that
-    moves some marker by more than ``check_m`` is kept only if the median
-    marker is then explained at least as well as before (the outlier case
-    makes the others worse; the robust first fit handled it better). The
-    size of a correction is no test: where the stabilisation markers move
-    with the face (a layout without head markers, where the quietest skin
-    markers stand in) the first fit can be several degrees off.
-    """
+def _gauss_newton(S: np.ndarray, basis: PoseBasis, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``E``, ``d`` and the corrected markers of :func:`refine_poses`, every marker counted."""
     from scipy.spatial.transform import Rotation
 
     n = S.shape[0]
@@ -508,12 +506,38 @@ def refine_poses(S: np.ndarray, basis: PoseBasis, *, steps: int = POSE_STEPS,
         todo = todo[np.linalg.norm(step[:, :3], axis=1) > POSE_STEP_TOL_RAD]
         if not todo.size:
             break
+    return E, d, cur
+
+
+def refine_poses(S: np.ndarray, basis: PoseBasis, *, steps: int = POSE_STEPS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Expression-aware correction of head poses from complete head-frame markers ``S`` (n, K, 3).
+
+    Returns ``E`` (n, 3, 3), ``d`` (n, 3) and ``ok`` (n,): the corrected
+    markers are ``(s − d) @ E`` and the corrected pose ``R' = R E``,
+    ``t' = t + R d``. Gauss-Newton steps, each frame until a step turns it by
+    less than :data:`POSE_STEP_TOL_RAD`. The correction's size is no test:
+    where the stabilisation markers move with the face (a layout without
+    head markers, whose quietest skin markers stand in) the first fit can be
+    several degrees off. Least squares over every marker would let an
+    outlier (a ghost, a swapped label) pull the pose, so markers that the
+    corrected pose and the rig's best expression leave far out
+    (:data:`POSE_OUTLIER_K`) are left out and their frames refined again.
+    ``ok`` is False where too few markers were left (those keep the pose).
+    """
+    n = S.shape[0]
+    E, d, cur = _gauss_newton(S, basis, steps)
     ok = np.ones(n, dtype=bool)
-    big = np.flatnonzero(np.sqrt(((cur - S) ** 2).sum(-1)).max(1) > check_m)
-    if big.size:
-        before = np.median(_projected_residuals(S[big], basis), axis=1)
-        after = np.median(_projected_residuals(cur[big], basis), axis=1)
-        ok[big] = after <= before
-    E[~ok] = np.eye(3)
-    d[~ok] = 0.0
+    r = _projected_residuals(cur, basis)
+    cut = np.maximum(POSE_OUTLIER_K * 1.4826 * np.median(r, axis=1, keepdims=True), POSE_OUTLIER_FLOOR_M)
+    out = r > cut
+    rows = np.flatnonzero(out.any(1))
+    if rows.size:
+        masks, group = np.unique(out[rows], axis=0, return_inverse=True)
+        for g, mask in enumerate(masks):  # frames that lost the same markers share one basis
+            sel = rows[group.ravel() == g]
+            keep = ~mask
+            if keep.sum() < POSE_MIN_MARKERS:
+                E[sel], d[sel], ok[sel] = np.eye(3), 0.0, False
+                continue
+            E[sel], d[sel], _ = _gauss_newton(S[sel][:, keep], basis.subset(keep), steps)
     return E, d, ok
