@@ -192,15 +192,18 @@ def test_kabsch_qcp_matches_the_svd(seed, k, noise):
     Wn = W / W.sum(1, keepdims=True)
     sb, xb = np.einsum("nk,nkx->nx", Wn, S), np.einsum("nk,nkx->nx", Wn, X)
     H = np.einsum("nk,nki,nkj->nij", Wn, S - sb[:, None], X - xb[:, None])
-    U, _, Vt = np.linalg.svd(H)
+    U, sv, Vt = np.linalg.svd(H)
     d = np.sign(np.linalg.det(Vt.transpose(0, 2, 1) @ U.transpose(0, 2, 1)))
     V = Vt.transpose(0, 2, 1).copy()
     V[:, :, 2] *= d[:, None]
-    np.testing.assert_allclose(R, V @ U.transpose(0, 2, 1), atol=1e-8)
+    # both answers are as good as the fit is conditioned: three markers drawn nearly in a line (σ₂/σ₁ ~ 1e-5) leave
+    # the turn about that line loose, and there the two agree to about 1e-8 · σ₁/σ₂, not to 1e-8
+    tol = 1e-8 * np.maximum(1.0, sv[:, 0] / np.maximum(sv[:, 1], 1e-300))
+    assert (np.abs(R - V @ U.transpose(0, 2, 1)).max((1, 2)) <= tol).all()
     assert ok.all() and np.allclose(np.linalg.det(R), 1.0)
     unknown = np.full(n, np.nan)  # no bound for the top eigenvalue: QCP cannot start, so it is not sure and the SVD answers
     R2, ok2 = _nearest_rotation(H, unknown)
-    np.testing.assert_allclose(R2, R, atol=1e-8)
+    assert (np.abs(R2 - R).max((1, 2)) <= tol).all()
 
 
 def test_finite_points_and_norms():

@@ -479,9 +479,10 @@ def _pose_step(S: np.ndarray, basis: PoseBasis) -> np.ndarray:
 def _projected_residuals(S: np.ndarray, basis: PoseBasis) -> np.ndarray:
     """Per-marker distance (n, K) of complete head-frame markers ``S`` from the neutral plus their best expression."""
     n, K, _ = S.shape
-    e = (S - basis.neutral).reshape(n, -1)
-    fit = (e.astype(np.float32) @ basis.Q.T) @ basis.Q
-    return np.linalg.norm((e - fit).reshape(n, K, 3), axis=2)
+    e = (S - basis.neutral).astype(np.float32).reshape(n, -1)  # offsets of millimetres: float32 keeps micrometres
+    e -= (e @ basis.Q.T) @ basis.Q
+    e = e.reshape(n, K, 3)
+    return np.sqrt(np.einsum("nkc,nkc->nk", e, e))
 
 
 def _gauss_newton(S: np.ndarray, basis: PoseBasis, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -528,8 +529,7 @@ def refine_poses(S: np.ndarray, basis: PoseBasis, *, steps: int = POSE_STEPS) ->
     E, d, cur = _gauss_newton(S, basis, steps)
     ok = np.ones(n, dtype=bool)
     r = _projected_residuals(cur, basis)
-    cut = np.maximum(POSE_OUTLIER_K * 1.4826 * np.median(r, axis=1, keepdims=True), POSE_OUTLIER_FLOOR_M)
-    out = r > cut
+    out = r > np.maximum(POSE_OUTLIER_K * 1.4826 * np.median(r, axis=1, keepdims=True), POSE_OUTLIER_FLOOR_M)
     rows = np.flatnonzero(out.any(1))
     if rows.size:
         masks, group = np.unique(out[rows], axis=0, return_inverse=True)
