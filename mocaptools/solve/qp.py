@@ -306,7 +306,7 @@ def box_qp(
 
 
 #: ADMM steps whose bound set starts a cold pivoting (each one (N, L) × (L, L) product for all frames).
-START_ITER = 10
+START_ITER = 12
 
 
 def _admm_start(H: np.ndarray, R: np.ndarray, W: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
@@ -314,27 +314,42 @@ def _admm_start(H: np.ndarray, R: np.ndarray, W: np.ndarray, lo: np.ndarray, hi:
 
     Pivoting from the unconstrained answer clipped to the box takes about
     four free-block solves per frame (per-frame LAPACK calls); a few ADMM
-    steps (ρ = √(λmin λmax), the shared ``(H + ρI)⁻¹``: one matrix product
-    per step for every frame) guess most of the bound set, and pivoting
-    from there takes about three (a fifth less time on a face take). The
-    answer is the same: pivoting ends only at the KKT point, unique for a
-    positive definite ``H``. None where ``H`` is ill conditioned
+    steps (the shared ``(H + ρI)⁻¹``: one matrix product per step for every
+    frame) guess most of the bound set, and pivoting from there takes about
+    one and a half. The steps run on the Jacobi-scaled problem (``w = s u``,
+    ``s = diag(H)^-½``, so the box stays a box), whose condition number is
+    far smaller (about 10⁵ → 10³ on a face rig: ADMM's rate goes with its
+    square root), with ρ = √(λmin λmax) of the scaled matrix. The answer is
+    the same: pivoting ends only at the KKT point, unique for a positive
+    definite ``H``. None where ``H`` is ill conditioned
     (:data:`COMPLEMENT_COND`; e.g. fewer marker coordinates than shapes):
     there many bound sets reach the optimum to the tolerance, and the start
     would pick another.
     """
-    ev, Q = np.linalg.eigh(H)
+    ev = np.linalg.eigvalsh(H)
     if not ev[0] > 0 or ev[-1] / ev[0] > COMPLEMENT_COND:
         return None
+    s = 1.0 / np.sqrt(np.diag(H))
+    ev, Q = np.linalg.eigh(H * s[:, None] * s[None, :])
     rho = float(np.sqrt(ev[0] * ev[-1]))
-    M = (Q / (ev + rho)) @ Q.T
-    Z = np.clip(W, lo, hi)
+    M = (Q / (ev + rho)) @ Q.T * RELAX  # the relaxed W-step's operator
+    lo_s, hi_s = lo / s, hi / s
+    base = (R * s) @ M  # the W-step's constant part
+    M *= rho
+    Z = np.clip(W / s, lo_s, hi_s)
     U = np.zeros_like(Z)
-    for _ in range(START_ITER):
-        Wr = ((R + rho * (Z - U)) @ M) * RELAX + (1.0 - RELAX) * Z
-        Z = np.clip(Wr + U, lo, hi)
-        U += Wr - Z
-    return Z
+    T, Wr = np.empty_like(Z), np.empty_like(Z)
+    for _ in range(START_ITER):  # in place: fresh (N, L) arrays cost as much as the product
+        np.subtract(Z, U, out=T)
+        np.matmul(T, M, out=Wr)
+        Wr += base
+        Z *= 1.0 - RELAX
+        Wr += Z  # over-relaxed W-step
+        U += Wr  # U + W, less the new Z below
+        np.maximum(U, lo_s, out=Z)
+        np.minimum(Z, hi_s, out=Z)
+        U -= Z
+    return Z * s
 
 
 def _active_set(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol_g: float,
