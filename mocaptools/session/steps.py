@@ -3,6 +3,7 @@ missing markers, neutral offsets, the robust solve and its pose refits, interpol
 
 from __future__ import annotations
 
+import functools
 import warnings
 from typing import TYPE_CHECKING
 
@@ -212,27 +213,33 @@ def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.nda
     winsorised markers, to the tighter :data:`FINAL_TOL`, gives the weights
     (for solvers that smooth or estimate per take: ``fast.final``).
     """
-    winsor = np.full_like(inputs, np.nan)
-    winsor[ok] = cur
+    final = quick and getattr(model.fast, "final", True)
+    if final:  # the last solve's markers: only solvers that solve again at the end need them
+        winsor = np.full_like(inputs, np.nan)
+        winsor[ok] = cur
     for _ in range(POSE_REFITS):
-        rows = np.flatnonzero(use)
-        if not rows.size:
+        idx = np.flatnonzero(use)
+        if not idx.size:
             break
+        rows = slice(None) if idx.size == len(use) else idx  # every frame (the usual case): views, not copies
         E, d = _pose_from_fit(inputs[rows], W[rows], model)
         if smooth:
-            E, d = _smoothed_refit(R, t, rows, E, d, model.neutral.mean(0))
+            E, d = _smoothed_refit(R, t, idx, E, d, model.neutral.mean(0))
         new = np.matmul(inputs[rows] - d[:, None], E)
         moved = np.abs(new - inputs[rows]).max((1, 2)) > REFIT_TOL_M
         S[rows] = np.matmul(S[rows] - d[:, None], E)
-        winsor[rows] = np.matmul(winsor[rows] - d[:, None], E)
+        if final:
+            winsor[rows] = np.matmul(winsor[rows] - d[:, None], E)
         inputs[rows] = new
         t[rows] = t[rows] + np.einsum("nij,nj->ni", R[rows], d)
         R[rows] = R[rows] @ E
-        mv = rows[moved]
+        mv = idx[moved]
         if not mv.size:
             break
-        W[mv], winsor[mv] = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv])
-    if quick and getattr(model.fast, "final", True):
+        W[mv], cur_mv = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv])
+        if final:
+            winsor[mv] = cur_mv
+    if final:
         # the take's prior again, from the refitted poses: ADMM to FINAL_TOL, without the exact pivoting step
         W[ok] = model.fast(winsor[ok], W[ok], False, FINAL_TOL)[0]
     return W
@@ -335,9 +342,8 @@ def gcv_smooth(Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if n < 3:
         return Y.copy(), np.zeros(m)
     C2 = dct(Y - _end_slopes(Y), type=2, norm="ortho", axis=0) ** 2
-    eig = (2.0 - 2.0 * np.cos(np.pi * np.arange(n) / n)) ** 2
-    G = 1.0 / (1.0 + POSE_SMOOTHNESS[:, None] * eig[None])  # (k, n): the smoother's gain per cosine
-    score = n * (((1.0 - G) ** 2) @ C2) / ((n - G.sum(1)) ** 2)[:, None]
+    loss, dof = _gcv_terms(n)
+    score = n * (loss @ C2) / dof[:, None]
     best = POSE_SMOOTHNESS[score.argmin(0)]
     band = np.zeros((3, n))  # the penalty DᵀD (Δ² rows: 1, -2, 1) is five-banded, upper form
     for a, w in enumerate((1.0, -2.0, 1.0)):
@@ -351,6 +357,18 @@ def gcv_smooth(Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ab[2] += 1.0
         Z[:, cols] = solveh_banded(ab, Y[:, cols], check_finite=False)
     return Z, best
+
+
+@functools.lru_cache(maxsize=2)
+def _gcv_terms(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Of :func:`gcv_smooth` on ``n`` samples, per weight of :data:`POSE_SMOOTHNESS`: each cosine's squared loss
+    ``(1 − G)²`` (k, n) and the squared residual degrees of freedom ``(n − tr H)²`` (k,). They depend on ``n`` only,
+    and a session smooths windows of one length (three times each with the pose refits): computed once."""
+    eig = (2.0 - 2.0 * np.cos(np.pi * np.arange(n) / n)) ** 2
+    G = 1.0 / (1.0 + POSE_SMOOTHNESS[:, None] * eig[None])  # (k, n): the smoother's gain per cosine
+    loss, dof = (1.0 - G) ** 2, (n - G.sum(1)) ** 2
+    loss.flags.writeable = dof.flags.writeable = False
+    return loss, dof
 
 
 def _end_slopes(Y: np.ndarray, w: int = 10) -> np.ndarray:
