@@ -109,3 +109,29 @@ def test_the_correction_takes_the_poses_to_the_smoothed_ones():
     x = rng.standard_normal((200, 3))  # a head-frame point, x_head = (x - t) R, corrected as (x_head - d) E
     np.testing.assert_allclose(np.einsum("nj,nji->ni", x - ts, Rs)[valid],
                                np.einsum("nj,nji->ni", np.einsum("nj,nji->ni", x - t, R) - d, E)[valid], atol=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**16), n=st.integers(1, 50), spread=st.sampled_from([1e-7, 1e-4, 1e-2, 0.5, 3.0]))
+def test_the_quaternion_product_and_rotation_vector_are_scipys(seed, n, spread):
+    """The smoothing composes rotations and takes rotation vectors by array arithmetic: the same as scipy's Rotation,
+    to rounding, for rotations near the reference (a head about its mean) and far from it, either quaternion sign."""
+    rng = np.random.default_rng(seed)
+    ref = Rotation.random(random_state=seed)
+    rot = ref * Rotation.from_rotvec(rng.normal(scale=spread, size=(n, 3)))
+    q = rot.as_quat() * rng.choice([-1.0, 1.0], size=(n, 1))
+    rel = steps._quat_product(ref.inv().as_quat(), q)
+    np.testing.assert_allclose(steps._quat_rotvec(rel), (ref.inv() * rot).as_rotvec(), rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(Rotation.from_quat(steps._quat_product(ref.as_quat(), rel)).as_matrix(), rot.as_matrix(),
+                               atol=1e-14)
+
+
+def test_gcv_terms_are_computed_once_per_length():
+    """A session smooths windows of one length three times each: the (k, n) gain terms are shared, read-only."""
+    steps._gcv_terms.cache_clear()
+    Y = np.random.default_rng(0).normal(size=(200, 6))
+    Z1, s1 = gcv_smooth(Y)
+    Z2, s2 = gcv_smooth(Y[:, ::-1])
+    assert steps._gcv_terms.cache_info().hits >= 1
+    np.testing.assert_array_equal(Z1[:, ::-1], Z2)
+    assert not steps._gcv_terms(200)[0].flags.writeable
