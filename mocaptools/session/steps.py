@@ -227,7 +227,8 @@ def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.nda
             E, d = _smoothed_refit(R, t, idx, E, d, model.neutral.mean(0))
         new = np.matmul(inputs[rows] - d[:, None], E)
         moved = np.abs(new - inputs[rows]).max((1, 2)) > REFIT_TOL_M
-        S[rows] = np.matmul(S[rows] - d[:, None], E)
+        if S is not inputs:  # the session passes one array for both when nothing was filled
+            S[rows] = np.matmul(S[rows] - d[:, None], E)
         if final:
             winsor[rows] = np.matmul(winsor[rows] - d[:, None], E)
         inputs[rows] = new

@@ -325,6 +325,8 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     inputs[:, ~skin] = np.nan
     inputs, no_data = _rig_fill(inputs, need, seen & skin[None], model)
     ok = ~no_data
+    if not need.any() and not filled.method.any():
+        S = inputs  # every marker seen on the skin, nothing filled: the same values, moved once below, not twice
     if opts.refine_pose:
         # every marker, the expression projected out: a better head pose than the stabilisation markers alone
         phys = inputs
@@ -335,13 +337,17 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
         rows = slice(None) if use.all() else np.flatnonzero(use)
         if use.any():
             E, d, _ = refine_poses(phys[rows], model.pose_basis)
-            S[rows] = np.matmul(S[rows] - d[:, None], E)
+            if S is not inputs:
+                S[rows] = np.matmul(S[rows] - d[:, None], E)
             inputs[rows] = np.matmul(inputs[rows] - d[:, None], E)
             t[rows] = t[rows] + np.einsum("nij,nj->ni", R[rows], d)
             R[rows] = R[rows] @ E
     if opts.smooth_pose:  # the head moves smoothly, a few markers' per-frame fit does not
         E, d = smoothing_correction(R, t, valid, model.neutral.mean(0))
-        S, inputs = np.matmul(S - d[:, None], E), np.matmul(inputs - d[:, None], E)
+        if S is inputs:
+            S = inputs = np.matmul(inputs - d[:, None], E)
+        else:
+            S, inputs = np.matmul(S - d[:, None], E), np.matmul(inputs - d[:, None], E)
         t, R = t + np.einsum("nij,nj->ni", R, d), R @ E
     W = np.zeros((X.shape[0], len(model.shape_names)))
     if ok.any():
