@@ -273,12 +273,16 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
         return W, inputs  # a learned map's solved face is too rough to tell a stray marker (SOGP: 0.33 -> 0.72 mm with it)
     D = model.input_deltas.reshape(model.input_deltas.shape[0], -1)
     cur = inputs
+    every = bool(seen.all())
     for _ in range(steps):
         fit = (np.clip(W, model.lo, model.hi) @ D).reshape(inputs.shape) + model.input_neutral
         r = point_norms(inputs - fit)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # frames that see no skin marker: no scale, no change
-            med = np.nanmedian(np.where(seen, r, np.nan), axis=1, keepdims=True)
+        if every:  # the same median, without nanmedian's masked pass (2.5× slower)
+            med = np.median(r, axis=1, keepdims=True)
+        else:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # frames that see no skin marker: no scale, no change
+                med = np.nanmedian(np.where(seen, r, np.nan), axis=1, keepdims=True)
         c = ROBUST_K * np.maximum(1.4826 * np.nan_to_num(med, nan=0.0), ROBUST_FLOOR_M)
         f = np.where(seen & (r > c), c / np.maximum(r, 1e-12), 1.0)
         if (f == 1.0).all():
