@@ -306,7 +306,10 @@ def box_qp(
 
 
 #: ADMM steps whose bound set starts a cold pivoting (each one (N, L) × (L, L) product for all frames).
-START_ITER = 12
+START_ITER = 15
+#: Precision of those steps: only their bound set is used (pivoting then solves exactly), and single precision
+#: halves the cost of each product.
+START_DTYPE = np.float32
 
 
 def _admm_start(H: np.ndarray, R: np.ndarray, W: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
@@ -319,7 +322,8 @@ def _admm_start(H: np.ndarray, R: np.ndarray, W: np.ndarray, lo: np.ndarray, hi:
     one and a half. The steps run on the Jacobi-scaled problem (``w = s u``,
     ``s = diag(H)^-½``, so the box stays a box), whose condition number is
     far smaller (about 10⁵ → 10³ on a face rig: ADMM's rate goes with its
-    square root), with ρ = √(λmin λmax) of the scaled matrix. The answer is
+    square root), with ρ = √(λmin λmax) of the scaled matrix, in
+    :data:`START_DTYPE`. The answer is
     the same: pivoting ends only at the KKT point, unique for a positive
     definite ``H``. None where ``H`` is ill conditioned
     (:data:`COMPLEMENT_COND`; e.g. fewer marker coordinates than shapes):
@@ -333,23 +337,25 @@ def _admm_start(H: np.ndarray, R: np.ndarray, W: np.ndarray, lo: np.ndarray, hi:
     ev, Q = np.linalg.eigh(H * s[:, None] * s[None, :])
     rho = float(np.sqrt(ev[0] * ev[-1]))
     M = (Q / (ev + rho)) @ Q.T * RELAX  # the relaxed W-step's operator
-    lo_s, hi_s = lo / s, hi / s
-    base = (R * s) @ M  # the W-step's constant part
-    M *= rho
-    Z = np.clip(W / s, lo_s, hi_s)
+    f = START_DTYPE
+    lo_s, hi_s = (lo / s).astype(f), (hi / s).astype(f)
+    base = ((R * s) @ M).astype(f)  # the W-step's constant part
+    M = (M * rho).astype(f)
+    Z = np.clip(W / s, lo_s, hi_s).astype(f)
     U = np.zeros_like(Z)
     T, Wr = np.empty_like(Z), np.empty_like(Z)
+    keep = f(1.0 - RELAX)
     for _ in range(START_ITER):  # in place: fresh (N, L) arrays cost as much as the product
         np.subtract(Z, U, out=T)
         np.matmul(T, M, out=Wr)
         Wr += base
-        Z *= 1.0 - RELAX
+        Z *= keep
         Wr += Z  # over-relaxed W-step
         U += Wr  # U + W, less the new Z below
         np.maximum(U, lo_s, out=Z)
         np.minimum(Z, hi_s, out=Z)
         U -= Z
-    return Z * s
+    return Z.astype(np.float64) * s
 
 
 def _active_set(H: np.ndarray, R: np.ndarray, state: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol_g: float,
