@@ -256,21 +256,24 @@ def weighted_kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray)
     n, K, _ = X.shape
     S = np.asarray(source, dtype=np.float64)
     W = np.asarray(weights, dtype=np.float64)
-    bad = ~finite_points(X) | ~finite_points(S)
-    if bad.any():
-        W = np.where(bad, 0.0, W)
-        X = np.where(bad[..., None], 0.0, X)
-        S = np.where(bad[..., None], 0.0, np.broadcast_to(S, X.shape))
-    sw = W.sum(1)
-    safe = np.where(sw > 0, sw, 1.0)[:, None]
-    Wn = W / safe  # normalised weights: centroids and cross-covariance in one pass each
+    for masked in (False, True):
+        if masked:  # a NaN or inf sample, even of weight 0, made a centroid non-finite: leave those points out
+            bad = ~finite_points(X) | ~finite_points(S)
+            W = np.where(bad, 0.0, W)
+            X = np.where(bad[..., None], 0.0, X)
+            S = np.where(bad[..., None], 0.0, np.broadcast_to(S, X.shape))
+        sw = W.sum(1)
+        safe = np.where(sw > 0, sw, 1.0)[:, None]
+        Wn = W / safe  # normalised weights: centroids and cross-covariance in one pass each
+        xbar = np.matmul(Wn[:, None, :], X)[:, 0]  # a batched product: ~8× faster than WX.sum(1) over the middle axis
+        sbar = Wn @ S if S.ndim == 2 else np.matmul(Wn[:, None, :], S)[:, 0]
+        # every sample finite ⟺ both centroids finite (0·NaN is NaN): the check costs (n, 3), not two (n, K, 3) passes
+        if masked or (np.isfinite(xbar).all() and np.isfinite(sbar).all()):
+            break
     WX = Wn[..., None] * X
-    xbar = np.matmul(Wn[:, None, :], X)[:, 0]  # a batched product: ~8× faster than WX.sum(1) over the middle axis
     if S.ndim == 2:
-        sbar = Wn @ S
         H = np.matmul(S.T, WX) - sbar[:, :, None] * xbar[:, None, :]
     else:
-        sbar = np.matmul(Wn[:, None, :], S)[:, 0]
         H = np.matmul(S.transpose(0, 2, 1), WX) - sbar[:, :, None] * xbar[:, None, :]
     # QCP's start: the top eigenvalue, σ1 + σ2 ± σ3 of H, is at most √3 ‖H‖_F
     e0 = np.sqrt(3.0 * (H * H).sum((1, 2)))
