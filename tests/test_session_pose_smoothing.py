@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -135,3 +137,23 @@ def test_gcv_terms_are_computed_once_per_length():
     assert steps._gcv_terms.cache_info().hits >= 1
     np.testing.assert_array_equal(Z1[:, ::-1], Z2)
     assert not steps._gcv_terms(200)[0].flags.writeable
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**16), n=st.integers(1, 40), k=st.integers(1, 30), spread_mm=st.sampled_from([0.05, 0.3, 1.0, 5.0]),
+       masked=st.booleans())
+def test_huber_threshold_takes_medians_only_where_a_marker_can_be_over_it(seed, n, k, spread_mm, masked):
+    """Frames whose residuals all sit under the floor's threshold skip the median: the Huber factors (what the
+    threshold is for) are exactly those of the threshold from every frame's median, seen markers only."""
+    rng = np.random.default_rng(seed)
+    r = np.abs(rng.standard_t(3, size=(n, k))) * spread_mm * 1e-3
+    seen = rng.random((n, k)) > 0.2 if masked else None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a frame with no seen marker: NaN, scale 0
+        med = np.nanmedian(np.where(seen, r, np.nan) if masked else r, axis=1, keepdims=True)
+    full = steps.ROBUST_K * np.maximum(1.4826 * np.nan_to_num(med, nan=0.0), steps.ROBUST_FLOOR_M)
+    c = steps._huber_threshold(r, seen)
+    vis = np.ones_like(r, dtype=bool) if seen is None else seen
+    np.testing.assert_array_equal(np.where(vis & (r > c), c / r, 1.0), np.where(vis & (r > full), full / r, 1.0))
+    over = np.where(vis, r, 0.0).max(1) > steps.ROBUST_K * steps.ROBUST_FLOOR_M
+    np.testing.assert_array_equal(c[over], full[over])

@@ -178,6 +178,29 @@ def _head_poses(X: np.ndarray, ref: np.ndarray, stable: np.ndarray | None, min_s
     return R, t, res, valid, fallback
 
 
+def _huber_threshold(r: np.ndarray, seen: np.ndarray | None = None) -> np.ndarray:
+    """Per-frame Huber threshold (n, 1) of marker residuals ``r`` (n, K): :data:`ROBUST_K` robust scales
+    (1.4826 × the median of the ``seen`` ones), at least :data:`ROBUST_FLOOR_M`.
+
+    A frame whose residuals are all within ``ROBUST_K · ROBUST_FLOOR_M`` (at 0.1 mm jitter: nearly all) has no
+    marker over its threshold whatever its median, so it gets that floor without one: the Huber weights and the
+    winsorised markers are the same, and the median (a partition of every frame) is taken of the others only.
+    """
+    low = ROBUST_K * ROBUST_FLOOR_M
+    c = np.full((r.shape[0], 1), low)
+    over = (r if seen is None else np.where(seen, r, 0.0)).max(1, initial=0.0) > low
+    rows = np.flatnonzero(over)
+    if rows.size:
+        if seen is None:
+            med = np.median(r[rows], axis=1, keepdims=True)
+        else:  # the same median as nanmedian's of the seen ones, without its masked pass (2.5× slower) if all are
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # frames that see no skin marker: no scale, no change
+                med = np.nanmedian(np.where(seen[rows], r[rows], np.nan), axis=1, keepdims=True)
+        c[rows] = ROBUST_K * np.maximum(1.4826 * np.nan_to_num(med, nan=0.0), ROBUST_FLOOR_M)
+    return c
+
+
 def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tuple[np.ndarray, np.ndarray]:
     """Head-pose correction ``(E, d)`` (row-vector form, ``x ← (x − d) E``) that moves the skin markers onto the solved face.
 
@@ -191,7 +214,7 @@ def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tu
     D = model.deltas[:, skin]
     fit = (W @ D.reshape(D.shape[0], -1)).reshape(len(W), -1, 3) + model.neutral[skin]
     r = point_norms(inputs[:, skin] - fit)
-    c = ROBUST_K * np.maximum(1.4826 * np.median(r, axis=1, keepdims=True), ROBUST_FLOOR_M)
+    c = _huber_threshold(r)
     weights = np.minimum(1.0, c / np.maximum(r, 1e-12)) * model.rigidity[skin]  # Huber: a stray marker counts less
     Rk, tk, ok = weighted_kabsch(inputs[:, skin], fit, weights)
     E = np.swapaxes(Rk, 1, 2)
@@ -277,13 +300,7 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
     for _ in range(steps):
         fit = (np.clip(W, model.lo, model.hi) @ D).reshape(inputs.shape) + model.input_neutral
         r = point_norms(inputs - fit)
-        if every:  # the same median, without nanmedian's masked pass (2.5× slower)
-            med = np.median(r, axis=1, keepdims=True)
-        else:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)  # frames that see no skin marker: no scale, no change
-                med = np.nanmedian(np.where(seen, r, np.nan), axis=1, keepdims=True)
-        c = ROBUST_K * np.maximum(1.4826 * np.nan_to_num(med, nan=0.0), ROBUST_FLOOR_M)
+        c = _huber_threshold(r, None if every else seen)
         f = np.where(seen & (r > c), c / np.maximum(r, 1e-12), 1.0)
         if (f == 1.0).all():
             break
