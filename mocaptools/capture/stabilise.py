@@ -476,16 +476,16 @@ def refine_poses(S: np.ndarray, basis: PoseBasis, *, steps: int = POSE_STEPS, ma
     E = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
     d = np.zeros((n, 3))
     cur = S
-    for _ in range(steps):
+    for i in range(steps):
         step = _pose_step(cur, basis)
         if not np.isfinite(step).all():
             step = np.where(np.isfinite(step).all(1, keepdims=True), step, 0.0)
         Ei = Rotation.from_rotvec(step[:, :3]).as_matrix()
         d = d + np.einsum("nji,nj->ni", E, step[:, 3:])  # accumulated translation, first head frame
         E = E @ Ei
+        if i == steps - 1 or np.abs(step).max() < 1e-9:
+            break  # the corrected markers are the caller's to make (one step, the default: none made here)
         cur = np.matmul(S - d[:, None], E)
-        if np.abs(step).max() < 1e-9:
-            break
     ang = np.degrees(np.linalg.norm(Rotation.from_matrix(E).as_rotvec(), axis=1))
     ok = (ang <= max_deg) & (np.linalg.norm(d, axis=1) <= max_mm * 1e-3)
     E[~ok] = np.eye(3)
