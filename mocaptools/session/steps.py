@@ -381,11 +381,12 @@ def gcv_smooth(Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return Z, best
 
 
-@functools.lru_cache(maxsize=2)
+@functools.lru_cache(maxsize=1)
 def _gcv_terms(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Of :func:`gcv_smooth` on ``n`` samples, per weight of :data:`POSE_SMOOTHNESS`: each cosine's squared loss
     ``(1 − G)²`` (k, n) and the squared residual degrees of freedom ``(n − tr H)²`` (k,). They depend on ``n`` only,
-    and a session smooths windows of one length (three times each with the pose refits): computed once."""
+    and a session smooths windows of one length (three times each with the pose refits): computed once per length
+    in a row (one kept: 11 MB for a window of 8,300 frames)."""
     eig = (2.0 - 2.0 * np.cos(np.pi * np.arange(n) / n)) ** 2
     G = 1.0 / (1.0 + POSE_SMOOTHNESS[:, None] * eig[None])  # (k, n): the smoother's gain per cosine
     loss, dof = (1.0 - G) ** 2, (n - G.sum(1)) ** 2
