@@ -201,14 +201,17 @@ def _huber_threshold(r: np.ndarray, seen: np.ndarray | None = None) -> np.ndarra
     return c
 
 
-def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tuple[np.ndarray, np.ndarray]:
+def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Head-pose correction ``(E, d)`` (row-vector form, ``x ← (x − d) E``) that moves the skin markers onto the solved face.
 
     The stabilisation fit (and its expression-projected refinement) sees the
     expression through unbounded, unregularised weights; the solved face
     (bounded, with the solver's prior) explains it better, so the rigid fit of
     the markers to it is a better pose: one step of alternating pose and
-    expression, as in ICP.
+    expression, as in ICP. Also returns, per frame, the largest marker residual
+    where every marker's Huber weight is 1 (the fit's weights are then the
+    markers' rigidity alone), inf where it is not or the fit failed
+    (:func:`_pose_refit_again`).
     """
     skin = slice(None) if model.skin.all() else model.skin  # all skin (the usual layout): no copies by mask
     D = model.deltas[:, skin]
@@ -220,7 +223,35 @@ def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tu
     E = np.swapaxes(Rk, 1, 2)
     d = -np.einsum("ni,nij->nj", tk, Rk)
     E[~ok], d[~ok] = np.eye(3), 0.0
-    return E, d
+    rmax = r.max(1, initial=0.0)
+    return E, d, np.where(ok & (rmax <= ROBUST_K * ROBUST_FLOOR_M), rmax, np.inf)
+
+
+def _pose_refit_again(inputs: np.ndarray, W: np.ndarray, model: SessionModel, idx: np.ndarray, last: tuple
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_pose_from_fit` of the frames ``idx`` after a refit, from the last one's where it must be the same.
+
+    ``last``: that refit's fit ``(Ek, dk, rmax)``, the correction applied
+    ``(Ea, da)`` (smoothed), each frame's largest coordinate move and which
+    frames were solved again. A frame not solved again has the same solved
+    face, and its markers were moved rigidly by at most √3 × that move each:
+    if its residuals were all within the Huber threshold's floor and stay
+    within it after the move, its weights are the same (the rigidity alone),
+    and the best rigid fit of moved markers is the last one after the move,
+    ``E = Eaᵀ Ek``, ``d = (dk − da) Ea``: the same answer as fitting again,
+    to rounding, without the frame's solved face, residuals and Kabsch fit.
+    """
+    Ek, dk, rmax, Ea, da, move, solved = last
+    bound = rmax + np.sqrt(3.0) * move  # the residuals after the move are at most this
+    same = ~solved & (bound <= ROBUST_K * ROBUST_FLOOR_M * (1.0 - 1e-9))
+    E, d, out = np.empty_like(Ek), np.empty_like(dk), np.full(len(Ek), np.inf)
+    E[same] = np.matmul(np.swapaxes(Ea[same], 1, 2), Ek[same])
+    d[same] = np.einsum("ni,nij->nj", dk[same] - da[same], Ea[same])
+    out[same] = bound[same]
+    again = np.flatnonzero(~same)
+    if again.size:
+        E[again], d[again], out[again] = _pose_from_fit(inputs[idx[again]], W[idx[again]], model)
+    return E, d, out
 
 
 def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.ndarray, cur: np.ndarray,
@@ -234,22 +265,28 @@ def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.nda
     the refits' solves start from the last weights and stop a smoothing
     solver at its ADMM answer (``model.fast``); one more solve of the last
     winsorised markers, to the tighter :data:`FINAL_TOL`, gives the weights
-    (for solvers that smooth or estimate per take: ``fast.final``).
+    (for solvers that smooth or estimate per take: ``fast.final``). A later
+    refit fits again only the frames whose fit may have changed
+    (:func:`_pose_refit_again`).
     """
     final = quick and getattr(model.fast, "final", True)
     if final:  # the last solve's markers: only solvers that solve again at the end need them
         winsor = np.full_like(inputs, np.nan)
         winsor[ok] = cur
+    idx = np.flatnonzero(use)
+    rows = slice(None) if idx.size == len(use) else idx  # every frame (the usual case): views, not copies
+    last = None
     for _ in range(POSE_REFITS):
-        idx = np.flatnonzero(use)
         if not idx.size:
             break
-        rows = slice(None) if idx.size == len(use) else idx  # every frame (the usual case): views, not copies
-        E, d = _pose_from_fit(inputs[rows], W[rows], model)
-        if smooth:
-            E, d = _smoothed_refit(R, t, idx, E, d, model.neutral.mean(0))
+        if last is None:
+            Ek, dk, rmax = _pose_from_fit(inputs[rows], W[rows], model)
+        else:
+            Ek, dk, rmax = _pose_refit_again(inputs, W, model, idx, last)
+        E, d = _smoothed_refit(R, t, idx, Ek, dk, model.neutral.mean(0)) if smooth else (Ek, dk)
         new = np.matmul(inputs[rows] - d[:, None], E)
-        moved = np.abs(new - inputs[rows]).max((1, 2)) > REFIT_TOL_M
+        move = np.abs(new - inputs[rows]).max((1, 2))
+        moved = move > REFIT_TOL_M
         if S is not inputs:  # the session passes one array for both when nothing was filled
             S[rows] = np.matmul(S[rows] - d[:, None], E)
         if final:
@@ -258,6 +295,7 @@ def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.nda
         t[rows] = t[rows] + np.einsum("nij,nj->ni", R[rows], d)
         R[rows] = R[rows] @ E
         mv = idx[moved]
+        last = (Ek, dk, rmax, E, d, move, moved)
         if not mv.size:
             break
         W[mv], cur_mv = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv])
