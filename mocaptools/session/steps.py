@@ -3,6 +3,7 @@ missing markers, neutral offsets, the robust solve and its pose refits, interpol
 
 from __future__ import annotations
 
+import functools
 import warnings
 from typing import TYPE_CHECKING
 
@@ -177,26 +178,80 @@ def _head_poses(X: np.ndarray, ref: np.ndarray, stable: np.ndarray | None, min_s
     return R, t, res, valid, fallback
 
 
-def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tuple[np.ndarray, np.ndarray]:
+def _huber_threshold(r: np.ndarray, seen: np.ndarray | None = None) -> np.ndarray:
+    """Per-frame Huber threshold (n, 1) of marker residuals ``r`` (n, K): :data:`ROBUST_K` robust scales
+    (1.4826 × the median of the ``seen`` ones), at least :data:`ROBUST_FLOOR_M`.
+
+    A frame whose residuals are all within ``ROBUST_K · ROBUST_FLOOR_M`` (at 0.1 mm jitter: nearly all) has no
+    marker over its threshold whatever its median, so it gets that floor without one: the Huber weights and the
+    winsorised markers are the same, and the median (a partition of every frame) is taken of the others only.
+    """
+    low = ROBUST_K * ROBUST_FLOOR_M
+    c = np.full((r.shape[0], 1), low)
+    over = (r if seen is None else np.where(seen, r, 0.0)).max(1, initial=0.0) > low
+    rows = np.flatnonzero(over)
+    if rows.size:
+        if seen is None:
+            med = np.median(r[rows], axis=1, keepdims=True)
+        else:  # the same median as nanmedian's of the seen ones, without its masked pass (2.5× slower) if all are
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # frames that see no skin marker: no scale, no change
+                med = np.nanmedian(np.where(seen[rows], r[rows], np.nan), axis=1, keepdims=True)
+        c[rows] = ROBUST_K * np.maximum(1.4826 * np.nan_to_num(med, nan=0.0), ROBUST_FLOOR_M)
+    return c
+
+
+def _pose_from_fit(inputs: np.ndarray, W: np.ndarray, model: SessionModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Head-pose correction ``(E, d)`` (row-vector form, ``x ← (x − d) E``) that moves the skin markers onto the solved face.
 
     The stabilisation fit (and its expression-projected refinement) sees the
     expression through unbounded, unregularised weights; the solved face
     (bounded, with the solver's prior) explains it better, so the rigid fit of
     the markers to it is a better pose: one step of alternating pose and
-    expression, as in ICP.
+    expression, as in ICP. Also returns, per frame, the largest marker residual
+    where every marker's Huber weight is 1 (the fit's weights are then the
+    markers' rigidity alone), inf where it is not or the fit failed
+    (:func:`_pose_refit_again`).
     """
     skin = slice(None) if model.skin.all() else model.skin  # all skin (the usual layout): no copies by mask
     D = model.deltas[:, skin]
     fit = (W @ D.reshape(D.shape[0], -1)).reshape(len(W), -1, 3) + model.neutral[skin]
     r = point_norms(inputs[:, skin] - fit)
-    c = ROBUST_K * np.maximum(1.4826 * np.median(r, axis=1, keepdims=True), ROBUST_FLOOR_M)
+    c = _huber_threshold(r)
     weights = np.minimum(1.0, c / np.maximum(r, 1e-12)) * model.rigidity[skin]  # Huber: a stray marker counts less
     Rk, tk, ok = weighted_kabsch(inputs[:, skin], fit, weights)
     E = np.swapaxes(Rk, 1, 2)
     d = -np.einsum("ni,nij->nj", tk, Rk)
     E[~ok], d[~ok] = np.eye(3), 0.0
-    return E, d
+    rmax = r.max(1, initial=0.0)
+    return E, d, np.where(ok & (rmax <= ROBUST_K * ROBUST_FLOOR_M), rmax, np.inf)
+
+
+def _pose_refit_again(inputs: np.ndarray, W: np.ndarray, model: SessionModel, idx: np.ndarray, last: tuple
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_pose_from_fit` of the frames ``idx`` after a refit, from the last one's where it must be the same.
+
+    ``last``: that refit's fit ``(Ek, dk, rmax)``, the correction applied
+    ``(Ea, da)`` (smoothed), each frame's largest coordinate move and which
+    frames were solved again. A frame not solved again has the same solved
+    face, and its markers were moved rigidly by at most √3 × that move each:
+    if its residuals were all within the Huber threshold's floor and stay
+    within it after the move, its weights are the same (the rigidity alone),
+    and the best rigid fit of moved markers is the last one after the move,
+    ``E = Eaᵀ Ek``, ``d = (dk − da) Ea``: the same answer as fitting again,
+    to rounding, without the frame's solved face, residuals and Kabsch fit.
+    """
+    Ek, dk, rmax, Ea, da, move, solved = last
+    bound = rmax + np.sqrt(3.0) * move  # the residuals after the move are at most this
+    same = ~solved & (bound <= ROBUST_K * ROBUST_FLOOR_M * (1.0 - 1e-9))
+    E, d, out = np.empty_like(Ek), np.empty_like(dk), np.full(len(Ek), np.inf)
+    E[same] = np.matmul(np.swapaxes(Ea[same], 1, 2), Ek[same])
+    d[same] = np.einsum("ni,nij->nj", dk[same] - da[same], Ea[same])
+    out[same] = bound[same]
+    again = np.flatnonzero(~same)
+    if again.size:
+        E[again], d[again], out[again] = _pose_from_fit(inputs[idx[again]], W[idx[again]], model)
+    return E, d, out
 
 
 def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.ndarray, cur: np.ndarray,
@@ -210,29 +265,43 @@ def _pose_refits(model: SessionModel, use: np.ndarray, ok: np.ndarray, W: np.nda
     the refits' solves start from the last weights and stop a smoothing
     solver at its ADMM answer (``model.fast``); one more solve of the last
     winsorised markers, to the tighter :data:`FINAL_TOL`, gives the weights
-    (for solvers that smooth or estimate per take: ``fast.final``).
+    (for solvers that smooth or estimate per take: ``fast.final``). A later
+    refit fits again only the frames whose fit may have changed
+    (:func:`_pose_refit_again`).
     """
-    winsor = np.full_like(inputs, np.nan)
-    winsor[ok] = cur
+    final = quick and getattr(model.fast, "final", True)
+    if final:  # the last solve's markers: only solvers that solve again at the end need them
+        winsor = np.full_like(inputs, np.nan)
+        winsor[ok] = cur
+    idx = np.flatnonzero(use)
+    rows = slice(None) if idx.size == len(use) else idx  # every frame (the usual case): views, not copies
+    last = None
     for _ in range(POSE_REFITS):
-        rows = np.flatnonzero(use)
-        if not rows.size:
+        if not idx.size:
             break
-        E, d = _pose_from_fit(inputs[rows], W[rows], model)
-        if smooth:
-            E, d = _smoothed_refit(R, t, rows, E, d, model.neutral.mean(0))
+        if last is None:
+            Ek, dk, rmax = _pose_from_fit(inputs[rows], W[rows], model)
+        else:
+            Ek, dk, rmax = _pose_refit_again(inputs, W, model, idx, last)
+        E, d = _smoothed_refit(R, t, idx, Ek, dk, model.neutral.mean(0)) if smooth else (Ek, dk)
         new = np.matmul(inputs[rows] - d[:, None], E)
-        moved = np.abs(new - inputs[rows]).max((1, 2)) > REFIT_TOL_M
-        S[rows] = np.matmul(S[rows] - d[:, None], E)
-        winsor[rows] = np.matmul(winsor[rows] - d[:, None], E)
+        move = np.abs(new - inputs[rows]).max((1, 2))
+        moved = move > REFIT_TOL_M
+        if S is not inputs:  # the session passes one array for both when nothing was filled
+            S[rows] = np.matmul(S[rows] - d[:, None], E)
+        if final:
+            winsor[rows] = np.matmul(winsor[rows] - d[:, None], E)
         inputs[rows] = new
         t[rows] = t[rows] + np.einsum("nij,nj->ni", R[rows], d)
         R[rows] = R[rows] @ E
-        mv = rows[moved]
+        mv = idx[moved]
+        last = (Ek, dk, rmax, E, d, move, moved)
         if not mv.size:
             break
-        W[mv], winsor[mv] = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv])
-    if quick and getattr(model.fast, "final", True):
+        W[mv], cur_mv = _robust_predict(model, inputs[mv], seen[mv], quick=quick, W0=W[mv])
+        if final:
+            winsor[mv] = cur_mv
+    if final:
         # the take's prior again, from the refitted poses: ADMM to FINAL_TOL, without the exact pivoting step
         W[ok] = model.fast(winsor[ok], W[ok], False, FINAL_TOL)[0]
     return W
@@ -265,13 +334,11 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
         return W, inputs  # a learned map's solved face is too rough to tell a stray marker (SOGP: 0.33 -> 0.72 mm with it)
     D = model.input_deltas.reshape(model.input_deltas.shape[0], -1)
     cur = inputs
+    every = bool(seen.all())
     for _ in range(steps):
         fit = (np.clip(W, model.lo, model.hi) @ D).reshape(inputs.shape) + model.input_neutral
         r = point_norms(inputs - fit)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # frames that see no skin marker: no scale, no change
-            med = np.nanmedian(np.where(seen, r, np.nan), axis=1, keepdims=True)
-        c = ROBUST_K * np.maximum(1.4826 * np.nan_to_num(med, nan=0.0), ROBUST_FLOOR_M)
+        c = _huber_threshold(r, None if every else seen)
         f = np.where(seen & (r > c), c / np.maximum(r, 1e-12), 1.0)
         if (f == 1.0).all():
             break
@@ -335,9 +402,8 @@ def gcv_smooth(Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if n < 3:
         return Y.copy(), np.zeros(m)
     C2 = dct(Y - _end_slopes(Y), type=2, norm="ortho", axis=0) ** 2
-    eig = (2.0 - 2.0 * np.cos(np.pi * np.arange(n) / n)) ** 2
-    G = 1.0 / (1.0 + POSE_SMOOTHNESS[:, None] * eig[None])  # (k, n): the smoother's gain per cosine
-    score = n * (((1.0 - G) ** 2) @ C2) / ((n - G.sum(1)) ** 2)[:, None]
+    loss, dof = _gcv_terms(n)
+    score = n * (loss @ C2) / dof[:, None]
     best = POSE_SMOOTHNESS[score.argmin(0)]
     band = np.zeros((3, n))  # the penalty DᵀD (Δ² rows: 1, -2, 1) is five-banded, upper form
     for a, w in enumerate((1.0, -2.0, 1.0)):
@@ -351,6 +417,19 @@ def gcv_smooth(Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ab[2] += 1.0
         Z[:, cols] = solveh_banded(ab, Y[:, cols], check_finite=False)
     return Z, best
+
+
+@functools.lru_cache(maxsize=1)
+def _gcv_terms(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Of :func:`gcv_smooth` on ``n`` samples, per weight of :data:`POSE_SMOOTHNESS`: each cosine's squared loss
+    ``(1 − G)²`` (k, n) and the squared residual degrees of freedom ``(n − tr H)²`` (k,). They depend on ``n`` only,
+    and a session smooths windows of one length (three times each with the pose refits): computed once per length
+    in a row (one kept: 11 MB for a window of 8,300 frames)."""
+    eig = (2.0 - 2.0 * np.cos(np.pi * np.arange(n) / n)) ** 2
+    G = 1.0 / (1.0 + POSE_SMOOTHNESS[:, None] * eig[None])  # (k, n): the smoother's gain per cosine
+    loss, dof = (1.0 - G) ** 2, (n - G.sum(1)) ** 2
+    loss.flags.writeable = dof.flags.writeable = False
+    return loss, dof
 
 
 def _end_slopes(Y: np.ndarray, w: int = 10) -> np.ndarray:
@@ -385,15 +464,37 @@ def smooth_poses(R: np.ndarray, t: np.ndarray, valid: np.ndarray, centre: np.nda
         return R, t
     rot = Rotation.from_matrix(R[rows])
     ref = rot.mean()
-    Y = np.c_[(ref.inv() * rot).as_rotvec(), np.einsum("nij,j->ni", R[rows], centre) + t[rows]]
+    Y = np.c_[_quat_rotvec(_quat_product(ref.inv().as_quat(), rot.as_quat())),
+              np.einsum("nij,j->ni", R[rows], centre) + t[rows]]
     span = np.arange(rows[0], rows[-1] + 1)
     if span.size > rows.size:
         Y = np.stack([np.interp(span, rows, Y[:, k]) for k in range(Y.shape[1])], axis=1)
     Z = gcv_smooth(Y)[0][rows - rows[0]]
     R_s, t_s = R.copy(), t.copy()
-    R_s[rows] = (ref * Rotation.from_rotvec(Z[:, :3])).as_matrix()
+    R_s[rows] = Rotation.from_quat(_quat_product(ref.as_quat(), Rotation.from_rotvec(Z[:, :3]).as_quat())).as_matrix()
     t_s[rows] = Z[:, 3:] - R_s[rows] @ centre
     return R_s, t_s
+
+
+def _quat_product(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton products ``p q`` of quaternions (..., 4), scalar last (scipy's order): what ``Rotation.__mul__``
+    computes, by plain array arithmetic (scipy's is 20× slower on a window of poses)."""
+    px, py, pz, pw = np.moveaxis(np.asarray(p), -1, 0)
+    qx, qy, qz, qw = np.moveaxis(np.asarray(q), -1, 0)
+    return np.stack([pw * qx + px * qw + py * qz - pz * qy, pw * qy + py * qw + pz * qx - px * qz,
+                     pw * qz + pz * qw + px * qy - py * qx, pw * qw - px * qx - py * qy - pz * qz], axis=-1)
+
+
+def _quat_rotvec(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (n, 3) of unit quaternions (n, 4), scalar last: ``Rotation.from_quat(q).as_rotvec()``
+    (the same formula: the quaternion with w ≥ 0, angle 2·atan2(|v|, w), a series near 0), 10× faster."""
+    q = np.where(q[:, 3:] < 0, -q, q)
+    v = q[:, :3]
+    angle = 2.0 * np.arctan2(np.sqrt((v * v).sum(1)), q[:, 3])
+    small = angle <= 1e-3
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(small, 2.0 + angle**2 / 12.0 + 7.0 * angle**4 / 2880.0, angle / np.sin(angle / 2.0))
+    return scale[:, None] * v
 
 
 def smoothing_correction(R: np.ndarray, t: np.ndarray, valid: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
