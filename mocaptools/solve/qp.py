@@ -485,6 +485,11 @@ def _objective(H, lam, R, W) -> float:
     return 0.5 * float((W * (_matvec(H, lam, W) - 2.0 * R)).sum())
 
 
+#: Over-relaxation of the smoothed solve's ADMM (1 = none, < 2). 1.8 needs about a tenth fewer iterations than
+#: 1.6 (:data:`RELAX`, the per-frame start's) for the same accuracy on a face take's windows; 1.9 needs more.
+SMOOTH_RELAX = 1.8
+
+
 def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool = False) -> np.ndarray:
     """ADMM on ``W = Z`` (Z in the box) with an exact W-step.
 
@@ -507,39 +512,45 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool 
     band = np.zeros((3, N * L))
     band[0] = np.tile(np.r_[0.0, 0.0, d2], L)
     band[1] = np.tile(np.r_[0.0, d1], L)
+    pbtrs = linalg.get_lapack_funcs("pbtrs", (band,))
 
-    def factor(rho: float) -> np.ndarray:
+    def factor(rho: float) -> tuple[np.ndarray, np.ndarray]:
+        """The band's Cholesky factor for ``rho`` and ``ρVᵀ`` (the W-step's right-hand side in one product)."""
         band[2] = (d0[None, :] + (h + rho)[:, None]).ravel()
-        return linalg.cholesky_banded(band, lower=False, check_finite=False)
+        return linalg.cholesky_banded(band, lower=False, check_finite=False), np.ascontiguousarray(V.T * rho)
 
     rho = 1.0  # the penalty's own scale after the change of variables
-    fac = factor(rho)
+    fac, rVt = factor(rho)
+    Vt = np.ascontiguousarray(V.T) * SMOOTH_RELAX  # back from the eigenbasis, relaxed: X Vt = SMOOTH_RELAX · W
     Z = np.clip(W0 / sc, los, his)
     U = _dual_start(H, lam, R, Z * sc, Z, los, his, sc, rho) if dual_start else np.zeros((N, L))
-    RV = Rs @ V
+    RVt = V.T @ Rs.T  # (L, N): the eigen-components frame by frame, as the band orders them
     scale = np.sqrt(N * L)
-    # every step into preallocated (N, L) buffers: fresh arrays of this size cost more than the arithmetic
-    T, Wp, Wr, Zn, tmp = (np.empty((N, L)) for _ in range(5))
+    # every step into preallocated buffers (fresh arrays of a window's size cost more than the arithmetic); the
+    # eigen-components are kept component-major (L, N) so that the banded solve reads and writes them in place
+    T = np.empty((L, N))
+    Wa, Wr, Zn, tmp = (np.empty((N, L)) for _ in range(4))
     for it in range(max_iter):
-        np.matmul(np.subtract(Z, U, out=tmp), V, out=T)
-        T *= rho
-        T += RV
-        X = linalg.cho_solve_banded((fac, False), T.T.ravel(), check_finite=False).reshape(L, N).T
-        np.matmul(X, V.T, out=Wp)
-        np.multiply(Wp, RELAX, out=Wr)
-        Wr += np.multiply(Z, 1.0 - RELAX, out=tmp)
-        np.minimum(np.maximum(np.add(Wr, U, out=Zn), los, out=Zn), his, out=Zn)
-        U += np.subtract(Wr, Zn, out=tmp)
-        r_prim = float(np.linalg.norm(np.subtract(Wp, Zn, out=tmp)))
+        np.matmul(rVt, np.subtract(Z, U, out=tmp).T, out=T)
+        T += RVt
+        X, info = pbtrs(fac, T.reshape(-1))
+        if info:
+            raise SolveError(f"the smoothed solve's banded solve failed (LAPACK info {info})")
+        np.matmul(X.reshape(L, N).T, Vt, out=Wa)  # α·W, the W-step's answer relaxed (α = SMOOTH_RELAX)
+        np.add(Wa, np.multiply(Z, 1.0 - SMOOTH_RELAX, out=tmp), out=Wr)  # the relaxed point α·W + (1 − α)·Z
+        U += Wr  # the new Z is the projection of U + relaxed on the box, the new U what the box cuts off
+        np.clip(U, los, his, out=Zn)
+        U -= Zn
+        r_prim = float(np.linalg.norm(np.subtract(Wa, np.multiply(Zn, SMOOTH_RELAX, out=tmp), out=tmp))) / SMOOTH_RELAX
         r_dual = rho * float(np.linalg.norm(np.subtract(Zn, Z, out=tmp)))
         Z, Zn = Zn, Z
-        if r_prim <= tol * (scale + max(np.linalg.norm(Wp), np.linalg.norm(Z))) and r_dual <= tol * (scale + rho * np.linalg.norm(U)):
+        if r_prim <= tol * (scale + max(np.linalg.norm(Wa) / SMOOTH_RELAX, np.linalg.norm(Z))) and r_dual <= tol * (scale + rho * np.linalg.norm(U)):
             break
         if it % 10 == 9 and (r_prim > 10 * r_dual or r_dual > 10 * r_prim):
             new = rho * 2.0 if r_prim > r_dual else rho / 2.0
             U *= rho / new
             rho = new
-            fac = factor(rho)
+            fac, rVt = factor(rho)
     return Z * sc
 
 
