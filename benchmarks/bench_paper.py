@@ -54,22 +54,39 @@ def _run(args: list[str], out: Path, pythonpath: str | None) -> dict[str, float 
         raise SystemExit(f"paper failed ({' '.join(cmd)}):\n{done.stderr[-2000:]}")
     rss = next((int(line.split(":")[1]) / 1024 for line in done.stderr.splitlines()
                 if "Maximum resident set size" in line), float("nan"))
+    cpu = sum(float(line.split(":")[1]) for line in done.stderr.splitlines()  # the command and its workers
+              if line.strip().startswith(("User time (seconds)", "System time (seconds)")))
     cells = sum(1 for _ in csv.DictReader(open(out / "results.csv", encoding="utf-8")))
-    return {"wall": wall, "rss": rss, "rows": cells, "load_before": before, "load_after": _load()}
+    return {"wall": wall, "cpu": cpu if timed else float("nan"), "rss": rss, "rows": cells, "load_before": before,
+            "load_after": _load(), "solver_s": _solver_seconds(out)}
+
+
+def _experiments(p: Path) -> dict[tuple[str, ...], dict[str, str]]:
+    """The rows of ``results.csv`` one per experiment (a figure may list an experiment another also lists)."""
+    return {(r["actor"], r["layout_id"], r["solver"], r["jitter_mm"], r["trained_on"]): r
+            for r in csv.DictReader(open(p / "results.csv", encoding="utf-8"))}
+
+
+def _solver_seconds(out: Path) -> dict[str, float]:
+    """Seconds of the cells' solves summed per solver (wall time in the workers, one per experiment)."""
+    t: dict[str, float] = {}
+    for k, r in _experiments(out).items():
+        t[k[2]] = t.get(k[2], 0.0) + float(r["solve_s"] or 0.0)
+    return t
 
 
 def _compare(a: Path, b: Path) -> list[str]:
-    def rows(p: Path) -> dict[tuple[str, ...], float]:
-        return {(r["figure"], r["actor"], r["layout"], r["solver"], r["jitter_mm"]): float(r["vertex_rms_mm"])
-                for r in csv.DictReader(open(p / "results.csv", encoding="utf-8")) if r["vertex_rms_mm"]}
-
-    x, y = rows(a), rows(b)
+    x, y = _experiments(a), _experiments(b)
     out = []
-    for j in sorted({k[4] for k in x}, key=float):
-        rel = [abs(y[k] - x[k]) / max(abs(x[k]), 1e-12) for k in x if k[4] == j and k in y]
-        same = sum(r < 1e-9 for r in rel)
-        out.append(f"  jitter {j} mm: {same} of {len(rel)} cells the same to 1e-9, largest relative difference "
-                   f"{max(rel, default=0):.3g}, median {sorted(rel)[len(rel) // 2] if rel else 0:.3g}")
+    for s in sorted({k[2] for k in x}):
+        for j in sorted({k[3] for k in x}, key=float):
+            keys = [k for k in x if k[2] == s and k[3] == j and k in y and x[k]["vertex_rms_mm"] and y[k]["vertex_rms_mm"]]
+            d = [abs(float(y[k]["vertex_rms_mm"]) - float(x[k]["vertex_rms_mm"])) for k in keys]
+            rel = [dk / max(abs(float(x[k]["vertex_rms_mm"])), 1e-12) for dk, k in zip(d, keys)]
+            same = sum(r < 1e-9 for r in rel)
+            out.append(f"  {s:6s} jitter {j} mm: {same} of {len(rel)} experiments the same to 1e-9, largest relative "
+                       f"difference {max(rel, default=0):.3g} ({max(d, default=0):.3g} mm), median "
+                       f"{sorted(rel)[len(rel) // 2] if rel else 0:.3g}")
     return out
 
 
@@ -103,11 +120,14 @@ def main() -> None:
             out = tmp / ("new" if path is None else "baseline")
             shutil.rmtree(out, ignore_errors=True)
             results[name] = r = _run(args, out, path)
-            print(f"{name:>22}: {r['wall']:7.1f} s wall, {r['rows'] / r['wall']:.2f} result rows/s, peak RSS "
-                  f"{r['rss']:.0f} MB, load {r['load_before']} -> {r['load_after']}", flush=True)
+            print(f"{name:>22}: {r['wall']:7.1f} s wall, {r['cpu']:7.1f} CPU s (user + system, workers included), "
+                  f"{r['rows'] / r['wall']:.2f} result rows/s, peak RSS {r['rss']:.0f} MB, "
+                  f"load {r['load_before']} -> {r['load_after']}", flush=True)
+            print(" " * 24 + "cells' solve seconds per solver: "
+                  + ", ".join(f"{s} {v:.1f}" for s, v in sorted(r["solver_s"].items())), flush=True)
         new, old = results.values()
-        print(f"{'ratio':>22}: this tree / baseline = {new['wall'] / old['wall']:.2f} "
-              f"({old['wall'] / new['wall']:.2f}x as fast)")
+        print(f"{'ratio':>22}: this tree / baseline = {new['wall'] / old['wall']:.2f} wall, "
+              f"{new['cpu'] / old['cpu']:.2f} CPU ({old['wall'] / new['wall']:.2f}x as fast)")
         print("results.csv, baseline -> this tree (vertex RMS):")
         print("\n".join(_compare(tmp / "baseline", tmp / "new")))
 
