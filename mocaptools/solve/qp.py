@@ -488,6 +488,9 @@ def _objective(H, lam, R, W) -> float:
 #: Over-relaxation of the smoothed solve's ADMM (1 = none, < 2). 1.8 needs about a tenth fewer iterations than
 #: 1.6 (:data:`RELAX`, the per-frame start's) for the same accuracy on a face take's windows; 1.9 needs more.
 SMOOTH_RELAX = 1.8
+#: Loosest tolerance whose ADMM iterations run in float32 before a float64 finish (float32 carries about 7 digits,
+#: so from 1e-6 on it would stall short of the tolerance): the products and element-wise steps cost about half.
+FLOAT32_TOL = 1e-5
 
 
 def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool = False) -> np.ndarray:
@@ -499,17 +502,36 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool 
     once per ρ. ρ is rebalanced from the primal and dual residuals.
     ``dual_start``: the dual starts at the bound multipliers ``W0`` implies
     (:func:`_dual_start`), for a ``W0`` that is the answer to nearly the same
-    problem; otherwise at 0.
+    problem; otherwise at 0. With ``tol ≥`` :data:`FLOAT32_TOL` the
+    iterations run in float32 until they meet ``tol``, then go on in float64
+    until they meet it there (one or two iterations on a face take): the
+    answer passes the same float64 test as one computed in float64 throughout.
     """
     N, L = R.shape
     sc = 1.0 / np.sqrt(lam)
     Hs = H * sc[:, None] * sc[None, :]
-    Rs = R * sc
     los, his = lo / sc, hi / sc
     h, V = np.linalg.eigh(Hs)
+    rho = 1.0  # the penalty's own scale after the change of variables
+    Z = np.clip(W0 / sc, los, his)
+    U = _dual_start(H, lam, R, Z * sc, Z, los, his, sc, rho) if dual_start else np.zeros((N, L))
+    RVt = V.T @ (R * sc).T  # (L, N): the eigen-components frame by frame, as the band orders them
+    done = 0
+    if tol >= FLOAT32_TOL:  # the float64 finish keeps at least one of the max_iter iterations
+        Z, U, rho, done = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - 1, np.float32)
+    Z = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - done, np.float64)[0]
+    return Z * sc
+
+
+def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter: int, dtype):
+    """ADMM's iterations in ``dtype`` from ``(Z, U, ρ)`` (scaled coordinates) until the residuals meet ``tol``.
+
+    Returns the last ``Z, U, ρ`` and the number of iterations.
+    """
+    N, L = Z.shape
     d0, d1, d2 = second_difference_gram(N)
     # the L systems stacked into one banded matrix (component-major), factorised once per ρ
-    band = np.zeros((3, N * L))
+    band = np.zeros((3, N * L), dtype=dtype)
     band[0] = np.tile(np.r_[0.0, 0.0, d2], L)
     band[1] = np.tile(np.r_[0.0, d1], L)
     pbtrs = linalg.get_lapack_funcs("pbtrs", (band,))
@@ -517,19 +539,18 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool 
     def factor(rho: float) -> tuple[np.ndarray, np.ndarray]:
         """The band's Cholesky factor for ``rho`` and ``ρVᵀ`` (the W-step's right-hand side in one product)."""
         band[2] = (d0[None, :] + (h + rho)[:, None]).ravel()
-        return linalg.cholesky_banded(band, lower=False, check_finite=False), np.ascontiguousarray(V.T * rho)
+        return linalg.cholesky_banded(band, lower=False, check_finite=False), np.ascontiguousarray(V.T * rho, dtype=dtype)
 
-    rho = 1.0  # the penalty's own scale after the change of variables
     fac, rVt = factor(rho)
-    Vt = np.ascontiguousarray(V.T) * SMOOTH_RELAX  # back from the eigenbasis, relaxed: X Vt = SMOOTH_RELAX · W
-    Z = np.clip(W0 / sc, los, his)
-    U = _dual_start(H, lam, R, Z * sc, Z, los, his, sc, rho) if dual_start else np.zeros((N, L))
-    RVt = V.T @ Rs.T  # (L, N): the eigen-components frame by frame, as the band orders them
+    Vt = np.ascontiguousarray(V.T * SMOOTH_RELAX, dtype=dtype)  # back from the eigenbasis, relaxed: X Vt = α·W
+    RVt = RVt.astype(dtype)
+    Z, U, los, his = (np.array(a, dtype=dtype) for a in (Z, U, los, his))
     scale = np.sqrt(N * L)
     # every step into preallocated buffers (fresh arrays of a window's size cost more than the arithmetic); the
     # eigen-components are kept component-major (L, N) so that the banded solve reads and writes them in place
-    T = np.empty((L, N))
-    Wa, Wr, Zn, tmp = (np.empty((N, L)) for _ in range(4))
+    T = np.empty((L, N), dtype=dtype)
+    Wa, Wr, Zn, tmp = (np.empty((N, L), dtype=dtype) for _ in range(4))
+    it = -1
     for it in range(max_iter):
         np.matmul(rVt, np.subtract(Z, U, out=tmp).T, out=T)
         T += RVt
@@ -544,14 +565,15 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool 
         r_prim = float(np.linalg.norm(np.subtract(Wa, np.multiply(Zn, SMOOTH_RELAX, out=tmp), out=tmp))) / SMOOTH_RELAX
         r_dual = rho * float(np.linalg.norm(np.subtract(Zn, Z, out=tmp)))
         Z, Zn = Zn, Z
-        if r_prim <= tol * (scale + max(np.linalg.norm(Wa) / SMOOTH_RELAX, np.linalg.norm(Z))) and r_dual <= tol * (scale + rho * np.linalg.norm(U)):
+        if r_prim <= tol * (scale + max(float(np.linalg.norm(Wa)) / SMOOTH_RELAX, float(np.linalg.norm(Z)))) \
+                and r_dual <= tol * (scale + rho * float(np.linalg.norm(U))):
             break
         if it % 10 == 9 and (r_prim > 10 * r_dual or r_dual > 10 * r_prim):
             new = rho * 2.0 if r_prim > r_dual else rho / 2.0
             U *= rho / new
             rho = new
             fac, rVt = factor(rho)
-    return Z * sc
+    return Z, U, rho, it + 1
 
 
 def _dual_start(H, lam, R, W, Z, los, his, sc, rho: float) -> np.ndarray:
