@@ -540,64 +540,40 @@ class PriorLSQSolver(_RigAwareSolver):
         scale = N / sub.size
         AtB = (np.where(obs, B, 0.0) @ self.A_) * inv_s2
 
-        def frames(rows: np.ndarray, moments: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, tuple]:
-            """What the E-steps of ``rows`` share whatever the prior: AᵀB/σ², which frames are complete, the
-            likelihood precision of each incomplete one, and the complete frames' AᵀB/σ² mean and centred scatter
-            (computed once, not once per EM step)."""
+        def frames(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+            """What the E-steps of ``rows`` share whatever the prior: AᵀB/σ², which frames are complete, and the
+            likelihood precision of each incomplete one (computed once, not once per EM step)."""
             full = obs[rows].all(1)
             part = rows[~full]
             G = None
             if part.size:
                 Am = obs[part][:, :, None] * self.A_[None]
                 G = np.einsum("nmi,mj->nij", Am, self.A_) * inv_s2
-            if not moments:
-                return AtB[rows], full, G, ()
-            Af = AtB[rows[full]]
-            mean = Af.mean(0) if Af.shape[0] else np.zeros(L)
-            Ac = Af - mean
-            return AtB[rows], full, G, (Af.shape[0], mean, Ac.T @ Ac)
+            return AtB[rows], full, G
 
-        def e_step(shared, prec: np.ndarray, Pc: np.ndarray) -> np.ndarray:
-            """Every frame's posterior mean."""
-            AtB_r, full, G, _ = shared
+        def e_step(shared, prec: np.ndarray, Pc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            AtB_r, full, G = shared
             M = (AtB_r + prec @ mu) @ Pc
-            if G is not None:
-                M[~full] = np.einsum("nij,nj->ni", np.linalg.inv(G + prec), AtB_r[~full] + prec @ mu)
-            return M
-
-        def m_step(shared, prec: np.ndarray, Pc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            """The new mean and covariance from the E-step's moments. A complete frame's posterior mean is
-            ``(aᵀB/σ² + Σ⁻¹μ) Pc``, linear in its own AᵀB/σ², so the complete frames enter through their mean and
-            centred scatter (O(L³) per EM step instead of O(N L²)); incomplete frames one by one."""
-            AtB_r, full, G, (n_full, a_mean, a_scatter) = shared
-            c = prec @ mu
-            m_full = (a_mean + c) @ Pc  # the complete frames' mean posterior mean
-            total = n_full * m_full
-            P_sum = Pc * n_full
-            Mp = None
+            P_sum = Pc * int(full.sum())
             if G is not None:
                 Pn = np.linalg.inv(G + prec)
-                Mp = np.einsum("nij,nj->ni", Pn, AtB_r[~full] + c)
-                total = total + Mp.sum(0)
+                M[~full] = np.einsum("nij,nj->ni", Pn, AtB_r[~full] + prec @ mu)
                 P_sum = P_sum + Pn.sum(0)
-            new_mu = (nu * mu0 + scale * total) / (nu + N)
-            dm = m_full - new_mu
-            S = Pc @ a_scatter @ Pc + n_full * np.outer(dm, dm)  # Σ over complete frames of (M_n − μ)ᵀ(M_n − μ)
-            if Mp is not None:
-                dMp = Mp - new_mu
-                S = S + dMp.T @ dMp
-            d0 = new_mu - mu0
-            new_cov = (nu * (cov0 + np.outer(d0, d0)) + scale * (S + P_sum)) / (nu + N)
-            return new_mu, (new_cov + new_cov.T) / 2.0
+            return M, P_sum
 
         sub_frames = frames(sub) if iters else None
         for it in range(iters + 1):
             prec = _inv_spd(cov)
             Pc = _inv_spd(AtA + prec)
             if it == iters:
-                M = e_step(frames(np.arange(N), moments=False), prec, Pc)
+                M, _ = e_step(frames(np.arange(N)), prec, Pc)
                 break
-            mu, cov = m_step(sub_frames, prec, Pc)
+            M, P_sum = e_step(sub_frames, prec, Pc)
+            mu = (nu * mu0 + scale * M.sum(0)) / (nu + N)
+            dM = M - mu
+            d0 = mu - mu0
+            cov = (nu * (cov0 + np.outer(d0, d0)) + scale * (dM.T @ dM + P_sum)) / (nu + N)
+            cov = (cov + cov.T) / 2.0
         return mu, cov, M, Pc
 
     def _strength(self) -> float:
