@@ -231,3 +231,64 @@ def test_the_em_with_missing_coordinates_matches_a_frame_by_frame_em(seed):
     np.testing.assert_allclose(mu, m, rtol=1e-7, atol=1e-9)
     np.testing.assert_allclose(cov, c, rtol=1e-6, atol=1e-9 * np.abs(c).max())
     np.testing.assert_allclose(M, posterior(m, c)[0], rtol=1e-6, atol=1e-8)
+
+
+@settings(max_examples=8, deadline=None)
+@given(seed=st.integers(0, 2**16), missing=st.sampled_from(["none", "some frames", "most frames"]),
+       subsample=st.booleans())
+def test_the_em_on_complete_and_incomplete_frames_matches_the_textbook_em(seed, missing, subsample):
+    """The EM gives the prior and posterior means of the textbook EM written frame by frame, on every frame or
+    on the even subsample of a longer take (sums scaled to the take), with complete and incomplete frames mixed."""
+    from mocaptools.solve import rigaware
+
+    rng = np.random.default_rng(seed)
+    n = 90
+    est, X, _ = _take(rng, n)
+    est.em_iter, est.prior_strength_ = 4, 30.0
+    if missing == "some frames":
+        X[rng.choice(n, 7, replace=False), rng.integers(0, X.shape[1])] = np.nan
+    elif missing == "most frames":
+        X[rng.random(X.shape) < 0.1] = np.nan
+    B, obs, lo, hi = est._inputs(X)
+    inv_s2 = 1.0 / 1e-4**2
+    with pytest.MonkeyPatch.context() as mp:
+        if subsample:
+            mp.setattr(rigaware, "EM_FRAMES", 40)
+        mu, cov, M, _ = est._adapt_prior(B, obs, est._gram() * inv_s2, inv_s2)
+
+    A, L = est.A_, est.A_.shape[1]
+    nu, mu0, cov0 = est._strength(), est.prior_mean_, est.prior_cov_
+    m, c = mu0.copy(), cov0 + np.diag(np.broadcast_to((hi - lo) ** 2 / 12.0, (L,)))
+    rows = np.unique(np.linspace(0, n - 1, 40).round().astype(int)) if subsample else np.arange(n)
+    scale = n / rows.size
+
+    def posterior(m, c, rows):
+        prec = np.linalg.inv(c)
+        out, P_sum = [], np.zeros((L, L))
+        for r in rows:
+            o = obs[r]
+            Pn = np.linalg.inv(A[o].T @ A[o] * inv_s2 + prec)
+            out.append(Pn @ (A[o].T @ B[r, o] * inv_s2 + prec @ m))
+            P_sum += Pn
+        return np.array(out), P_sum
+
+    for _ in range(4):
+        Mn, P_sum = posterior(m, c, rows)
+        m = (nu * mu0 + scale * Mn.sum(0)) / (nu + n)
+        d0, dM = m - mu0, Mn - m
+        c = (nu * (cov0 + np.outer(d0, d0)) + scale * (dM.T @ dM + P_sum)) / (nu + n)
+    np.testing.assert_allclose(mu, m, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(cov, c, rtol=1e-6, atol=1e-9 * np.abs(c).max())
+    np.testing.assert_allclose(M, posterior(m, c, np.arange(n))[0], rtol=1e-6, atol=1e-8)
+
+
+def test_a_noise_free_take_with_fewer_marker_coordinates_than_shapes_is_solved():
+    """σ at its floor and AᵀA/σ² huge and rank-deficient (as in the paper's noise-free 10- and 15-marker cells):
+    the EM's covariance stays positive definite and bounded weights are found."""
+    rng = np.random.default_rng(4)
+    est, X, truth = _take(rng, 400, L=10, K=3)
+    X = est.x0_ + truth @ est.A_.T  # noise-free
+    est.noise = 1e-7  # the floor, where the paper's noise-free cells put it
+    res = est.solve(X)
+    assert np.linalg.eigvalsh(res.prior_cov).min() > 0
+    assert np.isfinite(res.weights).all() and ((res.weights >= 0) & (res.weights <= 1)).all()
