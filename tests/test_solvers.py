@@ -6,7 +6,7 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import lsq_linear
 from sklearn.gaussian_process import GaussianProcessRegressor
@@ -218,6 +218,8 @@ def test_admm_started_with_its_dual_at_the_answer_stays_there(seed):
     H = A.T @ A + 1e-3 * np.eye(5)
     R = B @ A
     exact = smooth_box_qp(H, R, lam, tol=1e-10, max_iter=5000, polish=10)
+    G = qp._matvec(H, lam, exact) - R
+    assume(np.abs(exact - np.clip(exact - G, 0.0, 1.0)).max() < 1e-9)  # the reference is the minimiser (1 seed in 1,000 is not)
     lo, hi = qp._bounds(0.0, 1.0, 5)
     kept = qp._admm(H, lam, R, lo, hi, exact, tol=1e-5, max_iter=1, dual_start=True)
     np.testing.assert_allclose(kept, exact, atol=1e-9)

@@ -538,7 +538,7 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool 
     U = _dual_start(H, lam, R, Z * sc, Z, los, his, sc, rho) if dual_start else np.zeros((N, L))
     RVt = V.T @ (R * sc).T  # (L, N): the eigen-components frame by frame, as the band orders them
     done = 0
-    if tol >= FLOAT32_TOL:  # the float64 finish keeps at least one of the max_iter iterations
+    if tol >= FLOAT32_TOL and max_iter > 1:  # the float64 finish keeps at least one of the max_iter iterations
         Z, U, rho, done = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - 1, np.float32)
     Z = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - done, np.float64)[0]
     return Z * sc
