@@ -208,29 +208,36 @@ def test_the_em_with_missing_coordinates_matches_a_frame_by_frame_em(seed):
     sigma = 1e-4
     inv_s2 = 1.0 / sigma**2
     mu, cov, M, _ = est._adapt_prior(B, obs, est._gram() * inv_s2, inv_s2)
+    m, c, posterior = _textbook_em(est, B, obs, lo, hi, inv_s2, 3, np.arange(len(B)))
+    np.testing.assert_allclose(mu, m, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(cov, c, rtol=1e-6, atol=1e-9 * np.abs(c).max())
+    np.testing.assert_allclose(M, posterior(m, c, np.arange(len(B)))[0], rtol=1e-6, atol=1e-8)
 
+
+def _textbook_em(est, B, obs, lo, hi, inv_s2: float, n_iter: int, rows: np.ndarray):
+    """The prior's EM written frame by frame on the frames ``rows`` (sums scaled to the take): ``m, c, posterior``."""
     A, L = est.A_, est.A_.shape[1]
+    n = len(B)
     nu, mu0, cov0 = est._strength(), est.prior_mean_, est.prior_cov_
     m, c = mu0.copy(), cov0 + np.diag(np.broadcast_to((hi - lo) ** 2 / 12.0, (L,)))
+    scale = n / rows.size
 
-    def posterior(m, c):
+    def posterior(m, c, rows):
         prec = np.linalg.inv(c)
         out, P_sum = [], np.zeros((L, L))
-        for n in range(len(B)):
-            o = obs[n]
+        for r in rows:
+            o = obs[r]
             Pn = np.linalg.inv(A[o].T @ A[o] * inv_s2 + prec)
-            out.append(Pn @ (A[o].T @ B[n, o] * inv_s2 + prec @ m))
+            out.append(Pn @ (A[o].T @ B[r, o] * inv_s2 + prec @ m))
             P_sum += Pn
         return np.array(out), P_sum
 
-    for _ in range(3):
-        Mn, P_sum = posterior(m, c)
-        m = (nu * mu0 + Mn.sum(0)) / (nu + len(B))
+    for _ in range(n_iter):
+        Mn, P_sum = posterior(m, c, rows)
+        m = (nu * mu0 + scale * Mn.sum(0)) / (nu + n)
         d0, dM = m - mu0, Mn - m
-        c = (nu * (cov0 + np.outer(d0, d0)) + dM.T @ dM + P_sum) / (nu + len(B))
-    np.testing.assert_allclose(mu, m, rtol=1e-7, atol=1e-9)
-    np.testing.assert_allclose(cov, c, rtol=1e-6, atol=1e-9 * np.abs(c).max())
-    np.testing.assert_allclose(M, posterior(m, c)[0], rtol=1e-6, atol=1e-8)
+        c = (nu * (cov0 + np.outer(d0, d0)) + scale * (dM.T @ dM + P_sum)) / (nu + n)
+    return m, c, posterior
 
 
 @settings(max_examples=8, deadline=None)
@@ -256,27 +263,8 @@ def test_the_em_on_complete_and_incomplete_frames_matches_the_textbook_em(seed, 
             mp.setattr(rigaware, "EM_FRAMES", 40)
         mu, cov, M, _ = est._adapt_prior(B, obs, est._gram() * inv_s2, inv_s2)
 
-    A, L = est.A_, est.A_.shape[1]
-    nu, mu0, cov0 = est._strength(), est.prior_mean_, est.prior_cov_
-    m, c = mu0.copy(), cov0 + np.diag(np.broadcast_to((hi - lo) ** 2 / 12.0, (L,)))
     rows = np.unique(np.linspace(0, n - 1, 40).round().astype(int)) if subsample else np.arange(n)
-    scale = n / rows.size
-
-    def posterior(m, c, rows):
-        prec = np.linalg.inv(c)
-        out, P_sum = [], np.zeros((L, L))
-        for r in rows:
-            o = obs[r]
-            Pn = np.linalg.inv(A[o].T @ A[o] * inv_s2 + prec)
-            out.append(Pn @ (A[o].T @ B[r, o] * inv_s2 + prec @ m))
-            P_sum += Pn
-        return np.array(out), P_sum
-
-    for _ in range(4):
-        Mn, P_sum = posterior(m, c, rows)
-        m = (nu * mu0 + scale * Mn.sum(0)) / (nu + n)
-        d0, dM = m - mu0, Mn - m
-        c = (nu * (cov0 + np.outer(d0, d0)) + scale * (dM.T @ dM + P_sum)) / (nu + n)
+    m, c, posterior = _textbook_em(est, B, obs, lo, hi, inv_s2, 4, rows)
     np.testing.assert_allclose(mu, m, rtol=1e-7, atol=1e-9)
     np.testing.assert_allclose(cov, c, rtol=1e-6, atol=1e-9 * np.abs(c).max())
     np.testing.assert_allclose(M, posterior(m, c, np.arange(n))[0], rtol=1e-6, atol=1e-8)
