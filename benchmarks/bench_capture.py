@@ -62,18 +62,45 @@ def mocaptools(*args) -> None:
 
 
 def timed_cli(*args) -> tuple[float, float, float]:
-    """Wall seconds, CPU seconds (user + system) and peak RSS (MB) of ``mocaptools ARGS`` as a process (``/usr/bin/time``).
+    """Wall seconds, CPU seconds (user + system, the workers' included) and peak RSS (MB) of ``mocaptools
+    ARGS`` as a process (``/usr/bin/time``).
+
+    ``solve`` forks worker processes, and ``/usr/bin/time`` reports the
+    largest single process's peak; the peak here is the larger of that and
+    the sum of every process's proportional set size (PSS: pages shared by
+    the forked processes counted once in all), sampled every 20 ms.
 
     On a shared machine the wall time counts the other processes; the CPU
     time is what the command itself spent.
     """
     exe = Path(sys.executable).with_name("mocaptools")
-    res = subprocess.run(["/usr/bin/time", "-f", "TIME %e %M %U %S", str(exe), *map(str, args)], capture_output=True,
-                         text=True)
-    if res.returncode != 0:
-        raise RuntimeError(f"mocaptools {' '.join(map(str, args))}: {res.stderr.strip().splitlines()[-3:]}")
-    line = [l for l in res.stderr.splitlines() if l.startswith("TIME ")][-1].split()
-    return float(line[1]), float(line[3]) + float(line[4]), float(line[2]) / 1024
+    proc = subprocess.Popen(["/usr/bin/time", "-f", "TIME %e %M %U %S", str(exe), *map(str, args)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    tree_kb = 0
+    while proc.poll() is None:
+        tree_kb = max(tree_kb, _tree_pss_kb(proc.pid))
+        time.sleep(0.02)
+    stderr = proc.stderr.read()
+    if proc.returncode != 0:
+        raise RuntimeError(f"mocaptools {' '.join(map(str, args))}: {stderr.strip().splitlines()[-3:]}")
+    line = [l for l in stderr.splitlines() if l.startswith("TIME ")][-1].split()
+    return float(line[1]), float(line[3]) + float(line[4]), max(float(line[2]), tree_kb) / 1024
+
+
+def _tree_pss_kb(pid: int) -> int:
+    """Proportional set size (kB) of a process and its descendants (Linux ``/proc``; 0 elsewhere or once gone)."""
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            with open(f"/proc/{p}/smaps_rollup") as f:
+                total += next((int(l.split()[1]) for l in f if l.startswith("Pss:")), 0)
+            for task in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{task}/children") as f:
+                    todo.extend(int(c) for c in f.read().split())
+        except (OSError, ValueError):
+            continue
+    return total
 
 
 def prepare(out: Path, rig_path: Path, stable: bool) -> None:

@@ -144,3 +144,47 @@ def test_the_fast_solve_passes_its_tolerance_to_solvers_that_take_one(sample_rig
 
     fast = _fast_predict(types.SimpleNamespace(solver=NoTol(), transform=lambda P: P.reshape(len(P), -1)))
     assert fast(np.zeros((3, 4, 3)), None, False, FINAL_TOL)[0].shape == (3, 2) and calls == [False]
+
+
+def _same_session(a, b) -> None:
+    assert a.curves.weights.tobytes() == b.curves.weights.tobytes()
+    assert a.head.rotations.tobytes() == b.head.rotations.tobytes()
+    assert a.head.translations.tobytes() == b.head.translations.tobytes()
+    assert a.flags.tobytes() == b.flags.tobytes()
+    assert a.report == b.report
+
+
+@pytest.mark.parametrize("solver", ["prior", "lsq"])
+def test_worker_processes_give_the_same_bytes_as_one_process(sample_rig, setup, solver):
+    """Chunks are independent once the neutral offsets are known: solved by forked workers, in any number, the
+    session is the same, byte for byte, and progress still counts the chunks in order."""
+    layout, captured, _ = setup
+    sm = SessionModel.from_model(train_model(sample_rig, layout, rom(sample_rig, 20.0), solver=solver), sample_rig)
+    runs = {}
+    for workers in (1, 2, 3):
+        seen = []
+        opts = SessionOptions(neutral_frames=60, chunk_frames=64, workers=workers)
+        runs[workers] = convert(captured, sm, options=opts, progress=lambda d, t: seen.append(d))
+        assert seen == sorted(seen) and seen[-1] == captured.n_frames and len(seen) == -(-captured.n_frames // 64)
+    _same_session(runs[1], runs[2])
+    _same_session(runs[1], runs[3])
+
+
+def test_a_worker_error_reaches_the_caller_as_it_was_raised(sample_rig, setup):
+    """A model that fails on one chunk fails the conversion with its own error, not a broken pool."""
+    from mocaptools.errors import SolveError
+    from mocaptools.session import stream
+
+    layout, captured, _ = setup
+
+    def fails(P):
+        raise SolveError("the model cannot solve this chunk")
+
+    broken = SessionModel.from_rig(sample_rig, layout, fails, name="broken")
+    with pytest.raises(SolveError, match="cannot solve this chunk"):
+        convert(captured, broken, options=SessionOptions(chunk_frames=64, workers=2))
+    assert stream._SHARED is None  # nothing of the conversion is left behind
+    assert stream._pool(2, 64, 64) == (None, 1)  # one chunk: solved in this process
+    pool, n = stream._pool(2, 640, 64)
+    assert n == 2
+    pool.shutdown()

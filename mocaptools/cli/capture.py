@@ -237,10 +237,13 @@ def calibrate(rig_path, take_path, output, neutral, neutral_frame, head, ignore,
 @click.option("--smooth-pose/--no-smooth-pose", default=True, show_default=True,
               help="Smooth the head poses over time, smoothness cross-validated per chunk (off: results that do "
                    "not depend on --chunk-frames).")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Processes solving chunks at once; the result is the same for any number (default: one per "
+                   "core, at most 2; 1: no extra process).")
 @options.mesh
 def solve(take_path, model_path, output, rig_path, bvh_path, labels_path, old_labels_path, report_path, filter_hz,
           neutral_frames, neutral, force, keep_labels, head, ignore, fps, start_timecode, max_spline_frames, flag_mm, units,
-          chunk_frames, smooth_pose, mesh) -> None:
+          chunk_frames, smooth_pose, workers, mesh) -> None:
     """Convert a C3D session into weight curves (.glb, .csv Live Link Face, .json) with a trained model."""
     from ..capture.labels import read_label_mapping
     from ..session import SessionOptions, convert, load_session_model
@@ -273,7 +276,7 @@ def solve(take_path, model_path, output, rig_path, bvh_path, labels_path, old_la
     opts = SessionOptions(neutral_frames=neutral_frames, neutral=where, force=force, assign=not keep_labels, head=tuple(head),
                           ignore=tuple(ignore), max_spline_frames=max_spline_frames,
                           filter_hz=filter_hz, flag_mm=flag_mm, units=units, chunk_frames=chunk_frames,
-                          smooth_pose=smooth_pose)
+                          smooth_pose=smooth_pose, workers=workers)
     with options.Progress("solving") as progress:
         session = convert(take_file, model, options=opts, mapping=mapping,
                           progress=lambda done, total: progress("frames", done, total))

@@ -65,7 +65,9 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 import warnings
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,6 +103,8 @@ SPLINE_CONTEXT = 10
 ASSIGN_GATE_M = 5e-3
 #: Frames the automatic neutral search solves at most, the stretch it looks for (s), and how far from rest it may be.
 NEUTRAL_SCAN, NEUTRAL_SECONDS, NEUTRAL_MAX_WEIGHT = 2000, 0.5, 0.25
+#: Worker processes a conversion uses at most by default (each holds a window's working set, about 300 MB).
+MAX_WORKERS = 2
 #: A window's assignment is used only if it keeps at least this share of the samples the labels gave.
 MIN_AGREEMENT = 0.5
 
@@ -164,6 +168,10 @@ class SessionOptions:
         BLAS threads while solving: the per-chunk algebra is small matrices,
         where threads only contend (twice as fast on a busy two-core machine).
         None: the library's default.
+    workers : int or None, default=None
+        Processes solving chunks at once (the chunks are independent, so the
+        result is the same for any number). None: one per core, at most
+        :data:`MAX_WORKERS`; 1: everything in this process.
     """
 
     neutral_frames: int = 0
@@ -186,6 +194,7 @@ class SessionOptions:
     head: tuple[str, ...] = ()
     ignore: tuple[str, ...] = ()
     blas_threads: int | None = 1
+    workers: int | None = None
 
     def check(self, rate: float) -> None:
         if self.neutral_frames < 0:
@@ -246,7 +255,10 @@ def _windows(chunks: Iterable[np.ndarray], overlap: int) -> Iterator[tuple[np.nd
         window = np.concatenate(parts) if len(parts) > 1 else cur
         yield window, lo, lo + cur.shape[0]
         if overlap:
-            prev_tail = cur[-overlap:] if prev_tail is None else np.concatenate([prev_tail, cur])[-overlap:]
+            if prev_tail is None or cur.shape[0] >= overlap:
+                prev_tail = cur[-overlap:]
+            else:
+                prev_tail = np.concatenate([prev_tail, cur])[-overlap:]
         cur = nxt
 
 
@@ -457,11 +469,6 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
     def to_rig(P: np.ndarray) -> np.ndarray:
         return match.apply(in_rig(P))
 
-    def layout_chunks() -> Iterator[np.ndarray]:
-        # the layout's markers, then every capture column (for the per-frame assignment)
-        for part in _prepend(first, chunks):
-            C = in_rig(part.positions)
-            yield np.concatenate([match.apply(C), C], axis=1)
 
     stretch, neutral_how = _neutral_stretch(opts, model, name, n_total)
     if stretch is None and neutral_how == "auto":
@@ -484,8 +491,8 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
 
     threads = threadpool_limits(limits=opts.blas_threads, user_api="blas") if opts.blas_threads else contextlib.nullcontext()
     with threads:
-        n = _run(layout_chunks(), overlap, state, opts, model, name, first, stable_mask, match, rate, acc, n_total,
-                 progress)
+        n = _run((part.positions for part in _prepend(first, chunks)), in_rig, overlap, state, opts, model, name, first,
+                 stable_mask, match, rate, acc, n_total, progress)
     if acc.counts["observed"] == 0:
         raise ReadError(f"{name}: every sample of the {match.n_matched} matched markers is missing")
     return _finish(acc, n, rate, model, match, opts, name, stable, first_take, state["offsets"], state.get("neutral"),
@@ -597,46 +604,39 @@ def _frames_of(source: MarkerTake | str | Path, a: int, b: int, chunk_frames: in
     return np.concatenate(parts)
 
 
-def _run(chunks: Iterator[np.ndarray], overlap: int, state: dict[str, Any], opts: SessionOptions, model: SessionModel,
-         name: str, first: MarkerTake, stable_mask: np.ndarray | None, match: LabelMatch, rate: float,
-         acc: "_Accumulator", n_total: int, progress: Progress | None) -> int:
-    """Solve every window into ``acc``; returns the number of frames done."""
+def _run(chunks: Iterator[np.ndarray], in_rig: Callable[[np.ndarray], np.ndarray], overlap: int, state: dict[str, Any],
+         opts: SessionOptions, model: SessionModel, name: str, first: MarkerTake, stable_mask: np.ndarray | None,
+         match: LabelMatch, rate: float, acc: "_Accumulator", n_total: int, progress: Progress | None) -> int:
+    """Solve every window of capture columns (``chunks``, metres, ``in_rig`` moves them into the rig's frame)
+    into ``acc``; returns the number of frames done.
+
+    The first window sets what every window shares (the spacing check, the
+    neutral offsets, the relocated model); the others are independent and
+    are solved by ``opts.workers`` processes (:func:`_pool`), one window
+    in flight per worker besides the one being read, and kept in order.
+    """
+    windows = _windows(chunks, overlap)
+    head = next(windows, None)
+    if head is None:
+        return 0
+    X = match.apply(in_rig(head[0]))
+    _check_spacing(X, model, name, str(first.meta.get("units", "mm")) if opts.units is None else opts.units)
+    if state["offsets"] is None:
+        state["offsets"] = (neutral_offsets(X[: opts.neutral_frames], model, stable_mask, opts, rate)
+                            if opts.neutral_frames else np.zeros_like(model.neutral))
+    model = model.relocated(state["offsets"])  # markers glued off their layout point: the deltas where they are
+
+    def solve(window: tuple[np.ndarray, int, int]) -> tuple[dict[str, Any], np.ndarray, int]:
+        return _solve_window(*window, in_rig, model, state["offsets"], stable_mask, match, opts, rate)
+
     done = 0
-    K = len(model.layout)
-    base = np.where(match.matched, match.columns, -1)
-    for XC, lo, hi in _windows(chunks, overlap):
-        X, C = XC[:, :K], XC[:, K:]
-        if not state.get("checked"):
-            _check_spacing(X, model, name, str(first.meta.get("units", "mm")) if opts.units is None else opts.units)
-            state["checked"] = True
-        if state["offsets"] is None:
-            state["offsets"] = (neutral_offsets(X[: opts.neutral_frames], model, stable_mask, opts, rate)
-                                if opts.neutral_frames else np.zeros_like(model.neutral))
-        if not state.get("relocated"):  # markers glued off their layout point: solve with the deltas where they are
-            model = model.relocated(state["offsets"])
-            state["relocated"] = True
-        out = _process(X, lo, hi, model, state["offsets"], stable_mask, match.matched, opts, rate)
-        A = np.where(np.isfinite(X[..., 0]), base[None], -1)
-        if opts.assign:
-            pred = out["pred"]
-            need = _needs_assignment(X, C, pred, base, opts.gate_mm * 1e-3)
-            new = A.copy()
-            if need.any():
-                new[need] = assign_markers(C[need], pred[need], opts.gate_mm * 1e-3)
-            named = A >= 0
-            agree = float((new == A)[named].mean()) if named.any() else 1.0
-            if agree < MIN_AGREEMENT:
-                # the assignment would throw away most of the labelled samples: the labels are not what is
-                # wrong, the model is (the residual check below says so); keep the labels as they are
-                state["disagree"] = state.get("disagree", 0) + 1
-                new = A
-            if (new != A).any():
-                A = new
-                X2 = np.where((A >= 0)[..., None], np.take_along_axis(C, np.maximum(A, 0)[..., None], axis=1), np.nan)
-                out = _process(X2, lo, hi, model, state["offsets"], stable_mask, match.matched, opts, rate)
-        s, e = done, done + (hi - lo)
+
+    def keep(result: tuple[dict[str, Any], np.ndarray, int]) -> None:
+        nonlocal done
+        out, A, n = result
+        s, e = done, done + n
         acc.grow(e)
-        acc.assign[s:e] = A[lo:hi]
+        acc.assign[s:e] = A
         acc.W[s:e] = out["W"]
         acc.R[s:e], acc.t[s:e] = out["R"], out["t"]
         acc.stab[s:e], acc.res[s:e], acc.flags[s:e] = out["stab"], out["res"], out["flags"]
@@ -647,10 +647,103 @@ def _run(chunks: Iterator[np.ndarray], overlap: int, state: dict[str, Any], opts
         done = e
         if progress is not None:
             progress(done, max(n_total, done))
+
+    pool, workers = _pool(opts.workers, n_total, opts.chunk_frames)
+    if pool is None:
+        keep(solve(head))
+        for window in windows:
+            keep(solve(window))
+        return done
+    global _SHARED
+    pending: deque = deque()
+    try:
+        with _FORK:  # the first submit forks every worker (start method "fork"): they inherit _SHARED, nothing is pickled
+            _SHARED = (in_rig, model, state["offsets"], stable_mask, match, opts, rate)
+            try:
+                pending.append(pool.submit(_solve_shared, head))
+            finally:
+                _SHARED = None
+        for window in windows:
+            pending.append(pool.submit(_solve_shared, window))
+            while len(pending) > workers or (pending and pending[0].done()):
+                keep(pending.popleft().result())
+        while pending:
+            keep(pending.popleft().result())
+    except BaseException:  # an error or Ctrl-C: stop the workers now rather than after their chunks
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):
+            proc.terminate()
+        raise
+    pool.shutdown()
     return done
 
 
-def _prepend(first: MarkerTake, rest: Iterator[MarkerTake]) -> Iterator[MarkerTake]:
+#: What every window's solve shares, set while the workers are forked (they inherit it), and the lock that keeps
+#: two conversions in threads of one process from forking with each other's.
+_SHARED: tuple | None = None
+_FORK = threading.Lock()
+
+
+def _solve_shared(window: tuple[np.ndarray, int, int]) -> tuple[dict[str, Any], np.ndarray, int]:
+    return _solve_window(*window, *_SHARED)
+
+
+def _pool(workers: int | None, frames: int, chunk: int) -> tuple[Any, int]:
+    """A pool of ``workers`` forked processes (None: one per core, at most :data:`MAX_WORKERS`) and their
+    number, or (None, 1) to solve here: one worker or one window, no ``fork`` on this system, or already
+    inside a daemon process (a pool's worker)."""
+    import multiprocessing
+    import os
+
+    if workers is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        workers = min(cores, MAX_WORKERS)
+    workers = min(int(workers), -(-frames // chunk))
+    if workers < 2 or "fork" not in multiprocessing.get_all_start_methods() or multiprocessing.current_process().daemon:
+        return None, 1
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
+                               initializer=_quiet_worker), workers
+
+
+def _quiet_worker() -> None:
+    """A worker leaves Ctrl-C to the parent (which cancels what is left and keeps what was solved)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _solve_window(P: np.ndarray, lo: int, hi: int, in_rig: Callable[[np.ndarray], np.ndarray], model: SessionModel,
+                  offsets: np.ndarray, stable_mask: np.ndarray | None, match: LabelMatch, opts: SessionOptions,
+                  rate: float) -> tuple[dict[str, Any], np.ndarray, int]:
+    """One window of capture columns → its results, the assignment of its core frames and their number."""
+    C = in_rig(P)  # every capture column, for the per-frame assignment
+    X = match.apply(C)  # the layout's markers
+    base = np.where(match.matched, match.columns, -1)
+    out = _process(X, lo, hi, model, offsets, stable_mask, match.matched, opts, rate)
+    A = np.where(np.isfinite(X[..., 0]), base[None], -1)
+    if opts.assign:
+        pred = out["pred"]
+        need = _needs_assignment(X, C, pred, base, opts.gate_mm * 1e-3)
+        new = A.copy()
+        if need.any():
+            new[need] = assign_markers(C[need], pred[need], opts.gate_mm * 1e-3)
+        named = A >= 0
+        agree = float((new == A)[named].mean()) if named.any() else 1.0
+        if agree < MIN_AGREEMENT:
+            # the assignment would throw away most of the labelled samples: the labels are not what is
+            # wrong, the model is (the residual check says so); keep the labels as they are
+            new = A
+        if (new != A).any():
+            A = new
+            X2 = np.where((A >= 0)[..., None], np.take_along_axis(C, np.maximum(A, 0)[..., None], axis=1), np.nan)
+            out = _process(X2, lo, hi, model, offsets, stable_mask, match.matched, opts, rate)
+    out.pop("pred")  # where the markers should be: the assignment's, not kept
+    return out, A[lo:hi], hi - lo
+
+
+def _prepend(first, rest: Iterator) -> Iterator:
     yield first
     yield from rest
 

@@ -295,7 +295,8 @@ def _solve(cfg: StudyConfig, rig, layout, model, take) -> np.ndarray:
         from ..session import SessionModel, SessionOptions, convert
 
         sm = SessionModel.from_rig(rig, layout, model.predict, name="study")
-        return convert(take, sm, options=SessionOptions(**cfg.session)).curves.weights
+        # one process per cell: the study already runs a worker per core
+        return convert(take, sm, options=SessionOptions(**({"workers": 1} | cfg.session))).curves.weights
     return model.predict(take.positions, source=str(take.meta.get("layout", "take")))
 
 
