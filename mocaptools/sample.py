@@ -649,7 +649,8 @@ def write_sample_avatar(path) -> "Path":
         n = len(P)
         attributes = {"POSITION": blob.add(P, "VEC3", target=34962)}
         if part["uv"]:
-            uv = np.stack([0.5 + np.arctan2(P[:, 0], P[:, 2]) / (2 * np.pi), 0.5 - P[:, 1] / 0.25], 1)
+            Q = P.astype(np.float64)  # numpy's float32 arctan2 rounds differently from one release to the next
+            uv = np.stack([0.5 + np.arctan2(Q[:, 0], Q[:, 2]) / (2 * np.pi), 0.5 - Q[:, 1] / 0.25], 1)
             attributes["TEXCOORD_0"] = blob.add(uv.astype(np.float32), "VEC2", target=34962, bounds=False)
         joints = np.zeros((n, 4), dtype=np.uint8)
         joints[:, 0] = len(AVATAR_JOINTS) - 1

@@ -239,7 +239,7 @@ def calibrate(rig_path, take_path, output, neutral, neutral_frame, head, ignore,
                    "not depend on --chunk-frames).")
 @click.option("--workers", type=click.IntRange(min=1), default=None,
               help="Processes solving chunks at once; the result is the same for any number (default: one per "
-                   "core, at most 2; 1: no extra process).")
+                   "core, at most 4; 1: no extra process).")
 @options.mesh
 def solve(take_path, model_path, output, rig_path, bvh_path, labels_path, old_labels_path, report_path, filter_hz,
           neutral_frames, neutral, force, keep_labels, head, ignore, fps, start_timecode, max_spline_frames, flag_mm, units,

@@ -59,6 +59,12 @@ Chunks overlap by ``overlap_frames`` on each side, so gap fills and the
 filter see context across chunk boundaries (poses are per frame); only each
 chunk's own frames are kept. Weights accumulate as float32 (an hour at
 120 Hz with 53 shapes is 92 MB).
+
+Once the first chunk has set what they share (the neutral offsets, the
+relocated model), the chunks are independent: forked worker processes
+(``SessionOptions.workers``, one per core by default) solve them while this
+process reads the next ones and keeps the results in order. The result is
+the same, byte for byte, for any number of workers.
 """
 
 from __future__ import annotations
@@ -104,7 +110,7 @@ ASSIGN_GATE_M = 5e-3
 #: Frames the automatic neutral search solves at most, the stretch it looks for (s), and how far from rest it may be.
 NEUTRAL_SCAN, NEUTRAL_SECONDS, NEUTRAL_MAX_WEIGHT = 2000, 0.5, 0.25
 #: Worker processes a conversion uses at most by default (each holds a window's working set, about 300 MB).
-MAX_WORKERS = 2
+MAX_WORKERS = 4
 #: A window's assignment is used only if it keeps at least this share of the samples the labels gave.
 MIN_AGREEMENT = 0.5
 
