@@ -181,6 +181,15 @@ def test_streamed_chunks_give_the_same_curves(run, session, tmp_path):
     np.testing.assert_allclose(io.read_curves(b).weights, io.read_curves(a).weights, atol=5e-5)
 
 
+def test_worker_processes_write_the_same_file(run, session, tmp_path):
+    a, b = tmp_path / "a.glb", tmp_path / "b.glb"
+    for out, workers in ((a, 1), (b, 3)):
+        res = run("solve", session["take"], "--model", session["model"], "-o", out, "--chunk-frames", 50,
+                  "--workers", workers)
+        assert res.exit_code == 0, res.output
+    assert a.read_bytes() == b.read_bytes()
+
+
 def _rate_zero(path: Path) -> None:
     buf = bytearray(path.read_bytes())
     at = buf.index(b"RATE", 512) + 4 + 2 + 2  # name, offset to next record, type and dimension count

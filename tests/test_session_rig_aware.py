@@ -171,7 +171,7 @@ def test_worker_processes_give_the_same_bytes_as_one_process(sample_rig, setup, 
 
 
 def test_a_worker_error_reaches_the_caller_as_it_was_raised(sample_rig, setup):
-    """A model that fails on one chunk fails the conversion with its own error, not a broken pool."""
+    """A model that fails in a worker fails the conversion with its own error; a worker that dies, with one line."""
     from mocaptools.errors import SolveError
     from mocaptools.session import stream
 
@@ -184,6 +184,15 @@ def test_a_worker_error_reaches_the_caller_as_it_was_raised(sample_rig, setup):
     with pytest.raises(SolveError, match="cannot solve this chunk"):
         convert(captured, broken, options=SessionOptions(chunk_frames=64, workers=2))
     assert stream._SHARED is None  # nothing of the conversion is left behind
+
+    def dies(P):
+        import os
+
+        os._exit(3)  # a worker killed (out of memory, say): called in the workers only, every chunk goes to them
+
+    with pytest.raises(SolveError, match="a worker process died"):
+        convert(captured, SessionModel.from_rig(sample_rig, layout, dies, name="dies"),
+                options=SessionOptions(chunk_frames=64, workers=2))
     assert stream._pool(2, 64, 64) == (None, 1)  # one chunk: solved in this process
     pool, n = stream._pool(2, 640, 64)
     assert n == 2

@@ -71,10 +71,13 @@ from __future__ import annotations
 
 import contextlib
 import math
+import sys
 import threading
 import warnings
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -475,7 +478,6 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
     def to_rig(P: np.ndarray) -> np.ndarray:
         return match.apply(in_rig(P))
 
-
     stretch, neutral_how = _neutral_stretch(opts, model, name, n_total)
     if stretch is None and neutral_how == "auto":
         stored = _stored_offsets(model)
@@ -617,9 +619,9 @@ def _run(chunks: Iterator[np.ndarray], in_rig: Callable[[np.ndarray], np.ndarray
     into ``acc``; returns the number of frames done.
 
     The first window sets what every window shares (the spacing check, the
-    neutral offsets, the relocated model); the others are independent and
-    are solved by ``opts.workers`` processes (:func:`_pool`), one window
-    in flight per worker besides the one being read, and kept in order.
+    neutral offsets, the relocated model); then every window is solved by
+    ``opts.workers`` processes (:func:`_pool`), with at most one waiting for
+    a worker, and the results are kept in order as they come.
     """
     windows = _windows(chunks, overlap)
     head = next(windows, None)
@@ -675,10 +677,13 @@ def _run(chunks: Iterator[np.ndarray], in_rig: Callable[[np.ndarray], np.ndarray
                 keep(pending.popleft().result())
         while pending:
             keep(pending.popleft().result())
-    except BaseException:  # an error or Ctrl-C: stop the workers now rather than after their chunks
+    except BaseException as exc:  # an error or Ctrl-C: stop the workers now rather than after their chunks
         pool.shutdown(wait=False, cancel_futures=True)
         for proc in list((getattr(pool, "_processes", None) or {}).values()):
             proc.terminate()
+        if isinstance(exc, BrokenProcessPool):
+            raise SolveError(f"{name}: a worker process died while solving (out of memory? --workers 1 solves in "
+                             "one process)") from None
         raise
     pool.shutdown()
     return done
@@ -696,8 +701,8 @@ def _solve_shared(window: tuple[np.ndarray, int, int]) -> tuple[dict[str, Any], 
 
 def _pool(workers: int | None, frames: int, chunk: int) -> tuple[Any, int]:
     """A pool of ``workers`` forked processes (None: one per core, at most :data:`MAX_WORKERS`) and their
-    number, or (None, 1) to solve here: one worker or one window, no ``fork`` on this system, or already
-    inside a daemon process (a pool's worker)."""
+    number, or (None, 1) to solve here: one worker or one window, not Linux, or already inside a daemon
+    process (a pool's worker)."""
     import multiprocessing
     import os
 
@@ -705,9 +710,9 @@ def _pool(workers: int | None, frames: int, chunk: int) -> tuple[Any, int]:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         workers = min(cores, MAX_WORKERS)
     workers = min(int(workers), -(-frames // chunk))
-    if workers < 2 or "fork" not in multiprocessing.get_all_start_methods() or multiprocessing.current_process().daemon:
+    # fork only on Linux: macOS's system libraries are not fork-safe, Windows has no fork
+    if workers < 2 or not sys.platform.startswith("linux") or multiprocessing.current_process().daemon:
         return None, 1
-    from concurrent.futures import ProcessPoolExecutor
 
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
                                initializer=_quiet_worker), workers
