@@ -144,3 +144,27 @@ def test_calibrate_rig_first_and_solve_labels_with_their_old_spellings(files, tm
     assert new.exit_code == old.exit_code == 1
     assert "`solve --mapping LABELS.json` is deprecated, write `solve --labels LABELS.json`" in old.stderr
     assert "deprecated" not in new.stderr and new.stderr.splitlines()[-1] == old.stderr.splitlines()[-1]
+
+
+def test_commands_are_imported_when_asked_for_and_a_broken_one_explains_itself():
+    """Entry-point commands load lazily (``solve`` does not import ``paper``'s study engine); one that fails
+    to import is listed and says why when run, and the others still work."""
+    import subprocess
+    import sys
+    from importlib.metadata import EntryPoint
+
+    from mocaptools.cli.main import MocapGroup
+
+    probe = ("import sys; from mocaptools.cli.main import cli; assert cli.get_command(None, 'solve') is not None; "
+             "print(sorted(m for m in ('mocaptools.paper', 'mocaptools.study', 'mocaptools.review') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+    group = MocapGroup(name="t")
+    group.add_entry_points([EntryPoint("bad", "mocaptools_no_such_module:cmd", "mocaptools.commands"),
+                            EntryPoint("plugins", "mocaptools.cli.plugins:plugins", "mocaptools.commands")])
+    assert group.list_commands(click.Context(group)) == ["bad", "plugins"]
+    res = CliRunner().invoke(group, ["bad"])
+    assert res.exit_code == 1 and "command 'bad' failed to load: ModuleNotFoundError" in res.output
+    assert "broken plugin" in CliRunner().invoke(group, ["--help"]).output
+    assert CliRunner().invoke(group, ["plugins"]).exit_code == 0

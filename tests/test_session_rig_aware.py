@@ -1,7 +1,13 @@
 """Sessions with rig-aware models: misplaced markers relocated from a neutral stretch (``solve --neutral-frames``),
-and layouts without head markers stabilised on the markers the rig moves least."""
+layouts without head markers stabilised on the markers the rig moves least, and chunks solved by worker processes."""
 
 from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -9,7 +15,9 @@ import pytest
 from mocaptools.simulate import HeadMotion, Jitter, Misplacement, simulate
 from mocaptools.session import SessionModel, SessionOptions, convert
 from mocaptools.curves import Curves
+from mocaptools.errors import SolveError
 from mocaptools.evaluate import vertex_rms_mm
+from mocaptools.session import stream
 from mocaptools.layout.empirical import place
 from mocaptools.solve.model import train_model
 from solve_helpers import rom, take
@@ -172,28 +180,40 @@ def test_worker_processes_give_the_same_bytes_as_one_process(sample_rig, setup, 
 
 def test_a_worker_error_reaches_the_caller_as_it_was_raised(sample_rig, setup):
     """A model that fails in a worker fails the conversion with its own error; a worker that dies, with one line."""
-    from mocaptools.errors import SolveError
-    from mocaptools.session import stream
-
     layout, captured, _ = setup
 
     def fails(P):
         raise SolveError("the model cannot solve this chunk")
 
-    broken = SessionModel.from_rig(sample_rig, layout, fails, name="broken")
-    with pytest.raises(SolveError, match="cannot solve this chunk"):
-        convert(captured, broken, options=SessionOptions(chunk_frames=64, workers=2))
-    assert stream._SHARED is None  # nothing of the conversion is left behind
-
     def dies(P):
-        import os
-
         os._exit(3)  # a worker killed (out of memory, say): called in the workers only, every chunk goes to them
 
+    with pytest.raises(SolveError, match="cannot solve this chunk"):
+        convert(captured, SessionModel.from_rig(sample_rig, layout, fails), options=SessionOptions(chunk_frames=64, workers=2))
+    assert stream._SHARED is None  # nothing of the conversion is left behind
     with pytest.raises(SolveError, match="a worker process died"):
-        convert(captured, SessionModel.from_rig(sample_rig, layout, dies, name="dies"),
-                options=SessionOptions(chunk_frames=64, workers=2))
+        convert(captured, SessionModel.from_rig(sample_rig, layout, dies), options=SessionOptions(chunk_frames=64, workers=2))
     assert stream._pool(2, 64, 64) == (None, 1)  # one chunk: solved in this process
-    pool, n = stream._pool(2, 640, 64)
-    assert n == 2
-    pool.shutdown()
+    pool, n = stream._pool(None, 640, 64)
+    assert n == min(len(os.sched_getaffinity(0)), stream.MAX_WORKERS) or pool is None
+    if pool is not None:
+        pool.shutdown()
+
+
+def test_ctrl_c_stops_the_workers_at_once(sample_rig, setup):
+    layout, captured, _ = setup
+    sm = SessionModel.from_model(train_model(sample_rig, layout, rom(sample_rig, 20.0), solver="lsq"), sample_rig)
+
+    def interrupt(done, total):
+        raise KeyboardInterrupt  # Ctrl-C between two chunks
+
+    def slow(P):
+        time.sleep(30)  # a worker busy with its chunk when Ctrl-C reaches this process
+
+    t = time.perf_counter()
+    with pytest.raises(KeyboardInterrupt):
+        convert(captured, sm, options=SessionOptions(chunk_frames=64, workers=2), progress=interrupt)
+    threading.Timer(2.0, os.kill, (os.getpid(), signal.SIGINT)).start()
+    with pytest.raises(KeyboardInterrupt):
+        convert(captured, SessionModel.from_rig(sample_rig, layout, slow), options=SessionOptions(chunk_frames=64, workers=2))
+    assert time.perf_counter() - t < 20 and not multiprocessing.active_children()  # stopped, not waited for

@@ -112,7 +112,8 @@ SPLINE_CONTEXT = 10
 ASSIGN_GATE_M = 5e-3
 #: Frames the automatic neutral search solves at most, the stretch it looks for (s), and how far from rest it may be.
 NEUTRAL_SCAN, NEUTRAL_SECONDS, NEUTRAL_MAX_WEIGHT = 2000, 0.5, 0.25
-#: Worker processes a conversion uses at most by default (each holds a window's working set, about 300 MB).
+#: Worker processes a conversion uses at most by default (each holds a chunk's working set: about 250 MB for 8,192 frames
+#: of 60 markers).
 MAX_WORKERS = 4
 #: A window's assignment is used only if it keeps at least this share of the samples the labels gave.
 MIN_AGREEMENT = 0.5
@@ -678,9 +679,12 @@ def _run(chunks: Iterator[np.ndarray], in_rig: Callable[[np.ndarray], np.ndarray
         while pending:
             keep(pending.popleft().result())
     except BaseException as exc:  # an error or Ctrl-C: stop the workers now rather than after their chunks
-        pool.shutdown(wait=False, cancel_futures=True)
-        for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        procs = list((getattr(pool, "_processes", None) or {}).values())  # (shutdown forgets them)
+        for proc in procs:
             proc.terminate()
+        for proc in procs:
+            proc.join(1.0)
+        pool.shutdown(wait=False, cancel_futures=True)
         if isinstance(exc, BrokenProcessPool):
             raise SolveError(f"{name}: a worker process died while solving (out of memory? --workers 1 solves in "
                              "one process)") from None
@@ -719,10 +723,12 @@ def _pool(workers: int | None, frames: int, chunk: int) -> tuple[Any, int]:
 
 
 def _quiet_worker() -> None:
-    """A worker leaves Ctrl-C to the parent (which cancels what is left and keeps what was solved)."""
+    """A worker leaves Ctrl-C to the parent, which stops the workers (SIGTERM: they end at once, not through the
+    CLI's handler they inherited) and keeps what was solved."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _solve_window(P: np.ndarray, lo: int, hi: int, in_rig: Callable[[np.ndarray], np.ndarray], model: SessionModel,
