@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..linalg import finite_points, point_norms, point_sq_norms
 from ..errors import MocapError
@@ -487,8 +488,6 @@ def _projected_residuals(S: np.ndarray, basis: PoseBasis) -> np.ndarray:
 
 def _gauss_newton(S: np.ndarray, basis: PoseBasis, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``E``, ``d`` and the corrected markers of :func:`refine_poses`, every marker counted."""
-    from scipy.spatial.transform import Rotation
-
     n = S.shape[0]
     E = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
     d = np.zeros((n, 3))

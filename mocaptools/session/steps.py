@@ -8,6 +8,7 @@ import warnings
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
 from ..linalg import finite_points, point_norms
 from ..pose import weighted_kabsch
@@ -350,8 +351,6 @@ def _robust_predict(model: SessionModel, inputs: np.ndarray, seen: np.ndarray, s
 
 def _interpolate_poses(R: np.ndarray, t: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Fill frames without a pose: slerp / linear between the nearest fitted frames, held at the ends."""
-    from scipy.spatial.transform import Rotation, Slerp
-
     if valid.all():
         return R, t
     idx = np.flatnonzero(valid)
@@ -457,8 +456,6 @@ def smooth_poses(R: np.ndarray, t: np.ndarray, valid: np.ndarray, centre: np.nda
     :func:`gcv_smooth`, whose smoothness is cross-validated on the poses
     themselves. Frames without a pose are bridged for the fit and stay NaN.
     """
-    from scipy.spatial.transform import Rotation
-
     rows = np.flatnonzero(valid)
     if rows.size < POSE_SMOOTH_MIN_FRAMES:
         return R, t
