@@ -200,20 +200,26 @@ def test_a_worker_error_reaches_the_caller_as_it_was_raised(sample_rig, setup):
         pool.shutdown()
 
 
-def test_ctrl_c_stops_the_workers_at_once(sample_rig, setup):
+def test_ctrl_c_ends_the_conversion_once_the_chunks_being_solved_are(sample_rig, setup):
     layout, captured, _ = setup
     sm = SessionModel.from_model(train_model(sample_rig, layout, rom(sample_rig, 20.0), solver="lsq"), sample_rig)
 
     def interrupt(done, total):
         raise KeyboardInterrupt  # Ctrl-C between two chunks
 
-    def slow(P):
-        time.sleep(30)  # a worker busy with its chunk when Ctrl-C reaches this process
+    slept = set()
 
-    t = time.perf_counter()
+    def slow(P):
+        if os.getpid() not in slept:  # each worker busy with its first chunk when Ctrl-C reaches this process
+            slept.add(os.getpid())
+            time.sleep(3.0)
+        return sm.predict(P)
+
     with pytest.raises(KeyboardInterrupt):
         convert(captured, sm, options=SessionOptions(chunk_frames=64, workers=2), progress=interrupt)
-    threading.Timer(2.0, os.kill, (os.getpid(), signal.SIGINT)).start()
-    with pytest.raises(KeyboardInterrupt):
+    assert not multiprocessing.active_children()
+    threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT)).start()
+    t = time.perf_counter()
+    with pytest.raises(KeyboardInterrupt):  # the two chunks being solved are finished (3 s), nothing waits after
         convert(captured, SessionModel.from_rig(sample_rig, layout, slow), options=SessionOptions(chunk_frames=64, workers=2))
-    assert time.perf_counter() - t < 20 and not multiprocessing.active_children()  # stopped, not waited for
+    assert time.perf_counter() - t < 6.0 and not multiprocessing.active_children()

@@ -382,11 +382,15 @@ def rigid_group(positions: np.ndarray, labels: list[str], *, rigid_mm: float = R
 # -- pose refinement: every marker, the rig's expression space projected out ------------------
 #: Ridge term of the expression space behind the pose refinement (relative to the mean diagonal of AᵀA).
 POSE_ALPHA = 1e-5
-#: Gauss-Newton steps of the pose refinement at most. Only the rotation is non-linear, so a frame whose step
-#: turned it by less than :data:`POSE_STEP_TOL_RAD` is done: what that step left is of the order of its angle
-#: squared times the markers' lever arm, micrometres (one step for nearly every frame of a take).
+#: Gauss-Newton steps of the pose refinement at most. Only the rotation is non-linear: what a step leaves is of
+#: the order of its angle squared times the markers' lever arm, and of its angle times its translation (the turn
+#: is linearised where the markers were before the step moved them). A frame whose step turned it by less than
+#: :data:`POSE_STEP_TOL_RAD` and whose angle times translation is below :data:`POSE_STEP_TOL_M` (a tenth of the
+#: least jitter of a marker capture) is done: one step for nearly every frame of a take; a 0.2° turn with a
+#: 17 mm shift took one step and was left 0.05 mm off.
 POSE_STEPS = 10
 POSE_STEP_TOL_RAD = 5e-3
+POSE_STEP_TOL_M = 1e-5
 #: After the refinement, a marker farther than this many robust scales of its frame's residuals (and than
 #: :data:`POSE_OUTLIER_FLOOR_M`) from the rig's best expression is an outlier (a ghost, a swapped label): its frame
 #: is refined again without it. Tukey's usual cut for a normal residual's robust scale.
@@ -503,7 +507,8 @@ def _gauss_newton(S: np.ndarray, basis: PoseBasis, steps: int) -> tuple[np.ndarr
             todo = np.arange(n)
         else:
             cur[todo] = np.matmul(S[todo] - d[todo, None], E[todo])
-        todo = todo[np.linalg.norm(step[:, :3], axis=1) > POSE_STEP_TOL_RAD]
+        turn = np.linalg.norm(step[:, :3], axis=1)
+        todo = todo[(turn > POSE_STEP_TOL_RAD) | (turn * np.linalg.norm(step[:, 3:], axis=1) > POSE_STEP_TOL_M)]
         if not todo.size:
             break
     return E, d, cur
@@ -515,7 +520,8 @@ def refine_poses(S: np.ndarray, basis: PoseBasis, *, steps: int = POSE_STEPS) ->
     Returns ``E`` (n, 3, 3), ``d`` (n, 3) and ``ok`` (n,): the corrected
     markers are ``(s − d) @ E`` and the corrected pose ``R' = R E``,
     ``t' = t + R d``. Gauss-Newton steps, each frame until a step turns it by
-    less than :data:`POSE_STEP_TOL_RAD`. The correction's size is no test:
+    less than :data:`POSE_STEP_TOL_RAD` (and its turn times its shift is
+    below :data:`POSE_STEP_TOL_M`). The correction's size is no test:
     where the stabilisation markers move with the face (a layout without
     head markers, whose quietest skin markers stand in) the first fit can be
     several degrees off. Least squares over every marker would let an

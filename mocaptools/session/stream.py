@@ -678,13 +678,11 @@ def _run(chunks: Iterator[np.ndarray], in_rig: Callable[[np.ndarray], np.ndarray
                 keep(pending.popleft().result())
         while pending:
             keep(pending.popleft().result())
-    except BaseException as exc:  # an error or Ctrl-C: stop the workers now rather than after their chunks
-        procs = list((getattr(pool, "_processes", None) or {}).values())  # (shutdown forgets them)
-        for proc in procs:
-            proc.terminate()
-        for proc in procs:
-            proc.join(1.0)
-        pool.shutdown(wait=False, cancel_futures=True)
+    except BaseException as exc:
+        # an error or Ctrl-C: no new chunk starts, and the workers finish the ones they hold (one each). Killing
+        # them instead can cut a result half written into the pool's pipe, where the pool's reader then waits for
+        # ever, and this process with it when it exits.
+        pool.shutdown(wait=True, cancel_futures=True)
         if isinstance(exc, BrokenProcessPool):
             raise SolveError(f"{name}: a worker process died while solving (out of memory? --workers 1 solves in "
                              "one process)") from None
@@ -723,8 +721,8 @@ def _pool(workers: int | None, frames: int, chunk: int) -> tuple[Any, int]:
 
 
 def _quiet_worker() -> None:
-    """A worker leaves Ctrl-C to the parent, which stops the workers (SIGTERM: they end at once, not through the
-    CLI's handler they inherited) and keeps what was solved."""
+    """A worker leaves Ctrl-C to the parent, which lets it finish its chunk and start no other, and to SIGTERM
+    it ends at once (not through the CLI's handler it inherited)."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
