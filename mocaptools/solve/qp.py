@@ -512,6 +512,12 @@ SMOOTH_RELAX = 1.8
 #: Loosest tolerance whose ADMM iterations run in float32 before a float64 finish (float32 carries about 7 digits,
 #: so from 1e-6 on it would stall short of the tolerance): the products and element-wise steps cost about half.
 FLOAT32_TOL = 1e-5
+#: Anderson acceleration's memory (differences of the last iterates; 0 = plain ADMM).
+AA_MEMORY = 5
+#: Largest growth of the fixed-point residual an accelerated point is kept with.
+AA_SAFEGUARD = 2.0
+#: Tikhonov regularisation of Anderson's least squares, relative to the mean diagonal of its Gram matrix.
+AA_REG = 1e-6
 
 
 def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool = False) -> np.ndarray:
@@ -547,6 +553,15 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool 
 def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter: int, dtype):
     """ADMM's iterations in ``dtype`` from ``(Z, U, ρ)`` (scaled coordinates) until the residuals meet ``tol``.
 
+    The iterations are relaxed Douglas–Rachford on ``s = Z + U`` (``Z`` its
+    projection on the box, ``U`` the rest), a fixed-point map ``s ↦ F(s)``
+    with residual ``g = F(s) − s``; Anderson acceleration (type II,
+    :data:`AA_MEMORY` last differences) moves ``s`` to the combination of the
+    last images whose residuals' combination is smallest. Safeguard: an
+    accelerated point whose residual is larger than :data:`AA_SAFEGUARD` times
+    the previous point's is dropped for the plain image of the previous point,
+    and the memory restarts (also when ρ changes). The stopping test is the
+    plain ADMM one, on the plain step from the current point.
     Returns the last ``Z, U, ρ`` and the number of iterations.
     """
     N, L = Z.shape
@@ -570,7 +585,16 @@ def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter
     # every step into preallocated buffers (fresh arrays of a window's size cost more than the arithmetic); the
     # eigen-components are kept component-major (L, N) so that the banded solve reads and writes them in place
     T = np.empty((L, N), dtype=dtype)
-    Wa, Wr, Zn, tmp = (np.empty((N, L), dtype=dtype) for _ in range(4))
+    Wa, Wr, Zn, tmp, G = (np.empty((N, L), dtype=dtype) for _ in range(5))
+    m = AA_MEMORY
+    dF, dG = np.empty((m, N * L), dtype=dtype), np.empty((m, N * L), dtype=dtype)
+    F_prev, G_prev = np.empty(N * L, dtype=dtype), np.empty(N * L, dtype=dtype)
+    gram = np.zeros((m, m))
+    stored = 0  # differences in the memory
+    newest = -1  # their ring buffer's newest slot
+    have_prev = False  # F_prev, G_prev hold the image and residual of the previous point
+    accelerated = False  # the current point is an Anderson combination
+    g_prev = np.inf
     it = -1
     for it in range(max_iter):
         np.matmul(rVt, np.subtract(Z, U, out=tmp).T, out=T)
@@ -580,20 +604,43 @@ def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter
             raise SolveError(f"the smoothed solve's banded solve failed (LAPACK info {info})")
         np.matmul(X.reshape(L, N).T, Vt, out=Wa)  # α·W, the W-step's answer relaxed (α = SMOOTH_RELAX)
         np.add(Wa, np.multiply(Z, 1.0 - SMOOTH_RELAX, out=tmp), out=Wr)  # the relaxed point α·W + (1 − α)·Z
-        U += Wr  # the new Z is the projection of U + relaxed on the box, the new U what the box cuts off
+        np.subtract(Wr, Z, out=G)  # the fixed-point residual F(s) − s
+        U += Wr  # F(s): the new Z is its projection on the box, the new U what the box cuts off
         np.clip(U, los, his, out=Zn)
-        U -= Zn
         r_prim = float(np.linalg.norm(np.subtract(Wa, np.multiply(Zn, SMOOTH_RELAX, out=tmp), out=tmp))) / SMOOTH_RELAX
         r_dual = rho * float(np.linalg.norm(np.subtract(Zn, Z, out=tmp)))
-        Z, Zn = Zn, Z
-        if r_prim <= tol * (scale + max(float(np.linalg.norm(Wa)) / SMOOTH_RELAX, float(np.linalg.norm(Z)))) \
-                and r_dual <= tol * (scale + rho * float(np.linalg.norm(U))):
+        if r_prim <= tol * (scale + max(float(np.linalg.norm(Wa)) / SMOOTH_RELAX, float(np.linalg.norm(Zn)))) \
+                and r_dual <= tol * (scale + rho * float(np.linalg.norm(U - Zn))):
+            U -= Zn
+            Z = Zn
             break
+        g_norm = float(np.linalg.norm(G))
+        F, Gf = U.reshape(-1), G.reshape(-1)
+        if m and accelerated and g_norm > AA_SAFEGUARD * g_prev:
+            U.reshape(-1)[:] = F_prev  # back to the plain image of the previous point; the memory restarts
+            stored, newest, have_prev, accelerated = 0, -1, False, False
+        elif m:
+            if have_prev:
+                newest = (newest + 1) % m
+                np.subtract(F, F_prev, out=dF[newest])
+                np.subtract(Gf, G_prev, out=dG[newest])
+                stored = min(stored + 1, m)
+                gram[newest, :stored] = gram[:stored, newest] = dG[:stored] @ dG[newest]
+            F_prev[:], G_prev[:], g_prev, have_prev = F, Gf, g_norm, True
+            accelerated = stored > 0
+            if accelerated:
+                A = gram[:stored, :stored]
+                A = A + (AA_REG * np.trace(A) / stored) * np.eye(stored)
+                gamma = np.linalg.solve(A, (dG[:stored] @ Gf).astype(np.float64))
+                F -= gamma.astype(dtype) @ dF[:stored]
+        np.clip(U, los, his, out=Z)
+        U -= Z
         if it % 10 == 9 and (r_prim > 10 * r_dual or r_dual > 10 * r_prim):
             new = rho * 2.0 if r_prim > r_dual else rho / 2.0
             U *= rho / new
             rho = new
             fac, rVt = factor(rho)
+            stored, newest, have_prev, accelerated = 0, -1, False, False
     return Z, U, rho, it + 1
 
 
