@@ -20,7 +20,8 @@ second-difference penalty ``½ Σ_l λ_l ‖D₂ w_{:,l}‖²``.
   markers).
 - :func:`smooth_box_qp`: frames coupled. ADMM with an exact W-step (the L
   eigen-components of H decouple into pentadiagonal systems in time, all
-  solved by one banded factorisation) finds the bound set cheaply; then
+  solved by one banded factorisation; Anderson-accelerated from a warm
+  start) finds the bound set cheaply; then
   pivoting steps with the exact banded solve of the free variables (ordered
   frame by frame, a frame couples to ±2 frames: a banded Cholesky
   factorisation, O(N·L·(2L)²)) make the answer exact when they settle.
@@ -512,11 +513,15 @@ SMOOTH_RELAX = 1.8
 #: Loosest tolerance whose ADMM iterations run in float32 before a float64 finish (float32 carries about 7 digits,
 #: so from 1e-6 on it would stall short of the tolerance): the products and element-wise steps cost about half.
 FLOAT32_TOL = 1e-5
-#: Anderson acceleration's memory (differences of the last iterates; 0 = plain ADMM).
+#: Anderson acceleration's memory of the warm-started solves (residual differences; 0 = plain ADMM). Chosen on
+#: the windows of the benchmark take's frames 0–8191: 3 needs 8 % more iterations than 5, 8 none fewer, and each
+#: remembered difference costs two passes over a window's weights per iteration.
 AA_MEMORY = 5
-#: Largest growth of the fixed-point residual an accelerated point is kept with.
+#: Largest growth of the fixed-point residual an accelerated point is kept with (same windows: 1, no growth, drops
+#: useful points and needs 3 % more iterations; 4 needs the same as 2).
 AA_SAFEGUARD = 2.0
-#: Tikhonov regularisation of Anderson's least squares, relative to the mean diagonal of its Gram matrix.
+#: Tikhonov regularisation of Anderson's least squares, relative to the mean diagonal of its Gram matrix (same
+#: windows: 1e-8 to 1e-4 need the same iterations).
 AA_REG = 1e-6
 
 
@@ -533,6 +538,12 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool 
     iterations run in float32 until they meet ``tol``, then go on in float64
     until they meet it there (one or two iterations on a face take): the
     answer passes the same float64 test as one computed in float64 throughout.
+    A warm start (``dual_start``) is Anderson-accelerated
+    (:func:`_admm_iterations`): a third fewer iterations on a face take's
+    final solves. From a rough start (the EM's clipped means) the bound set
+    changes for most of the iterations and acceleration saves about a tenth,
+    less than its cost per iteration; it also makes the answer, within the
+    same tolerance, depend more on the start.
     """
     N, L = R.shape
     sc = 1.0 / np.sqrt(lam)
@@ -545,23 +556,29 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool 
     RVt = V.T @ (R * sc).T  # (L, N): the eigen-components frame by frame, as the band orders them
     done = 0
     if tol >= FLOAT32_TOL and max_iter > 1:  # the float64 finish keeps at least one of the max_iter iterations
-        Z, U, rho, done = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - 1, np.float32)
-    Z = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - done, np.float64)[0]
+        Z, U, rho, done = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - 1, np.float32, dual_start)
+    Z = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - done, np.float64, dual_start)[0]
     return Z * sc
 
 
-def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter: int, dtype):
+def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter: int, dtype,
+                     accelerate: bool = False):
     """ADMM's iterations in ``dtype`` from ``(Z, U, ρ)`` (scaled coordinates) until the residuals meet ``tol``.
 
     The iterations are relaxed Douglas–Rachford on ``s = Z + U`` (``Z`` its
-    projection on the box, ``U`` the rest), a fixed-point map ``s ↦ F(s)``
-    with residual ``g = F(s) − s``; Anderson acceleration (type II,
-    :data:`AA_MEMORY` last differences) moves ``s`` to the combination of the
-    last images whose residuals' combination is smallest. Safeguard: an
-    accelerated point whose residual is larger than :data:`AA_SAFEGUARD` times
-    the previous point's is dropped for the plain image of the previous point,
-    and the memory restarts (also when ρ changes). The stopping test is the
-    plain ADMM one, on the plain step from the current point.
+    projection on the box, ``U`` the rest): a fixed-point map ``s ↦ F(s)``
+    with residual ``g = F(s) − s``. With ``accelerate`` (a warm start, near
+    the answer, where the bound set hardly changes and the map is nearly
+    affine), Anderson acceleration (type II, :data:`AA_MEMORY` differences)
+    moves ``s`` to the combination of the last images whose residuals'
+    combination is smallest. Safeguard: a combination whose residual is more
+    than :data:`AA_SAFEGUARD` times the previous point's is dropped for the
+    previous point's plain image, and the memory restarts. Once ρ is
+    rebalanced the iterations go on plain: the combinations' residuals are
+    out of balance, and ρ would swing back and forth (seen on a small
+    ill-conditioned problem: ρ 2 ↔ 8, every fourth combination dropped, no
+    convergence in 300 iterations). The stopping test is the plain one, on
+    the plain step from the current point, so the answer passes the same test.
     Returns the last ``Z, U, ρ`` and the number of iterations.
     """
     N, L = Z.shape
@@ -585,62 +602,75 @@ def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter
     # every step into preallocated buffers (fresh arrays of a window's size cost more than the arithmetic); the
     # eigen-components are kept component-major (L, N) so that the banded solve reads and writes them in place
     T = np.empty((L, N), dtype=dtype)
-    Wa, Wr, Zn, tmp, G = (np.empty((N, L), dtype=dtype) for _ in range(5))
-    m = AA_MEMORY
-    dF, dG = np.empty((m, N * L), dtype=dtype), np.empty((m, N * L), dtype=dtype)
-    F_prev, G_prev = np.empty(N * L, dtype=dtype), np.empty(N * L, dtype=dtype)
+    Wa, Wr, Zn, tmp = (np.empty((N, L), dtype=dtype) for _ in range(4))
+    m = AA_MEMORY if accelerate else 0
+    # Anderson's memory: the last m + 1 images and the m differences of consecutive residuals, in rings (zeros
+    # before use: the combinations read every row, with weight 0 on the unused ones)
+    images = np.zeros((m + 1, N * L), dtype=dtype)
+    diffs = np.zeros((m, N * L), dtype=dtype)
     gram = np.zeros((m, m))
-    stored = 0  # differences in the memory
-    newest = -1  # their ring buffer's newest slot
-    have_prev = False  # F_prev, G_prev hold the image and residual of the previous point
+    G, G_prev = np.empty(N * L, dtype=dtype), np.empty(N * L, dtype=dtype)
+    f_slots: list[int] = []  # ring rows of the images, oldest first (consecutive iterations)
+    d_slots: list[int] = []  # ring rows of the residual differences, oldest first
     accelerated = False  # the current point is an Anderson combination
     g_prev = np.inf
     it = -1
     for it in range(max_iter):
         np.matmul(rVt, np.subtract(Z, U, out=tmp).T, out=T)
         T += RVt
-        X, info = pbtrs(fac, T.reshape(-1))
+        X, info = pbtrs(fac, T.reshape(-1), overwrite_b=1)
         if info:
             raise SolveError(f"the smoothed solve's banded solve failed (LAPACK info {info})")
         np.matmul(X.reshape(L, N).T, Vt, out=Wa)  # α·W, the W-step's answer relaxed (α = SMOOTH_RELAX)
         np.add(Wa, np.multiply(Z, 1.0 - SMOOTH_RELAX, out=tmp), out=Wr)  # the relaxed point α·W + (1 − α)·Z
-        np.subtract(Wr, Z, out=G)  # the fixed-point residual F(s) − s
-        U += Wr  # F(s): the new Z is its projection on the box, the new U what the box cuts off
-        np.clip(U, los, his, out=Zn)
+        f = (f_slots[-1] + 1) % (m + 1) if f_slots else 0
+        F = images[f].reshape(N, L)
+        np.add(U, Wr, out=F)  # the image F(s) of s = Z + U: the plain step's Z is its projection on the box
+        np.minimum(np.maximum(F, los, out=Zn), his, out=Zn)
         r_prim = float(np.linalg.norm(np.subtract(Wa, np.multiply(Zn, SMOOTH_RELAX, out=tmp), out=tmp))) / SMOOTH_RELAX
         r_dual = rho * float(np.linalg.norm(np.subtract(Zn, Z, out=tmp)))
         if r_prim <= tol * (scale + max(float(np.linalg.norm(Wa)) / SMOOTH_RELAX, float(np.linalg.norm(Zn)))) \
-                and r_dual <= tol * (scale + rho * float(np.linalg.norm(U - Zn))):
-            U -= Zn
+                and r_dual <= tol * (scale + rho * float(np.linalg.norm(np.subtract(F, Zn, out=U)))):
             Z = Zn
             break
-        g_norm = float(np.linalg.norm(G))
-        F, Gf = U.reshape(-1), G.reshape(-1)
-        if m and accelerated and g_norm > AA_SAFEGUARD * g_prev:
-            U.reshape(-1)[:] = F_prev  # back to the plain image of the previous point; the memory restarts
-            stored, newest, have_prev, accelerated = 0, -1, False, False
-        elif m:
-            if have_prev:
-                newest = (newest + 1) % m
-                np.subtract(F, F_prev, out=dF[newest])
-                np.subtract(Gf, G_prev, out=dG[newest])
-                stored = min(stored + 1, m)
-                gram[newest, :stored] = gram[:stored, newest] = dG[:stored] @ dG[newest]
-            F_prev[:], G_prev[:], g_prev, have_prev = F, Gf, g_norm, True
-            accelerated = stored > 0
-            if accelerated:
-                A = gram[:stored, :stored]
-                A = A + (AA_REG * np.trace(A) / stored) * np.eye(stored)
-                gamma = np.linalg.solve(A, (dG[:stored] @ Gf).astype(np.float64))
-                F -= gamma.astype(dtype) @ dF[:stored]
-        np.clip(U, los, his, out=Z)
-        U -= Z
+        nxt = None  # the next point s when it is not the plain image F(s)
+        if m:
+            np.subtract(Wr.reshape(-1), Z.reshape(-1), out=G)  # the fixed-point residual F(s) − s
+            g_norm = float(np.linalg.norm(G))
+            if accelerated and g_norm > AA_SAFEGUARD * g_prev:  # back to the previous point's plain image
+                nxt = images[f_slots[-1]].reshape(N, L)
+                f_slots, d_slots, accelerated = [], [], False
+            else:
+                if f_slots:
+                    d = (d_slots[-1] + 1) % m if d_slots else 0
+                    np.subtract(G, G_prev, out=diffs[d])
+                    d_slots = (d_slots + [d])[-m:]
+                    gram[d] = gram[:, d] = diffs @ diffs[d]
+                f_slots = (f_slots + [f])[-(m + 1):]
+                G, G_prev, g_prev = G_prev, G, g_norm
+                A = gram[np.ix_(d_slots, d_slots)]
+                accelerated = np.trace(A) > 0  # not when the residuals stopped changing (a float32 stall)
+                if accelerated:
+                    A[np.diag_indices_from(A)] += AA_REG * np.trace(A) / len(d_slots)
+                    gamma = np.linalg.solve(A, (diffs @ G_prev)[d_slots].astype(np.float64))
+                    alpha = np.zeros(m + 1)  # s = F_k − Σ γ_i (F_{i+1} − F_i) as weights of the images
+                    alpha[f] = 1.0
+                    for i, gi in enumerate(gamma):
+                        alpha[f_slots[i + 1]] -= gi
+                        alpha[f_slots[i]] += gi
+                    nxt = np.matmul(alpha.astype(dtype), images, out=tmp.reshape(-1)).reshape(N, L)
+        if nxt is None:
+            Z, Zn = Zn, Z
+            np.subtract(F, Z, out=U)
+        else:
+            np.minimum(np.maximum(nxt, los, out=Z), his, out=Z)
+            np.subtract(nxt, Z, out=U)
         if it % 10 == 9 and (r_prim > 10 * r_dual or r_dual > 10 * r_prim):
             new = rho * 2.0 if r_prim > r_dual else rho / 2.0
             U *= rho / new
             rho = new
             fac, rVt = factor(rho)
-            stored, newest, have_prev, accelerated = 0, -1, False, False
+            f_slots, d_slots, accelerated, m = [], [], False, 0
     return Z, U, rho, it + 1
 
 
