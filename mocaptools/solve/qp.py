@@ -555,14 +555,16 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool 
     U = _dual_start(H, lam, R, Z * sc, Z, los, his, sc, rho) if dual_start else np.zeros((N, L))
     RVt = V.T @ (R * sc).T  # (L, N): the eigen-components frame by frame, as the band orders them
     done = 0
+    factors: dict = {}  # the W-step's banded factors by ρ, shared by the two phases
     if tol >= FLOAT32_TOL and max_iter > 1:  # the float64 finish keeps at least one of the max_iter iterations
-        Z, U, rho, done = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - 1, np.float32, dual_start)
-    Z = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - done, np.float64, dual_start)[0]
+        Z, U, rho, done = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - 1, np.float32, dual_start,
+                                           factors)
+    Z = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - done, np.float64, dual_start, factors)[0]
     return Z * sc
 
 
 def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter: int, dtype,
-                     accelerate: bool = False):
+                     accelerate: bool = False, factors: dict | None = None):
     """ADMM's iterations in ``dtype`` from ``(Z, U, ρ)`` (scaled coordinates) until the residuals meet ``tol``.
 
     The iterations are relaxed Douglas–Rachford on ``s = Z + U`` (``Z`` its
@@ -584,15 +586,20 @@ def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter
     N, L = Z.shape
     d0, d1, d2 = second_difference_gram(N)
     # the L systems stacked into one banded matrix (component-major), factorised once per ρ
-    band = np.zeros((3, N * L), dtype=dtype)
+    band = np.zeros((3, N * L))
     band[0] = np.tile(np.r_[0.0, 0.0, d2], L)
     band[1] = np.tile(np.r_[0.0, d1], L)
-    pbtrs = linalg.get_lapack_funcs("pbtrs", (band,))
+    pbtrs = linalg.get_lapack_funcs("pbtrs", dtype=dtype)
+    factors = {} if factors is None else factors
 
     def factor(rho: float) -> tuple[np.ndarray, np.ndarray]:
-        """The band's Cholesky factor for ``rho`` and ``ρVᵀ`` (the W-step's right-hand side in one product)."""
-        band[2] = (d0[None, :] + (h + rho)[:, None]).ravel()
-        return linalg.cholesky_banded(band, lower=False, check_finite=False), np.ascontiguousarray(V.T * rho, dtype=dtype)
+        """The band's Cholesky factor for ``rho`` in ``dtype`` and ``ρVᵀ`` (the W-step's right-hand side in one
+        product). The factor is computed in float64 once per ``rho`` and kept in ``factors``: the float64 finish
+        reuses the float32 phase's (a factorisation costs about three iterations)."""
+        if rho not in factors:
+            band[2] = (d0[None, :] + (h + rho)[:, None]).ravel()
+            factors[rho] = linalg.cholesky_banded(band, lower=False, check_finite=False)
+        return factors[rho].astype(dtype, copy=False), np.ascontiguousarray(V.T * rho, dtype=dtype)
 
     fac, rVt = factor(rho)
     Vt = np.ascontiguousarray(V.T * SMOOTH_RELAX, dtype=dtype)  # back from the eigenbasis, relaxed: X Vt = α·W
