@@ -578,9 +578,10 @@ def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter
     previous point's plain image, and the memory restarts. Once ρ is
     rebalanced the iterations go on plain: the combinations' residuals are
     out of balance, and ρ would swing back and forth (seen on a small
-    ill-conditioned problem: ρ 2 ↔ 8, every fourth combination dropped, no
-    convergence in 300 iterations). The stopping test is the plain one, on
-    the plain step from the current point, so the answer passes the same test.
+    ill-conditioned problem: ρ between 2 and 8, every fourth combination
+    dropped, where the plain iteration raises ρ to 64). The stopping test is
+    the plain one, on the plain step from the current point, so the answer
+    passes the same test.
     Returns the last ``Z, U, ρ`` and the number of iterations.
     """
     N, L = Z.shape
@@ -595,7 +596,7 @@ def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter
     def factor(rho: float) -> tuple[np.ndarray, np.ndarray]:
         """The band's Cholesky factor for ``rho`` in ``dtype`` and ``ρVᵀ`` (the W-step's right-hand side in one
         product). The factor is computed in float64 once per ``rho`` and kept in ``factors``: the float64 finish
-        reuses the float32 phase's (a factorisation costs about three iterations)."""
+        reuses the float32 phase's (a factorisation costs two to three iterations)."""
         if rho not in factors:
             band[2] = (d0[None, :] + (h + rho)[:, None]).ravel()
             factors[rho] = linalg.cholesky_banded(band, lower=False, check_finite=False)
