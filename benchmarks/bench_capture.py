@@ -12,10 +12,11 @@ shapes. Every step is the command a user types::
     /usr/bin/time mocaptools solve take.c3d --model S.npz -o S.glb
 
 and ``solve`` is timed as a process (CLI start-up, reading, writing
-included), with its peak RSS. The baseline measured in the same run is
+included), with its peak memory (every process of it: ``solve`` forks a
+worker per core; see :func:`timed_cli`). The baseline measured in the same run is
 scipy's ``lsq_linear`` (BVLS) per frame on the same markers and the lsq
 model's rig: the targets are ≥ 15,000 frames/s and ≥ 100× that rate for
-sogp, lsq and prior, peak RSS ≤ 1 GB for the 10-minute take and for a
+sogp, lsq and prior, peak memory ≤ 1 GB for the 10-minute take and for a
 1-hour take (the 10-minute take tiled forwards and backwards, ``--hour``).
 The vertex RMS (mm, every vertex and frame) of each solve against the
 simulation's truth is printed so that a speed change can be checked for
@@ -62,28 +63,30 @@ def mocaptools(*args) -> None:
 
 
 def timed_cli(*args) -> tuple[float, float, float]:
-    """Wall seconds, CPU seconds (user + system, the workers' included) and peak RSS (MB) of ``mocaptools
+    """Wall seconds, CPU seconds (user + system, the workers' included) and peak memory (MB) of ``mocaptools
     ARGS`` as a process (``/usr/bin/time``).
 
     ``solve`` forks worker processes, and ``/usr/bin/time`` reports the
     largest single process's peak; the peak here is the larger of that and
     the sum of every process's proportional set size (PSS: pages shared by
-    the forked processes counted once in all), sampled every 20 ms.
+    the forked processes counted once in all), sampled every 50 ms in a
+    second run (reading ``/proc`` that often slows the command it watches,
+    so the times come from a run that is not watched).
 
     On a shared machine the wall time counts the other processes; the CPU
     time is what the command itself spent.
     """
     exe = Path(sys.executable).with_name("mocaptools")
-    proc = subprocess.Popen(["/usr/bin/time", "-f", "TIME %e %M %U %S", str(exe), *map(str, args)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    cmd = ["/usr/bin/time", "-f", "TIME %e %M %U %S", str(exe), *map(str, args)]
+    res = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"mocaptools {' '.join(map(str, args))}: {res.stderr.strip().splitlines()[-3:]}")
+    line = [l for l in res.stderr.splitlines() if l.startswith("TIME ")][-1].split()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     tree_kb = 0
     while proc.poll() is None:
         tree_kb = max(tree_kb, _tree_pss_kb(proc.pid))
-        time.sleep(0.02)
-    stderr = proc.stderr.read()
-    if proc.returncode != 0:
-        raise RuntimeError(f"mocaptools {' '.join(map(str, args))}: {stderr.strip().splitlines()[-3:]}")
-    line = [l for l in stderr.splitlines() if l.startswith("TIME ")][-1].split()
+        time.sleep(0.05)
     return float(line[1]), float(line[3]) + float(line[4]), max(float(line[2]), tree_kb) / 1024
 
 
@@ -233,7 +236,7 @@ def main() -> int:
     ap.add_argument("-o", "--out", type=Path, required=True, help="work folder (models and takes are kept)")
     ap.add_argument("--solvers", nargs="+", default=list(SOLVERS), choices=SOLVERS)
     ap.add_argument("--stable", action="store_true", help="a layout with 4 stabilisation markers (of the 60)")
-    ap.add_argument("--hour", action="store_true", help="also the 1-hour take's time and peak RSS")
+    ap.add_argument("--hour", action="store_true", help="also the 1-hour take's time and peak memory")
     ap.add_argument("--actor", default="actor_C")
     args = ap.parse_args()
     from mocaptools.io import read_curves, read_rig
@@ -263,7 +266,7 @@ def main() -> int:
         good = fps >= TARGET_FPS and fps / ref >= TARGET_RATIO and mb <= TARGET_MB
         ok &= good
         print(f"solve, {s:6s} model {wall:7.2f} s {fps:10,.0f} frames/s  {fps / ref:6.0f}x scipy  "
-              f"(CPU {cpu:6.2f} s: {n / cpu:8,.0f} frames per CPU second)  peak RSS {mb:6.0f} MB  "
+              f"(CPU {cpu:6.2f} s: {n / cpu:8,.0f} frames per CPU second)  peak memory {mb:6.0f} MB  "
               f"vertex RMS {vertex_rms_mm(rig, W, truth):.4f} mm  {'PASS' if good else 'FAIL'}")
     if args.hour:
         from mocaptools.io.c3d import read_markers
@@ -282,7 +285,7 @@ def main() -> int:
             ok &= good
             print(f"1-hour take ({HOUR_FRAMES:,} frames), {s:6s} {wall:7.1f} s {HOUR_FRAMES / wall:10,.0f} frames/s  "
                   f"(CPU {cpu:6.1f} s: {HOUR_FRAMES / cpu:8,.0f} frames per CPU second)  "
-                  f"peak RSS {mb:6.0f} MB  (target <= {TARGET_MB:,.0f} MB) {'PASS' if good else 'FAIL'}")
+                  f"peak memory {mb:6.0f} MB  (target <= {TARGET_MB:,.0f} MB) {'PASS' if good else 'FAIL'}")
     shutil.rmtree(out / "tmp", ignore_errors=True)
     return 0 if ok else 1
 
