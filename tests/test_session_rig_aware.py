@@ -194,6 +194,12 @@ def test_a_worker_error_reaches_the_caller_as_it_was_raised(sample_rig, setup):
     with pytest.raises(SolveError, match="a worker process died"):
         convert(captured, SessionModel.from_rig(sample_rig, layout, dies), options=SessionOptions(chunk_frames=64, workers=2))
     assert stream._pool(2, 64, 64) == (None, 1)  # one chunk: solved in this process
+    with pytest.MonkeyPatch.context() as mp:  # no semaphores for a pool (a container without /dev/shm)
+        mp.setattr(stream, "ProcessPoolExecutor", lambda *a, **k: (_ for _ in ()).throw(OSError(38, "sem_open")))
+        assert stream._pool(2, 640, 64) == (None, 1)
+        rest = SessionModel.from_rig(sample_rig, layout, lambda P: np.zeros((len(P), sample_rig.n_shapes)))
+        session = convert(captured, rest, options=SessionOptions(chunk_frames=64, workers=2, force=True))
+        assert session.curves.n_frames == captured.n_frames
     pool, n = stream._pool(None, 640, 64)
     assert n == min(len(os.sched_getaffinity(0)), stream.MAX_WORKERS) or pool is None
     if pool is not None:

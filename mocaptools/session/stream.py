@@ -703,8 +703,8 @@ def _solve_shared(window: tuple[np.ndarray, int, int]) -> tuple[dict[str, Any], 
 
 def _pool(workers: int | None, frames: int, chunk: int) -> tuple[Any, int]:
     """A pool of ``workers`` forked processes (None: one per core, at most :data:`MAX_WORKERS`) and their
-    number, or (None, 1) to solve here: one worker or one window, not Linux, or already inside a daemon
-    process (a pool's worker)."""
+    number, or (None, 1) to solve here: one worker or one window, not Linux, already inside a daemon process
+    (a pool's worker), or no semaphores for a pool."""
     import multiprocessing
     import os
 
@@ -716,8 +716,11 @@ def _pool(workers: int | None, frames: int, chunk: int) -> tuple[Any, int]:
     if workers < 2 or not sys.platform.startswith("linux") or multiprocessing.current_process().daemon:
         return None, 1
 
-    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
-                               initializer=_quiet_worker), workers
+    try:
+        return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
+                                   initializer=_quiet_worker), workers
+    except (OSError, ImportError, NotImplementedError):  # no working semaphores (a container without /dev/shm)
+        return None, 1
 
 
 def _quiet_worker() -> None:
