@@ -26,14 +26,18 @@ class MocapGroup(click.Group):
     0.3 s instead of 0.8 s).
     """
 
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.lazy: dict = {}  # command name → entry point not imported yet
+
     def add_entry_points(self, eps) -> None:
-        self.lazy = {ep.name: ep for ep in eps} | getattr(self, "lazy", {})
+        self.lazy.update((ep.name, ep) for ep in eps)
 
     def list_commands(self, ctx: click.Context) -> list[str]:
-        return sorted(set(super().list_commands(ctx)) | set(getattr(self, "lazy", {})))
+        return sorted(set(super().list_commands(ctx)) | set(self.lazy))
 
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
-        ep = getattr(self, "lazy", {}).pop(name, None)
+        ep = self.lazy.pop(name, None)
         if ep is not None:
             try:
                 self.add_command(ep.load(), name)

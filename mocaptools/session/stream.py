@@ -635,9 +635,7 @@ def _run(chunks: Iterator[np.ndarray], in_rig: Callable[[np.ndarray], np.ndarray
                             if opts.neutral_frames else np.zeros_like(model.neutral))
     model = model.relocated(state["offsets"])  # markers glued off their layout point: the deltas where they are
 
-    def solve(window: tuple[np.ndarray, int, int]) -> tuple[dict[str, Any], np.ndarray, int]:
-        return _solve_window(*window, in_rig, model, state["offsets"], stable_mask, match, opts, rate)
-
+    shared = (in_rig, model, state["offsets"], stable_mask, match, opts, rate)
     done = 0
 
     def keep(result: tuple[dict[str, Any], np.ndarray, int]) -> None:
@@ -659,15 +657,14 @@ def _run(chunks: Iterator[np.ndarray], in_rig: Callable[[np.ndarray], np.ndarray
 
     pool, workers = _pool(opts.workers, n_total, opts.chunk_frames)
     if pool is None:
-        keep(solve(head))
-        for window in windows:
-            keep(solve(window))
+        for window in _prepend(head, windows):
+            keep(_solve_window(*window, *shared))
         return done
     global _SHARED
     pending: deque = deque()
     try:
         with _FORK:  # the first submit forks every worker (start method "fork"): they inherit _SHARED, nothing is pickled
-            _SHARED = (in_rig, model, state["offsets"], stable_mask, match, opts, rate)
+            _SHARED = shared
             try:
                 pending.append(pool.submit(_solve_shared, head))
             finally:
@@ -715,11 +712,10 @@ def _pool(workers: int | None, frames: int, chunk: int) -> tuple[Any, int]:
     # fork only on Linux: macOS's system libraries are not fork-safe, Windows has no fork
     if workers < 2 or not sys.platform.startswith("linux") or multiprocessing.current_process().daemon:
         return None, 1
-
     try:
         return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
                                    initializer=_quiet_worker), workers
-    except (OSError, ImportError, NotImplementedError):  # no working semaphores (a container without /dev/shm)
+    except (OSError, ImportError):  # no sem_open, or no /dev/shm to make semaphores in (some containers)
         return None, 1
 
 
