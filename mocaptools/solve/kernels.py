@@ -6,6 +6,8 @@ solver imports the same kernel code from here.
 
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
 
 KERNELS = ("rbf", "matern52")
@@ -58,3 +60,53 @@ def lbfgs_capped(obj_func, initial_theta, bounds, maxiter: int = 50):
 
     res = minimize(obj_func, initial_theta, method="L-BFGS-B", jac=True, bounds=bounds, options={"maxiter": maxiter})
     return res.x, res.fun
+
+
+@cache
+def summed_gradient_gpr() -> type:
+    """scikit-learn's ``GaussianProcessRegressor`` with a cheaper multi-target likelihood gradient.
+
+    scikit-learn's gradient builds ``α_l α_lᵀ − K⁻¹`` for each of the ``t``
+    targets, an (n, n, t) array contracted with ``∂K/∂θ`` by ``einsum``:
+    O(n²·t·p) work outside BLAS, most of the exact GP's training time. Its
+    sum over targets is ``0.5 Σ_ij (ααᵀ − t·K⁻¹)_ij (∂K/∂θ_k)_ji`` with
+    ``ααᵀ`` one (n, n) matrix product: O(n²·(t + p)). The value, the kernels
+    and everything else are scikit-learn's. The class is built on first use
+    because importing scikit-learn costs about a second.
+    """
+    from scipy.linalg import cho_solve, cholesky
+    from sklearn.gaussian_process import GaussianProcessRegressor
+
+    class SummedGradientGPR(GaussianProcessRegressor):
+        """``GaussianProcessRegressor`` whose ``log_marginal_likelihood`` gradient sums the targets first."""
+
+        def log_marginal_likelihood(self, theta=None, eval_gradient=False, clone_kernel=True):
+            """scikit-learn's log marginal likelihood (and gradient), the gradient as one trace over targets."""
+            if theta is None or not eval_gradient:
+                return super().log_marginal_likelihood(theta, eval_gradient, clone_kernel)
+            if clone_kernel:
+                kernel = self.kernel_.clone_with_theta(theta)
+            else:
+                kernel = self.kernel_
+                kernel.theta = theta
+            K, K_gradient = kernel(self.X_train_, eval_gradient=True)
+            K[np.diag_indices_from(K)] += self.alpha
+            try:
+                L = cholesky(K, lower=True, check_finite=False)
+            except np.linalg.LinAlgError:
+                return -np.inf, np.zeros_like(theta)
+            y_train = self.y_train_
+            if y_train.ndim == 1:
+                y_train = y_train[:, np.newaxis]
+            alpha = cho_solve((L, True), y_train, check_finite=False)
+            log_likelihood_dims = -0.5 * np.einsum("ik,ik->k", y_train, alpha)
+            log_likelihood_dims -= np.log(np.diag(L)).sum()
+            log_likelihood_dims -= K.shape[0] / 2 * np.log(2 * np.pi)
+            log_likelihood = log_likelihood_dims.sum(axis=-1)
+            K_inv = cho_solve((L, True), np.eye(K.shape[0]), check_finite=False)
+            inner = alpha @ alpha.T
+            inner -= y_train.shape[1] * K_inv
+            gradient = 0.5 * np.tensordot(inner.T, K_gradient, axes=([0, 1], [0, 1]))
+            return log_likelihood, gradient
+
+    return SummedGradientGPR

@@ -15,7 +15,7 @@ from threadpoolctl import threadpool_limits
 
 from ..params import COUNT, NON_NEGATIVE, POSITIVE, RANDOM_STATE, Integral, Interval, StrOptions
 from .estimator import StateMixin, check_features, check_training, multi_output_tags
-from .kernels import KERNELS, NOISE_FRACTION, kernel_matrix, lbfgs_capped, median_length_scale
+from .kernels import KERNELS, NOISE_FRACTION, kernel_matrix, lbfgs_capped, median_length_scale, summed_gradient_gpr
 from .linear import fit_ridge
 from .params import validate
 
@@ -117,7 +117,6 @@ class ExactGPSolver(StateMixin, RegressorMixin, BaseEstimator):
 
     def fit(self, X: np.ndarray, Y: np.ndarray) -> "ExactGPSolver":
         from scipy import linalg
-        from sklearn.gaussian_process import GaussianProcessRegressor
         from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
 
         validate(self)
@@ -139,7 +138,7 @@ class ExactGPSolver(StateMixin, RegressorMixin, BaseEstimator):
         ls_b = "fixed" if fixed else (ls0 * 1e-2, ls0 * 1e2)
         shape = RBF(ls0, ls_b) if self.kernel == "rbf" else Matern(ls0, ls_b, nu=2.5)
         kern = ConstantKernel(1.0, "fixed" if fixed else (1e-3, 1e3)) * shape + WhiteKernel(s0, "fixed" if fixed else (1e-8, 1e1))
-        gp = GaussianProcessRegressor(kern, optimizer=lbfgs_capped if self.optimize else None, random_state=self.random_state)
+        gp = summed_gradient_gpr()(kern, optimizer=lbfgs_capped if self.optimize else None, random_state=self.random_state)
         gp.fit(X[hyper], T[hyper])
         p = gp.kernel_.get_params()
         self.length_scale_ = float(p["k1__k2__length_scale"])
