@@ -139,15 +139,16 @@ class ExactGPSolver(StateMixin, RegressorMixin, BaseEstimator):
         shape = RBF(ls0, ls_b) if self.kernel == "rbf" else Matern(ls0, ls_b, nu=2.5)
         kern = ConstantKernel(1.0, "fixed" if fixed else (1e-3, 1e3)) * shape + WhiteKernel(s0, "fixed" if fixed else (1e-8, 1e1))
         gp = summed_gradient_gpr()(kern, optimizer=lbfgs_capped if self.optimize else None, random_state=self.random_state)
-        gp.fit(X[hyper], T[hyper])
-        p = gp.kernel_.get_params()
-        self.length_scale_ = float(p["k1__k2__length_scale"])
-        self.signal_variance_ = float(p["k1__k1__constant_value"])
-        self.noise_ = float(p["k2__noise_level"])
-        K = kernel_matrix(Xs, Xs, kind=self.kernel, length_scale=self.length_scale_, signal_variance=self.signal_variance_)
-        K[np.diag_indices_from(K)] += self.noise_
-        self.chol_ = linalg.cholesky(K, lower=True)
-        self.dual_coef_ = linalg.cho_solve((self.chol_, True), Ts)
+        with threadpool_limits(limits=1, user_api="blas"):  # n_hyper² and n_subsample² matrices: threads only contend
+            gp.fit(X[hyper], T[hyper])
+            p = gp.kernel_.get_params()
+            self.length_scale_ = float(p["k1__k2__length_scale"])
+            self.signal_variance_ = float(p["k1__k1__constant_value"])
+            self.noise_ = float(p["k2__noise_level"])
+            K = kernel_matrix(Xs, Xs, kind=self.kernel, length_scale=self.length_scale_, signal_variance=self.signal_variance_)
+            K[np.diag_indices_from(K)] += self.noise_
+            self.chol_ = linalg.cholesky(K, lower=True)
+            self.dual_coef_ = linalg.cho_solve((self.chol_, True), Ts)
         self.X_train_ = Xs
         return self
 
