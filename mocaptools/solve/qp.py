@@ -525,6 +525,30 @@ AA_SAFEGUARD = 2.0
 AA_REG = 1e-6
 
 
+#: ADMM's starting ρ is this multiple of √(h_min · h_median), the eigenvalues of the scaled ``H`` (see
+#: :func:`initial_rho`), within :data:`RHO_RANGE`.
+RHO_SCALE = 5.0
+RHO_RANGE = (0.05, 20.0)
+
+
+def initial_rho(h: np.ndarray) -> float:
+    """ADMM's starting penalty for the scaled problem whose ``H`` has the eigenvalues ``h`` (ascending).
+
+    After the change of variables the smoothness penalty has unit scale and
+    the W-step's curvature along eigen-component l is ``h_l`` plus
+    ``D₂ᵀD₂``'s (0 to 16). ρ = 1 (that unit scale) suits well-conditioned
+    windows, but where the rig leaves a direction nearly unobserved (few
+    markers: h_min of 1e-4 to 1e-2) ADMM then needs 300 to 3,000 iterations
+    while a ρ of 0.1 to 0.3 needs 100 to 900, and the residual balancing
+    (a 10× imbalance) does not move ρ there. The geometric mean of the
+    smallest and the median eigenvalue, times :data:`RHO_SCALE`, tracks the
+    best ρ of {0.1, …, 2} on both kinds (the windows of the `paper` cells
+    and of the benchmark session, docs/measurements.md): about 1 on a
+    well-observed face, 0.1 to 0.5 with few markers.
+    """
+    return float(np.clip(RHO_SCALE * np.sqrt(max(float(h[0]), 0.0) * float(np.median(h))), *RHO_RANGE))
+
+
 def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool = False) -> np.ndarray:
     """ADMM on ``W = Z`` (Z in the box) with an exact W-step.
 
@@ -550,7 +574,7 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool 
     Hs = H * sc[:, None] * sc[None, :]
     los, his = lo / sc, hi / sc
     h, V = np.linalg.eigh(Hs)
-    rho = 1.0  # the penalty's own scale after the change of variables
+    rho = initial_rho(h)
     Z = np.clip(W0 / sc, los, his)
     U = _dual_start(H, lam, R, Z * sc, Z, los, his, sc, rho) if dual_start else np.zeros((N, L))
     RVt = V.T @ (R * sc).T  # (L, N): the eigen-components frame by frame, as the band orders them
