@@ -67,9 +67,10 @@ class ExactGPSolver(StateMixin, RegressorMixin, BaseEstimator):
         Training frames kept (the cost grows as its cube).
     n_hyper : int or None, default=200
         Frames of that subsample (its first, seeded) on which the marginal
-        likelihood is maximised; scikit-learn's gradient costs
-        n²·outputs per step, so 200 frames fit about 7× faster than 500 and
-        land on nearly the same hyperparameters. None = the whole subsample.
+        likelihood is maximised: each step costs a Cholesky factorisation
+        (n³) and the gradient's n²·(outputs + hyperparameters), so 200 frames
+        fit several times faster than 500 and land on nearly the same
+        hyperparameters. None = the whole subsample.
     kernel : {"rbf", "matern52"}, default="rbf"
     length_scale : float or None, default=None
         Start (or, with ``optimize=False``, value) of the length scale; None = median heuristic.
