@@ -86,3 +86,18 @@ def test_the_fitted_hyperparameters_are_those_of_the_stock_regressor(kernel, mon
     for name in ("length_scale_", "signal_variance_", "noise_"):
         np.testing.assert_allclose(getattr(new, name), getattr(ref, name), rtol=1e-6, err_msg=name)
     np.testing.assert_allclose(new.predict(X[:20]), ref.predict(X[:20]), rtol=1e-6, atol=1e-9)
+
+
+def test_sogp_maximum_likelihood_hyperparameters_are_those_of_the_stock_regressor(monkeypatch):
+    from mocaptools.solve import sogp
+    from mocaptools.solve.sogp import SOGPRegressor
+
+    rng = np.random.default_rng(5)
+    X = rng.uniform(-1, 1, (240, 5))
+    Y = np.tanh(X @ rng.normal(size=(5, 7))) + 0.05 * rng.normal(size=(240, 7))
+    new = SOGPRegressor(capacity=30, length_scale="ml").fit(X, Y)
+    monkeypatch.setattr(sogp, "summed_gradient_gpr", lambda: GaussianProcessRegressor)
+    ref = SOGPRegressor(capacity=30, length_scale="ml").fit(X, Y)
+    # L-BFGS-B stops within its tolerance, where the likelihood is flat (the noise here): a gradient that differs in
+    # its 11th digit ends the search a few 1e-5 away
+    np.testing.assert_allclose([new.length_scale_, new.noise_], [ref.length_scale_, ref.noise_], rtol=1e-4)

@@ -48,7 +48,8 @@ from ..sklearn_api import BaseEstimator, RegressorMixin
 from ..sklearn_api import check_array, check_is_fitted, check_X_y
 
 from ..errors import SolveError
-from .kernels import KERNELS, NOISE_FRACTION, kernel_from_sq, lbfgs_capped, median_length_scale, squared_distances
+from .kernels import (KERNELS, NOISE_FRACTION, kernel_from_sq, lbfgs_capped, median_length_scale, squared_distances,
+                      summed_gradient_gpr)
 from .linear import fit_ridge
 from ..params import COUNT, NON_NEGATIVE_INT, POSITIVE, RANDOM_STATE, Interval, Real, StrOptions
 from .params import saved_params, validate
@@ -304,7 +305,6 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         self.q_drift_ = 0.0
 
     def _marginal_likelihood(self, X: np.ndarray, T: np.ndarray) -> tuple[float, float]:
-        from sklearn.gaussian_process import GaussianProcessRegressor
         from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
 
         rng = np.random.default_rng(self.random_state)
@@ -313,7 +313,9 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         shape = RBF(ls0, (ls0 * 1e-2, ls0 * 1e2)) if self.kernel == "rbf" else Matern(ls0, (ls0 * 1e-2, ls0 * 1e2), nu=2.5)
         white = WhiteKernel(self.noise_, "fixed" if self.noise is not None else (1e-8, 1e1))
         kern = ConstantKernel(self.signal_variance_, "fixed") * shape + white
-        gp = GaussianProcessRegressor(kern, optimizer=lbfgs_capped, normalize_y=False, random_state=self.random_state).fit(X[idx], T[idx])
+        gp = summed_gradient_gpr()(kern, optimizer=lbfgs_capped, normalize_y=False, random_state=self.random_state)
+        with threadpool_limits(limits=1, user_api="blas"):  # small matrices: threads only contend
+            gp.fit(X[idx], T[idx])
         params = gp.kernel_.get_params()
         return float(params["k1__k2__length_scale"]), float(params["k2__noise_level"])
 
