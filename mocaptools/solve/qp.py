@@ -555,7 +555,7 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool 
     With ``s_l = λ_l^{-1/2}`` and ``W = W′ diag(s)`` the penalty becomes
     ``½‖D₂W′‖²``; in the eigenbasis of ``diag(s) H diag(s)`` the W-step splits
     into L pentadiagonal systems ``(D₂ᵀD₂ + (h_l + ρ) I) x = t``, factorised
-    once per ρ. ρ is rebalanced from the primal and dual residuals.
+    once per ρ. ρ starts at :func:`initial_rho` and is rebalanced from the primal and dual residuals.
     ``dual_start``: the dual starts at the bound multipliers ``W0`` implies
     (:func:`_dual_start`), for a ``W0`` that is the answer to nearly the same
     problem; otherwise at 0. With ``tol ≥`` :data:`FLOAT32_TOL` the
