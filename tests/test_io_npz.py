@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import io as pyio
+import zipfile
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -10,7 +13,7 @@ from hypothesis.extra.numpy import arrays
 
 from mocaptools import io
 from mocaptools.errors import ReadError
-from mocaptools.io.npzfmt import read_markers, write_markers
+from mocaptools.io.npzfmt import load_arrays, read_markers, write_arrays, write_markers
 from mocaptools.markers import MarkerTake
 
 
@@ -31,6 +34,33 @@ def test_round_trip_keeps_positions_labels_rate_and_gaps(tmp_path_factory, P, ra
     np.testing.assert_array_equal(back.positions, P)
     assert back.labels == labels and back.rate == rate
     np.testing.assert_array_equal(back.missing, missing)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.dictionaries(st.text("abcxyz_/", min_size=1, max_size=8),
+                       arrays(st.sampled_from([np.float64, np.float32, np.int64, np.uint8, bool]),
+                              st.tuples(st.integers(0, 40), st.integers(1, 30))), max_size=4))
+def test_written_arrays_read_back_the_same_in_numpy_and_here(tmp_path_factory, arrays_):
+    path = tmp_path_factory.mktemp("npz") / "a.npz"
+    with open(path, "wb") as fh:
+        write_arrays(fh, arrays_)
+    ours, theirs = load_arrays(path, "arrays"), dict(np.load(path, allow_pickle=False))
+    assert set(ours) == set(theirs) == set(arrays_)
+    for k, v in arrays_.items():
+        np.testing.assert_array_equal(ours[k], v)
+        np.testing.assert_array_equal(theirs[k], v)
+        assert ours[k].dtype == v.dtype and ours[k].shape == v.shape
+
+
+def test_only_arrays_that_deflate_are_deflated_and_the_bytes_repeat():
+    rng = np.random.default_rng(0)
+    data = {"noise": rng.normal(size=(300, 300)), "triangle": np.tril(rng.normal(size=(300, 300)))}
+    first, again = pyio.BytesIO(), pyio.BytesIO()
+    write_arrays(first, data)
+    write_arrays(again, data)
+    assert first.getvalue() == again.getvalue()
+    kinds = {i.filename: i.compress_type for i in zipfile.ZipFile(first).infolist()}
+    assert kinds == {"noise.npy": zipfile.ZIP_STORED, "triangle.npy": zipfile.ZIP_DEFLATED}
 
 
 def test_defaults_and_fps_spelling(tmp_path):

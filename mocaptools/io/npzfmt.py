@@ -9,9 +9,11 @@ cannot run code. (Trained models are ``.npz`` too, with their own layout:
 
 from __future__ import annotations
 
+import io
 import zipfile
 import zlib
 from pathlib import Path
+from typing import BinaryIO, Mapping
 
 import numpy as np
 
@@ -27,6 +29,30 @@ MAX_RATIO = 200
 _ALLOWANCE = 1 << 24
 #: The zip compression methods Python's zipfile reads (numpy writes stored or deflate).
 _COMPRESSIONS = frozenset({zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA})
+
+
+#: An array is deflated when the first :data:`_PROBE` bytes of its ``.npy`` deflate (level 1) below this fraction
+#: of their size. A model's float64 matrices (an SOGP basis, a GP's training inputs) deflate by about 7 % at 25 ms
+#: per MB; a triangular factor or a marker take's NaN runs deflate 2–4×.
+_DEFLATE_BELOW = 0.8
+_PROBE = 1 << 16
+#: Every member's timestamp, so that the same arrays give the same bytes.
+_EPOCH = (1980, 1, 1, 0, 0, 0)
+
+
+def write_arrays(fh: BinaryIO, arrays: Mapping[str, np.ndarray]) -> None:
+    """Write ``arrays`` to ``fh`` as an ``.npz`` that :func:`numpy.load` reads: each array deflated only where
+    that pays (:data:`_DEFLATE_BELOW`), and no clock in the bytes."""
+    with zipfile.ZipFile(fh, "w", allowZip64=True) as zf:
+        for name, value in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.asanyarray(value), allow_pickle=False)
+            raw = buf.getbuffer()
+            head = raw[:_PROBE]
+            deflate = len(zlib.compress(head, 1)) < _DEFLATE_BELOW * len(head)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_EPOCH)
+            info.compress_type = zipfile.ZIP_DEFLATED if deflate else zipfile.ZIP_STORED
+            zf.writestr(info, raw, compresslevel=1 if deflate else None)
 
 
 def load_arrays(path: str | Path, what: str) -> dict[str, np.ndarray]:
@@ -100,7 +126,8 @@ def write_markers(take: MarkerTake, path: str | Path) -> Path:
     path = Path(path)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
-            np.savez(fh, positions=take.positions, labels=np.array(take.labels, dtype=str), rate=np.float64(take.rate))
+            write_arrays(fh, {"positions": take.positions, "labels": np.array(take.labels, dtype=str),
+                              "rate": np.float64(take.rate)})
     return path
 
 

@@ -34,7 +34,7 @@ from ..curves import Curves
 from ..errors import ConfigError, MocapError, ReadError, SolveError, WriteError
 from ..files import check_format
 from ..io import atomic_path, json_default
-from ..io.npzfmt import load_arrays
+from ..io.npzfmt import load_arrays, write_arrays
 from ..layout import Layout
 from ..markers import MarkerTake, jitter
 from .pairs import Normaliser, flatten_markers
@@ -350,7 +350,7 @@ def save_model(model: Model, path: str | Path, *, inputs: Sequence[str | Path] =
         data[f"solver/{k}"] = v
     with atomic_path(path, inputs=tuple(inputs)) as tmp:
         with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **data)
+            write_arrays(fh, data)
     return path
 
 
