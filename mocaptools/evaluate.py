@@ -222,9 +222,10 @@ def evaluate(rig, truth, estimate, *, vertices: np.ndarray | None = None) -> Eva
     if N == 0:
         raise SolveError("truth and estimate have no frames")
     ids = np.arange(rig.n_vertices) if vertices is None else np.asarray(vertices, dtype=np.int64)
-    sums = vertex_error_sums(rig, dW, ids)
+    sel_ids = None if vertices is None else ids  # all vertices: the deltas as they are, not a copy of them all
+    sums = vertex_error_sums(rig, dW, sel_ids)
     pv = np.sqrt(sums / N)
-    per_frame = frame_errors(rig, dW, ids)
+    per_frame = frame_errors(rig, dW, sel_ids)
     pos = {int(v): i for i, v in enumerate(ids)} if vertices is not None else None
     regions = {}
     try:

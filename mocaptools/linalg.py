@@ -4,6 +4,25 @@ from __future__ import annotations
 
 import numpy as np
 
+_BLAS = None
+
+
+def blas_threads(n: int):
+    """A context manager that runs BLAS (numpy's and scipy's) on ``n`` threads.
+
+    ``threadpoolctl.threadpool_limits`` looks for the loaded libraries every
+    time (1 to 6 ms: it walks every shared object of the process), and the
+    solvers enter such a limit per call, thousands of times in a study; the
+    libraries found at the first call are kept here (numpy and scipy load
+    theirs on import), and entering a limit then costs 20 µs.
+    """
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS = ThreadpoolController().select(user_api="blas")
+    return _BLAS.limit(limits=n)
+
 
 def thin_svd(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``U, s, Vt`` of ``X`` (``full_matrices=False``) that do not fail on rank-deficient data.

@@ -62,6 +62,21 @@ def test_model_file_round_trip(sample_rig, setup, tmp_path, solver):
     assert again.read_bytes() == path.read_bytes()  # same seed, same bytes
 
 
+def test_a_cell_reuses_the_model_it_loaded_until_the_file_changes(sample_rig, setup, tmp_path):
+    from mocaptools.study.inputs import load_cell_model
+
+    layout, rom_c, _ = setup
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    save_model(train_model(sample_rig, layout, rom_c, solver="ridge"), a)
+    save_model(train_model(sample_rig, layout, rom_c, solver="lsq"), b)
+    first = load_cell_model(a)
+    assert load_cell_model(a) is first and first.solver_name == "ridge"
+    assert load_cell_model(b).solver_name == "lsq"
+    assert load_cell_model(a) is not first  # one model is kept, not every one a worker saw
+    save_model(train_model(sample_rig, layout, rom_c, solver="prior"), a)
+    assert load_cell_model(a).solver_name == "prior"
+
+
 def test_models_are_accurate_on_noise_free_markers(sample_rig, setup):
     layout, rom_c, test = setup
     markers = layout.tracks(sample_rig, test.weights)

@@ -437,6 +437,24 @@ def test_thin_svd_falls_back_to_gesvd(monkeypatch):
     np.testing.assert_allclose((U * s) @ Vt, X, atol=1e-10)
 
 
+def test_blas_threads_limits_every_blas_library_and_restores_it():
+    from threadpoolctl import threadpool_info
+
+    from mocaptools.linalg import blas_threads
+
+    def counts():
+        return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
+    before = counts()
+    assert before  # numpy's and scipy's BLAS are loaded
+    with blas_threads(1):
+        assert counts() == [1] * len(before)
+        with blas_threads(1):  # nested, as a solver inside a session does
+            assert counts() == [1] * len(before)
+        assert counts() == [1] * len(before)
+    assert counts() == before
+
+
 def test_ridge_survives_an_svd_that_lapack_gesdd_cannot_converge(shared_data):
     """Noise-free mpeg4-53 markers on ICT actor_D: 159 rank-deficient inputs on which numpy's SVD fails."""
     from threadpoolctl import threadpool_limits

@@ -83,10 +83,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from ..curves import Curves
-from ..linalg import point_sq_norms
+from ..linalg import blas_threads, point_sq_norms
 from ..errors import ConfigError, ReadError, SolveError
 from ..markers import METRES_PER_UNIT, UNIT_NAMES, MarkerTake
 from ..capture.gaps import METHODS, RIGID, SPLINE, UNFILLED, fill_gaps
@@ -498,7 +497,7 @@ def convert(source: MarkerTake | str | Path, model: SessionModel, *, options: Se
         state["offsets"] = neutral_offsets(Xn, model, stable_mask, opts, rate)
         state["neutral"] = {"frames": [a, b], "from": neutral_how}
 
-    threads = threadpool_limits(limits=opts.blas_threads, user_api="blas") if opts.blas_threads else contextlib.nullcontext()
+    threads = blas_threads(opts.blas_threads) if opts.blas_threads else contextlib.nullcontext()
     with threads:
         n = _run((part.positions for part in _prepend(first, chunks)), in_rig, overlap, state, opts, model, name, first,
                  stable_mask, match, rate, acc, n_total, progress)

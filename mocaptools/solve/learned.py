@@ -9,9 +9,10 @@
 from __future__ import annotations
 
 import numpy as np
+
+from ..linalg import blas_threads
 from ..sklearn_api import BaseEstimator, RegressorMixin
 from ..sklearn_api import check_is_fitted
-from threadpoolctl import threadpool_limits
 
 from ..params import COUNT, NON_NEGATIVE, POSITIVE, RANDOM_STATE, Integral, Interval, StrOptions
 from .estimator import StateMixin, check_features, check_training, multi_output_tags
@@ -140,7 +141,7 @@ class ExactGPSolver(StateMixin, RegressorMixin, BaseEstimator):
         shape = RBF(ls0, ls_b) if self.kernel == "rbf" else Matern(ls0, ls_b, nu=2.5)
         kern = ConstantKernel(1.0, "fixed" if fixed else (1e-3, 1e3)) * shape + WhiteKernel(s0, "fixed" if fixed else (1e-8, 1e1))
         gp = summed_gradient_gpr()(kern, optimizer=lbfgs_capped if self.optimize else None, random_state=self.random_state)
-        with threadpool_limits(limits=1, user_api="blas"):  # n_hyper² and n_subsample² matrices: threads only contend
+        with blas_threads(1):  # n_hyper² and n_subsample² matrices: threads only contend
             gp.fit(X[hyper], T[hyper])
             p = gp.kernel_.get_params()
             self.length_scale_ = float(p["k1__k2__length_scale"])
@@ -162,7 +163,7 @@ class ExactGPSolver(StateMixin, RegressorMixin, BaseEstimator):
         n = X.shape[0]
         mean = np.empty((n, self.n_outputs_))
         std = np.empty(n) if return_std else None
-        with threadpool_limits(limits=1, user_api="blas"):
+        with blas_threads(1):
             for s in range(0, n, 2048):
                 Kx = kernel_matrix(X[s : s + 2048], self.X_train_, kind=self.kernel,
                                    length_scale=self.length_scale_, signal_variance=self.signal_variance_)

@@ -10,9 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
-from ..linalg import thin_svd
+from ..linalg import blas_threads, thin_svd
 from ..params import NON_NEGATIVE, validate_params
 
 #: Penalty grid, relative to the mean squared singular value of the centred inputs.
@@ -46,7 +45,7 @@ def fit_ridge(X: np.ndarray, Y: np.ndarray, alpha: float | None = None) -> Linea
     y_mean = Y.mean(0)
     Xc = X - x_mean
     Yc = Y - y_mean
-    with threadpool_limits(limits=1, user_api="blas"):  # a tall-thin SVD: threads only contend
+    with blas_threads(1):  # a tall-thin SVD: threads only contend
         U, s, Vt = thin_svd(Xc)
     UtY = U.T @ Yc
     s2 = s * s

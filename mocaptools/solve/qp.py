@@ -35,9 +35,9 @@ import functools
 
 import numpy as np
 from scipy import linalg
-from threadpoolctl import threadpool_limits
 
 from ..errors import SolveError
+from ..linalg import blas_threads
 
 FREE, LOW, UP = 0, 1, 2
 #: Swaps of all infeasible variables allowed without progress before Murty's single swaps.
@@ -56,7 +56,7 @@ def single_blas(func):
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
-        with threadpool_limits(limits=1, user_api="blas"):
+        with blas_threads(1):
             return func(*args, **kwargs)
 
     return wrapper

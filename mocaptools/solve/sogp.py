@@ -43,11 +43,11 @@ from typing import Any
 import numpy as np
 from scipy import linalg
 from scipy.linalg import blas
-from threadpoolctl import threadpool_limits
 from ..sklearn_api import BaseEstimator, RegressorMixin
 from ..sklearn_api import check_array, check_is_fitted, check_X_y
 
 from ..errors import SolveError
+from ..linalg import blas_threads
 from .kernels import (KERNELS, NOISE_FRACTION, kernel_from_sq, lbfgs_capped, median_length_scale, squared_distances,
                       summed_gradient_gpr)
 from .linear import fit_ridge
@@ -209,7 +209,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
             offset = self.linear_.y_mean - self.linear_.x_mean @ coef
         mean = np.empty((n, D))
         std = np.empty(n) if return_std else None
-        with threadpool_limits(limits=1, user_api="blas"):
+        with blas_threads(1):
             for s in range(0, n, PREDICT_CHUNK):
                 Xc = X[s : s + PREDICT_CHUNK]
                 Kx = kernel_from_sq(squared_distances(Xc, B, b_sq=b_sq), self.kernel, self.length_scale_, self.signal_variance_)
@@ -314,7 +314,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         white = WhiteKernel(self.noise_, "fixed" if self.noise is not None else (1e-8, 1e1))
         kern = ConstantKernel(self.signal_variance_, "fixed") * shape + white
         gp = summed_gradient_gpr()(kern, optimizer=lbfgs_capped, normalize_y=False, random_state=self.random_state)
-        with threadpool_limits(limits=1, user_api="blas"):  # small matrices: threads only contend
+        with blas_threads(1):  # small matrices: threads only contend
             gp.fit(X[idx], T[idx])
         params = gp.kernel_.get_params()
         return float(params["k1__k2__length_scale"]), float(params["k2__noise_level"])
@@ -359,7 +359,7 @@ class SOGPRegressor(RegressorMixin, BaseEstimator):
         # one BLAS thread: the steps are tiny matrix-vector operations, which
         # threaded BLAS slows down by an order of magnitude
         # numerical trouble is reported by the explicit checks (SolveError), not by numpy warnings
-        with threadpool_limits(limits=1, user_api="blas"), np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        with blas_threads(1), np.errstate(invalid="ignore", over="ignore", divide="ignore"):
             for i in range(X.shape[0]):
                 self._step(X[i], T[i])
                 self.n_seen_ += 1

@@ -7,6 +7,7 @@ the rigs of a sweep are read once per worker, not once per cell.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
 from .schema import Source, StudyConfig
@@ -65,4 +66,22 @@ def load_take(cfg: StudyConfig, take: Source, rig) -> Any:
     return _MEMO[key]
 
 
-__all__ = ["load_actor", "load_rom", "load_take"]
+#: The last model file a cell loaded, by (path, size, mtime, inode): the cells of one model run one after the other
+#: (``execute`` orders them so), and loading a prior model costs 30 ms (its self-check runs the EM).
+_LAST_MODEL: dict[tuple[Any, ...], Any] = {}
+
+
+def load_cell_model(path: Path) -> Any:
+    """The model file at ``path`` (:func:`~mocaptools.solve.model.load_model`), kept while the next cell uses it too."""
+    from ..solve.model import load_model
+
+    st = path.stat()
+    key = (str(path), st.st_size, st.st_mtime_ns, st.st_ino)
+    if key not in _LAST_MODEL:
+        model = load_model(path)
+        _LAST_MODEL.clear()
+        _LAST_MODEL[key] = model
+    return _LAST_MODEL[key]
+
+
+__all__ = ["load_actor", "load_cell_model", "load_rom", "load_take"]

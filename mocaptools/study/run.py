@@ -37,7 +37,7 @@ import numpy as np
 
 from ..errors import ConfigError, MocapError
 from ..files import discard_pending, read_result, write_json
-from .inputs import load_actor, load_rom, load_take
+from .inputs import load_actor, load_cell_model, load_rom, load_take
 from .schema import EMPIRICAL, Cell, LayoutSpec, SolverSpec, Source, StudyConfig
 
 Progress = Callable[[str, int, int], None]
@@ -219,7 +219,6 @@ def run_cell(cfg: StudyConfig, cell: Cell, paths: Paths) -> dict[str, Any]:
     from ..simulate.noise import from_settings
     from ..simulate import simulate
     from ..layout.core import Layout
-    from ..solve.model import load_model
 
     key = cfg.cell_key(cell)
     lkey = cfg.layout_key(cell.actor, cell.layout, cell.trained_on)
@@ -234,7 +233,7 @@ def run_cell(cfg: StudyConfig, cell: Cell, paths: Paths) -> dict[str, Any]:
         try:
             rig = load_actor(cell.actor, cfg.sample_vertices)
             layout = Layout.load(paths.layout(lkey))
-            model = load_model(paths.model(mkey))
+            model = load_cell_model(paths.model(mkey))
             curves = load_take(cfg, cell.take, rig)
             noise = [from_settings(s) for s in cell.noise.settings]
             take, truth = simulate(rig, layout, curves, noise=noise, rate=cfg.rate, seed=cell.seed)
@@ -551,7 +550,8 @@ def execute(work: list[tuple[StudyConfig, Cell]], paths: Paths, parallel: Callab
     _stage(parallel, "layouts", [(fit_layout, args) for args in layout_jobs.values()], progress)
     models = sorted(model_jobs.values(), key=lambda a: -_COST.get(a[3].name, 2))
     _stage(parallel, "models", [(train, args) for args in models], progress)
-    cells = sorted(todo, key=lambda w: -_COST.get(w[1].solver.name, 2))
+    # the costliest solvers first (balanced workers); the cells of one model together (a worker keeps it loaded)
+    cells = sorted(todo, key=lambda w: (-_COST.get(w[1].solver.name, 2), w[0].cell_model_key(w[1])))
     new = _stage(parallel, "cells", [(run_cell, (cfg, c, paths)) for cfg, c in cells], progress, offset=len(done),
                  total=len(done) + len(todo))
     for r in new:
