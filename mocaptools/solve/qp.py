@@ -19,8 +19,9 @@ second-difference penalty ``½ Σ_l λ_l ‖D₂ w_{:,l}‖²``.
   per-frame Python work), with a shared ``H`` or one per frame (missing
   markers).
 - :func:`smooth_box_qp`: frames coupled. ADMM with an exact W-step (the L
-  eigen-components of H decouple into pentadiagonal systems in time, all
-  solved by one banded factorisation; Anderson-accelerated from a warm
+  eigen-components of H decouple into pentadiagonal systems in time,
+  factorised once per penalty and solved side by side,
+  :mod:`mocaptools.solve.banded`; Anderson-accelerated from a warm
   start) finds the bound set cheaply; then
   pivoting steps with the exact banded solve of the free variables (ordered
   frame by frame, a frame couples to ±2 frames: a banded Cholesky
@@ -37,6 +38,7 @@ import numpy as np
 from scipy import linalg
 
 from ..errors import SolveError
+from .banded import PentaFactor, band_of_free
 from ..linalg import blas_threads
 
 FREE, LOW, UP = 0, 1, 2
@@ -450,54 +452,11 @@ def _matvec(H: np.ndarray, lam: np.ndarray, W: np.ndarray) -> np.ndarray:
     return (W @ H if H.ndim == 2 else np.einsum("nij,nj->ni", H, W)) + _dtd_apply(W) * lam
 
 
-#: Frames whose entries of the banded matrix are built at a time (bounds the temporaries to tens of MB).
-BAND_BLOCK = 512
-
-
 def _banded_solver(H, lam, free, diags):
-    """Cholesky factor of the coupled system restricted to the ``free`` variables (banded, frame-major).
-
-    The band is filled block of frames by block, so the index temporaries
-    stay small whatever the take's length (a chunk of 8,192 frames × 53
-    shapes has 12 million within-frame pairs).
-    """
-    N, L = free.shape
-    nf = int(free.sum())
-    pos = np.cumsum(free.ravel()).reshape(N, L) - 1  # rank of each free variable, frame-major
-    u = int(max(free.sum(1).max(initial=1) - 1, 0))
-    for k in (1, 2):
-        both = free[:-k] & free[k:]
-        if both.any():
-            u = max(u, int((pos[k:] - pos[:-k])[both].max()))
-    ab = np.zeros((u + 1, nf))
-    flat = ab.reshape(-1)  # the band's entry (u + r − c, c) is flat[(u + r − c)·nf + c]
-    ia, ib = np.triu_indices(L)
-    H_pairs = H[ia, ib] if H.ndim == 2 else None
-    for s in range(0, N, BAND_BLOCK):
-        e = min(s + BAND_BLOCK, N)
-        # within a frame: H (shared or per frame) plus λ_l · (D₂ᵀD₂)_nn on the diagonal; every (r, c) of the band
-        # is one pair of one frame or one shape across frames, so plain assignment (no accumulation) fills it
-        n_idx, pair = np.nonzero(free[s:e, ia] & free[s:e, ib])
-        n_idx += s
-        a = ia[pair]
-        hv = H_pairs[pair] if H_pairs is not None else H[n_idx, a, ib[pair]]
-        r, c = pos[n_idx, a], pos[n_idx, ib[pair]]
-        flat[(u + r - c) * nf + c] = hv
-        d = np.flatnonzero(free[s:e])
-        dn, dl = np.divmod(d, L)
-        dc = pos[dn + s, dl]
-        flat[u * nf + dc] += lam[dl] * diags[0][dn + s]
-        # across frames: the same shape at n and n+k, k = 1, 2
-        for k in (1, 2):
-            stop = min(e, N - k)
-            if stop <= s:
-                continue
-            n_idx, l_idx = np.nonzero(free[s:stop] & free[s + k : stop + k])
-            n_idx += s
-            r, c = pos[n_idx, l_idx], pos[n_idx + k, l_idx]
-            flat[(u + r - c) * nf + c] = lam[l_idx] * diags[k][n_idx]
-    try:
-        cb = linalg.cholesky_banded(ab, overwrite_ab=True, lower=False, check_finite=False)  # ab is not needed again
+    """Cholesky factor of the coupled system restricted to the ``free`` variables (banded, frame-major)."""
+    try:  # the band is not needed again: LAPACK may overwrite it
+        cb = linalg.cholesky_banded(band_of_free(H, lam, free, diags), overwrite_ab=True, lower=False,
+                                    check_finite=False)
     except linalg.LinAlgError:
         raise SolveError("the smoothed solve's normal matrix is not positive definite; add a Tikhonov penalty (alpha > 0)") from None
     return lambda rhs: linalg.cho_solve_banded((cb, False), rhs, check_finite=False)
@@ -577,17 +536,17 @@ def _admm(H, lam, R, lo, hi, W0, *, tol: float, max_iter: int, dual_start: bool 
     rho = initial_rho(h)
     Z = np.clip(W0 / sc, los, his)
     U = _dual_start(H, lam, R, Z * sc, Z, los, his, sc, rho) if dual_start else np.zeros((N, L))
-    RVt = V.T @ (R * sc).T  # (L, N): the eigen-components frame by frame, as the band orders them
+    RV = (R * sc) @ V  # (N, L): the data's right-hand side in the eigenbasis
     done = 0
     factors: dict = {}  # the W-step's banded factors by ρ, shared by the two phases
     if tol >= FLOAT32_TOL and max_iter > 1:  # the float64 finish keeps at least one of the max_iter iterations
-        Z, U, rho, done = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - 1, np.float32, dual_start,
+        Z, U, rho, done = _admm_iterations(h, V, RV, los, his, Z, U, rho, tol, max_iter - 1, np.float32, dual_start,
                                            factors)
-    Z = _admm_iterations(h, V, RVt, los, his, Z, U, rho, tol, max_iter - done, np.float64, dual_start, factors)[0]
+    Z = _admm_iterations(h, V, RV, los, his, Z, U, rho, tol, max_iter - done, np.float64, dual_start, factors)[0]
     return Z * sc
 
 
-def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter: int, dtype,
+def _admm_iterations(h, V, RV, los, his, Z, U, rho: float, tol: float, max_iter: int, dtype,
                      accelerate: bool = False, factors: dict | None = None):
     """ADMM's iterations in ``dtype`` from ``(Z, U, ρ)`` (scaled coordinates) until the residuals meet ``tol``.
 
@@ -609,31 +568,25 @@ def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter
     Returns the last ``Z, U, ρ`` and the number of iterations.
     """
     N, L = Z.shape
-    d0, d1, d2 = second_difference_gram(N)
-    # the L systems stacked into one banded matrix (component-major), factorised once per ρ
-    band = np.zeros((3, N * L))
-    band[0] = np.tile(np.r_[0.0, 0.0, d2], L)
-    band[1] = np.tile(np.r_[0.0, d1], L)
-    pbtrs = linalg.get_lapack_funcs("pbtrs", dtype=dtype)
+    diags = second_difference_gram(N)
     factors = {} if factors is None else factors
 
-    def factor(rho: float) -> tuple[np.ndarray, np.ndarray]:
-        """The band's Cholesky factor for ``rho`` in ``dtype`` and ``ρVᵀ`` (the W-step's right-hand side in one
-        product). The factor is computed in float64 once per ``rho`` and kept in ``factors``: the float64 finish
-        reuses the float32 phase's (a factorisation costs two to three iterations)."""
+    def factor(rho: float) -> tuple[PentaFactor, np.ndarray]:
+        """The W-step's factors for ``rho`` (:class:`~mocaptools.solve.banded.PentaFactor`) and ``ρV`` (its
+        right-hand side in one product). The factors are computed once per ``rho`` and kept in ``factors``: the
+        float64 finish reuses the float32 phase's (a factorisation costs two to three iterations)."""
         if rho not in factors:
-            band[2] = (d0[None, :] + (h + rho)[:, None]).ravel()
-            factors[rho] = linalg.cholesky_banded(band, lower=False, check_finite=False)
-        return factors[rho].astype(dtype, copy=False), np.ascontiguousarray(V.T * rho, dtype=dtype)
+            factors[rho] = PentaFactor(diags, h + rho)
+        return factors[rho], np.ascontiguousarray(V * rho, dtype=dtype)
 
-    fac, rVt = factor(rho)
+    fac, rV = factor(rho)
     Vt = np.ascontiguousarray(V.T * SMOOTH_RELAX, dtype=dtype)  # back from the eigenbasis, relaxed: X Vt = α·W
-    RVt = RVt.astype(dtype)
+    RV = RV.astype(dtype)
     Z, U, los, his = (np.array(a, dtype=dtype) for a in (Z, U, los, his))
     scale = np.sqrt(N * L)
     # every step into preallocated buffers (fresh arrays of a window's size cost more than the arithmetic); the
-    # eigen-components are kept component-major (L, N) so that the banded solve reads and writes them in place
-    T = np.empty((L, N), dtype=dtype)
+    # eigen-components T are frame-major (N, L), as the banded solve reads and writes them in place
+    T = np.empty((N, L), dtype=dtype)
     Wa, Wr, Zn, tmp = (np.empty((N, L), dtype=dtype) for _ in range(4))
     m = AA_MEMORY if accelerate else 0
     # Anderson's memory: the last m + 1 images and the m differences of consecutive residuals, in rings (zeros
@@ -648,12 +601,9 @@ def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter
     g_prev = np.inf
     it = -1
     for it in range(max_iter):
-        np.matmul(rVt, np.subtract(Z, U, out=tmp).T, out=T)
-        T += RVt
-        X, info = pbtrs(fac, T.reshape(-1), overwrite_b=1)
-        if info:
-            raise SolveError(f"the smoothed solve's banded solve failed (LAPACK info {info})")
-        np.matmul(X.reshape(L, N).T, Vt, out=Wa)  # α·W, the W-step's answer relaxed (α = SMOOTH_RELAX)
+        np.matmul(np.subtract(Z, U, out=tmp), rV, out=T)
+        T += RV
+        np.matmul(fac.solve(T), Vt, out=Wa)  # α·W, the W-step's answer relaxed (α = SMOOTH_RELAX)
         np.add(Wa, np.multiply(Z, 1.0 - SMOOTH_RELAX, out=tmp), out=Wr)  # the relaxed point α·W + (1 − α)·Z
         f = (f_slots[-1] + 1) % (m + 1) if f_slots else 0
         F = images[f].reshape(N, L)
@@ -701,7 +651,7 @@ def _admm_iterations(h, V, RVt, los, his, Z, U, rho: float, tol: float, max_iter
             new = rho * 2.0 if r_prim > r_dual else rho / 2.0
             U *= rho / new
             rho = new
-            fac, rVt = factor(rho)
+            fac, rV = factor(rho)
             f_slots, d_slots, accelerated, m = [], [], False, 0
     return Z, U, rho, it + 1
 

@@ -1,0 +1,122 @@
+"""Many independent pentadiagonal systems solved side by side (the smoothed solve's ADMM W-step).
+
+The W-step of :func:`mocaptools.solve.qp.smooth_box_qp` solves L systems
+``(D₂ᵀD₂ + h_l I) x_l = t_l`` of N frames each, every iteration. LAPACK's
+banded solve (``?pbtrs``) runs them as one chain of N·L rows, each waiting
+for the one before: 2.2 ms for a window of 2,028 frames × 53 shapes, most
+of an iteration. Here the recurrences run frame by frame with the L systems
+in the inner loop, which the compiler vectorises across systems: 0.19 ms,
+the same answer to rounding (numba compiles the loop once and caches it on
+disk).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import linalg
+
+from ..errors import SolveError
+
+
+def _substitute(a0: np.ndarray, a1: np.ndarray, dinv: np.ndarray, b: np.ndarray) -> None:  # pragma: no cover
+    """``b ← (UᵀU)⁻¹ b`` in place for the upper band factors of every column: ``U[j, j] = 1 / dinv[j]``,
+    ``U[j − 1, j] = a1[j]``, ``U[j − 2, j] = a0[j]`` (rows are frames, columns the independent systems)."""
+    N, L = b.shape
+    if N == 0:
+        return
+    for l in range(L):
+        b[0, l] = b[0, l] * dinv[0, l]
+    if N > 1:
+        for l in range(L):
+            b[1, l] = (b[1, l] - a1[1, l] * b[0, l]) * dinv[1, l]
+    for j in range(2, N):
+        for l in range(L):
+            b[j, l] = (b[j, l] - a1[j, l] * b[j - 1, l] - a0[j, l] * b[j - 2, l]) * dinv[j, l]
+    for l in range(L):
+        b[N - 1, l] = b[N - 1, l] * dinv[N - 1, l]
+    if N > 1:
+        for l in range(L):
+            b[N - 2, l] = (b[N - 2, l] - a1[N - 1, l] * b[N - 1, l]) * dinv[N - 2, l]
+    for j in range(N - 3, -1, -1):
+        for l in range(L):
+            b[j, l] = (b[j, l] - a1[j + 1, l] * b[j + 1, l] - a0[j + 2, l] * b[j + 2, l]) * dinv[j, l]
+
+
+def _fill_band(H, lam, free, pos, d0, d1, d2, u, ab) -> None:  # pragma: no cover
+    """The upper band ``ab`` (u + 1, n_free) of ``I⊗H + D₂ᵀD₂⊗diag(λ)`` restricted to the ``free`` variables,
+    ordered frame by frame (``pos``: each free variable's rank): within a frame ``H`` plus ``λ_l (D₂ᵀD₂)_nn``
+    on the diagonal, across frames ``λ_l (D₂ᵀD₂)_{n,n+k}`` between a shape and itself, k = 1, 2."""
+    N, L = free.shape
+    diag = (d0, d1, d2)
+    for n in range(N):
+        for b in range(L):
+            if not free[n, b]:
+                continue
+            c = pos[n, b]
+            for a in range(b + 1):
+                if free[n, a]:
+                    ab[u + pos[n, a] - c, c] = H[a, b]
+            ab[u, c] += lam[b] * d0[n]
+            for k in (1, 2):
+                if n >= k and free[n - k, b]:
+                    ab[u + pos[n - k, b] - c, c] = lam[b] * diag[k][n - k]
+
+
+_COMPILED: dict = {}
+
+
+def _jit(fn):
+    """``fn`` compiled by numba (imported here, at the first solve: it costs 0.1 s to import)."""
+    if fn not in _COMPILED:
+        import numba
+
+        _COMPILED[fn] = numba.njit(cache=True, nogil=True)(fn)
+    return _COMPILED[fn]
+
+
+def band_of_free(H: np.ndarray, lam: np.ndarray, free: np.ndarray,
+                 diags: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """The upper band (LAPACK's storage) of the coupled normal matrix restricted to the ``free`` variables (N, L),
+    frame-major: a frame couples to ±2 frames, so the bandwidth is about twice a frame's free variables."""
+    N, L = free.shape
+    pos = (np.cumsum(free.ravel()).reshape(N, L) - 1).astype(np.int64)  # rank of each free variable, frame-major
+    u = int(max(free.sum(1).max(initial=1) - 1, 0))
+    for k in (1, 2):
+        both = free[:-k] & free[k:]
+        if both.any():
+            u = max(u, int((pos[k:] - pos[:-k])[both].max()))
+    d0, d1, d2 = (np.ascontiguousarray(np.r_[d, np.zeros(2)], dtype=np.float64) for d in diags)  # padded: read only where defined
+    ab = np.zeros((u + 1, int(free.sum())))
+    _jit(_fill_band)(np.ascontiguousarray(H, dtype=np.float64), np.ascontiguousarray(lam, dtype=np.float64),
+                     np.ascontiguousarray(free), pos, d0, d1, d2, u, ab)
+    return ab
+
+
+class PentaFactor:
+    """Cholesky factors of ``D₂ᵀD₂ + diag(shift_l)`` (N frames) for every column ``l``, frame-major."""
+
+    def __init__(self, diags: tuple[np.ndarray, np.ndarray, np.ndarray], shift: np.ndarray) -> None:
+        d0, d1, d2 = diags
+        N, L = len(d0), len(shift)
+        band = np.zeros((3, N * L))  # the L systems stacked (system-major) for LAPACK's banded Cholesky
+        band[0] = np.tile(np.r_[0.0, 0.0, d2][:N], L)
+        band[1] = np.tile(np.r_[0.0, d1][:N], L)
+        band[2] = (d0[None, :] + np.asarray(shift, dtype=np.float64)[:, None]).ravel()
+        try:
+            cb = linalg.cholesky_banded(band, lower=False, check_finite=False)
+        except linalg.LinAlgError:
+            raise SolveError("the smoothed solve's banded system is not positive definite") from None
+        self.a0, self.a1 = (np.ascontiguousarray(cb[k].reshape(L, N).T) for k in (0, 1))
+        self.dinv = np.ascontiguousarray((1.0 / cb[2]).reshape(L, N).T)
+        self._cast: dict = {}
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """``b`` (N, L), C-ordered, float32 or float64, overwritten with the solutions and returned."""
+        key = b.dtype
+        if key not in self._cast:
+            self._cast[key] = tuple(a.astype(key) for a in (self.a0, self.a1, self.dinv))
+        _jit(_substitute)(*self._cast[key], b)
+        return b
+
+
+__all__ = ["PentaFactor", "band_of_free"]

@@ -1,0 +1,70 @@
+"""The smoothed solve's side-by-side pentadiagonal solves (``mocaptools.solve.banded``) against dense algebra."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mocaptools.errors import SolveError
+from mocaptools.solve.banded import PentaFactor
+from mocaptools.solve.qp import second_difference_gram
+
+
+def dense(n: int, shift: float) -> np.ndarray:
+    D = np.diff(np.eye(n), 2, axis=0)  # the (n − 2, n) second difference
+    return D.T @ D + shift * np.eye(n)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 40), st.integers(1, 6), st.integers(0, 2**32 - 1))
+def test_every_column_is_solved_as_its_own_dense_system(n, L, seed):
+    rng = np.random.default_rng(seed)
+    shift = 10.0 ** rng.uniform(-4, 2, size=L)
+    b = rng.normal(size=(n, L))
+    fac = PentaFactor(second_difference_gram(n), shift)
+    x = fac.solve(b.copy())
+    for l in range(L):
+        A = dense(n, shift[l])
+        want = np.linalg.solve(A, b[:, l])
+        np.testing.assert_allclose(x[:, l], want, rtol=0, atol=1e-9 * np.linalg.cond(A) * np.abs(want).max())
+
+
+def test_float32_solves_agree_with_float64_to_single_precision():
+    rng = np.random.default_rng(1)
+    fac = PentaFactor(second_difference_gram(500), np.array([0.05, 1.0, 30.0]))
+    b = rng.normal(size=(500, 3))
+    x64 = fac.solve(b.copy())
+    x32 = fac.solve(b.astype(np.float32))
+    assert x32.dtype == np.float32
+    np.testing.assert_allclose(x32, x64, rtol=0, atol=1e-4 * np.abs(x64).max())
+
+
+def test_a_singular_system_is_one_solve_error():
+    with pytest.raises(SolveError, match="not positive definite"):
+        PentaFactor(second_difference_gram(10), np.array([1.0, 0.0]))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 7), st.floats(0.05, 1.0), st.integers(0, 2**32 - 1))
+def test_the_band_of_the_free_variables_is_the_dense_matrix_restricted_to_them(n, L, p_free, seed):
+    from mocaptools.solve.banded import band_of_free
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(L, L))
+    H, lam = A @ A.T + 0.1 * np.eye(L), rng.uniform(0.1, 5.0, L)
+    free = rng.random((n, L)) < p_free
+    free[rng.integers(n), rng.integers(L)] = True
+    D = np.diff(np.eye(n), 2, axis=0)
+    idx = np.flatnonzero(free.ravel())  # frame-major, as the band orders them
+    want = (np.kron(np.eye(n), H) + np.kron(D.T @ D, np.diag(lam)))[np.ix_(idx, idx)]
+    ab = band_of_free(H, lam, free, second_difference_gram(n))
+    u = ab.shape[0] - 1
+    assert ab.shape[1] == idx.size
+    assert not np.triu(want, u + 1).any()  # nothing outside the band
+    got = np.zeros_like(want)
+    for j in range(idx.size):
+        for i in range(max(0, j - u), j + 1):
+            got[i, j] = got[j, i] = ab[u + i - j, j]
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
