@@ -157,7 +157,7 @@ class SessionModel:
 
         name = f"{model.solver_name} ({model.layout.name or 'layout'}, {model.rig_name or 'rig'})"
         session_model = cls.from_rig(rig, model.layout, predict, name=name, rig_path=rig_path, solver=model.solver_name,
-                                     rig_aware=metric)
+                                     rig_aware=metric, smooths=getattr(model.solver, "smooth", 0) != 0)
         session_model.fast = _fast_predict(model)
         if metric and hasattr(model.solver, "A_"):
             session_model.relocate = functools.partial(_relocated, session_model, model, rig)

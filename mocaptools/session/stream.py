@@ -655,6 +655,10 @@ def _run(chunks: Iterator[np.ndarray], in_rig: Callable[[np.ndarray], np.ndarray
             progress(done, max(n_total, done))
 
     pool, workers = _pool(opts.workers, n_total, opts.chunk_frames)
+    if pool is not None and model.meta.get("smooths"):
+        from ..solve.banded import prepare
+
+        prepare()  # the workers fork with the smoothed solve's compiled kernels: one copy shared, not one each
     if pool is None:
         for window in _prepend(head, windows):
             keep(_solve_window(*window, *shared))

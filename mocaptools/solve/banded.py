@@ -92,6 +92,15 @@ def band_of_free(H: np.ndarray, lam: np.ndarray, free: np.ndarray,
     return ab
 
 
+def prepare() -> None:
+    """Compile every kernel (or load it from numba's cache) for both precisions now, e.g. before a session forks
+    its workers: they then share one copy of numba, LLVM and the code (about 100 MB a process otherwise)."""
+    fac = PentaFactor(tuple(np.ones(k) for k in (3, 2, 1)), np.ones(2))
+    for dtype in (np.float32, np.float64):
+        fac.solve(np.ones((3, 2), dtype=dtype))
+    band_of_free(np.eye(2), np.ones(2), np.ones((3, 2), dtype=bool), (np.ones(3), np.ones(2), np.ones(1)))
+
+
 class PentaFactor:
     """Cholesky factors of ``D₂ᵀD₂ + diag(shift_l)`` (N frames) for every column ``l``, frame-major."""
 
@@ -119,4 +128,4 @@ class PentaFactor:
         return b
 
 
-__all__ = ["PentaFactor", "band_of_free"]
+__all__ = ["PentaFactor", "band_of_free", "prepare"]
