@@ -68,3 +68,24 @@ def test_the_band_of_the_free_variables_is_the_dense_matrix_restricted_to_them(n
         for i in range(max(0, j - u), j + 1):
             got[i, j] = got[j, i] = ab[u + i - j, j]
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_prepare_compiles_every_kernel_for_both_precisions():
+    from mocaptools.solve import banded
+
+    banded.prepare()
+    subst, fill = banded._COMPILED[banded._substitute], banded._COMPILED[banded._fill_band]
+    kinds = {str(sig[-1].dtype) for sig in subst.signatures}
+    assert {"float32", "float64"} <= kinds and fill.signatures
+
+
+def test_a_prior_session_model_says_it_smooths_and_a_plain_fit_does_not(sample_rig):
+    from mocaptools.session import SessionModel
+    from mocaptools.solve import train_model
+    from solve_helpers import per_shape_layout, rom
+
+    layout = per_shape_layout(sample_rig)
+    curves = rom(sample_rig, 20.0)
+    smooths = {s: SessionModel.from_model(train_model(sample_rig, layout, curves, solver=s), sample_rig).meta["smooths"]
+               for s in ("prior", "lsq")}
+    assert smooths == {"prior": True, "lsq": False}
