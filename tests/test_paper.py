@@ -354,3 +354,18 @@ def test_one_ict_actor_with_the_real_takes(shared_data, tmp_path):
     assert cell["n_frames"] == 2356 and cell["n_vertices"] == 11248
     assert 0.02 < cell["metrics"]["vertex_rms_mm"] < 0.5
     assert set(cell["metrics"]["regions_mm"]) == {"brows", "eyes", "nose", "cheeks", "mouth", "jaw"}
+
+
+def _square_or_fail(x):
+    if x < 0:
+        raise ValueError(f"cannot draw {x}")
+    return x * x
+
+
+def test_report_figures_are_drawn_in_order_on_forked_processes_and_errors_reach_the_caller():
+    from mocaptools.paper.report import _draw_all
+
+    tasks = [(_square_or_fail, (i,)) for i in range(7)]
+    assert _draw_all(tasks, 2) == _draw_all(tasks, 1) == [i * i for i in range(7)]
+    with pytest.raises(ValueError, match="cannot draw -1"):
+        _draw_all(tasks + [(_square_or_fail, (-1,))], 2)

@@ -289,6 +289,33 @@ def result_rows(plan: Plan, done: dict[tuple[str, str, str, float], dict[str, An
     return rows
 
 
+#: The figures a report draws, set while its drawing processes fork (they inherit them: nothing is pickled).
+_DRAW: list[tuple[Any, tuple]] = []
+
+
+def _draw(i: int) -> Any:
+    fn, args = _DRAW[i]
+    return fn(*args)
+
+
+def _draw_all(tasks: list[tuple[Any, tuple]], jobs: int) -> list[Any]:
+    """``fn(*args)`` of every task, in order, on up to ``jobs`` forked processes (Linux; here otherwise): a report's
+    15 figures take 15 s to draw on one core, most of it in matplotlib."""
+    import multiprocessing
+    import sys
+    from concurrent.futures import ProcessPoolExecutor
+
+    global _DRAW
+    if jobs < 2 or len(tasks) < 2 or not sys.platform.startswith("linux") or multiprocessing.current_process().daemon:
+        return [fn(*args) for fn, args in tasks]
+    _DRAW = tasks
+    try:
+        with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=multiprocessing.get_context("fork")) as pool:
+            return list(pool.map(_draw, range(len(tasks))))
+    finally:
+        _DRAW = []
+
+
 def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan: Plan,
                        done: dict[tuple[str, str, str, float], dict[str, Any]], findings: list[Finding],
                        manifest: dict[str, Any], layouts: dict[str, Any]) -> Path:
@@ -307,19 +334,26 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
                       "numbers": f.numbers, "details": " | ".join(f.details)} for f in findings], root / "findings.csv")
     pngs: dict[str, list[tuple[float, str]]] = defaultdict(list)
     heat_maps: list[tuple[float, str, str]] = []
+    heat_rig = load_rig(inputs.actors[0], settings)
+    heat_solvers = {j: _best_solver(c, actors, solvers, j) for j in jitters}
+    figures: list[tuple[str, float, Any, tuple]] = []  # the heat maps first: they take longest
+    figures += [("fig5", j, plot_fig5, (root, c, plan, heat_rig, layouts, actors[0], counts, heat_solvers[j], j,
+                                        root / f"fig5_heatmaps_{_jtag(j)}.png")) for j in jitters]
     for j in jitters:
-        pngs["fig4"].append((j, plot_fig4(c, actors, solvers, j, root / f"fig4_star_{_jtag(j)}.png").name))
-        pngs["fig6"].append((j, plot_fig6(c, actors, solvers, j, root / f"fig6_man_{_jtag(j)}.png").name))
+        figures.append(("fig4", j, plot_fig4, (c, actors, solvers, j, root / f"fig4_star_{_jtag(j)}.png")))
+        figures.append(("fig6", j, plot_fig6, (c, actors, solvers, j, root / f"fig6_man_{_jtag(j)}.png")))
         if plan.figure("fig7"):
-            pngs["fig7"].append((j, plot_fig7(c, plan, counts, solvers, j,
-                                              root / f"fig7_kmeans_training_{_jtag(j)}.png").name))
-        pngs["fig8"].append((j, plot_fig8(c, plan, actors, counts, solvers, j,
-                                          root / f"fig8_comparison_{_jtag(j)}.png").name))
-        heat_solver = _best_solver(c, actors, solvers, j)
-        fig5 = plot_fig5(root, c, plan, load_rig(inputs.actors[0], settings), layouts, actors[0], counts,
-                         heat_solver, j, root / f"fig5_heatmaps_{_jtag(j)}.png")
-        if fig5 is not None:
-            heat_maps.append((j, heat_solver, fig5.name))
+            figures.append(("fig7", j, plot_fig7, (c, plan, counts, solvers, j,
+                                                   root / f"fig7_kmeans_training_{_jtag(j)}.png")))
+        figures.append(("fig8", j, plot_fig8, (c, plan, actors, counts, solvers, j,
+                                               root / f"fig8_comparison_{_jtag(j)}.png")))
+    drawn = _draw_all([(fn, args) for _, _, fn, args in figures], settings.jobs)
+    for (fig, j, _, _), png in sorted(zip(figures, drawn), key=lambda t: (t[0][0], t[0][1])):
+        if fig == "fig5":
+            if png is not None:
+                heat_maps.append((j, heat_solvers[j], png.name))
+        else:
+            pngs[fig].append((j, png.name))
 
     comb = "+".join(plan.combined)
     errors = [r["error"] for r in done.values() if "error" in r]
