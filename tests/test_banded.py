@@ -61,7 +61,7 @@ def test_the_band_of_the_free_variables_is_the_dense_matrix_restricted_to_them(n
     want = (np.kron(np.eye(n), H) + np.kron(D.T @ D, np.diag(lam)))[np.ix_(idx, idx)]
     ab = band_of_free(H, lam, free, second_difference_gram(n))
     u = ab.shape[0] - 1
-    assert ab.shape[1] == idx.size
+    assert ab.shape[1] == idx.size and ab.flags.f_contiguous  # LAPACK factorises it in place
     assert not np.triu(want, u + 1).any()  # nothing outside the band
     got = np.zeros_like(want)
     for j in range(idx.size):

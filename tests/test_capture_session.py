@@ -252,3 +252,15 @@ def test_a_calibrated_head_band_session_solves(sample_rig):
     Rs = cal.similarity.rotation
     E = Rotation.from_matrix(np.einsum("nji,jk,nkl->nil", truth.head.rotations, Rs.T, s.head.rotations))
     assert np.degrees((E * E.mean().inv()).magnitude()).max() < 0.3
+
+
+@pytest.mark.parametrize("columns, dtype", [(60, np.int8), (126, np.int8), (127, np.int16), (40_000, np.int32)])
+def test_the_assignment_is_kept_in_the_smallest_int_that_holds_every_column(columns, dtype):
+    from mocaptools.session.stream import _Accumulator
+
+    acc = _Accumulator(10, 3, 4, columns)
+    assert acc.assign.dtype == dtype and (acc.assign == -1).all()
+    acc.assign[:] = columns - 1  # the largest column fits
+    assert (acc.assign == columns - 1).all()
+    acc.grow(12)
+    assert acc.assign.dtype == dtype and acc.assign.shape == (12, 4)

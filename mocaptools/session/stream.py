@@ -297,10 +297,11 @@ class _Accumulator:
     n: int
     L: int
     K: int
-    columns: int = 0  # capture columns: the assignment's values (int16 when they fit: an hour of 60 markers in 52 MB)
+    columns: int = 0  # capture columns: the assignment's values (the smallest int that holds them: an hour of 60
+    # markers on up to 127 columns in 26 MB)
 
     def __post_init__(self) -> None:
-        self.assign_dtype = np.int16 if self.columns < np.iinfo(np.int16).max else np.int32
+        self.assign_dtype = next(t for t in (np.int8, np.int16, np.int32) if self.columns < np.iinfo(t).max)
         self.W = np.zeros((self.n, self.L), dtype=np.float32)
         self.R = np.full((self.n, 3, 3), np.nan)
         self.t = np.full((self.n, 3), np.nan)
