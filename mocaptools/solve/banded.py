@@ -7,7 +7,8 @@ for the one before: 2.2 ms for a window of 2,028 frames × 53 shapes, most
 of an iteration. Here the recurrences run frame by frame with the L systems
 in the inner loop, which the compiler vectorises across systems: 0.19 ms,
 the same answer to rounding (numba compiles the loop once and caches it on
-disk).
+disk). The exact polish's band (the coupled system restricted to the free
+weights) is filled by one compiled loop too.
 """
 
 from __future__ import annotations

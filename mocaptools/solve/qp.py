@@ -38,8 +38,8 @@ import numpy as np
 from scipy import linalg
 
 from ..errors import SolveError
-from .banded import PentaFactor, band_of_free
 from ..linalg import blas_threads
+from .banded import PentaFactor, band_of_free
 
 FREE, LOW, UP = 0, 1, 2
 #: Swaps of all infeasible variables allowed without progress before Murty's single swaps.
