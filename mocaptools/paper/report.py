@@ -348,7 +348,7 @@ def write_paper_report(root: Path, inputs: Inputs, settings: PaperSettings, plan
         figures.append(("fig8", j, plot_fig8, (c, plan, actors, counts, solvers, j,
                                                root / f"fig8_comparison_{_jtag(j)}.png")))
     drawn = _draw_all([(fn, args) for _, _, fn, args in figures], settings.jobs)
-    for (fig, j, _, _), png in sorted(zip(figures, drawn), key=lambda t: (t[0][0], t[0][1])):
+    for (fig, j, _, _), png in zip(figures, drawn):  # each figure's pictures in the order of the jitter levels
         if fig == "fig5":
             if png is not None:
                 heat_maps.append((j, heat_solvers[j], png.name))

@@ -86,10 +86,9 @@ def band_of_free(H: np.ndarray, lam: np.ndarray, free: np.ndarray,
         both = free[:-k] & free[k:]
         if both.any():
             u = max(u, int((pos[k:] - pos[:-k])[both].max()))
-    d0, d1, d2 = (np.ascontiguousarray(np.r_[d, np.zeros(2)], dtype=np.float64) for d in diags)  # padded: read only where defined
     ab = np.zeros((u + 1, int(free.sum())), order="F")  # LAPACK's order: factorised in place, not copied
-    _jit(_fill_band)(np.ascontiguousarray(H, dtype=np.float64), np.ascontiguousarray(lam, dtype=np.float64),
-                     np.ascontiguousarray(free), pos, d0, d1, d2, u, ab)
+    _jit(_fill_band)(*(np.ascontiguousarray(a, dtype=np.float64) for a in (H, lam)), np.ascontiguousarray(free), pos,
+                     *(np.ascontiguousarray(d, dtype=np.float64) for d in diags), u, ab)
     return ab
 
 

@@ -6,6 +6,7 @@ the rigs of a sweep are read once per worker, not once per cell.
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -66,22 +67,19 @@ def load_take(cfg: StudyConfig, take: Source, rig) -> Any:
     return _MEMO[key]
 
 
-#: The last model file a cell loaded, by (path, size, mtime, inode): the cells of one model run one after the other
-#: (``execute`` orders them so), and loading a prior model costs 30 ms (its self-check runs the EM).
-_LAST_MODEL: dict[tuple[Any, ...], Any] = {}
-
-
 def load_cell_model(path: Path) -> Any:
-    """The model file at ``path`` (:func:`~mocaptools.solve.model.load_model`), kept while the next cell uses it too."""
+    """The model file at ``path`` (:func:`~mocaptools.solve.model.load_model`), kept while the next cell uses it too:
+    the cells of one model run one after the other (``execute`` orders them so), and loading a prior model costs
+    30 ms (its self-check runs the EM). A file written again (another size, time or inode) is read again."""
+    st = path.stat()
+    return _model_file(str(path), st.st_size, st.st_mtime_ns, st.st_ino)
+
+
+@functools.lru_cache(maxsize=1)
+def _model_file(path: str, size: int, mtime_ns: int, inode: int) -> Any:
     from ..solve.model import load_model
 
-    st = path.stat()
-    key = (str(path), st.st_size, st.st_mtime_ns, st.st_ino)
-    if key not in _LAST_MODEL:
-        model = load_model(path)
-        _LAST_MODEL.clear()
-        _LAST_MODEL[key] = model
-    return _LAST_MODEL[key]
+    return load_model(Path(path))
 
 
 __all__ = ["load_actor", "load_cell_model", "load_rom", "load_take"]
