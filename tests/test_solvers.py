@@ -309,6 +309,32 @@ def test_noise_estimate_from_the_residual(pairs):
     assert np.isnan(estimate_noise(A_wide, np.random.default_rng(1).normal(size=(10, 5))))
 
 
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**16), m=st.integers(4, 30), rank=st.integers(1, 6), sigma=st.sampled_from([0.0, 1e-6, 1e-3]),
+       missing=st.booleans())
+def test_noise_estimate_is_the_median_of_the_explicit_residuals(seed, m, rank, sigma, missing):
+    """σ̂² is the χ²-corrected median of ‖b − A A⁺b‖² / (m − rank) over the frames (each incomplete frame on its
+    observed rows), for rank-deficient rigs too; a noise-free take gives about 0, never NaN or a negative square."""
+    rng = np.random.default_rng(seed)
+    assume(rank < m)
+    A = rng.normal(size=(m, rank)) @ rng.normal(size=(rank, 7))  # 7 shapes of rank ≤ rank
+    B = rng.normal(scale=5e-3, size=(40, 7)) @ A.T + rng.normal(scale=sigma, size=(40, m))
+    if missing:
+        B[rng.random(B.shape) < 0.1] = np.nan
+    ratios = []
+    for b in B:
+        o = np.isfinite(b)
+        k = int(o.sum()) - np.linalg.matrix_rank(A[o], tol=1e-10 * np.linalg.norm(A[o], 2)) if o.any() else 0
+        if k > 0:
+            r = b[o] - A[o] @ np.linalg.lstsq(A[o], b[o], rcond=None)[0]
+            ratios.append(float(r @ r) / (k * (1 - 2 / (9 * k)) ** 3))
+    est = estimate_noise(A, B)
+    if not ratios:
+        assert np.isnan(est)
+        return
+    assert est == pytest.approx(np.sqrt(np.median(ratios)), rel=1e-6, abs=1e-9)
+
+
 def test_prior_solver_beats_plain_bounded_lsq_under_noise(pairs):
     layout, X, Y, Wt, tracks, x0, deltas = pairs
     prior = PriorLSQSolver().fit(X, Y)

@@ -74,10 +74,10 @@ def estimate_noise(A: np.ndarray, B: np.ndarray) -> float:
     if full.any():
         U, s, _ = thin_svd(A)
         U = U[:, s > s.max() * 1e-10]
-        Bf = B[full]
-        r = Bf - (Bf @ U) @ U.T
-        ss.append((r * r).sum(1))
-        dof.append(np.full(r.shape[0], A.shape[0] - U.shape[1]))
+        Bf = B if full.all() else B[full]
+        P = Bf @ U  # ‖r‖² = ‖b‖² − ‖Uᵀb‖² (U orthonormal): one product, not two
+        ss.append(np.maximum(np.einsum("ij,ij->i", Bf, Bf) - np.einsum("ij,ij->i", P, P), 0.0))
+        dof.append(np.full(Bf.shape[0], A.shape[0] - U.shape[1]))
     for n in np.flatnonzero(~full):
         o = obs[n]
         Ao = A[o]
@@ -538,42 +538,51 @@ class PriorLSQSolver(_RigAwareSolver):
         # the EM steps on an even subsample (sums scaled up to the take), the last E-step on every frame
         sub = np.arange(N) if N <= EM_FRAMES else np.unique(np.linspace(0, N - 1, EM_FRAMES).round().astype(np.intp))
         scale = N / sub.size
-        AtB = (np.where(obs, B, 0.0) @ self.A_) * inv_s2
+        AtB = ((B if obs.all() else np.where(obs, B, 0.0)) @ self.A_) * inv_s2
 
-        def frames(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-            """What the E-steps of ``rows`` share whatever the prior: AᵀB/σ², which frames are complete, and the
-            likelihood precision of each incomplete one (computed once, not once per EM step)."""
-            full = obs[rows].all(1)
-            part = rows[~full]
-            G = None
-            if part.size:
-                Am = obs[part][:, :, None] * self.A_[None]
-                G = np.einsum("nmi,mj->nij", Am, self.A_) * inv_s2
-            return AtB[rows], full, G
+        def likelihood(part: np.ndarray) -> np.ndarray:
+            """The likelihood precision ``A_oᵀA_o/σ²`` of each incomplete frame of ``part``."""
+            Am = obs[part][:, :, None] * self.A_[None]
+            return np.einsum("nmi,mj->nij", Am, self.A_) * inv_s2
 
-        def e_step(shared, prec: np.ndarray, Pc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            AtB_r, full, G = shared
-            M = (AtB_r + prec @ mu) @ Pc
-            P_sum = Pc * int(full.sum())
-            if G is not None:
-                Pn = np.linalg.inv(G + prec)
-                M[~full] = np.einsum("nij,nj->ni", Pn, AtB_r[~full] + prec @ mu)
-                P_sum = P_sum + Pn.sum(0)
-            return M, P_sum
-
-        sub_frames = frames(sub) if iters else None
-        for it in range(iters + 1):
+        if iters:
+            # A complete frame's posterior mean is (AᵀB_n/σ² + Σ⁻¹μ) P with one P for all of them, so the EM
+            # steps need only their count and the mean and centred scatter of their AᵀB_n/σ² (computed once):
+            # O(L³) a step, not O(N L²). Each incomplete frame has its own likelihood precision (also once).
+            full = obs[sub].all(1)
+            F = AtB[sub[full]]
+            n = len(F)
+            mean = F.mean(0) if n else np.zeros(L)
+            F = F - mean
+            scatter = F.T @ F
+            part = sub[~full]
+            G = likelihood(part) if part.size else None
+        for _ in range(iters):
             prec = _inv_spd(cov)
             Pc = _inv_spd(AtA + prec)
-            if it == iters:
-                M, _ = e_step(frames(np.arange(N)), prec, Pc)
-                break
-            M, P_sum = e_step(sub_frames, prec, Pc)
-            mu = (nu * mu0 + scale * M.sum(0)) / (nu + N)
-            dM = M - mu
+            b = prec @ mu
+            m_full = (mean + b) @ Pc  # the complete frames' mean posterior mean
+            total, P_sum = m_full * n, Pc * n
+            if G is not None:
+                Pn = np.linalg.inv(G + prec)
+                M_p = np.einsum("nij,nj->ni", Pn, AtB[part] + b)
+                total, P_sum = total + M_p.sum(0), P_sum + Pn.sum(0)
+            mu = (nu * mu0 + scale * total) / (nu + N)
+            d = m_full - mu
+            spread = Pc @ scatter @ Pc + n * np.outer(d, d)  # Σ (M_n − μ)(M_n − μ)ᵀ over the frames
+            if G is not None:
+                dM = M_p - mu
+                spread = spread + dM.T @ dM
             d0 = mu - mu0
-            cov = (nu * (cov0 + np.outer(d0, d0)) + scale * (dM.T @ dM + P_sum)) / (nu + N)
+            cov = (nu * (cov0 + np.outer(d0, d0)) + scale * (spread + P_sum)) / (nu + N)
             cov = (cov + cov.T) / 2.0
+        # the last E-step on every frame, each posterior mean
+        prec = _inv_spd(cov)
+        Pc = _inv_spd(AtA + prec)
+        M = (AtB + prec @ mu) @ Pc
+        part = np.flatnonzero(~obs.all(1))
+        if part.size:
+            M[part] = np.einsum("nij,nj->ni", np.linalg.inv(likelihood(part) + prec), AtB[part] + prec @ mu)
         return mu, cov, M, Pc
 
     def _strength(self) -> float:
