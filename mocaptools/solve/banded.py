@@ -7,14 +7,15 @@ for the one before: 2.2 ms for a window of 2,028 frames × 53 shapes, most
 of an iteration. Here the recurrences run frame by frame with the L systems
 in the inner loop, which the compiler vectorises across systems: 0.19 ms,
 the same answer to rounding (numba compiles the loop once and caches it on
-disk). The exact polish's band (the coupled system restricted to the free
+disk). The factors are computed the same way, side by side (LAPACK's banded
+Cholesky of the N·L chain: 5 to 10 ms a window, as much as ten iterations).
+The exact polish's band (the coupled system restricted to the free
 weights) is filled by one compiled loop too.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy import linalg
 
 from ..errors import SolveError
 
@@ -41,6 +42,21 @@ def _substitute(a0: np.ndarray, a1: np.ndarray, dinv: np.ndarray, b: np.ndarray)
     for j in range(N - 3, -1, -1):
         for l in range(L):
             b[j, l] = (b[j, l] - a1[j + 1, l] * b[j + 1, l] - a0[j + 2, l] * b[j + 2, l]) * dinv[j, l]
+
+
+def _factor(d0, d1, d2, shift, a0, a1, dinv) -> bool:  # pragma: no cover
+    """Cholesky ``UᵀU = D₂ᵀD₂ + diag(shift_l)`` of every column side by side, in :func:`_substitute`'s storage
+    (``D₂ᵀD₂``'s diagonals ``d0`` (N), ``d1`` (N − 1), ``d2`` (N − 2)); False if a pivot is not positive."""
+    N, L = a0.shape
+    for j in range(N):
+        for l in range(L):
+            u0 = d2[j - 2] * dinv[j - 2, l] if j >= 2 else 0.0
+            u1 = (d1[j - 1] - (a1[j - 1, l] * u0 if j >= 2 else 0.0)) * dinv[j - 1, l] if j >= 1 else 0.0
+            p = d0[j] + shift[l] - u0 * u0 - u1 * u1
+            if not p > 0.0:
+                return False
+            a0[j, l], a1[j, l], dinv[j, l] = u0, u1, 1.0 / np.sqrt(p)
+    return True
 
 
 def _fill_band(H, lam, free, pos, d0, d1, d2, u, ab) -> None:  # pragma: no cover
@@ -105,18 +121,11 @@ class PentaFactor:
     """Cholesky factors of ``D₂ᵀD₂ + diag(shift_l)`` (N frames) for every column ``l``, frame-major."""
 
     def __init__(self, diags: tuple[np.ndarray, np.ndarray, np.ndarray], shift: np.ndarray) -> None:
-        d0, d1, d2 = diags
+        d0, d1, d2 = (np.ascontiguousarray(d, dtype=np.float64) for d in diags)
         N, L = len(d0), len(shift)
-        band = np.zeros((3, N * L))  # the L systems stacked (system-major) for LAPACK's banded Cholesky
-        band[0] = np.tile(np.r_[0.0, 0.0, d2][:N], L)
-        band[1] = np.tile(np.r_[0.0, d1][:N], L)
-        band[2] = (d0[None, :] + np.asarray(shift, dtype=np.float64)[:, None]).ravel()
-        try:
-            cb = linalg.cholesky_banded(band, lower=False, check_finite=False)
-        except linalg.LinAlgError:
-            raise SolveError("the smoothed solve's banded system is not positive definite") from None
-        self.a0, self.a1 = (np.ascontiguousarray(cb[k].reshape(L, N).T) for k in (0, 1))
-        self.dinv = np.ascontiguousarray((1.0 / cb[2]).reshape(L, N).T)
+        self.a0, self.a1, self.dinv = (np.empty((N, L)) for _ in range(3))
+        if not _jit(_factor)(d0, d1, d2, np.ascontiguousarray(shift, dtype=np.float64), self.a0, self.a1, self.dinv):
+            raise SolveError("the smoothed solve's banded system is not positive definite")
         self._cast: dict = {}
 
     def solve(self, b: np.ndarray) -> np.ndarray:
