@@ -1,4 +1,4 @@
-"""Many independent pentadiagonal systems solved side by side (the smoothed solve's ADMM W-step).
+"""Compiled loops of the smoothed solve: its ADMM W-step's many pentadiagonal systems side by side, its steps.
 
 The W-step of :func:`mocaptools.solve.qp.smooth_box_qp` solves L systems
 ``(D₂ᵀD₂ + h_l I) x_l = t_l`` of N frames each, every iteration. LAPACK's
@@ -10,7 +10,9 @@ the same answer to rounding (numba compiles the loop once and caches it on
 disk). The factors are computed the same way, side by side (LAPACK's banded
 Cholesky of the N·L chain: 5 to 10 ms a window, as much as ten iterations).
 The exact polish's band (the coupled system restricted to the free
-weights) is filled by one compiled loop too.
+weights) is filled by one compiled loop too, and the rest of an ADMM step
+(relaxation, projection on the box, dual update and the residuals' norms)
+is one pass over the window instead of a dozen numpy passes (0.34 → 0.17 ms).
 """
 
 from __future__ import annotations
@@ -79,15 +81,52 @@ def _fill_band(H, lam, free, pos, d0, d1, d2, u, ab) -> None:  # pragma: no cove
                     ab[u + pos[n - k, b] - c, c] = lam[b] * diag[k][n - k]
 
 
+def _relax_project(Wa, Z, U, F, Zn, D, G, los, his, alpha, residual, sums) -> None:  # pragma: no cover
+    """One ADMM step after the W-step, in one pass (see :func:`mocaptools.solve.qp._admm_iterations`).
+
+    From ``Wa`` = α·W, ``Z`` and ``U``: the image ``F = U + Wa + (1 − α)Z``,
+    its projection ``Zn`` on the box, ``U ← F − Zn``, the next W-step's input
+    ``D = Zn − U`` and, with ``residual``, the fixed-point residual
+    ``G = Wa − αZ``; ``sums`` gets ‖Wa − αZn‖², ‖Zn − Z‖², ‖Wa‖², ‖Zn‖²,
+    ‖F − Zn‖² and ‖G‖² (in float64).
+    """
+    N, L = Wa.shape
+    keep = 1.0 - alpha
+    p2 = d2 = w2 = z2 = u2 = g2 = 0.0
+    for n in range(N):
+        for l in range(L):
+            wa, z = Wa[n, l], Z[n, l]
+            f = U[n, l] + wa + keep * z
+            zn = min(max(f, los[l]), his[l])
+            u = f - zn
+            F[n, l], Zn[n, l], U[n, l], D[n, l] = f, zn, u, zn - u
+            e, dz = wa - alpha * zn, zn - z
+            p2 += e * e
+            d2 += dz * dz
+            w2 += wa * wa
+            z2 += zn * zn
+            u2 += u * u
+            if residual:
+                g = wa - alpha * z
+                G[n, l] = g
+                g2 += g * g
+    sums[0], sums[1], sums[2], sums[3], sums[4], sums[5] = p2, d2, w2, z2, u2, g2
+
+
+def relax_project(Wa, Z, U, F, Zn, D, G, los, his, alpha: float, residual: bool, sums: np.ndarray) -> None:
+    """:func:`_relax_project`, compiled (its sums reassociated, so that they vectorise)."""
+    _jit(_relax_project, fastmath={"reassoc", "contract"})(Wa, Z, U, F, Zn, D, G, los, his, alpha, residual, sums)
+
+
 _COMPILED: dict = {}
 
 
-def _jit(fn):
+def _jit(fn, **options):
     """``fn`` compiled by numba (imported here, at the first solve: it costs 0.1 s to import)."""
     if fn not in _COMPILED:
         import numba
 
-        _COMPILED[fn] = numba.njit(cache=True, nogil=True)(fn)
+        _COMPILED[fn] = numba.njit(cache=True, nogil=True, **options)(fn)
     return _COMPILED[fn]
 
 
@@ -114,6 +153,8 @@ def prepare() -> None:
     fac = PentaFactor(tuple(np.ones(k) for k in (3, 2, 1)), np.ones(2))
     for dtype in (np.float32, np.float64):
         fac.solve(np.ones((3, 2), dtype=dtype))
+        a = [np.ones((3, 2), dtype=dtype) for _ in range(7)]
+        relax_project(*a, np.zeros(2, dtype=dtype), np.ones(2, dtype=dtype), 0.5, True, np.empty(6))
     band_of_free(np.eye(2), np.ones(2), np.ones((3, 2), dtype=bool), (np.ones(3), np.ones(2), np.ones(1)))
 
 
@@ -137,4 +178,4 @@ class PentaFactor:
         return b
 
 
-__all__ = ["PentaFactor", "band_of_free", "prepare"]
+__all__ = ["PentaFactor", "band_of_free", "prepare", "relax_project"]

@@ -39,7 +39,7 @@ from scipy import linalg
 
 from ..errors import SolveError
 from ..linalg import blas_threads
-from .banded import PentaFactor, band_of_free
+from .banded import PentaFactor, band_of_free, relax_project
 
 FREE, LOW, UP = 0, 1, 2
 #: Swaps of all infeasible variables allowed without progress before Murty's single swaps.
@@ -587,7 +587,9 @@ def _admm_iterations(h, V, RV, los, his, Z, U, rho: float, tol: float, max_iter:
     # every step into preallocated buffers (fresh arrays of a window's size cost more than the arithmetic); the
     # eigen-components T are frame-major (N, L), as the banded solve reads and writes them in place
     T = np.empty((N, L), dtype=dtype)
-    Wa, Wr, Zn, tmp = (np.empty((N, L), dtype=dtype) for _ in range(4))
+    Wa, Zn, tmp = (np.empty((N, L), dtype=dtype) for _ in range(3))
+    D = Z - U  # the W-step's input, kept up to date by each step
+    sums = np.empty(6)
     m = AA_MEMORY if accelerate else 0
     # Anderson's memory: the last m + 1 images and the m differences of consecutive residuals, in rings (zeros
     # before use: the combinations read every row, with weight 0 on the unused ones)
@@ -601,24 +603,22 @@ def _admm_iterations(h, V, RV, los, his, Z, U, rho: float, tol: float, max_iter:
     g_prev = np.inf
     it = -1
     for it in range(max_iter):
-        np.matmul(np.subtract(Z, U, out=tmp), rV, out=T)
+        np.matmul(D, rV, out=T)
         T += RV
         np.matmul(fac.solve(T), Vt, out=Wa)  # α·W, the W-step's answer relaxed (α = SMOOTH_RELAX)
-        np.add(Wa, np.multiply(Z, 1.0 - SMOOTH_RELAX, out=tmp), out=Wr)  # the relaxed point α·W + (1 − α)·Z
         f = (f_slots[-1] + 1) % (m + 1) if f_slots else 0
         F = images[f].reshape(N, L)
-        np.add(U, Wr, out=F)  # the image F(s) of s = Z + U: the plain step's Z is its projection on the box
-        np.minimum(np.maximum(F, los, out=Zn), his, out=Zn)
-        r_prim = float(np.linalg.norm(np.subtract(Wa, np.multiply(Zn, SMOOTH_RELAX, out=tmp), out=tmp))) / SMOOTH_RELAX
-        r_dual = rho * float(np.linalg.norm(np.subtract(Zn, Z, out=tmp)))
-        if r_prim <= tol * (scale + max(float(np.linalg.norm(Wa)) / SMOOTH_RELAX, float(np.linalg.norm(Zn)))) \
-                and r_dual <= tol * (scale + rho * float(np.linalg.norm(np.subtract(F, Zn, out=U)))):
+        # in one pass: the image F(s) = U + α·W + (1 − α)·Z of s = Z + U, the plain step's Z (F's projection on
+        # the box, Zn) and U, the next W-step's input, the fixed-point residual F(s) − s (G) and the norms
+        relax_project(Wa, Z, U, F, Zn, D, G.reshape(N, L), los, his, SMOOTH_RELAX, bool(m), sums)
+        p2, d2, wa2, zn2, u2, g2 = np.sqrt(sums)
+        r_prim, r_dual = p2 / SMOOTH_RELAX, rho * d2
+        if r_prim <= tol * (scale + max(wa2 / SMOOTH_RELAX, zn2)) and r_dual <= tol * (scale + rho * u2):
             Z = Zn
             break
         nxt = None  # the next point s when it is not the plain image F(s)
         if m:
-            np.subtract(Wr.reshape(-1), Z.reshape(-1), out=G)  # the fixed-point residual F(s) − s
-            g_norm = float(np.linalg.norm(G))
+            g_norm = float(g2)
             if accelerated and g_norm > AA_SAFEGUARD * g_prev:  # back to the previous point's plain image
                 nxt = images[f_slots[-1]].reshape(N, L)
                 f_slots, d_slots, accelerated = [], [], False
@@ -642,14 +642,15 @@ def _admm_iterations(h, V, RV, los, his, Z, U, rho: float, tol: float, max_iter:
                         alpha[f_slots[i]] += gi
                     nxt = np.matmul(alpha.astype(dtype), images, out=tmp.reshape(-1)).reshape(N, L)
         if nxt is None:
-            Z, Zn = Zn, Z
-            np.subtract(F, Z, out=U)
+            Z, Zn = Zn, Z  # U and D are the plain step's already
         else:
             np.minimum(np.maximum(nxt, los, out=Z), his, out=Z)
             np.subtract(nxt, Z, out=U)
+            np.subtract(Z, U, out=D)
         if it % 10 == 9 and (r_prim > 10 * r_dual or r_dual > 10 * r_prim):
             new = rho * 2.0 if r_prim > r_dual else rho / 2.0
             U *= rho / new
+            np.subtract(Z, U, out=D)
             rho = new
             fac, rV = factor(rho)
             f_slots, d_slots, accelerated, m = [], [], False, 0
