@@ -1,4 +1,4 @@
-"""The smoothed solve's side-by-side pentadiagonal solves (``mocaptools.solve.banded``) against dense algebra."""
+"""The smoothed solve's compiled loops (``mocaptools.solve.banded``) against dense algebra and numpy."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mocaptools.errors import SolveError
-from mocaptools.solve.banded import PentaFactor
+from mocaptools.solve.banded import PentaFactor, relax_project
 from mocaptools.solve.qp import second_difference_gram
 
 
@@ -76,7 +76,37 @@ def test_prepare_compiles_every_kernel_for_both_precisions():
     banded.prepare()
     subst, fill = banded._COMPILED[banded._substitute], banded._COMPILED[banded._fill_band]
     kinds = {str(sig[-1].dtype) for sig in subst.signatures}
-    assert {"float32", "float64"} <= kinds and fill.signatures
+    step = {str(sig[0].dtype) for sig in banded._COMPILED[banded._relax_project].signatures}
+    assert {"float32", "float64"} <= kinds and {"float32", "float64"} <= step and fill.signatures
+    assert banded._COMPILED[banded._factor].signatures
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 9), st.sampled_from([np.float32, np.float64]), st.booleans(),
+       st.integers(0, 2**32 - 1))
+def test_an_admm_step_in_one_pass_is_the_step_written_in_numpy(n, L, dtype, residual, seed):
+    """The image, its projection on the box, the dual, the next W-step's input, the residual and the six norms."""
+    rng = np.random.default_rng(seed)
+    Wa, Z, U = (rng.normal(size=(n, L)).astype(dtype) for _ in range(3))
+    lo = rng.uniform(-1, 0, size=L).astype(dtype)
+    hi = (lo + rng.uniform(0.1, 2, size=L)).astype(dtype)
+    alpha = 1.6
+    F, Zn, D, G = (np.full((n, L), np.nan, dtype=dtype) for _ in range(4))
+    U_in, sums = U.copy(), np.empty(6)
+    relax_project(Wa, Z, U, F, Zn, D, G, lo, hi, alpha, residual, sums)
+    w, z, u = (a.astype(np.float64) for a in (Wa, Z, U_in))
+    f = u + w + (1 - alpha) * z
+    zn = np.clip(f, lo, hi)
+    g = w - alpha * z
+    tol = dict(rtol=1e-5 if dtype == np.float32 else 1e-12, atol=1e-5 if dtype == np.float32 else 1e-12)
+    for got, want in ((F, f), (Zn, zn), (U, f - zn), (D, 2 * zn - f)):
+        np.testing.assert_allclose(got, want, **tol)
+    assert np.isnan(G).all() != residual
+    if residual:
+        np.testing.assert_allclose(G, g, **tol)
+    sq = lambda a: float((a * a).sum())  # noqa: E731
+    want = [sq(w - alpha * zn), sq(zn - z), sq(w), sq(zn), sq(f - zn), sq(g) if residual else 0.0]
+    np.testing.assert_allclose(sums, want, rtol=1e-4 if dtype == np.float32 else 1e-10, atol=1e-6)
 
 
 def test_a_prior_session_model_says_it_smooths_and_a_plain_fit_does_not(sample_rig):
