@@ -5,6 +5,10 @@ Old spellings keep working for one release with a one-line notice on stderr; eac
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import click
 import numpy as np
 import pytest
@@ -168,3 +172,64 @@ def test_commands_are_imported_when_asked_for_and_a_broken_one_explains_itself()
     assert res.exit_code == 1 and "command 'bad' failed to load: ModuleNotFoundError" in res.output
     assert "broken plugin" in CliRunner().invoke(group, ["--help"]).output
     assert CliRunner().invoke(group, ["plugins"]).exit_code == 0
+
+
+_FAULTS = """
+import resource, sys
+import numpy as np
+from mocaptools.cli.main import _keep_freed_memory
+if sys.argv[1] == "tuned":
+    _keep_freed_memory()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for mb in (12, 40, 60) * 10:  # window-sized arrays, allocated and freed as a session's windows do
+    a = np.ones(mb << 17)
+    del a
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc is tuned on Linux only")
+def test_the_cli_keeps_freed_arrays_memory_instead_of_faulting_it_in_again():
+    """With the CLI's malloc settings, arrays of up to 64 MB allocated again reuse the freed memory: a fraction
+    of the page faults; a user's own MALLOC_* setting is left alone."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
+
+    def faults(mode: str, **extra: str) -> int:
+        out = subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True, check=True,
+                             env=env | extra)
+        return int(out.stdout)
+
+    plain, tuned = faults("plain"), faults("tuned")
+    assert tuned < plain / 5, (plain, tuned)
+    assert faults("tuned", MALLOC_ARENA_MAX="2") > plain / 2  # the user's tuning wins: nothing set
+
+
+def test_the_malloc_trim_threshold_is_set_only_once_the_map_threshold_is(monkeypatch):
+    """Setting either threshold turns off glibc's growing map threshold: a refused map threshold must not leave
+    the trim threshold set alone (a 128 kB map threshold, many more faults)."""
+    import ctypes
+
+    from mocaptools.cli import main
+
+    calls = []
+
+    class Libc:
+        def __init__(self, ok: int) -> None:
+            self.ok = ok
+
+        def mallopt(self, param: int, value: int) -> int:
+            calls.append(param)
+            return self.ok if param == -3 else 1
+
+    for k in [k for k in os.environ if k.startswith("MALLOC_") or k == "GLIBC_TUNABLES"]:
+        monkeypatch.delenv(k)
+    monkeypatch.setattr(main.sys, "platform", "linux")
+    for ok, want in ((1, [-3, -1]), (0, [-3])):
+        calls.clear()
+        monkeypatch.setattr(ctypes, "CDLL", lambda name, ok=ok: Libc(ok))
+        main._keep_freed_memory()
+        assert calls == want
+    calls.clear()
+    monkeypatch.setattr(ctypes, "CDLL", lambda name: (_ for _ in ()).throw(OSError("no glibc")))
+    main._keep_freed_memory()  # musl and the like: nothing to tune, no error
+    assert calls == []

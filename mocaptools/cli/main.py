@@ -7,6 +7,7 @@ itself, so one broken plugin never breaks the CLI.
 
 from __future__ import annotations
 
+import os
 import sys
 from importlib.metadata import entry_points
 
@@ -47,6 +48,7 @@ class MocapGroup(click.Group):
 
     def invoke(self, ctx: click.Context):
         _exit_on_sigterm()
+        _keep_freed_memory()
         try:
             return super().invoke(ctx)
         except MocapError as exc:
@@ -64,6 +66,37 @@ def _exit_on_sigterm() -> None:
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+
+
+#: glibc's malloc here: arrays up to this size come from the heap, and this much free memory at its top is kept.
+MALLOC_MMAP_BYTES, MALLOC_TRIM_BYTES = 64 << 20, 256 << 20
+
+
+def _keep_freed_memory() -> None:
+    """Let glibc's malloc reuse the memory of freed large arrays instead of handing it back and faulting it in again.
+
+    By default glibc maps an array over its threshold (which grows to at most
+    32 MB) with ``mmap`` and unmaps it when freed, and trims the heap's free
+    top: every window of a session then allocates its arrays afresh, a page
+    fault each 4 kB (a few µs each in a virtual machine). On a 10-minute take
+    that was 200,000 to 430,000 faults and 1 to 2 s of system time; with a
+    64 MB threshold and 256 MB kept, 120,000 to 160,000, for 10 to 20 MB more
+    peak memory (docs/measurements.md). Left alone when the user tunes malloc
+    (``MALLOC_*`` or ``GLIBC_TUNABLES``), and off glibc. The trim threshold is
+    set only once the map threshold is: setting either one turns off the
+    threshold's growth, and a 128 kB threshold would fault far more.
+    """
+    if not sys.platform.startswith("linux") or any(k.startswith("MALLOC_") or k == "GLIBC_TUNABLES" for k in os.environ):
+        return
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):  # not glibc
+        return
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    if mallopt(M_MMAP_THRESHOLD, MALLOC_MMAP_BYTES) == 1:
+        mallopt(M_TRIM_THRESHOLD, MALLOC_TRIM_BYTES)
 
 
 def _broken_command(name: str, exc: BaseException) -> click.Command:
