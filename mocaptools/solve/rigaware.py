@@ -555,8 +555,8 @@ class PriorLSQSolver(_RigAwareSolver):
             mean = F.mean(0) if n else np.zeros(L)
             F = F - mean
             scatter = F.T @ F
-            part = sub[~full]
-            G = likelihood(part) if part.size else None
+            sub_part = sub[~full]
+            G = likelihood(sub_part) if sub_part.size else None
         for _ in range(iters):
             prec = _inv_spd(cov)
             Pc = _inv_spd(AtA + prec)
@@ -565,7 +565,7 @@ class PriorLSQSolver(_RigAwareSolver):
             total, P_sum = m_full * n, Pc * n
             if G is not None:
                 Pn = np.linalg.inv(G + prec)
-                M_p = np.einsum("nij,nj->ni", Pn, AtB[part] + b)
+                M_p = np.einsum("nij,nj->ni", Pn, AtB[sub_part] + b)
                 total, P_sum = total + M_p.sum(0), P_sum + Pn.sum(0)
             mu = (nu * mu0 + scale * total) / (nu + N)
             d = m_full - mu
