@@ -295,3 +295,21 @@ def test_a_noise_free_take_with_fewer_marker_coordinates_than_shapes_is_solved()
     res = est.solve(X)
     assert np.linalg.eigvalsh(res.prior_cov).min() > 0
     assert np.isfinite(res.weights).all() and ((res.weights >= 0) & (res.weights <= 1)).all()
+
+
+@pytest.mark.shared
+def test_a_noise_free_take_on_fifteen_ict_markers_keeps_the_em_covariance_positive_definite(ict_rig):
+    """σ at its floor and fewer marker coordinates (45) than shapes (53), as in the paper's noise-free 15-marker
+    cells: AᵀA/σ² is of order 1e14, where the complete frames' scatter computed as P·FᵀF·P lost its positive
+    definiteness to rounding (the cells failed); as a Gram matrix (R P)ᵀ(R P) it keeps it."""
+    from mocaptools import synth
+    from mocaptools.layout.empirical import place
+
+    names = list(ict_rig.shape_names)
+    rom, perf = synth.rom(names, seconds=100, seed=0).weights, synth.performance(names, seconds=60, seed=1).weights
+    layout = place("man15-like", ict_rig)
+    est = PriorLSQSolver().fit(layout.tracks(ict_rig, rom).reshape(len(rom), -1), rom)
+    res = est.solve(layout.tracks(ict_rig, perf).reshape(len(perf), -1))
+    assert res.noise == pytest.approx(1e-7)  # the floor: the rig explains the noise-free markers exactly
+    assert np.linalg.eigvalsh(res.prior_cov).min() > 0
+    assert np.isfinite(res.weights).all() and ((res.weights >= 0) & (res.weights <= 1)).all()

@@ -80,7 +80,7 @@ def _keep_freed_memory() -> None:
     top: every window of a session then allocates its arrays afresh, a page
     fault each 4 kB (a few µs each in a virtual machine). On a 10-minute take
     that was 200,000 to 430,000 faults and 1 to 2 s of system time; with a
-    64 MB threshold and 256 MB kept, 120,000 to 170,000, for 10 to 90 MB more
+    64 MB threshold and 256 MB kept, 120,000 to 170,000, for 15 to 115 MB more
     peak memory (docs/measurements.md). Left alone when the user tunes malloc
     (``MALLOC_*`` or ``GLIBC_TUNABLES``), and off glibc. The trim threshold is
     set only once the map threshold is: setting either one turns off the

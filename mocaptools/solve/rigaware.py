@@ -547,14 +547,15 @@ class PriorLSQSolver(_RigAwareSolver):
 
         if iters:
             # A complete frame's posterior mean is (AᵀB_n/σ² + Σ⁻¹μ) P with one P for all of them, so the EM
-            # steps need only their count and the mean and centred scatter of their AᵀB_n/σ² (computed once):
-            # O(L³) a step, not O(N L²). Each incomplete frame has its own likelihood precision (also once).
+            # steps need only their count, the mean of their AᵀB_n/σ² and the triangular factor R of the centred
+            # rows (FᵀF = RᵀR, computed once): O(L³) a step, not O(N L²). Their scatter is then (R P)ᵀ(R P), a
+            # Gram matrix, positive semi-definite to rounding as the frame-by-frame sum is, where P FᵀF P is not
+            # (σ at its floor: AᵀA/σ² of order 1e14). Each incomplete frame has its own precision (also once).
             full = obs[sub].all(1)
             F = AtB[sub[full]]
             n = len(F)
             mean = F.mean(0) if n else np.zeros(L)
-            F = F - mean
-            scatter = F.T @ F
+            root = np.linalg.qr(F - mean, mode="r") if n else np.zeros((0, L))
             sub_part = sub[~full]
             G = likelihood(sub_part) if sub_part.size else None
         for _ in range(iters):
@@ -569,7 +570,8 @@ class PriorLSQSolver(_RigAwareSolver):
                 total, P_sum = total + M_p.sum(0), P_sum + Pn.sum(0)
             mu = (nu * mu0 + scale * total) / (nu + N)
             d = m_full - mu
-            spread = Pc @ scatter @ Pc + n * np.outer(d, d)  # Σ (M_n − μ)(M_n − μ)ᵀ over the frames
+            X = root @ Pc
+            spread = X.T @ X + n * np.outer(d, d)  # Σ (M_n − μ)(M_n − μ)ᵀ over the frames
             if G is not None:
                 dM = M_p - mu
                 spread = spread + dM.T @ dM
