@@ -8,7 +8,7 @@ first on ``PYTHONPATH``). Prints the wall time, cells per second, peak RSS
 each run (the machine may be shared: the ratio in the same conditions says
 more than the absolute figure), then compares the two ``results.csv``:
 cells whose vertex RMS is the same to 1e-9 and the largest relative
-difference, per jitter level.
+difference, per jitter level, and how many experiments failed in each.
 
 Run from the repository root::
 
@@ -84,9 +84,11 @@ def _compare(a: Path, b: Path) -> list[str]:
             d = [abs(float(y[k]["vertex_rms_mm"]) - float(x[k]["vertex_rms_mm"])) for k in keys]
             rel = [dk / max(abs(float(x[k]["vertex_rms_mm"])), 1e-12) for dk, k in zip(d, keys)]
             same = sum(r < 1e-9 for r in rel)
+            failed = [sum(1 for k in z if k[2] == s and k[3] == j and z[k]["error"]) for z in (x, y)]
             out.append(f"  {s:6s} jitter {j} mm: {same} of {len(rel)} experiments the same to 1e-9, largest relative "
                        f"difference {max(rel, default=0):.3g} ({max(d, default=0):.3g} mm), median "
-                       f"{sorted(rel)[len(rel) // 2] if rel else 0:.3g}")
+                       f"{sorted(rel)[len(rel) // 2] if rel else 0:.3g}"
+                       + (f"; FAILED: {failed[0]} in the baseline, {failed[1]} in this tree" if any(failed) else ""))
     return out
 
 
