@@ -174,34 +174,50 @@ def test_commands_are_imported_when_asked_for_and_a_broken_one_explains_itself()
     assert CliRunner().invoke(group, ["plugins"]).exit_code == 0
 
 
-_FAULTS = """
-import resource, sys
+_HEAP = """
+import ctypes, sys
 import numpy as np
 from mocaptools.cli.main import _keep_freed_memory
+
+class Info(ctypes.Structure):  # glibc's struct mallinfo2
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+libc = ctypes.CDLL("libc.so.6")
+libc.mallinfo2.restype = Info
 if sys.argv[1] == "tuned":
     _keep_freed_memory()
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for mb in (12, 40, 60) * 10:  # window-sized arrays, allocated and freed as a session's windows do
-    a = np.ones(mb << 17)
-    del a
-print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+a = np.ones(40 << 17)  # a 40 MB array, as a session's window allocates and frees
+mapped = libc.mallinfo2().hblkhd
+del a
+print(mapped >= 40 << 20, libc.mallinfo2().arena >= 40 << 20)
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc is tuned on Linux only")
-def test_the_cli_keeps_freed_arrays_memory_instead_of_faulting_it_in_again():
-    """With the CLI's malloc settings, arrays of up to 64 MB allocated again reuse the freed memory: a fraction
-    of the page faults; a user's own MALLOC_* setting is left alone."""
+def _mallinfo2() -> bool:
+    import ctypes
+
+    try:
+        return hasattr(ctypes.CDLL("libc.so.6"), "mallinfo2")  # glibc 2.33 and later
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or not _mallinfo2(),
+                    reason="glibc's malloc is tuned on Linux only; its accounting (mallinfo2) needs glibc 2.33")
+def test_the_cli_keeps_freed_arrays_memory_instead_of_mapping_it_again():
+    """With the CLI's malloc settings a 40 MB array comes from the heap, and the heap keeps it once freed (for the
+    next window); by default glibc maps it apart and hands it back. A user's own MALLOC_* setting is left alone."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
 
-    def faults(mode: str, **extra: str) -> int:
-        out = subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True, check=True,
+    def heap(mode: str, **extra: str) -> str:
+        out = subprocess.run([sys.executable, "-c", _HEAP, mode], capture_output=True, text=True, check=True,
                              env=env | extra)
-        return int(out.stdout)
+        return out.stdout.strip()
 
-    plain, tuned = faults("plain"), faults("tuned")
-    assert tuned < plain / 5, (plain, tuned)
-    assert faults("tuned", MALLOC_ARENA_MAX="2") > plain / 2  # the user's tuning wins: nothing set
+    assert heap("plain") == "True False"  # mapped on its own, unmapped when freed
+    assert heap("tuned") == "False True"  # from the heap, kept there
+    assert heap("tuned", MALLOC_ARENA_MAX="2") == "True False"  # the user's tuning wins: nothing set
 
 
 def test_the_malloc_trim_threshold_is_set_only_once_the_map_threshold_is(monkeypatch):
