@@ -224,11 +224,15 @@ def test_ctrl_c_ends_the_conversion_once_the_chunks_being_solved_are(sample_rig,
     with pytest.raises(KeyboardInterrupt):
         convert(captured, sm, options=SessionOptions(chunk_frames=64, workers=2), progress=interrupt)
     assert not multiprocessing.active_children()
-    # Ctrl-C to the main thread, which Python's handler runs in: sent to the process (os.kill), the kernel may hand
-    # it to any thread of this big test process, and then it does not wake the main thread's wait for a result
-    # (failed about once in ten full runs, "DID NOT RAISE"; never alone)
-    threading.Timer(1.0, signal.pthread_kill, (threading.main_thread().ident, signal.SIGINT)).start()
-    t = time.perf_counter()
-    with pytest.raises(KeyboardInterrupt):  # the two chunks being solved are finished (3 s), nothing waits after
-        convert(captured, SessionModel.from_rig(sample_rig, layout, slow), options=SessionOptions(chunk_frames=64, workers=2))
+    # Ctrl-C as an interactive Python gets it: a test run started in the background of a shell inherits SIGINT
+    # ignored, and Python then installs no handler (the signal would be lost: "DID NOT RAISE")
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT)).start()
+        t = time.perf_counter()
+        with pytest.raises(KeyboardInterrupt):  # the two chunks being solved are finished (3 s), nothing waits after
+            convert(captured, SessionModel.from_rig(sample_rig, layout, slow),
+                    options=SessionOptions(chunk_frames=64, workers=2))
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert time.perf_counter() - t < 6.0 and not multiprocessing.active_children()
