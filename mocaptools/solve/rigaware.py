@@ -76,7 +76,13 @@ def estimate_noise(A: np.ndarray, B: np.ndarray) -> float:
         U = U[:, s > s.max() * 1e-10]
         Bf = B if full.all() else B[full]
         P = Bf @ U  # ‖r‖² = ‖b‖² − ‖Uᵀb‖² (U orthonormal): one product, not two
-        ss.append(np.maximum(np.einsum("ij,ij->i", Bf, Bf) - np.einsum("ij,ij->i", P, P), 0.0))
+        bb = np.einsum("ij,ij->i", Bf, Bf)
+        r2 = bb - np.einsum("ij,ij->i", P, P)
+        close = np.flatnonzero(r2 <= 1e-6 * bb)  # the difference lost most of its digits (a noise-free frame)
+        if close.size:
+            r = Bf[close] - P[close] @ U.T
+            r2[close] = np.einsum("ij,ij->i", r, r)
+        ss.append(r2)
         dof.append(np.full(Bf.shape[0], A.shape[0] - U.shape[1]))
     for n in np.flatnonzero(~full):
         o = obs[n]
