@@ -544,7 +544,8 @@ class PriorLSQSolver(_RigAwareSolver):
         # the EM steps on an even subsample (sums scaled up to the take), the last E-step on every frame
         sub = np.arange(N) if N <= EM_FRAMES else np.unique(np.linspace(0, N - 1, EM_FRAMES).round().astype(np.intp))
         scale = N / sub.size
-        AtB = ((B if obs.all() else np.where(obs, B, 0.0)) @ self.A_) * inv_s2
+        complete = obs.all(1)
+        AtB = ((B if complete.all() else np.where(obs, B, 0.0)) @ self.A_) * inv_s2
 
         def likelihood(part: np.ndarray) -> np.ndarray:
             """The likelihood precision ``A_oᵀA_o/σ²`` of each incomplete frame of ``part``."""
@@ -557,7 +558,7 @@ class PriorLSQSolver(_RigAwareSolver):
             # rows (FᵀF = RᵀR, computed once): O(L³) a step, not O(N L²). Their scatter is then (R P)ᵀ(R P), a
             # Gram matrix, positive semi-definite to rounding as the frame-by-frame sum is, where P FᵀF P is not
             # (σ at its floor: AᵀA/σ² of order 1e14). Each incomplete frame has its own precision (also once).
-            full = obs[sub].all(1)
+            full = complete[sub]
             F = AtB[sub[full]]
             n = len(F)
             mean = F.mean(0) if n else np.zeros(L)
@@ -587,10 +588,12 @@ class PriorLSQSolver(_RigAwareSolver):
         # the last E-step on every frame, each posterior mean
         prec = _inv_spd(cov)
         Pc = _inv_spd(AtA + prec)
-        M = (AtB + prec @ mu) @ Pc
-        part = np.flatnonzero(~obs.all(1))
+        b = prec @ mu
+        M = (AtB + b) @ Pc
+        part = np.flatnonzero(~complete)
         if part.size:
-            M[part] = np.einsum("nij,nj->ni", np.linalg.inv(likelihood(part) + prec), AtB[part] + prec @ mu)
+            G = G if iters and sub.size == N else likelihood(part)  # the EM steps' own when they saw every frame
+            M[part] = np.einsum("nij,nj->ni", np.linalg.inv(G + prec), AtB[part] + b)
         return mu, cov, M, Pc
 
     def _strength(self) -> float:
