@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import SHARED
+from _common import SHARED, cache_bytecode
 
 RATE = 120.0
 TAKE_SECONDS = 600.0
@@ -247,6 +247,7 @@ def main() -> int:
         return 1
     out = args.out
     prepare(out, rig_path, args.stable)
+    cache_bytecode()
     rig = read_rig(rig_path)
     truth = np.load(out / "truth.npz")["weights"]
     n = truth.shape[0]
