@@ -147,6 +147,18 @@ def _det3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
             + a[2] * (b[0] * c[1] - b[1] * c[0]))
 
 
+def _det4(N: np.ndarray) -> np.ndarray:
+    """Determinants of the 4 × 4 matrices ``N`` (4, 4, n), elementwise over n: the Laplace expansion along rows
+    0 and 1 (six products of 2 × 2 minors), as QCP computes its constant term; LAPACK's batched LU (numpy's
+    ``det``) costs ten times more on a window of frames."""
+    def minors(r: int) -> dict[tuple[int, int], np.ndarray]:
+        return {(i, j): N[r, i] * N[r + 1, j] - N[r, j] * N[r + 1, i] for i in range(4) for j in range(i + 1, 4)}
+
+    a, b = minors(0), minors(2)
+    return (a[0, 1] * b[2, 3] - a[0, 2] * b[1, 3] + a[0, 3] * b[1, 2]
+            + a[1, 2] * b[0, 3] - a[1, 3] * b[0, 2] + a[2, 3] * b[0, 1])
+
+
 def _qcp(H: np.ndarray, e0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotations ``R`` maximising ``tr(R H)`` for cross-covariances ``H = Σ w s xᵀ`` (n, 3, 3), and which are sure.
 
@@ -175,7 +187,7 @@ def _qcp(H: np.ndarray, e0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     N[3, 3] = -sxx - syy + szz
     c2 = -2.0 * (S * S).sum(0)
     c1 = -8.0 * _det3(S[0:3], S[3:6], S[6:9])
-    c0 = np.linalg.det(np.moveaxis(N, 2, 0))
+    c0 = _det4(N)
     lam = np.array(e0, dtype=np.float64)
     act = np.arange(n)
     for _ in range(QCP_STEPS):

@@ -206,6 +206,20 @@ def test_kabsch_qcp_matches_the_svd(seed, k, noise):
     assert (np.abs(R2 - R).max((1, 2)) <= tol).all()
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 40), scale=st.floats(1e-6, 1e6), rank=st.integers(1, 4))
+def test_the_four_by_four_determinants_are_lapacks(seed, n, scale, rank):
+    """QCP's constant term: the expansion in 2 × 2 minors against numpy's LU determinant, singular matrices too."""
+    from mocaptools.pose import _det4
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n, 4, rank)) @ rng.normal(size=(n, rank, 4)) * scale
+    got = _det4(np.moveaxis(A, 0, 2))
+    want = np.linalg.det(A)
+    size = np.prod(np.linalg.norm(A, axis=2), axis=1)  # Hadamard's bound on |det|: the scale of the rounding
+    assert (np.abs(got - want) <= 1e-12 * size).all()
+
+
 def test_finite_points_and_norms():
     from mocaptools.linalg import finite_points, point_norms, point_sq_norms
 
