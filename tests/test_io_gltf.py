@@ -281,6 +281,59 @@ def test_curves_round_trip_through_animation(tmp_path, suffix):
     assert_same_rig(gltf.read_rig(out), rig)  # the file is also the rig
 
 
+def test_channels_are_kept_bit_for_bit_nan_and_inf_included(tmp_path):
+    rig, curves = grid_rig(), _curves(n_frames=6)
+    curves.channels["HeadYaw"][[1, 4]] = [np.nan, np.inf]
+    out = gltf.write_curves(curves, tmp_path / "a.glb", rig=rig)
+    doc, _ = read_glb(out)
+    assert all(isinstance(v, str) for v in doc["animations"][0]["extras"]["channels"].values())  # not decimal lists
+    back = gltf.read_curves(out)
+    for k, v in curves.channels.items():
+        assert back.channels[k].tobytes() == v.tobytes()
+
+
+def test_channels_written_as_json_lists_still_read(tmp_path):
+    """Files written before the base64 samples: a list per channel, null where the value was not finite."""
+    rig, curves = grid_rig(), _curves(n_frames=5)
+    out = gltf.write_curves(curves, tmp_path / "a.glb", rig=rig)
+
+    def as_lists(doc):
+        doc["animations"][0]["extras"]["channels"] = {"HeadYaw": [0.5, None, -1.25, 2.0, 3.0], "Short": [1.0, 2.0]}
+
+    back = gltf.read_curves(patch_glb(out, as_lists))
+    np.testing.assert_array_equal(back.channels["HeadYaw"], [0.5, np.nan, -1.25, 2.0, 3.0])
+    assert "Short" not in back.channels  # not one value per frame: left out, as before
+
+
+def test_malformed_channels_are_left_out_not_a_traceback(tmp_path):
+    rig, curves = grid_rig(), _curves(n_frames=5)
+    out = gltf.write_curves(curves, tmp_path / "a.glb", rig=rig)
+    bad = {"NotBase64": "%%%", "Ragged": "AAAA", "Text": ["a", "b", "c", "d", "e"], "Nested": {"x": 1}, "Number": 3}
+
+    def corrupt(doc):
+        doc["animations"][0]["extras"]["channels"] = dict(bad, HeadYaw=doc["animations"][0]["extras"]["channels"]["HeadYaw"])
+
+    back = gltf.read_curves(patch_glb(out, corrupt))
+    assert set(back.channels) == {"HeadYaw"}
+    np.testing.assert_array_equal(back.channels["HeadYaw"], curves.channels["HeadYaw"])
+
+    def not_a_mapping(doc):
+        doc["animations"][0]["extras"]["channels"] = ["HeadYaw"]
+
+    assert gltf.read_curves(patch_glb(out, not_a_mapping)).channels == {}
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True, width=64), max_size=50))
+def test_channel_samples_round_trip_exactly(values):
+    from mocaptools.io.gltf.container import _samples_of, _samples_text
+
+    x = np.asarray(values, dtype=np.float64)
+    text = _samples_text(x)
+    json.dumps(text)  # plain ASCII
+    assert _samples_of(json.loads(json.dumps(text))).tobytes() == x.tobytes()
+
+
 def test_animation_structure_plays_in_blender(tmp_path):
     rig, curves = grid_rig(), _curves(n_frames=5, fps=25.0)
     doc, _ = read_glb(gltf.write_curves(curves, tmp_path / "a.glb", rig=rig))

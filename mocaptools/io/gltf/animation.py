@@ -10,7 +10,7 @@ import numpy as np
 
 from ...curves import Curves
 from ...errors import ReadError
-from .container import _Source, _accessor, _malformed, _open
+from .container import _Source, _accessor, _malformed, _open, _samples_of
 from .read import _n_targets, _target_names
 
 def _weights_channel(src: _Source, animation: str | None) -> tuple[int, dict, dict]:
@@ -159,8 +159,8 @@ def _read_curves(src: _Source, animation: str | None) -> Curves:
     if extras.get("source_shape_names"):
         meta["source_shape_names"] = list(extras["source_shape_names"])
     timecode = extras.get("timecode")
-    channels = {k: np.asarray(v, dtype=np.float64) for k, v in (extras.get("channels") or {}).items()
-                if isinstance(v, list)}
+    stored = extras.get("channels") if isinstance(extras.get("channels"), dict) else {}
+    channels = {k: v for k, v in ((k, _samples_of(v)) for k, v in stored.items()) if v is not None}
     if not regular:
         W = _resample(times, W, grid, interpolation, tangents, tol)
         meta["resampled_from_keys"] = N

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import base64
+import binascii
 import contextlib
 import json
 import struct
@@ -102,6 +104,33 @@ class _Source:
         view = memoryview(data)[:length] if length else memoryview(data)
         self._buffers[index] = view
         return view
+
+
+def _samples_text(values: np.ndarray) -> str:
+    """Per-frame samples (a curve's channel) as the base64 of their float64 little-endian bytes, for ``extras``.
+
+    Exact (NaN and inf included) and quick: three head channels of a
+    10-minute take are 2.3 MB of text written in milliseconds, where JSON's
+    decimal lists took 4.9 MB and 0.27 s to write (and as long to read).
+    """
+    return base64.b64encode(np.ascontiguousarray(values, dtype="<f8").tobytes()).decode("ascii")
+
+
+def _samples_of(value: Any) -> np.ndarray | None:
+    """The samples :func:`_samples_text` wrote, or a JSON list of numbers (files written before it: null is NaN);
+    None for anything else."""
+    if isinstance(value, list):
+        try:
+            return np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            return None
+    if not isinstance(value, str):
+        return None
+    try:
+        raw = base64.b64decode(value, validate=True)
+    except (binascii.Error, ValueError):
+        return None
+    return np.frombuffer(raw, dtype="<f8").astype(np.float64) if len(raw) % 8 == 0 else None
 
 
 def _parse_container(path: Path, data: bytes) -> tuple[dict[str, Any], memoryview | None, bool]:

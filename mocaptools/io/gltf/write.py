@@ -18,7 +18,7 @@ from ...curves import Curves
 from ...errors import ReadError, WriteError
 from ...rig import Rig
 from ...files import atomic_path
-from .container import _ANNOTATION_KEYS, _ARRAY_BUFFER, _CHUNK_BIN, _CHUNK_JSON, _ELEMENT_ARRAY_BUFFER, _GLB_MAGIC, _Source, _malformed, _open
+from .container import _ANNOTATION_KEYS, _ARRAY_BUFFER, _CHUNK_BIN, _CHUNK_JSON, _ELEMENT_ARRAY_BUFFER, _GLB_MAGIC, _Source, _malformed, _open, _samples_text
 from .read import _json_safe, _mesh_instance, _n_targets, _target_names
 
 # ---------------------------------------------------------------------------
@@ -167,7 +167,8 @@ def write_curves(curves: Curves, path: str | Path, *, rig: Rig | None = None,
     material, texture, extension) with the animation driving every mesh
     that carries the solved shape names (see :func:`_write_onto`); any other
     rig is written as one mesh with one channel. fps, timecode, the Live Link channels and the original shape
-    names ride in the animation's ``extras`` so CSV → glTF → CSV loses nothing.
+    names ride in the animation's ``extras`` so CSV → glTF → CSV loses nothing (the channels as base64 of
+    their float64 bytes: exact, and quick for long takes).
     """
     path = Path(path)
     if rig is None:
@@ -182,7 +183,7 @@ def write_curves(curves: Curves, path: str | Path, *, rig: Rig | None = None,
     if curves.timecode is not None:
         anim_extras["timecode"] = [str(t) for t in curves.timecode]
     if curves.channels:
-        anim_extras["channels"] = {k: _json_safe(v) for k, v in curves.channels.items()}
+        anim_extras["channels"] = {k: _samples_text(v) for k, v in curves.channels.items()}
     meta = {k: v for k, v in _json_safe(curves.meta).items() if k not in ("unmatched_shapes", "undriven_shapes")}
     if meta:
         anim_extras["meta"] = meta
