@@ -259,8 +259,10 @@ def test_the_assignment_is_kept_in_the_smallest_int_that_holds_every_column(colu
     from mocaptools.session.stream import _Accumulator
 
     acc = _Accumulator(10, 3, 4, columns)
-    assert acc.assign.dtype == dtype and (acc.assign == -1).all()
+    assert not hasattr(acc, "assign")  # nothing made before the first results: the workers fork without the pages
+    acc.grow(5)  # the first room is for every declared frame
+    assert acc.n == 10 and acc.assign.dtype == dtype and (acc.assign == -1).all()
     acc.assign[:] = columns - 1  # the largest column fits
     assert (acc.assign == columns - 1).all()
     acc.grow(12)
-    assert acc.assign.dtype == dtype and acc.assign.shape == (12, 4)
+    assert acc.assign.dtype == dtype and acc.assign.shape == (12, 4) and (acc.assign[10:] == -1).all()

@@ -294,7 +294,15 @@ def _check_spacing(X: np.ndarray, model: SessionModel, source: str, declared: st
 
 @dataclass
 class _Accumulator:
-    n: int
+    """The per-frame results, filled chunk by chunk in order (:meth:`grow` makes room).
+
+    The arrays are made at the first :meth:`grow`, once the pool has forked
+    its workers: made before, their pages would be the workers' too, and
+    every page this process then fills would be kept twice (copied on
+    write): 70 MB of a 1-hour take.
+    """
+
+    declared: int  # the frames the take declares
     L: int
     K: int
     columns: int = 0  # capture columns: the assignment's values (the smallest int that holds them: an hour of 60
@@ -302,30 +310,24 @@ class _Accumulator:
 
     def __post_init__(self) -> None:
         self.assign_dtype = next(t for t in (np.int8, np.int16, np.int32) if self.columns < np.iinfo(t).max)
-        self.W = np.zeros((self.n, self.L), dtype=np.float32)
-        self.R = np.full((self.n, 3, 3), np.nan)
-        self.t = np.full((self.n, 3), np.nan)
-        self.stab = np.full(self.n, np.nan, dtype=np.float32)
-        self.res = np.full(self.n, np.nan, dtype=np.float32)
-        self.flags = np.zeros(self.n, dtype=np.uint8)
-        self.assign = np.full((self.n, self.K), -1, dtype=self.assign_dtype)
+        self.n = 0
         self.counts = {name: 0 for name in METHODS.values()} | {"from_rig": 0}
         self.observed = 0
         self.fallback = 0
 
     def grow(self, n: int) -> None:
-        """Files that hold more frames than they declare (streamed reader)."""
+        """Room for ``n`` frames: the declared ones at the first call, more for files that hold more frames
+        than they declare (streamed reader)."""
         if n <= self.n:
             return
-        extra = n - self.n
-        self.W = np.concatenate([self.W, np.zeros((extra, self.L), dtype=np.float32)])
-        self.R = np.concatenate([self.R, np.full((extra, 3, 3), np.nan)])
-        self.t = np.concatenate([self.t, np.full((extra, 3), np.nan)])
-        self.stab = np.concatenate([self.stab, np.full(extra, np.nan, dtype=np.float32)])
-        self.res = np.concatenate([self.res, np.full(extra, np.nan, dtype=np.float32)])
-        self.flags = np.concatenate([self.flags, np.zeros(extra, dtype=np.uint8)])
-        self.assign = np.concatenate([self.assign, np.full((extra, self.K), -1, dtype=self.assign_dtype)])
-        self.n = n
+        extra = (max(n, self.declared) if self.n == 0 else n) - self.n
+        new = {"W": np.zeros((extra, self.L), dtype=np.float32), "R": np.full((extra, 3, 3), np.nan),
+               "t": np.full((extra, 3), np.nan), "stab": np.full(extra, np.nan, dtype=np.float32),
+               "res": np.full(extra, np.nan, dtype=np.float32), "flags": np.zeros(extra, dtype=np.uint8),
+               "assign": np.full((extra, self.K), -1, dtype=self.assign_dtype)}
+        for key, block in new.items():
+            setattr(self, key, block if self.n == 0 else np.concatenate([getattr(self, key), block]))
+        self.n += extra
 
 
 def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.ndarray, stable_mask: np.ndarray | None,
