@@ -260,8 +260,9 @@ class _RigAwareSolver(StateMixin, RegressorMixin, BaseEstimator):
     def _smoothed_window(self, Hc, B, obs, prior_r, inv_s2, lam, lo, hi, W, polish, tol, warm=False) -> np.ndarray:
         """One window; missing coordinates re-filled from the current fit (a majorise-minimise step)."""
         missing = ~obs
-        for _ in range(MISSING_ITERATIONS if missing.any() else 1):
-            Bf = np.where(missing, W @ self.A_.T, B)
+        gaps = bool(missing.any())
+        for _ in range(MISSING_ITERATIONS if gaps else 1):
+            Bf = np.where(missing, W @ self.A_.T, B) if gaps else B
             R = (Bf @ self.A_) * inv_s2 + prior_r
             W = smooth_box_qp(Hc, R, lam, lo, hi, W0=W, polish=int(polish), tol=tol, dual_start=warm)
         return W
