@@ -14,6 +14,7 @@ Run from the repository root::
 
     python benchmarks/bench_paper.py --ict --solver ridge --baseline 3eb2b3f   # ICT actors A-D, 204 cells
     python benchmarks/bench_paper.py --ict --baseline 3eb2b3f                  # every solver: 1,020 cells
+    python benchmarks/bench_paper.py --ict --baseline 3eb2b3f --baseline-first # the same, the other order
     python benchmarks/bench_paper.py                                           # 4 sample actors, --quick
 """
 
@@ -99,6 +100,8 @@ def main() -> None:
     ap.add_argument("--baseline", default="HEAD", help="git revision measured as the baseline")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--keep", type=Path, help="keep both report folders here")
+    ap.add_argument("--baseline-first", action="store_true",
+                    help="run the baseline first (the second of two runs can be the quicker: run both orders)")
     opts = ap.parse_args()
     if opts.ict:
         ict, curves = DATA / "ict-facekit", DATA / "curves"
@@ -118,7 +121,8 @@ def main() -> None:
         tar = subprocess.run(["git", "-C", str(ROOT), "archive", opts.baseline], capture_output=True, check=True).stdout
         subprocess.run(["tar", "-x", "-C", str(base_src)], input=tar, check=True)
         results = {}
-        for name, path in (("this tree", None), (f"baseline {opts.baseline}", str(base_src))):
+        runs = [("this tree", None), (f"baseline {opts.baseline}", str(base_src))]
+        for name, path in runs[::-1] if opts.baseline_first else runs:
             out = tmp / ("new" if path is None else "baseline")
             shutil.rmtree(out, ignore_errors=True)
             results[name] = r = _run(args, out, path)
@@ -127,7 +131,7 @@ def main() -> None:
                   f"load {r['load_before']} -> {r['load_after']}", flush=True)
             print(" " * 24 + "cells' solve seconds per solver: "
                   + ", ".join(f"{s} {v:.1f}" for s, v in sorted(r["solver_s"].items())), flush=True)
-        new, old = results.values()
+        new, old = results["this tree"], results[f"baseline {opts.baseline}"]
         print(f"{'ratio':>22}: this tree / baseline = {new['wall'] / old['wall']:.2f} wall, "
               f"{new['cpu'] / old['cpu']:.2f} CPU ({old['wall'] / new['wall']:.2f}x as fast)")
         print("results.csv, baseline -> this tree (vertex RMS):")
