@@ -158,7 +158,7 @@ def test_the_head_joint_turns_with_the_solved_head(session):
     assert doc["nodes"][channel["target"]["node"]]["name"] == "Head"
     acc = doc["accessors"][anim["samplers"][channel["sampler"]]["output"]]
     q = np.frombuffer(blob, "<f4", 4 * acc["count"], doc["bufferViews"][acc["bufferView"]]["byteOffset"]).reshape(-1, 4)
-    angles = anim["extras"]["channels"]
+    angles = read_curves(session["solved"]).channels  # the solve's head angles, as the file keeps them
     want = Rotation.from_euler("YXZ", np.stack([angles[k] for k in ("HeadYaw", "HeadPitch", "HeadRoll")], 1))
     got = Rotation.from_quat(q.astype(np.float64))
     assert np.degrees((got.inv() * want).magnitude()).max() < 0.01
