@@ -159,8 +159,9 @@ def _read_curves(src: _Source, animation: str | None) -> Curves:
     if extras.get("source_shape_names"):
         meta["source_shape_names"] = list(extras["source_shape_names"])
     timecode = extras.get("timecode")
-    stored = extras.get("channels") if isinstance(extras.get("channels"), dict) else {}
-    channels = {k: v for k, v in ((k, _samples_of(v)) for k, v in stored.items()) if v is not None}
+    stored = extras.get("channels")
+    decoded = {k: _samples_of(v) for k, v in stored.items()} if isinstance(stored, dict) else {}
+    channels = {k: v for k, v in decoded.items() if v is not None}
     if not regular:
         W = _resample(times, W, grid, interpolation, tangents, tol)
         meta["resampled_from_keys"] = N
