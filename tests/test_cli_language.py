@@ -249,3 +249,15 @@ def test_the_malloc_trim_threshold_is_set_only_once_the_map_threshold_is(monkeyp
     monkeypatch.setattr(ctypes, "CDLL", lambda name: (_ for _ in ()).throw(OSError("no glibc")))
     main._keep_freed_memory()  # musl and the like: nothing to tune, no error
     assert calls == []
+
+
+def test_solve_defaults_are_the_librarys():
+    """`mocaptools solve` with no options is `convert` with `SessionOptions()`: one default, not two that drift."""
+    from mocaptools.session import SessionOptions
+
+    lib = SessionOptions()
+    parsed = COMMANDS["solve"].make_context("solve", ["take.c3d", "--model", "m.npz", "-o", "out.glb"]).params
+    shared = {k: v for k, v in parsed.items() if k in vars(lib)}
+    assert {"chunk_frames", "max_spline_frames", "flag_mm", "neutral_frames", "smooth_pose", "force"} <= set(shared)
+    for name, default in shared.items():
+        assert default == getattr(lib, name), f"solve --{name.replace('_', '-')}: {default!r}, the library: {getattr(lib, name)!r}"

@@ -182,6 +182,35 @@ def _fit_columns(ref: np.ndarray, X: np.ndarray, use: np.ndarray, cols: np.ndarr
     W[sub] = w
 
 
+def rigid_poses(X: np.ndarray, reference: np.ndarray, mask: np.ndarray, *, min_markers: int = 3,
+                noise_floor_mm: float = 0.01, huber_steps: int = 0, tukey_steps: int = 8,
+                init: str = "distances") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The head poses :func:`stabilise` finds, without the stabilised positions and residuals it adds.
+
+    ``X`` (n, K, 3) metres, NaN = missing; ``reference`` (K, 3); ``mask`` (K,)
+    the stabilisation markers. Returns R (n, 3, 3) and t (n, 3), NaN where
+    there is no fit, the final weights (n, K), ok (n,) and fallback (n,):
+    the frames that saw fewer than ``min_markers`` stabilisation markers and
+    were fitted on every visible marker.
+    """
+    if min_markers < 3:
+        raise MocapError(f"stabilise: min_markers must be at least 3, got {min_markers}")
+    if init not in ("distances", "plain"):
+        raise MocapError(f"stabilise: init must be 'distances' or 'plain', got {init!r}")
+    seen = finite_points(X)
+    fallback = (seen & mask).sum(1) < min_markers
+    n, K = X.shape[:2]
+    R, t = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3))
+    W, ok = np.zeros((n, K)), np.zeros(n, dtype=bool)
+    fit = {"huber_steps": huber_steps, "tukey_steps": tukey_steps, "noise_floor": noise_floor_mm * 1e-3, "init": init}
+    # most frames see their stabilisation markers: fit those on the stable columns only
+    _fit_columns(reference, X, seen, np.flatnonzero(mask), np.flatnonzero(~fallback), R, t, W, ok, **fit)
+    _fit_columns(reference, X, seen, np.arange(K), np.flatnonzero(fallback), R, t, W, ok, **fit)
+    R[~ok] = np.nan  # no pose rather than a made-up one: writers refuse NaN, callers can interpolate
+    t[~ok] = np.nan
+    return R, t, W, ok, fallback & ok
+
+
 def stabilise(take: MarkerTake | np.ndarray, reference: np.ndarray, stable: np.ndarray | list[str] | None = None, *,
               min_markers: int = 3, rate: float | None = None, noise_floor_mm: float = 0.01,
               huber_steps: int = 0, tukey_steps: int = 8, init: str = "distances") -> Stabilised:
@@ -228,22 +257,9 @@ def stabilise(take: MarkerTake | np.ndarray, reference: np.ndarray, stable: np.n
         mask = np.asarray(stable, dtype=bool)
         if mask.shape != (K,):
             raise MocapError(f"stabilise: stable mask must have {K} entries, got {mask.shape}")
-    if min_markers < 3:
-        raise MocapError(f"stabilise: min_markers must be at least 3, got {min_markers}")
+    R, t, W, ok, fallback = rigid_poses(X, ref, mask, min_markers=min_markers, noise_floor_mm=noise_floor_mm,
+                                        huber_steps=huber_steps, tukey_steps=tukey_steps, init=init)
     seen = finite_points(X)
-    n_stable = (seen & mask).sum(1)
-    fallback = n_stable < min_markers
-    n = X.shape[0]
-    R, t = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3))
-    W, ok = np.zeros((n, K)), np.zeros(n, dtype=bool)
-    if init not in ("distances", "plain"):
-        raise MocapError(f"stabilise: init must be 'distances' or 'plain', got {init!r}")
-    fit = {"huber_steps": huber_steps, "tukey_steps": tukey_steps, "noise_floor": noise_floor_mm * 1e-3, "init": init}
-    # most frames see their stabilisation markers: fit those on the stable columns only
-    _fit_columns(ref, X, seen, np.flatnonzero(mask), np.flatnonzero(~fallback), R, t, W, ok, **fit)
-    _fit_columns(ref, X, seen, np.arange(K), np.flatnonzero(fallback), R, t, W, ok, **fit)
-    R[~ok] = np.nan  # no pose rather than a made-up one: writers refuse NaN, callers can interpolate
-    t[~ok] = np.nan
     motion = RigidMotion(R, t, rate, {"method": "irls-tukey", "stable": int(mask.sum())})
     out = motion.remove(X)
     pred = np.matmul(ref, np.nan_to_num(R).transpose(0, 2, 1)) + np.nan_to_num(t)[:, None]
@@ -251,7 +267,7 @@ def stabilise(take: MarkerTake | np.ndarray, reference: np.ndarray, stable: np.n
     with np.errstate(invalid="ignore", divide="ignore"):
         res = np.sqrt((W * r2).sum(1) / W.sum(1)) * 1e3
     res[~ok] = np.nan
-    return Stabilised(out, motion, res, W, ok, fallback & ok)
+    return Stabilised(out, motion, res, W, ok, fallback)
 
 
 # -- head markers from the motion ---------------------------------------------------

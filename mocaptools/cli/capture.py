@@ -232,7 +232,7 @@ def calibrate(rig_path, take_path, output, neutral, neutral_frame, head, ignore,
               help="Flag frames whose marker-fit residual exceeds this.")
 @click.option("--units", type=click.Choice(["mm", "cm", "m"]), default=None,
               help="Override the units the C3D file declares.")
-@click.option("--chunk-frames", type=click.IntRange(min=16), default=8192, show_default=True,
+@click.option("--chunk-frames", type=click.IntRange(min=16), default=4096, show_default=True,
               help="Frames read and solved at a time (memory bound for long sessions).")
 @click.option("--smooth-pose/--no-smooth-pose", default=True, show_default=True,
               help="Smooth the head poses over time, smoothness cross-validated per chunk (off: results that do "

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from ..linalg import finite_points, point_norms
 from ..pose import weighted_kabsch
 from .model import SessionModel
-from ..capture.stabilise import refine_poses, stabilise
+from ..capture.stabilise import refine_poses, rigid_poses
 
 if TYPE_CHECKING:
     from .stream import SessionOptions
@@ -91,7 +91,7 @@ def neutral_offsets(X: np.ndarray, model: SessionModel, stable: np.ndarray | Non
     these offsets from every frame makes the model see the markers where it
     was trained to (a neutral-frame calibration). Markers not seen get 0.
     """
-    R, t, _, valid, _ = _head_poses(X, model.neutral, stable, opts.min_stable, rate, _stand_ins(model, stable))
+    R, t, valid, _ = _head_poses(X, model.neutral, stable, opts.min_stable, _stand_ins(model, stable))
     S = np.matmul(X - t[:, None], R)
     if opts.refine_pose:
         rows = np.flatnonzero(valid & np.isfinite(S).all((1, 2)))
@@ -142,8 +142,8 @@ def _stand_ins(model: SessionModel, stable: np.ndarray | None) -> bool:
 
 
 def _head_poses(X: np.ndarray, ref: np.ndarray, stable: np.ndarray | None, min_stable: int,
-                rate: float, quiet: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per-frame head poses: R, t (NaN without a fit), stabilisation residual (mm), valid, fallback.
+                quiet: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-frame head poses: R, t (NaN without a fit), valid, fallback.
 
     The robust fit runs on the stabilisation markers' columns only (the
     other markers would only be carried along); frames that see fewer than
@@ -152,11 +152,10 @@ def _head_poses(X: np.ndarray, ref: np.ndarray, stable: np.ndarray | None, min_s
     which barely move, so the fit starts from a plain one (O(K) per frame,
     not the O(K²) distance check) and reweights :data:`QUIET_TUKEY_STEPS` times.
     """
-    n = X.shape[0]
+    every = np.ones(X.shape[1], dtype=bool)
     if stable is None:
-        st = stabilise(X, ref, None, rate=rate, min_markers=min_stable)
-        R, t = st.motion.rotations, st.motion.translations
-        return R, t, st.residual_mm, st.valid, st.fallback & st.valid
+        R, t, _, valid, fallback = rigid_poses(X, ref, every, min_markers=min_stable)
+        return R, t, valid, fallback
     cols = np.flatnonzero(stable)
     if cols.size == 3:
         # three markers leave a robust reweighting nothing to reject: one plain fit (the pose refinement follows)
@@ -164,19 +163,15 @@ def _head_poses(X: np.ndarray, ref: np.ndarray, stable: np.ndarray | None, min_s
         seen = finite_points(Xs)
         R, t, valid = weighted_kabsch(ref[cols], np.where(seen[..., None], Xs, 0.0), seen.astype(np.float64))
         R[~valid], t[~valid] = np.nan, np.nan
-        res = np.full(n, np.nan)
     else:
         fit = {"init": "plain", "tukey_steps": QUIET_TUKEY_STEPS} if quiet else {}
-        st = stabilise(X[:, cols], ref[cols], None, rate=rate, min_markers=3, **fit)
-        R, t = st.motion.rotations.copy(), st.motion.translations.copy()
-        res, valid = st.residual_mm.copy(), st.valid.copy()
+        R, t, _, valid, _ = rigid_poses(X[:, cols], ref[cols], every[cols], **fit)
     few = np.isfinite(X[:, cols, 0]).sum(1) < min_stable
-    fallback = np.zeros(n, dtype=bool)
+    fallback = np.zeros(X.shape[0], dtype=bool)
     if few.any():
-        fb = stabilise(X[few], ref, None, rate=rate, min_markers=3)
-        R[few], t[few], res[few], valid[few] = fb.motion.rotations, fb.motion.translations, fb.residual_mm, fb.valid
-        fallback[few] = fb.valid
-    return R, t, res, valid, fallback
+        R[few], t[few], _, valid[few], _ = rigid_poses(X[few], ref, every)
+        fallback[few] = valid[few]
+    return R, t, valid, fallback
 
 
 def _huber_threshold(r: np.ndarray, seen: np.ndarray | None = None) -> np.ndarray:

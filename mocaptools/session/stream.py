@@ -111,8 +111,11 @@ SPLINE_CONTEXT = 10
 ASSIGN_GATE_M = 5e-3
 #: Frames the automatic neutral search solves at most, the stretch it looks for (s), and how far from rest it may be.
 NEUTRAL_SCAN, NEUTRAL_SECONDS, NEUTRAL_MAX_WEIGHT = 2000, 0.5, 0.25
-#: Worker processes a conversion uses at most by default (each holds a chunk's working set: about 250 MB for 8,192 frames
-#: of 60 markers).
+#: Frames a conversion reads and solves at a time by default. Halving 8,192 halved the memory each worker first
+#: touches (a chunk's working set), which made the 10-minute bench take 10-30 % quicker (docs/measurements.md).
+CHUNK_FRAMES = 4096
+#: Worker processes a conversion uses at most by default (each holds a chunk's working set: about 100 MB for 4,096
+#: frames of 60 markers).
 MAX_WORKERS = 4
 #: A window's assignment is used only if it keeps at least this share of the samples the labels gave.
 MIN_AGREEMENT = 0.5
@@ -192,7 +195,7 @@ class SessionOptions:
     filter_hz: float | None = None
     filter_order: int = 4
     flag_mm: float = 2.0
-    chunk_frames: int = 8192
+    chunk_frames: int = CHUNK_FRAMES
     overlap_frames: int | None = None
     units: str | None = None
     min_stable: int = 3
@@ -337,8 +340,8 @@ def _process(X: np.ndarray, lo: int, hi: int, model: SessionModel, offsets: np.n
     ``offsets`` (K, 3): where the markers sit from the layout (head frame,
     :func:`neutral_offsets`), removed before anything reads the markers.
     """
-    R, t, _, valid, fallback = _head_poses(X, model.neutral + offsets, stable_mask, opts.min_stable, rate,
-                                           _stand_ins(model, stable_mask))
+    R, t, valid, fallback = _head_poses(X, model.neutral + offsets, stable_mask, opts.min_stable,
+                                        _stand_ins(model, stable_mask))
     S = np.matmul(X - t[:, None], R) - offsets  # x_head = R.T (x - t), row-vector form; NaN where missing or no pose
     filled = fill_gaps(S, max_spline_frames=opts.max_spline_frames, max_rigid_frames=opts.max_rigid_frames)
     F = filled.positions

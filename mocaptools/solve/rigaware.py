@@ -44,7 +44,7 @@ STRENGTH_GRID = (1.0, 3.0, 10.0, 30.0, 100.0, 1000.0, float("inf"))
 #: Prior strength without a ROM to choose it on (or a ROM too short to hold out blocks).
 FALLBACK_STRENGTH = 10.0
 #: Frames the prior's EM steps look at (an even subsample of a longer take, e.g. a whole take passed at once; the
-#: last E-step sees every frame). A session's chunks are this long.
+#: last E-step sees every frame). A session's chunks (4,096 frames by default) are shorter.
 EM_FRAMES = 8192
 #: ADMM tolerance of the smoothed solve (relative residuals) before its exact polish, and without the polish
 #: (``polish=False``, the session's quick refits: 1e-4 moves no vertex RMS of the ICT takes by 0.0001 mm and
