@@ -112,9 +112,9 @@ ASSIGN_GATE_M = 5e-3
 #: Frames the automatic neutral search solves at most, the stretch it looks for (s), and how far from rest it may be.
 NEUTRAL_SCAN, NEUTRAL_SECONDS, NEUTRAL_MAX_WEIGHT = 2000, 0.5, 0.25
 #: Frames a conversion reads and solves at a time by default. Halving 8,192 halved the memory each worker first
-#: touches (a chunk's working set), which made the 10-minute bench take 10-30 % quicker (docs/measurements.md).
+#: touches (a chunk's working set), which made the 10-minute bench take 10-20 % quicker (docs/measurements.md).
 CHUNK_FRAMES = 4096
-#: Worker processes a conversion uses at most by default (each holds a chunk's working set: about 100 MB for 4,096
+#: Worker processes a conversion uses at most by default (each holds a chunk's working set: 120-160 MB for 4,096
 #: frames of 60 markers).
 MAX_WORKERS = 4
 #: A window's assignment is used only if it keeps at least this share of the samples the labels gave.
