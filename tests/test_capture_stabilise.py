@@ -76,6 +76,27 @@ def test_missing_markers_per_frame():
     assert err[ok][seen[ok]].max() < 0.05
 
 
+def test_rigid_poses_are_stabilises_poses_with_their_fallback():
+    """`rigid_poses` (what a session uses) is `stabilise`'s fit: the same poses, weights and fallback frames."""
+    from mocaptools.capture.stabilise import rigid_poses
+
+    n = 600
+    X = head_motion(n, seed=3).apply(HEAD + brows(n))
+    rng = np.random.default_rng(4)
+    X[rng.random((n, len(HEAD))) < 0.25] = np.nan
+    X[:40, :2] = np.nan  # the two stabilisation markers hidden: fitted on every visible marker
+    X[40:45] = np.nan  # nothing seen: no pose
+    mask = np.zeros(len(HEAD), dtype=bool)
+    mask[[0, 3, 4]] = True
+    s = stabilise(X, HEAD, mask, rate=120.0)
+    R, t, W, ok, fallback = rigid_poses(X, HEAD, mask)
+    assert np.array_equal(R, s.motion.rotations, equal_nan=True) and np.array_equal(t, s.motion.translations, equal_nan=True)
+    assert np.array_equal(W, s.weights) and np.array_equal(ok, s.valid) and np.array_equal(fallback, s.fallback)
+    assert fallback[:40].any() and not ok[40:45].any() and np.isnan(R[40:45]).all()
+    with pytest.raises(MocapError, match="min_markers"):
+        rigid_poses(X, HEAD, mask, min_markers=2)
+
+
 def test_plain_start_for_markers_that_barely_move():
     """``init="plain"`` (one unweighted fit, O(K)) finds the pose of quiet markers as the distance start does,
     and keeps rejecting a marker that moves; an unknown start is refused."""
