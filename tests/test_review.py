@@ -307,15 +307,21 @@ def test_flagged_range_list_links_jump_there(browser, page, loaded):
 
 
 def test_play_advances_at_the_take_rate(browser, page):
-    """Played, the page advances ``rate`` frames a second (two samples, so the start-up does not count)."""
+    """Played, the page advances ``rate`` frames a second (two samples, so the start-up does not count).
+
+    Each sample is taken in an animation frame, after the page's own loop set
+    the frame for that frame's timestamp: on a loaded machine the ticks are far
+    apart, and a sample between them would read a frame one tick old.
+    """
     import time
 
+    sample = "new Promise((done) => requestAnimationFrame((now) => done([window.review.frame, now])))"
     browser.open(f"{page.as_uri()}#frame=0", ready=READY)
     browser.evaluate("window.review.play()")
     browser.wait("window.review.frame > 0")
-    f1, t1 = browser.evaluate("[window.review.frame, performance.now()]")
+    f1, t1 = browser.evaluate(sample)
     time.sleep(2.0)
-    f2, t2 = browser.evaluate("[window.review.frame, performance.now()]")
+    f2, t2 = browser.evaluate(sample)
     rate = browser.evaluate("window.review.data.rate")
     browser.evaluate("window.review.pause()")
     assert (f2 - f1) / ((t2 - t1) / 1000) == pytest.approx(rate, rel=0.25)
