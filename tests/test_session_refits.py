@@ -1,5 +1,5 @@
-"""The pose refits' second fit (mocaptools.session.steps._pose_refit_again): frames whose fit cannot have changed
-take the last fit after the move instead of a new one."""
+"""The pose refits (mocaptools.session.steps): the second fit (``_pose_refit_again``), where frames whose fit cannot
+have changed take the last fit after the move instead of a new one, and which frames each refit solves again."""
 
 from __future__ import annotations
 
@@ -67,3 +67,42 @@ def test_frames_solved_again_are_fitted_again():
     np.testing.assert_allclose(E[2], Ef[2], atol=1e-12)  # fitted as one of fewer frames: the same to rounding
     np.testing.assert_allclose(d[2], df[2], atol=1e-15)
     assert not np.allclose(E[2], Ek[2]) or not np.allclose(d[2], dk[2])
+
+
+def _refit_calls(final: bool, n: int = 40) -> tuple[list[tuple[int, float | None]], int]:
+    """The solves ``_pose_refits`` asks of a ``fast`` that returns its start, on a take whose poses are ~0.5 mm off."""
+    rng = np.random.default_rng(5)
+    model = _model(rng, 12, 4)
+    calls: list[tuple[int, float | None]] = []
+
+    def fast(P, W0=None, polish=False, tol=None):
+        calls.append((len(P), tol))
+        return np.array(W0, dtype=np.float64), None
+
+    fast.final = final
+    model.fast = fast
+    model.meta = {"rig_aware": False}  # no Huber steps: one solve per refit's moved frames
+    W = rng.random((n, 4))
+    fit = np.einsum("nl,lkc->nkc", W, model.deltas) + model.neutral
+    E0, d0 = _rigid(rng, n, 0.3, 0.5)
+    inputs = np.matmul(fit - d0[:, None], E0)
+    inputs[::3] = fit[::3]  # every third frame is where its face is: not moved by the refit
+    R, t = np.broadcast_to(np.eye(3), (n, 3, 3)).copy(), np.zeros((n, 3))
+    ok = np.ones(n, dtype=bool)
+    seen = np.ones(inputs.shape[:2], dtype=bool)
+    steps._pose_refits(model, ok, ok, W, inputs.copy(), inputs, inputs, R, t, seen, quick=True)
+    return calls, n
+
+
+def test_a_solver_that_couples_frames_ends_with_a_solve_of_every_frame():
+    """The refits solve only the moved frames, which a smoothing or per-take solver sees as one sequence; the
+    chunk's last solve (``fast.final``) is of every frame, to :data:`~mocaptools.session.steps.FINAL_TOL`."""
+    calls, n = _refit_calls(final=True)
+    assert calls[-1] == (n, steps.FINAL_TOL)
+    assert calls[0][0] == n - len(range(0, n, 3)) and all(m < n for m, _ in calls[:-1])
+
+
+def test_a_per_frame_solver_solves_only_the_moved_frames_again():
+    calls, n = _refit_calls(final=False)
+    assert calls and all(m < n and tol is None for m, tol in calls) and len(calls) <= steps.POSE_REFITS
+    assert calls[0][0] == n - len(range(0, n, 3))  # the frames the first refit moved
