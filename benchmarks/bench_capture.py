@@ -139,8 +139,9 @@ def vertex_rms_mm(rig, W: np.ndarray, truth: np.ndarray) -> float:
     return 1000 * float(np.sqrt(np.einsum("nl,lm,nm->", dW, D @ D.T, dW) / (dW.shape[0] * rig.n_vertices)))
 
 
-def anchor_fps(out: Path) -> float:
-    """Frames/s of scipy's ``lsq_linear`` (BVLS) per frame on the lsq model's rig and the take's markers.
+def anchor_fps(out: Path) -> tuple[float, float]:
+    """Frames per second and per CPU second of scipy's ``lsq_linear`` (BVLS) per frame on the lsq model's rig and
+    the take's markers (the solves alone: not the model's and the markers' loading).
 
     BLAS runs on one thread, as in the project's own small solves: two
     OpenBLAS threads on a 180×53 least squares are 30× slower as soon as
@@ -156,10 +157,10 @@ def anchor_fps(out: Path) -> float:
     clean = np.load(out / "truth.npz")["clean"][:ANCHOR_FRAMES].astype(np.float64)
     b = clean.reshape(len(clean), -1) + np.random.default_rng(0).normal(scale=1e-4, size=(len(clean), A.shape[0])) - x0
     with threadpool_limits(limits=1, user_api="blas"):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for row in b:
             lsq_linear(A, row, bounds=(0, 1), method="bvls", tol=1e-12)
-        return len(b) / (time.perf_counter() - t)
+        return len(b) / (time.perf_counter() - t), len(b) / (time.process_time() - c)
 
 
 # -- a 1-hour C3D without holding it in memory ---------------------------------------
@@ -253,10 +254,8 @@ def main() -> int:
     n = truth.shape[0]
     print(f"{args.actor}: {rig.n_shapes} shapes; K-means 60{' with ' + str(len(STABLE_SITES)) + ' stabilisation markers' if args.stable else ', no stabilisation markers'}; "
           f"take {n:,} frames at {RATE:g} Hz, 0.1 mm jitter; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    t = time.process_time()
-    ref = anchor_fps(out)
-    print(f"baseline: scipy lsq_linear (bvls) per frame   {ref:10,.0f} frames/s "
-          f"({ANCHOR_FRAMES / (time.process_time() - t):,.0f} per CPU second)")
+    ref, ref_cpu = anchor_fps(out)
+    print(f"baseline: scipy lsq_linear (bvls) per frame   {ref:10,.0f} frames/s ({ref_cpu:,.0f} per CPU second)")
     ok = True
     for s in args.solvers:
         glb = out / f"{s}.glb"
