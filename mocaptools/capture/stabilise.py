@@ -259,11 +259,10 @@ def stabilise(take: MarkerTake | np.ndarray, reference: np.ndarray, stable: np.n
             raise MocapError(f"stabilise: stable mask must have {K} entries, got {mask.shape}")
     R, t, W, ok, fallback = rigid_poses(X, ref, mask, min_markers=min_markers, noise_floor_mm=noise_floor_mm,
                                         huber_steps=huber_steps, tukey_steps=tukey_steps, init=init)
-    seen = finite_points(X)
     motion = RigidMotion(R, t, rate, {"method": "irls-tukey", "stable": int(mask.sum())})
     out = motion.remove(X)
     pred = np.matmul(ref, np.nan_to_num(R).transpose(0, 2, 1)) + np.nan_to_num(t)[:, None]
-    r2 = np.where(W > 0, point_sq_norms(pred - np.where(seen[..., None], X, 0.0)), 0.0)
+    r2 = np.where(W > 0, point_sq_norms(pred - X), 0.0)  # a weight is > 0 only on a seen marker: NaN is not picked
     with np.errstate(invalid="ignore", divide="ignore"):
         res = np.sqrt((W * r2).sum(1) / W.sum(1)) * 1e3
     res[~ok] = np.nan
