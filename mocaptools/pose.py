@@ -124,14 +124,19 @@ def euler_to_matrix(angles_deg: np.ndarray, order: str = "ZXY") -> np.ndarray:
 
 def matrix_to_euler(rotations: np.ndarray, order: str = "ZXY", *, unwrap: bool = True) -> np.ndarray:
     """Intrinsic Euler angles in degrees (n, 3) of rotation matrices (n, 3, 3) (inverse of :func:`euler_to_matrix`)."""
-    import warnings
-
     from scipy.spatial.transform import Rotation
 
-    R = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    return rotation_to_euler(Rotation.from_matrix(np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)), order,
+                             unwrap=unwrap)
+
+
+def rotation_to_euler(rotations, order: str = "ZXY", *, unwrap: bool = True) -> np.ndarray:
+    """:func:`matrix_to_euler` of a scipy ``Rotation`` (of several), for a caller that already holds one."""
+    import warnings
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # gimbal lock: scipy still returns a valid triple
-        A = Rotation.from_matrix(R).as_euler(_check_order(order), degrees=True)
+        A = rotations.as_euler(_check_order(order), degrees=True).reshape(-1, 3)
     return np.degrees(np.unwrap(np.radians(A), axis=0)) if unwrap and len(A) > 1 else A
 
 

@@ -90,11 +90,11 @@ from ..errors import ConfigError, ReadError, SolveError
 from ..markers import METRES_PER_UNIT, UNIT_NAMES, MarkerTake
 from ..capture.gaps import METHODS, RIGID, SPLINE, UNFILLED, fill_gaps
 from ..capture.labels import LabelMatch, _needs_assignment, assign_markers, match_labels, matching
-from ..pose import RigidMotion, matrix_to_euler
+from ..pose import RigidMotion, rotation_to_euler
 from .model import FastPredict, Predict, SessionModel, load_session_model, model_rig_path
 from .report import Session, _assignment_line, _assignment_report, _quantiles, _rounded, _runs
-from .steps import (_head_poses, _interpolate_poses, _interpolate_weights, _lowpass, _pose_refits, _rig_fill,
-                            _robust_predict, _stand_ins, neutral_offsets, smoothing_correction)
+from .steps import (_head_poses, _interpolate_poses, _interpolate_weights, _lowpass, _pose_refits, _quat_product,
+                    _rig_fill, _robust_predict, _stand_ins, neutral_offsets, smoothing_correction)
 from ..capture.stabilise import PoseBasis, refine_poses
 
 __all__ = ["ASSIGN_GATE_M", "FILLED_FROM_RIG", "FLAG_NAMES", "FastPredict", "HIGH_RESIDUAL", "NO_DATA", "NO_POSE",
@@ -786,9 +786,9 @@ def _finish(acc: _Accumulator, n: int, rate: float, model: SessionModel, match: 
     W = _interpolate_weights(acc.W[:n], no_data)
     from scipy.spatial.transform import Rotation
 
-    mean = Rotation.from_matrix(R).mean().as_matrix()
-    rel = np.einsum("ji,njk->nik", mean, R)
-    ang = np.radians(matrix_to_euler(rel, "YXZ"))
+    rot = Rotation.from_matrix(R)  # once: the conversion is most of this function's time on a long take
+    rel = Rotation.from_quat(_quat_product(rot.mean().inv().as_quat(), rot.as_quat()))
+    ang = np.radians(rotation_to_euler(rel, "YXZ"))  # about the take's mean head orientation
     channels = {"HeadYaw": ang[:, 0], "HeadPitch": ang[:, 1], "HeadRoll": ang[:, 2]}
     meta = {"source": name, "generator": "mocaptools solve", "model": model.name, "layout": getattr(model.layout, "name", "")}
     first_frame = int(first.meta.get("first_frame", 1) or 1)
