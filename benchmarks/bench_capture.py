@@ -20,7 +20,9 @@ sogp, lsq and prior, peak memory ≤ 1 GB for the 10-minute take and for a
 1-hour take (the 10-minute take tiled forwards and backwards, ``--hour``).
 The vertex RMS (mm, every vertex and frame) of each solve against the
 simulation's truth is printed so that a speed change can be checked for
-accuracy.
+accuracy. So is what ``solve`` costs besides solving, timed the same way
+(:func:`io_floor`: start-up, model and rig, reading, writing): the time
+the 100× target leaves to the solve itself is what remains of its budget.
 
     python benchmarks/bench_capture.py -o /tmp/bc13                 # 10-minute take
     python benchmarks/bench_capture.py -o /tmp/bc13 --hour          # and the 1-hour take
@@ -76,11 +78,15 @@ def timed_cli(*args) -> tuple[float, float, float]:
     On a shared machine the wall time counts the other processes; the CPU
     time is what the command itself spent.
     """
-    exe = Path(sys.executable).with_name("mocaptools")
-    cmd = ["/usr/bin/time", "-f", "TIME %e %M %U %S", str(exe), *map(str, args)]
+    return timed(Path(sys.executable).with_name("mocaptools"), *args)
+
+
+def timed(*command) -> tuple[float, float, float]:
+    """:func:`timed_cli` of any command."""
+    cmd = ["/usr/bin/time", "-f", "TIME %e %M %U %S", *map(str, command)]
     res = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     if res.returncode != 0:
-        raise RuntimeError(f"mocaptools {' '.join(map(str, args))}: {res.stderr.strip().splitlines()[-3:]}")
+        raise RuntimeError(f"{' '.join(map(str, command))}: {res.stderr.strip().splitlines()[-3:]}")
     line = [l for l in res.stderr.splitlines() if l.startswith("TIME ")][-1].split()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     tree_kb = 0
@@ -131,6 +137,23 @@ def prepare(out: Path, rig_path: Path, stable: bool) -> None:
         take, truth = simulate(rig, layout, perf, noise=[Jitter(0.1)], rate=RATE, seed=0)
         np.savez(out / "truth.npz", weights=truth.curves.weights.astype(np.float32), clean=truth.clean.astype(np.float32))
         write_markers(take, out / "take.c3d")
+
+
+def io_floor(take: Path, model: Path, out: Path) -> None:
+    """What ``mocaptools solve TAKE --model MODEL -o OUT.glb`` does besides solving: the CLI's start-up and the
+    session's imports, the model and its rig loaded, every chunk of the take read, curves of its length written
+    (zero weights, head channels). Run as its own process (``--io-floor``) and timed as the solves are."""
+    from mocaptools.cli.main import cli  # noqa: F401  (the start-up a user's command pays)
+    from mocaptools import io
+    from mocaptools.curves import Curves
+    from mocaptools.io.c3d import iter_markers
+    from mocaptools.session import load_session_model
+
+    session_model, rig = load_session_model(model, None, need_rig=True)
+    n = sum(chunk.n_frames for chunk in iter_markers(take, chunk_frames=4096))
+    channels = {k: np.zeros(n) for k in ("HeadYaw", "HeadPitch", "HeadRoll")}
+    W = np.zeros((n, len(session_model.shape_names)))
+    io.write_curves(Curves(W, list(session_model.shape_names), RATE, None, channels, {}), out, rig=rig)
 
 
 def vertex_rms_mm(rig, W: np.ndarray, truth: np.ndarray) -> float:
@@ -234,12 +257,18 @@ def _hour_c3d(take, path: Path) -> int:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("-o", "--out", type=Path, required=True, help="work folder (models and takes are kept)")
+    ap.add_argument("-o", "--out", type=Path, help="work folder (models and takes are kept; required)")
     ap.add_argument("--solvers", nargs="+", default=list(SOLVERS), choices=SOLVERS)
     ap.add_argument("--stable", action="store_true", help="a layout with 4 stabilisation markers (of the 60)")
     ap.add_argument("--hour", action="store_true", help="also the 1-hour take's time and peak memory")
     ap.add_argument("--actor", default="actor_C")
+    ap.add_argument("--io-floor", nargs=3, type=Path, metavar=("TAKE", "MODEL", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.io_floor:
+        io_floor(*args.io_floor)
+        return 0
+    if args.out is None:
+        ap.error("the following arguments are required: -o/--out")
     from mocaptools.io import read_curves, read_rig
 
     rig_path = SHARED / "ict-facekit" / f"{args.actor}.glb"
@@ -256,6 +285,12 @@ def main() -> int:
           f"take {n:,} frames at {RATE:g} Hz, 0.1 mm jitter; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     ref, ref_cpu = anchor_fps(out)
     print(f"baseline: scipy lsq_linear (bvls) per frame   {ref:10,.0f} frames/s ({ref_cpu:,.0f} per CPU second)")
+    floor, _, _ = timed(sys.executable, Path(__file__).resolve(), "--io-floor", out / "take.c3d", out / "sogp.npz",
+                        out / "floor.glb")
+    (out / "floor.glb").unlink(missing_ok=True)
+    print(f"reading and writing alone (start-up, model and rig, every chunk read, the curves written) {floor:5.2f} s "
+          f"{n / floor:10,.0f} frames/s {n / floor / ref:6.0f}x scipy: 100x scipy leaves {n / (TARGET_RATIO * ref) - floor:.2f} s "
+          "to solve the take")
     ok = True
     for s in args.solvers:
         glb = out / f"{s}.glb"
