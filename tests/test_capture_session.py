@@ -21,6 +21,7 @@ from mocaptools.errors import ConfigError, ReadError
 from mocaptools.io.c3d import read_markers, write_markers
 from mocaptools.layout.empirical import place
 from mocaptools.markers import MarkerTake
+from mocaptools.pose import matrix_to_euler
 from mocaptools.solve.qp import box_qp
 
 
@@ -82,6 +83,17 @@ def test_head_motion_is_removed_and_recovered(sample_rig, layout, model, curves)
     yaw = np.degrees(b.curves.channels["HeadYaw"])
     assert 5 < np.ptp(yaw) < 25  # ±10° peak head turn, relative to the mean orientation
     assert b.report["stabilisation"]["markers"] == 3 and b.report["stabilisation"]["residual_mm"]["median"] < 0.2
+
+
+def test_head_channels_are_the_angles_about_the_mean_head_orientation(sample_rig, layout, model, curves):
+    take, _ = simulate(sample_rig, layout, curves, noise=[Jitter(0.05), HeadMotion(25, 20)], rate=60, seed=3)
+    s = convert(take, model)
+    R = s.head.rotations
+    mean = Rotation.from_matrix(R).mean().as_matrix()
+    want = matrix_to_euler(np.einsum("ji,njk->nik", mean, R), "YXZ")  # R = mean · rel: rel = meanᵀ R
+    got = np.degrees(np.stack([s.curves.channels[k] for k in ("HeadYaw", "HeadPitch", "HeadRoll")], 1))
+    assert np.ptp(got, 0).max() > 20  # the head turned: a product in the wrong order is degrees off
+    np.testing.assert_allclose(got, want, atol=1e-9)
 
 
 def test_gaps_are_filled_and_dropouts_predicted_from_the_rig(sample_rig, layout, model, curves):
