@@ -9,12 +9,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .linalg import finite_points
 from .errors import LayoutError, MocapError
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
 
 #: Euler orders a BVH joint can carry (rotation channels, applied left to right).
 EULER_ORDERS = ("ZXY", "YXZ", "XYZ", "XZY", "YZX", "ZYX")
@@ -130,7 +133,7 @@ def matrix_to_euler(rotations: np.ndarray, order: str = "ZXY", *, unwrap: bool =
                              unwrap=unwrap)
 
 
-def rotation_to_euler(rotations, order: str = "ZXY", *, unwrap: bool = True) -> np.ndarray:
+def rotation_to_euler(rotations: Rotation, order: str = "ZXY", *, unwrap: bool = True) -> np.ndarray:
     """:func:`matrix_to_euler` of a scipy ``Rotation`` (of several), for a caller that already holds one."""
     import warnings
 
