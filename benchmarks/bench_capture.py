@@ -148,9 +148,10 @@ def io_floor(take: Path, model: Path, out: Path) -> None:
     from mocaptools.curves import Curves
     from mocaptools.io.c3d import iter_markers
     from mocaptools.session import load_session_model
+    from mocaptools.session.stream import CHUNK_FRAMES
 
     session_model, rig = load_session_model(model, None, need_rig=True)
-    n = sum(chunk.n_frames for chunk in iter_markers(take, chunk_frames=4096))
+    n = sum(chunk.n_frames for chunk in iter_markers(take, chunk_frames=CHUNK_FRAMES))  # as solve reads it
     channels = {k: np.zeros(n) for k in ("HeadYaw", "HeadPitch", "HeadRoll")}
     W = np.zeros((n, len(session_model.shape_names)))
     io.write_curves(Curves(W, list(session_model.shape_names), RATE, None, channels, {}), out, rig=rig)
